@@ -1,0 +1,1 @@
+"""Every file format of the project: nuScenes tables, detection and tracking JSON, BEV feature maps."""

@@ -1,0 +1,70 @@
+"""In-memory frames: what every loader yields and what the trackers and networks consume.
+
+All coordinates are global (nuScenes world frame), metres and metres per second.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import torch
+
+
+@dataclass
+class ClassDetections:
+    """The detections of one tracking class in one frame (J of them; J may be 0).
+
+    z: [J, 4] measurement (x, y, vx, vy); size: [J, 3] (width, length, height); height: [J] box centre z;
+    yaw: [J] heading in radians; score: [J] detection score in (0, 1].
+    is_true: [J] bool, training label (matched to an annotation), or None when no ground truth is known.
+    gt_instance: [J] long, the matched annotation's instance index (-1 for false alarms), or None.
+    """
+
+    z: torch.Tensor
+    size: torch.Tensor
+    height: torch.Tensor
+    yaw: torch.Tensor
+    score: torch.Tensor
+    is_true: torch.Tensor | None = None
+    gt_instance: torch.Tensor | None = None
+
+    def __len__(self) -> int:
+        return int(self.z.shape[0])
+
+    @staticmethod
+    def empty(dtype: torch.dtype = torch.float64) -> "ClassDetections":
+        return ClassDetections(
+            z=torch.zeros(0, 4, dtype=dtype),
+            size=torch.zeros(0, 3, dtype=dtype),
+            height=torch.zeros(0, dtype=dtype),
+            yaw=torch.zeros(0, dtype=dtype),
+            score=torch.zeros(0, dtype=dtype),
+        )
+
+
+@dataclass
+class GroundTruthBox:
+    """One annotation of one frame, for labels and plots (global frame)."""
+
+    instance: int
+    tracking_name: str
+    xy: tuple[float, float]
+    velocity: tuple[float, float]
+    size: tuple[float, float, float]
+    yaw: float
+
+
+@dataclass
+class Frame:
+    """One key frame (sample) of a scene: detections of every tracking class and the ego position.
+
+    timestamp is in seconds; ego_xy is the ego vehicle's (x, y), the centre of the region of interest.
+    ground_truth is the list of tracked annotations when the split has them (empty otherwise).
+    """
+
+    scene_token: str
+    sample_token: str
+    timestamp: float
+    ego_xy: tuple[float, float]
+    detections: dict[str, ClassDetections]
+    ground_truth: list[GroundTruthBox] = field(default_factory=list)
