@@ -1,0 +1,113 @@
+"""Per-class parameters of the BP tracker, in one typed object that a Hydra config can fill."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+from typing import Any, Mapping
+
+
+@dataclass(frozen=True)
+class ClassParams:
+    """Parameters of the BP tracker for one tracking class (paper Sec. II; bp-mot.md for defaults).
+
+    survival_prob: p_s, probability that an existing object survives one time step.
+    detection_prob: p_d in (0, 1], probability that an existing object generates a measurement.
+    clutter_mean: mu_FA, mean number of false alarms per frame in the region of interest.
+    birth_mean: mu_u, mean number of newly detected objects per frame.
+    meas_std_pos, meas_std_vel: standard deviations of the linear Gaussian measurement noise (m, m/s).
+    driving_noise_std: standard deviation of the white-noise jerk of the constant-acceleration model
+        (m/s^3); for the constant-velocity model, of the white-noise acceleration (m/s^2).
+    birth_vel_std, birth_acc_std: zero-mean Gaussian prior of a new object's velocity and acceleration.
+    clutter_vel_max: false-alarm velocities are uniform on [-v, v]^2 (f_FA in the velocity components).
+    num_particles: particles per PO (the paper uses 10^4).
+    num_iterations, tolerance: data-association iterations L, or stop earlier when the largest change of a
+        log message falls below tolerance.
+    prune_threshold: T_pru, POs with existence probability below it are removed.
+    declare_threshold: T_dec, POs with existence probability above it are declared.
+    gate_sigma: PO-measurement pairs farther than this many standard deviations (Mahalanobis distance of the
+        predicted measurement) get beta = 0 and are never evaluated densely.
+    roi_half_width: half side of the square region of interest around the ego position (m).
+    """
+
+    survival_prob: float = 0.999
+    detection_prob: float = 0.9
+    clutter_mean: float = 5.0
+    birth_mean: float = 0.01
+    meas_std_pos: float = 0.5
+    meas_std_vel: float = 1.0
+    driving_noise_std: float = 2.0
+    birth_vel_std: float = 5.0
+    birth_acc_std: float = 1.0
+    clutter_vel_max: float = 20.0
+    num_particles: int = 1000
+    num_iterations: int = 20
+    tolerance: float = 1e-7
+    prune_threshold: float = 1e-4
+    declare_threshold: float = 0.5
+    gate_sigma: float = 5.0
+    roi_half_width: float = 54.0
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+                raise ValueError(f"ClassParams.{f.name} must be a finite number, got {value!r}")
+        for name in ("survival_prob", "detection_prob"):
+            if not 0.0 < getattr(self, name) <= 1.0:
+                raise ValueError(f"ClassParams.{name} must lie in (0, 1], got {getattr(self, name)!r}")
+        for name in ("clutter_mean", "birth_mean", "meas_std_pos", "meas_std_vel", "driving_noise_std",
+                     "birth_vel_std", "birth_acc_std", "clutter_vel_max", "gate_sigma", "roi_half_width"):
+            if getattr(self, name) <= 0.0:
+                raise ValueError(f"ClassParams.{name} must be positive, got {getattr(self, name)!r}")
+        for name in ("num_particles", "num_iterations"):
+            value = getattr(self, name)
+            if int(value) != value or value < 1:
+                raise ValueError(f"ClassParams.{name} must be a positive integer, got {value!r}")
+        if self.tolerance < 0.0:
+            raise ValueError(f"ClassParams.tolerance must be non-negative, got {self.tolerance!r}")
+        for name in ("prune_threshold", "declare_threshold"):
+            if not 0.0 <= getattr(self, name) < 1.0:
+                raise ValueError(f"ClassParams.{name} must lie in [0, 1), got {getattr(self, name)!r}")
+        if self.prune_threshold > self.declare_threshold:
+            raise ValueError(
+                f"ClassParams.prune_threshold ({self.prune_threshold}) must not exceed "
+                f"declare_threshold ({self.declare_threshold})"
+            )
+        object.__setattr__(self, "num_particles", int(self.num_particles))
+        object.__setattr__(self, "num_iterations", int(self.num_iterations))
+
+    def replace(self, **changes: Any) -> "ClassParams":
+        return ClassParams(**{**asdict(self), **changes})
+
+    @classmethod
+    def from_mapping(cls, values: Mapping[str, Any], where: str = "ClassParams") -> "ClassParams":
+        """Build from a mapping (a Hydra config node); unknown keys raise naming `where` and the key."""
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(values) - known)
+        if unknown:
+            raise ValueError(f"{where}: unknown tracker parameter(s) {unknown}; known: {sorted(known)}")
+        return cls(**dict(values))
+
+
+def load_class_params(path: str | Path) -> dict[str, dict[str, float]]:
+    """Read a per-class parameter file (YAML or JSON: {class_name: {field: value}}) as plain dicts.
+
+    The file is what `nebp_lightning.data.estimate` writes; values override a tracker config's defaults.
+    """
+    import json
+
+    import yaml
+
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"tracker parameter file {path} does not exist")
+    text = path.read_text()
+    try:
+        values = json.loads(text) if path.suffix == ".json" else yaml.safe_load(text)
+    except (json.JSONDecodeError, yaml.YAMLError) as err:
+        raise ValueError(f"{path}: not valid {'JSON' if path.suffix == '.json' else 'YAML'}: {err}") from err
+    if not isinstance(values, dict) or not all(isinstance(v, dict) for v in values.values()):
+        raise ValueError(f"{path}: expected a mapping {{class_name: {{parameter: value}}}}")
+    return values

@@ -1,0 +1,1 @@
+"""Official nuScenes tracking submission and evaluation through the nuscenes-devkit."""

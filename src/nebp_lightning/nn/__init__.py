@@ -1,0 +1,1 @@
+"""The NEBP+ neural architecture (paper Sec. III-B to III-D)."""
