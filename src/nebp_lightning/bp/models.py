@@ -1,0 +1,125 @@
+"""Motion and measurement models: small classes so that others can be added.
+
+The state layout is [p_x, p_y, v_x, v_y, (a_x, a_y)]: 2-D position, velocity and, for the
+constant-acceleration model of the paper (Sec. IV-A), acceleration. The measurement is
+z = [p_x, p_y, v_x, v_y] with linear Gaussian noise.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+
+class MotionModel:
+    """A linear motion model x_k = F(dt) x_{k-1} + W(dt) u, u ~ N(0, sigma^2 I_2) (discrete driving noise)."""
+
+    state_dim: int
+    name: str
+
+    def __init__(self, driving_noise_std: float) -> None:
+        if not driving_noise_std > 0.0:
+            raise ValueError(f"driving_noise_std must be positive, got {driving_noise_std!r}")
+        self.driving_noise_std = float(driving_noise_std)
+
+    def _axis_transition(self, dt: float) -> list[list[float]]:
+        raise NotImplementedError
+
+    def _axis_noise_gain(self, dt: float) -> list[float]:
+        raise NotImplementedError
+
+    def transition_matrix(self, dt: float, dtype=torch.float64) -> torch.Tensor:
+        """F(dt) on the full state (axis-interleaved layout [p_x, p_y, v_x, v_y, ...])."""
+        axis = torch.tensor(self._axis_transition(dt), dtype=dtype)
+        return torch.kron(axis, torch.eye(2, dtype=dtype))
+
+    def noise_gain(self, dt: float, dtype=torch.float64) -> torch.Tensor:
+        """W(dt) [state_dim, 2]: how the 2-D driving noise enters the state."""
+        gain = torch.tensor(self._axis_noise_gain(dt), dtype=dtype)[:, None]
+        return torch.kron(gain, torch.eye(2, dtype=dtype))
+
+    def noise_covariance(self, dt: float, dtype=torch.float64) -> torch.Tensor:
+        """Q(dt) = sigma^2 W W^T."""
+        w = self.noise_gain(dt, dtype)
+        return self.driving_noise_std**2 * w @ w.T
+
+    def predict_particles(self, particles: torch.Tensor, dt: float, generator: torch.Generator | None = None
+                          ) -> torch.Tensor:
+        """Propagate particles [..., P, state_dim] one step, with sampled driving noise."""
+        f = self.transition_matrix(dt, particles.dtype).to(particles.device)
+        w = self.noise_gain(dt, particles.dtype).to(particles.device)
+        noise = torch.randn(*particles.shape[:-1], 2, dtype=particles.dtype, device=particles.device,
+                            generator=generator)
+        return particles @ f.T + (self.driving_noise_std * noise) @ w.T
+
+
+class ConstantAcceleration(MotionModel):
+    """Constant acceleration with piecewise-constant white jerk (the paper's model, state in R^6)."""
+
+    state_dim = 6
+    name = "constant_acceleration"
+
+    def _axis_transition(self, dt: float) -> list[list[float]]:
+        return [[1.0, dt, 0.5 * dt * dt], [0.0, 1.0, dt], [0.0, 0.0, 1.0]]
+
+    def _axis_noise_gain(self, dt: float) -> list[float]:
+        return [dt**3 / 6.0, 0.5 * dt * dt, dt]
+
+
+class ConstantVelocity(MotionModel):
+    """Constant velocity with piecewise-constant white acceleration (state in R^4)."""
+
+    state_dim = 4
+    name = "constant_velocity"
+
+    def _axis_transition(self, dt: float) -> list[list[float]]:
+        return [[1.0, dt], [0.0, 1.0]]
+
+    def _axis_noise_gain(self, dt: float) -> list[float]:
+        return [0.5 * dt * dt, dt]
+
+
+MOTION_MODELS: dict[str, type[MotionModel]] = {
+    ConstantAcceleration.name: ConstantAcceleration,
+    ConstantVelocity.name: ConstantVelocity,
+}
+
+
+def make_motion_model(name: str, driving_noise_std: float) -> MotionModel:
+    if name not in MOTION_MODELS:
+        raise ValueError(f"unknown motion model {name!r}; known: {sorted(MOTION_MODELS)}")
+    return MOTION_MODELS[name](driving_noise_std)
+
+
+class PositionVelocityMeasurement:
+    """z = H x + n, H picks (p_x, p_y, v_x, v_y), n ~ N(0, diag(s_p^2, s_p^2, s_v^2, s_v^2))."""
+
+    measurement_dim = 4
+
+    def __init__(self, std_pos: float, std_vel: float) -> None:
+        for name, value in (("meas_std_pos", std_pos), ("meas_std_vel", std_vel)):
+            if not value > 0.0:
+                raise ValueError(f"{name} must be positive, got {value!r}")
+        self.std_pos = float(std_pos)
+        self.std_vel = float(std_vel)
+
+    def std(self, dtype=torch.float64) -> torch.Tensor:
+        return torch.tensor([self.std_pos, self.std_pos, self.std_vel, self.std_vel], dtype=dtype)
+
+    def covariance(self, dtype=torch.float64) -> torch.Tensor:
+        return torch.diag(self.std(dtype) ** 2)
+
+    def matrix(self, state_dim: int, dtype=torch.float64) -> torch.Tensor:
+        h = torch.zeros(4, state_dim, dtype=dtype)
+        h[:, :4] = torch.eye(4, dtype=dtype)
+        return h
+
+    def log_normaliser(self) -> float:
+        """log of the Gaussian normalising constant (2 pi)^-2 |R|^-1/2."""
+        return -2.0 * math.log(2.0 * math.pi) - 2.0 * math.log(self.std_pos) - 2.0 * math.log(self.std_vel)
+
+    def log_likelihood(self, z: torch.Tensor, predicted: torch.Tensor) -> torch.Tensor:
+        """log f(z | x) for z [..., 4] against predicted measurements H x [..., 4] (broadcasting)."""
+        r = (z - predicted) / self.std(z.dtype).to(z.device)
+        return -0.5 * (r * r).sum(-1) + self.log_normaliser()

@@ -1,0 +1,133 @@
+"""association_marginals against exact enumeration of every valid association event."""
+
+import itertools
+
+import pytest
+import torch
+
+from nebp_lightning.bp import association_marginals
+
+
+def brute_force_marginals(beta: torch.Tensor, xi: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """p(a^i = j) and p(b^j = 0) by summing prod_i beta_i(a^i) prod_{j unassigned} xi_j over all valid a."""
+    num_legacy, num_meas = beta.shape[0], beta.shape[1] - 1
+    p_legacy = torch.zeros_like(beta)
+    p_new = torch.zeros(num_meas, dtype=beta.dtype)
+    total = 0.0
+    for a in itertools.product(range(num_meas + 1), repeat=num_legacy):
+        used = [j for j in a if j > 0]
+        if len(used) != len(set(used)):
+            continue
+        weight = 1.0
+        for i, j in enumerate(a):
+            weight *= float(beta[i, j])
+        for j in range(1, num_meas + 1):
+            if j not in used:
+                weight *= float(xi[j - 1])
+        total += weight
+        for i, j in enumerate(a):
+            p_legacy[i, j] += weight
+        for j in range(1, num_meas + 1):
+            if j not in used:
+                p_new[j - 1] += weight
+    return p_legacy / total, p_new / total
+
+
+def random_problem(num_legacy: int, num_meas: int, seed: int, sparsity: float = 0.3):
+    g = torch.Generator().manual_seed(seed)
+    beta = torch.rand(num_legacy, num_meas + 1, generator=g, dtype=torch.float64) * 10.0
+    beta[:, 1:] *= torch.rand(num_legacy, num_meas, generator=g, dtype=torch.float64) > sparsity
+    beta[:, 0] += 0.05
+    xi = 1.0 + torch.rand(num_meas, generator=g, dtype=torch.float64) * 3.0
+    return beta, xi
+
+
+@pytest.mark.parametrize("num_legacy,num_meas", [(1, 1), (1, 2), (1, 5), (2, 1), (4, 1), (6, 1)])
+@pytest.mark.parametrize("seed", range(4))
+def test_exact_on_trees(num_legacy, num_meas, seed):
+    beta, xi = random_problem(num_legacy, num_meas, seed)
+    for iterations in (1, 3):
+        p_legacy, p_new = association_marginals(beta, xi, num_iterations=iterations)
+        exact_legacy, exact_new = brute_force_marginals(beta, xi)
+        torch.testing.assert_close(p_legacy, exact_legacy, atol=1e-6, rtol=0)
+        torch.testing.assert_close(p_new, exact_new, atol=1e-6, rtol=0)
+
+
+@pytest.mark.parametrize("num_legacy,num_meas", [(2, 2), (3, 3), (4, 3), (3, 5)])
+@pytest.mark.parametrize("seed", range(5))
+def test_close_on_small_loopy_problems(num_legacy, num_meas, seed):
+    beta, xi = random_problem(num_legacy, num_meas, seed)
+    p_legacy, p_new = association_marginals(beta, xi, num_iterations=200, tolerance=1e-12)
+    exact_legacy, exact_new = brute_force_marginals(beta, xi)
+    torch.testing.assert_close(p_legacy.sum(1), torch.ones(num_legacy, dtype=torch.float64))
+    # Loopy BP is approximate; on these problems its marginals stay within a few hundredths.
+    assert (p_legacy - exact_legacy).abs().max() < 0.08
+    assert (p_new - exact_new).abs().max() < 0.08
+
+
+def test_converged_fixed_point_is_the_same_from_more_iterations():
+    beta, xi = random_problem(5, 6, seed=11)
+    a, _ = association_marginals(beta, xi, num_iterations=100, tolerance=1e-13)
+    b, _ = association_marginals(beta, xi, num_iterations=400)
+    torch.testing.assert_close(a, b, atol=1e-9, rtol=0)
+
+
+def test_rows_sum_to_one_and_scale_invariance():
+    beta, xi = random_problem(7, 9, seed=3)
+    p_legacy, p_new = association_marginals(beta, xi)
+    torch.testing.assert_close(p_legacy.sum(1), torch.ones(7, dtype=torch.float64))
+    assert ((p_new >= 0) & (p_new <= 1)).all()
+    scaled, scaled_new = association_marginals(beta * torch.logspace(-30, 30, 7, dtype=torch.float64)[:, None], xi)
+    torch.testing.assert_close(scaled, p_legacy)
+    torch.testing.assert_close(scaled_new, p_new)
+
+
+def test_empty_sides():
+    p_legacy, p_new = association_marginals(torch.zeros(0, 4, dtype=torch.float64), torch.full((3,), 2.0))
+    assert p_legacy.shape == (0, 4) and torch.equal(p_new, torch.ones(3))
+    beta = torch.tensor([[0.3], [2.0]], dtype=torch.float64)
+    p_legacy, p_new = association_marginals(beta, torch.zeros(0, dtype=torch.float64))
+    assert torch.equal(p_legacy, torch.ones(2, 1, dtype=torch.float64)) and p_new.shape == (0,)
+
+
+def test_single_legacy_po_single_measurement_closed_form():
+    beta = torch.tensor([[0.4, 3.0]], dtype=torch.float64)
+    xi = torch.tensor([2.5], dtype=torch.float64)
+    p_legacy, p_new = association_marginals(beta, xi, num_iterations=1)
+    expected = 3.0 / 2.5 / (0.4 + 3.0 / 2.5)  # nu = 1 / xi exactly
+    assert abs(float(p_legacy[0, 1]) - expected) < 1e-12
+    assert abs(float(p_new[0]) - (1 - expected)) < 1e-12
+
+
+def test_gradients_are_finite_and_flow_through_iterations():
+    beta, xi = random_problem(4, 5, seed=2, sparsity=0.0)
+    beta.requires_grad_(True)
+    xi.requires_grad_(True)
+    p_legacy, p_new = association_marginals(beta, xi, num_iterations=10)
+    (p_legacy[:, 1:].diagonal().sum() + p_new.sum()).backward()
+    assert torch.isfinite(beta.grad).all() and torch.isfinite(xi.grad).all()
+    assert beta.grad.abs().sum() > 0 and xi.grad.abs().sum() > 0
+
+
+def test_gradient_matches_finite_differences():
+    beta, xi = random_problem(3, 3, seed=5, sparsity=0.0)
+    beta.requires_grad_(True)
+    xi.requires_grad_(True)
+    assert torch.autograd.gradcheck(
+        lambda b, x: association_marginals(b, x, num_iterations=15), (beta, xi), eps=1e-6, atol=1e-5
+    )
+
+
+def test_zero_rows_from_gating_do_not_produce_nan():
+    beta = torch.tensor([[1.0, 0.0, 0.0], [0.2, 5.0, 0.0]], dtype=torch.float64)
+    xi = torch.tensor([1.5, 4.0], dtype=torch.float64)
+    p_legacy, p_new = association_marginals(beta, xi)
+    assert torch.isfinite(p_legacy).all() and torch.isfinite(p_new).all()
+    assert float(p_legacy[0, 0]) == 1.0 and float(p_new[1]) == 1.0
+
+
+def test_bad_shapes_raise():
+    with pytest.raises(ValueError, match="xi must be"):
+        association_marginals(torch.ones(2, 3), torch.ones(3))
+    with pytest.raises(ValueError, match="num_iterations"):
+        association_marginals(torch.ones(2, 3), torch.ones(2), num_iterations=0)
