@@ -31,6 +31,20 @@ class ClassDetections:
     def __len__(self) -> int:
         return int(self.z.shape[0])
 
+    def select(self, index: torch.Tensor) -> "ClassDetections":
+        """The detections picked by a boolean mask or an index tensor, labels included."""
+        pick = lambda t: None if t is None else t[index]  # noqa: E731
+        return ClassDetections(z=self.z[index], size=self.size[index], height=self.height[index],
+                               yaw=self.yaw[index], score=self.score[index], is_true=pick(self.is_true),
+                               gt_instance=pick(self.gt_instance))
+
+    @staticmethod
+    def from_z(z: torch.Tensor) -> "ClassDetections":
+        """Detections from measurements alone (unit boxes, zero height and yaw, score 1)."""
+        num = z.shape[0]
+        return ClassDetections(z=z, size=torch.ones(num, 3, dtype=z.dtype), height=torch.zeros(num, dtype=z.dtype),
+                               yaw=torch.zeros(num, dtype=z.dtype), score=torch.ones(num, dtype=z.dtype))
+
     @staticmethod
     def empty(dtype: torch.dtype = torch.float64) -> "ClassDetections":
         return ClassDetections(
