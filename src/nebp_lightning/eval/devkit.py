@@ -1,0 +1,157 @@
+"""The official nuScenes tracking evaluation (nuscenes-devkit ``TrackingEval``) behind one function.
+
+Sharp edges of devkit 1.2.0 handled here (nuscenes-format.md):
+- a submission without any box crashes the devkit: we evaluate a stand-in with one box far outside every
+  class range instead, which the devkit filters away, so it computes its own "no prediction" metrics
+  (AMOTA 0, AMOTP 2, recall 0) and writes a genuine ``metrics_summary.json``; a warning says so;
+- classes absent from the ground truth get NaN in the devkit summary: they are left out of ``per_class``
+  of the returned dict (``metrics_summary.json`` itself is left exactly as the devkit wrote it);
+- the devkit prints to stdout and draws tqdm bars on stderr: both are silenced unless ``verbose``;
+- the devkit's asserts (e.g. a split that does not match the version) become ``DevkitEvaluationError``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import math
+import os
+import tempfile
+import warnings
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+from nebp_lightning.eval.submission import TrackBox, TrackingSubmission, load_submission
+
+METRIC_NAMES = ("amota", "amotp", "mota", "ids", "recall")
+CONFIG_NAME = "tracking_nips_2019"
+
+# Far beyond the largest class range (50 m) of tracking_nips_2019 around any ego pose.
+_FAR_AWAY = 1.0e6
+
+
+class DevkitEvaluationError(ValueError):
+    """The devkit refused to evaluate a submission against a data set."""
+
+
+def evaluate_tracking(
+    result_path: str | os.PathLike,
+    dataroot: str | os.PathLike,
+    version: str,
+    split: str,
+    output_dir: str | os.PathLike,
+    verbose: bool = False,
+    score_decimals: int | None = None,
+) -> dict[str, Any]:
+    """Evaluate a tracking submission with the devkit's ``TrackingEval`` (config ``tracking_nips_2019``).
+
+    Returns ``{"amota", "amotp", "mota", "ids", "recall", "per_class": {class: {same keys}}}``; overall
+    values are the devkit's (mean over the classes present in the ground truth, IDS summed), ``per_class``
+    holds the classes present in the ground truth. ``output_dir/metrics_summary.json`` is the devkit's
+    summary. ``score_decimals``: when given, scores are rounded to that many decimals in a copy of the
+    submission before evaluation, which cuts the devkit's threshold sweep (its cost grows with the number
+    of distinct scores); off by default because it can change the metric slightly.
+    """
+    result_path, dataroot, output_dir = Path(result_path), Path(dataroot), Path(output_dir)
+    if not result_path.is_file():
+        raise FileNotFoundError(f"tracking submission {result_path} does not exist")
+    if not (dataroot / version).is_dir():
+        raise FileNotFoundError(f"nuScenes tables {dataroot / version} (dataroot/version) do not exist")
+    output_dir.mkdir(parents=True, exist_ok=True)
+
+    with tempfile.TemporaryDirectory(prefix="nebp_eval_") as scratch:
+        evaluated = result_path
+        submission = load_submission(result_path)  # validates it with clear messages before the devkit does
+        if submission.num_boxes() == 0:
+            warnings.warn(
+                f"{result_path} holds no box at all (the devkit crashes on that): reporting the devkit's "
+                "metrics for no predictions (AMOTA 0)",
+                stacklevel=2,
+            )
+            evaluated = _write_stand_in(submission, Path(scratch) / "no_box_stand_in.json")
+        elif score_decimals is not None:
+            evaluated = _write_rounded(submission, score_decimals, Path(scratch) / "rounded_scores.json")
+        summary = _run_devkit(evaluated, dataroot, version, split, output_dir, verbose)
+    return summarize(summary)
+
+
+def summarize(summary: dict[str, Any]) -> dict[str, Any]:
+    """The flat metrics dict of a devkit ``metrics_summary.json`` content (see ``evaluate_tracking``)."""
+    result: dict[str, Any] = {name: _metric_value(name, summary[name]) for name in METRIC_NAMES}
+    label_metrics = summary["label_metrics"]
+    result["per_class"] = {
+        name: {metric: _metric_value(metric, label_metrics[metric][name]) for metric in METRIC_NAMES}
+        for name in sorted(label_metrics["amota"])
+        if not math.isnan(label_metrics["amota"][name])
+    }
+    return result
+
+
+def _metric_value(name: str, value: float) -> float | int:
+    return int(value) if name == "ids" and not math.isnan(value) else float(value)
+
+
+def _write_stand_in(submission: TrackingSubmission, path: Path) -> Path:
+    """The submission plus one box far from every ego pose: the devkit filters it out by distance."""
+    if not submission.results:
+        raise DevkitEvaluationError("the submission lists no sample token at all")
+    first_token = next(iter(submission.results))
+    submission.add(
+        [
+            TrackBox(
+                sample_token=first_token,
+                translation=(_FAR_AWAY, _FAR_AWAY, 0.0),
+                size=(1.0, 1.0, 1.0),
+                rotation=(1.0, 0.0, 0.0, 0.0),
+                velocity=(0.0, 0.0),
+                tracking_id="no-box-stand-in",
+                tracking_name="car",
+                tracking_score=0.0,
+            )
+        ]
+    )
+    return submission.write(path)
+
+
+def _write_rounded(submission: TrackingSubmission, decimals: int, path: Path) -> Path:
+    for token, boxes in submission.results.items():
+        submission.results[token] = [replace(box, tracking_score=round(box.tracking_score, decimals)) for box in boxes]
+    return submission.write(path)
+
+
+def _run_devkit(
+    result_path: Path, dataroot: Path, version: str, split: str, output_dir: Path, verbose: bool
+) -> dict[str, Any]:
+    os.environ.setdefault("MPLBACKEND", "Agg")
+    from nuscenes.eval.common.config import config_factory
+    from nuscenes.eval.tracking.evaluate import TrackingEval
+
+    where = f"submission {result_path}, split {split!r} of {dataroot / version}"
+    quiet = contextlib.nullcontext() if verbose else _silenced()
+    try:
+        with quiet:
+            evaluation = TrackingEval(
+                config=config_factory(CONFIG_NAME),
+                result_path=str(result_path),
+                eval_set=split,
+                output_dir=str(output_dir),
+                nusc_version=version,
+                nusc_dataroot=str(dataroot),
+                verbose=verbose,
+            )
+            return evaluation.main(render_curves=False)
+    except AssertionError as error:
+        raise DevkitEvaluationError(f"nuscenes-devkit rejected {where}: {error}") from error
+    except Exception as error:
+        if "Invalid box type: None" in str(error):
+            raise DevkitEvaluationError(
+                f"{where}: no ground-truth box (with lidar or radar points) in the split; metrics are undefined"
+            ) from error
+        raise
+
+
+@contextlib.contextmanager
+def _silenced():
+    with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
+        yield

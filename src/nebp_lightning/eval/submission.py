@@ -1,0 +1,230 @@
+"""The official nuScenes tracking submission: boxes, the tracking score, writer and reader.
+
+File format (nuscenes-format.md, "Submissions"):
+``{"meta": {...}, "results": {sample_token: [TrackBox.serialize(), ...]}}`` in global coordinates,
+every sample token of the evaluated split present (``[]`` for a sample without boxes), at most
+``MAX_BOXES_PER_SAMPLE`` boxes a sample.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import tempfile
+import warnings
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from nebp_lightning.data.classes import TRACKING_CLASSES
+
+MAX_BOXES_PER_SAMPLE = 500
+
+DEFAULT_META: dict[str, bool] = {
+    "use_camera": False,
+    "use_lidar": True,
+    "use_radar": False,
+    "use_map": False,
+    "use_external": False,
+}
+
+_BOX_FIELDS = (
+    "sample_token",
+    "translation",
+    "size",
+    "rotation",
+    "velocity",
+    "tracking_id",
+    "tracking_name",
+    "tracking_score",
+)
+_VECTOR_LENGTHS = {"translation": 3, "size": 3, "rotation": 4, "velocity": 2}
+
+
+class SubmissionError(ValueError):
+    """A tracking submission (in memory or on disk) that the official evaluation would reject."""
+
+
+def yaw_to_quaternion(yaw: float) -> tuple[float, float, float, float]:
+    """The quaternion (w, x, y, z) of a rotation by ``yaw`` radians about the z axis."""
+    half = 0.5 * float(yaw)
+    return (math.cos(half), 0.0, 0.0, math.sin(half))
+
+
+def tracking_score(existence: float, detection_score: float) -> float:
+    """The score submitted for a PO: (r + s) / 2 of its existence probability r and detection score s.
+
+    NEBP submitted s + r (bp-mot.md). The devkit replaces each box's score by its track's mean score and
+    only ranks those means against thresholds, and the mean of (r + s) / 2 is half the mean of r + s, so
+    this ranks tracks exactly as NEBP did while staying in [0, 1], which the submission format requires.
+    To try another combination (e.g. r * s), change this one function.
+    """
+    for name, value in (("existence", existence), ("detection_score", detection_score)):
+        if not (math.isfinite(value) and 0.0 <= value <= 1.0):
+            raise ValueError(f"tracking_score: {name} must be a probability in [0, 1], got {value!r}")
+    return 0.5 * (float(existence) + float(detection_score))
+
+
+@dataclass(frozen=True)
+class TrackBox:
+    """One tracked box of one sample, as the nuScenes tracking submission holds it (global frame).
+
+    translation (x, y, z) in metres; size (width, length, height) in metres; rotation a quaternion
+    (w, x, y, z); velocity (vx, vy) in m/s; tracking_id names the track; tracking_name is one of
+    ``TRACKING_CLASSES``; tracking_score in [0, 1].
+    """
+
+    sample_token: str
+    translation: tuple[float, float, float]
+    size: tuple[float, float, float]
+    rotation: tuple[float, float, float, float]
+    velocity: tuple[float, float]
+    tracking_id: str
+    tracking_name: str
+    tracking_score: float
+
+    def serialize(self) -> dict[str, Any]:
+        """The JSON-friendly dict of the submission format."""
+        return {
+            "sample_token": self.sample_token,
+            "translation": [float(v) for v in self.translation],
+            "size": [float(v) for v in self.size],
+            "rotation": [float(v) for v in self.rotation],
+            "velocity": [float(v) for v in self.velocity],
+            "tracking_id": self.tracking_id,
+            "tracking_name": self.tracking_name,
+            # The devkit asserts type(tracking_score) == float: never let an int through.
+            "tracking_score": float(self.tracking_score),
+        }
+
+    @classmethod
+    def deserialize(cls, content: Mapping[str, Any], where: str = "box") -> "TrackBox":
+        """The box of a serialized dict; ``where`` (e.g. file and sample token) goes into error messages."""
+        missing = [name for name in _BOX_FIELDS if name not in content]
+        if missing:
+            raise SubmissionError(f"{where}: missing field(s) {', '.join(missing)}")
+        try:
+            vectors = {name: tuple(float(v) for v in content[name]) for name in _VECTOR_LENGTHS}
+            score = float(content["tracking_score"])
+        except (TypeError, ValueError) as error:
+            raise SubmissionError(f"{where}: a numeric field is not numeric ({error})") from None
+        box = cls(
+            sample_token=content["sample_token"],
+            translation=vectors["translation"],
+            size=vectors["size"],
+            rotation=vectors["rotation"],
+            velocity=vectors["velocity"],
+            tracking_id=content["tracking_id"],
+            tracking_name=content["tracking_name"],
+            tracking_score=score,
+        )
+        box.validate(where)
+        return box
+
+    def validate(self, where: str = "box") -> None:
+        """Raise SubmissionError naming the field when the devkit would reject (or mis-evaluate) this box."""
+        if not isinstance(self.sample_token, str) or not self.sample_token:
+            raise SubmissionError(f"{where}: sample_token must be a non-empty string, got {self.sample_token!r}")
+        for name, length in _VECTOR_LENGTHS.items():
+            values = getattr(self, name)
+            if len(values) != length:
+                raise SubmissionError(f"{where}: {name} must have {length} values, got {len(values)}")
+            if not all(math.isfinite(v) for v in values):
+                raise SubmissionError(f"{where}: {name} must be finite, got {tuple(values)}")
+        if not isinstance(self.tracking_id, str) or not self.tracking_id:
+            raise SubmissionError(f"{where}: tracking_id must be a non-empty string, got {self.tracking_id!r}")
+        if self.tracking_name not in TRACKING_CLASSES:
+            raise SubmissionError(
+                f"{where}: tracking_name {self.tracking_name!r} is not a tracking class {TRACKING_CLASSES}"
+            )
+        if not (math.isfinite(self.tracking_score) and 0.0 <= self.tracking_score <= 1.0):
+            raise SubmissionError(f"{where}: tracking_score must be in [0, 1], got {self.tracking_score!r}")
+
+
+class TrackingSubmission:
+    """The tracking results of one split: collects TrackBoxes per sample and writes the submission file.
+
+    ``sample_tokens`` are all the samples of the evaluated split; each appears in the file, with ``[]``
+    when no box was added for it. ``meta`` defaults to ``DEFAULT_META`` (LiDAR-only).
+    """
+
+    def __init__(self, sample_tokens: Iterable[str], meta: Mapping[str, Any] | None = None):
+        self.meta: dict[str, Any] = dict(DEFAULT_META if meta is None else meta)
+        self.results: dict[str, list[TrackBox]] = {}
+        for token in sample_tokens:
+            if not isinstance(token, str) or not token:
+                raise SubmissionError(f"sample_tokens: every sample token must be a non-empty string, got {token!r}")
+            self.results.setdefault(token, [])
+
+    def add(self, boxes: Iterable[TrackBox]) -> None:
+        """Validate and add boxes (any samples of the split, in any order)."""
+        for box in boxes:
+            box.validate(where=f"box {box.tracking_id!r} of sample {box.sample_token!r}")
+            if box.sample_token not in self.results:
+                raise SubmissionError(f"sample_token {box.sample_token!r} of box {box.tracking_id!r} is not in the split")
+            self.results[box.sample_token].append(box)
+
+    def num_boxes(self) -> int:
+        return sum(len(boxes) for boxes in self.results.values())
+
+    def serialize(self) -> dict[str, Any]:
+        """The submission dict; a sample with more than 500 boxes keeps its 500 highest scores (warned)."""
+        results: dict[str, list[dict[str, Any]]] = {}
+        for token, boxes in self.results.items():
+            if len(boxes) > MAX_BOXES_PER_SAMPLE:
+                warnings.warn(
+                    f"sample {token!r}: {len(boxes)} boxes, keeping the {MAX_BOXES_PER_SAMPLE} highest scores",
+                    stacklevel=2,
+                )
+                boxes = sorted(boxes, key=lambda box: box.tracking_score, reverse=True)[:MAX_BOXES_PER_SAMPLE]
+            results[token] = [box.serialize() for box in boxes]
+        return {"meta": self.meta, "results": results}
+
+    def write(self, path: str | os.PathLike) -> Path:
+        """Write the submission JSON atomically (temporary file, then rename) and return its path.
+
+        A crash while writing leaves any file already at ``path`` as it was and no partial file.
+        """
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        content = self.serialize()
+        handle, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+        try:
+            with os.fdopen(handle, "w") as file:
+                json.dump(content, file, allow_nan=False)
+                file.flush()
+                os.fsync(file.fileno())
+            os.replace(temporary, path)
+        except BaseException:
+            Path(temporary).unlink(missing_ok=True)
+            raise
+        return path
+
+
+def load_submission(path: str | os.PathLike) -> TrackingSubmission:
+    """Read and validate a tracking submission file; its sample tokens are the keys of ``results``."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"tracking submission {path} does not exist")
+    try:
+        with path.open() as file:
+            content = json.load(file)
+    except json.JSONDecodeError as error:
+        raise SubmissionError(f"{path}: not valid JSON ({error})") from None
+    for field in ("meta", "results"):
+        if not isinstance(content, dict) or not isinstance(content.get(field), dict):
+            raise SubmissionError(f"{path}: field {field!r} must be a JSON object")
+    submission = TrackingSubmission(content["results"].keys(), meta=content["meta"])
+    for token, serialized in content["results"].items():
+        if not isinstance(serialized, list):
+            raise SubmissionError(f"{path}: results[{token!r}] must be a list of boxes")
+        boxes = [TrackBox.deserialize(box, where=f"{path}: results[{token!r}][{k}]") for k, box in enumerate(serialized)]
+        for k, box in enumerate(boxes):
+            if box.sample_token != token:
+                raise SubmissionError(
+                    f"{path}: results[{token!r}][{k}] has sample_token {box.sample_token!r}, not its key"
+                )
+        submission.add(boxes)
+    return submission
