@@ -1,0 +1,132 @@
+"""Ground-truth labels for training the networks (bp-mot.md, "Labels").
+
+- Detections are matched to annotations by Hungarian assignment on xy distance, only pairs within the
+  annotation's gate clip(max(width, length), 0.6, 2.0) m; a matched detection is a true detection.
+- A legacy PO keeps the identity of the annotation it carries while that annotation exists and the PO's
+  estimate stays inside its gate; freed annotations go to unlabelled POs by Hungarian assignment.
+- Association targets are 1 where PO and measurement carry the same identity; false-alarm targets
+  (the paper's f_gt_omega) are 1 for true detections.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from scipy.optimize import linear_sum_assignment
+
+GATE_MIN = 0.6
+GATE_MAX = 2.0
+_INFEASIBLE = 1e9
+
+
+def _as_numpy(x, columns: int | None = None) -> np.ndarray:
+    a = x.detach().cpu().numpy() if isinstance(x, torch.Tensor) else np.asarray(x)
+    a = a.astype(np.float64)
+    if columns is not None:
+        a = a.reshape(-1, columns)
+    return a
+
+
+def annotation_gate(gt_size) -> np.ndarray:
+    """Gate radius of each annotation [G] from its size [G, 3] (width, length, height)."""
+    size = _as_numpy(gt_size, 3)
+    return np.clip(np.maximum(size[:, 0], size[:, 1]), GATE_MIN, GATE_MAX)
+
+
+def gated_assignment(xy_a: np.ndarray, xy_b: np.ndarray, gate_b: np.ndarray) -> np.ndarray:
+    """Hungarian assignment of rows a to columns b on xy distance, pairs farther than gate_b excluded.
+
+    Maximises the number of pairs within the gates, then minimises their total distance.
+    Returns the column index per row (-1 = unassigned).
+    """
+    out = np.full(len(xy_a), -1, dtype=np.int64)
+    if len(xy_a) == 0 or len(xy_b) == 0:
+        return out
+    dist = np.linalg.norm(xy_a[:, None, :] - xy_b[None, :, :], axis=-1)
+    inside = dist <= gate_b[None, :]
+    if not inside.any():
+        return out
+    cost = np.where(inside, dist, _INFEASIBLE)
+    rows, cols = linear_sum_assignment(cost)
+    keep = inside[rows, cols]
+    out[rows[keep]] = cols[keep]
+    return out
+
+
+def match_detections(det_xy, gt_xy, gt_size) -> torch.Tensor:
+    """Annotation index per detection [J] (long, -1 = false alarm): gated Hungarian matching on xy.
+
+    det_xy [J, 2], gt_xy [G, 2], gt_size [G, 3] (width, length, height); tensors or arrays.
+    """
+    det = _as_numpy(det_xy, 2)
+    gt = _as_numpy(gt_xy, 2)
+    size = _as_numpy(gt_size, 3)
+    if len(gt) != len(size):
+        raise ValueError(f"match_detections: gt_xy has {len(gt)} rows but gt_size has {len(size)}")
+    return torch.from_numpy(gated_assignment(det, gt, annotation_gate(size)))
+
+
+class IdentityLabeler:
+    """Ground-truth identity of every legacy PO over time, for one class in one scene.
+
+    Call `update` once per frame, after the tracker's update, with the POs that exist at that frame.
+    """
+
+    def __init__(self) -> None:
+        self._instance_of_po: dict[int, int] = {}
+
+    def reset(self) -> None:
+        self._instance_of_po.clear()
+
+    def update(self, po_ids, po_xy, gt_instances, gt_xy, gt_size) -> torch.Tensor:
+        """Instance per PO [I] (long, -1 = none).
+
+        po_ids [I]: track ids of the POs; po_xy [I, 2]: their position estimates; gt_instances [G]: the
+        instance indices of the frame's annotations, gt_xy [G, 2], gt_size [G, 3].
+        """
+        ids = [int(i) for i in _as_numpy(po_ids).reshape(-1)]
+        xy = _as_numpy(po_xy, 2)
+        instances = [int(g) for g in _as_numpy(gt_instances).reshape(-1)]
+        gt = _as_numpy(gt_xy, 2)
+        gate = annotation_gate(gt_size)
+        if not (len(ids) == len(xy)):
+            raise ValueError(f"IdentityLabeler.update: {len(ids)} po_ids but {len(xy)} po_xy rows")
+        if not (len(instances) == len(gt) == len(gate)):
+            raise ValueError(
+                f"IdentityLabeler.update: gt_instances ({len(instances)}), gt_xy ({len(gt)}) and "
+                f"gt_size ({len(gate)}) differ in length"
+            )
+        column_of_instance = {g: k for k, g in enumerate(instances)}
+        result = np.full(len(ids), -1, dtype=np.int64)
+        held: set[int] = set()
+        for row, po in enumerate(ids):
+            instance = self._instance_of_po.get(po)
+            k = column_of_instance.get(instance) if instance is not None else None
+            if k is not None and instance not in held and np.linalg.norm(xy[row] - gt[k]) <= gate[k]:
+                result[row] = instance
+                held.add(instance)
+
+        free_rows = np.flatnonzero(result < 0)
+        free_cols = np.array([k for k, g in enumerate(instances) if g not in held], dtype=np.int64)
+        if len(free_rows) and len(free_cols):
+            assigned = gated_assignment(xy[free_rows], gt[free_cols], gate[free_cols])
+            for row, col in zip(free_rows, assigned):
+                if col >= 0:
+                    result[row] = instances[free_cols[col]]
+
+        self._instance_of_po = {po: int(g) for po, g in zip(ids, result) if g >= 0}
+        return torch.from_numpy(result)
+
+
+def association_targets(po_instance, meas_instance, dtype: torch.dtype | None = None) -> torch.Tensor:
+    """[I, J] target: 1 where PO i and measurement j carry the same identity (both >= 0), else 0."""
+    po = torch.as_tensor(po_instance, dtype=torch.long).reshape(-1)
+    meas = torch.as_tensor(meas_instance, dtype=torch.long).reshape(-1)
+    same = (po[:, None] == meas[None, :]) & (po[:, None] >= 0) & (meas[None, :] >= 0)
+    return same.to(dtype or torch.get_default_dtype())
+
+
+def false_alarm_targets(meas_instance, dtype: torch.dtype | None = None) -> torch.Tensor:
+    """[J] target f_gt_omega: 1 for a true detection (matched to an annotation), 0 for a false alarm."""
+    meas = torch.as_tensor(meas_instance, dtype=torch.long).reshape(-1)
+    return (meas >= 0).to(dtype or torch.get_default_dtype())
