@@ -1,0 +1,110 @@
+"""The affinity network: affinity coefficients f_rho for PO-measurement pairs (paper Sec. III-B-2)."""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import torch
+from torch import nn
+
+from nebp_lightning.nn.features import MeasurementFeatures, PoFeatures, feature_scale
+from nebp_lightning.nn.mlp import Mlp
+
+FEATURES = ("motion", "box", "shape", "heat")
+SIMILARITIES = FEATURES + ("bp",)
+
+
+class AffinityNetwork(nn.Module):
+    """f_rho^{ij} = D_Aff(omega^{ij} . R^{ij}) for a sparse list of (PO i, measurement j) pairs.
+
+    Differences L_m, L_b, L_s, L_h (PO feature minus measurement feature, paper Sec. III-B-2) go through
+    D_m, D_b, D_s, D_h to the similarities R_m, R_b, R_s, R_h; R_BP is the BP message of the pair. D_w maps
+    Omega (the concatenated differences, 4 + 3 + 64 + 32 = 103 values with every feature on) to the weights
+    omega in (0, 1)^5 (sigmoid output); R = omega . [R_m, R_b, R_s, R_h, R_BP]; D_Aff(R) = f_rho.
+
+    Where the paper is silent on scale: R_BP is the row-normalised message beta_hat^{ij} (in [0, 1]) rather
+    than the raw beta_i(a^i = j), which spans orders of magnitude; L_m is divided by motion_scale (metres,
+    m/s; the default 1 keeps the paper's raw difference) and L_b by box_scale (metres).
+
+    A switched-off feature drops its difference from Omega, its network, its R term and its weight, so D_w
+    has as many inputs as the switched-on differences and as many outputs as switched-on similarities.
+    """
+
+    def __init__(self, use_motion: bool = True, use_box: bool = True, use_shape: bool = True, use_heat: bool = True,
+                 use_bp: bool = True, shape_dim: int = 64, heat_dim: int = 32,
+                 similarity_hidden: Sequence[int] = (64, 32), weight_hidden: Sequence[int] = (128, 64),
+                 affinity_hidden: Sequence[int] = (16, 16), motion_scale: float | Sequence[float] = 1.0,
+                 box_scale: float | Sequence[float] = 1.0, negative_slope: float = 0.01):
+        super().__init__()
+        switches = dict(motion=use_motion, box=use_box, shape=use_shape, heat=use_heat)
+        self.features = tuple(name for name in FEATURES if switches[name])
+        if not self.features:
+            raise ValueError("AffinityNetwork: at least one of use_motion, use_box, use_shape, use_heat must be "
+                             "on (D_w's input Omega would be empty); switch the affinity network off instead")
+        self.similarities = self.features + (("bp",) if use_bp else ())
+        dims = dict(motion=4, box=3, shape=int(shape_dim), heat=int(heat_dim))
+        # D_m, D_b, D_s, D_h: difference -> scalar similarity R_*.
+        self.similarity_nets = nn.ModuleDict(
+            {name: Mlp(dims[name], similarity_hidden, 1, negative_slope) for name in self.features})
+        self.weight_net = Mlp(sum(dims[name] for name in self.features), weight_hidden, len(self.similarities),
+                              negative_slope)  # D_w
+        self.affinity_net = Mlp(1, affinity_hidden, 1, negative_slope)  # D_Aff
+        self.dims = {name: dims[name] for name in self.features}
+        self.register_buffer("motion_scale", feature_scale(motion_scale, 4, "motion_scale"), persistent=False)
+        self.register_buffer("box_scale", feature_scale(box_scale, 3, "box_scale"), persistent=False)
+        self.last_weights: torch.Tensor | None = None  # mean omega over the pairs of the last call
+
+    def differences(self, po: PoFeatures, meas: MeasurementFeatures, pair_index: torch.Tensor
+                    ) -> dict[str, torch.Tensor]:
+        """L_m, L_b, L_s, L_h for the pairs, each [K, d], in the network's dtype."""
+        i, j = pair_index[:, 0], pair_index[:, 1]
+        dtype = self.weight_net[0].weight.dtype
+        scales = dict(motion=self.motion_scale, box=self.box_scale)
+        out = {}
+        for name in self.features:
+            po_value, meas_value = getattr(po, name), getattr(meas, name)
+            for who, value in (("PoFeatures", po_value), ("MeasurementFeatures", meas_value)):
+                if value is None:
+                    raise ValueError(f"AffinityNetwork uses the {name} feature, but {who}.{name} is None")
+                if value.shape[1] != self.dims[name]:
+                    raise ValueError(f"{who}.{name} has {value.shape[1]} columns, AffinityNetwork expects "
+                                     f"{self.dims[name]}")
+            diff = po_value[i] - meas_value[j]
+            if name in scales:
+                diff = diff / scales[name].to(diff.dtype)
+            out[name] = diff.to(dtype)
+        return out
+
+    def forward(self, po: PoFeatures, meas: MeasurementFeatures, beta_hat_pairs: torch.Tensor,
+                pair_index: torch.Tensor) -> torch.Tensor:
+        """Affinity coefficients f_rho [K] of the K pairs.
+
+        pair_index: [K, 2] long, rows (i, j) with 0-based PO index i < I and 0-based measurement index
+        j < J (measurement j is column j + 1 of beta). beta_hat_pairs: [K], the normalised message
+        beta_hat^{ij} of each pair (R_BP); ignored when use_bp is off.
+        """
+        if pair_index.dim() != 2 or pair_index.shape[1] != 2 or pair_index.dtype != torch.long:
+            raise ValueError(f"pair_index must be a long tensor [K, 2], got {pair_index.dtype} "
+                             f"{list(pair_index.shape)}")
+        k = pair_index.shape[0]
+        if beta_hat_pairs.shape != (k,):
+            raise ValueError(f"beta_hat_pairs must have shape [{k}] (one per pair), got {list(beta_hat_pairs.shape)}")
+        if k and (int(pair_index[:, 0].min()) < 0 or int(pair_index[:, 0].max()) >= len(po)
+                  or int(pair_index[:, 1].min()) < 0 or int(pair_index[:, 1].max()) >= len(meas)):
+            raise ValueError(f"pair_index out of range for I = {len(po)} POs and J = {len(meas)} measurements")
+        diffs = self.differences(po, meas, pair_index)
+        terms = [self.similarity_nets[name](diffs[name]) for name in self.features]  # R_m, R_b, R_s, R_h
+        if "bp" in self.similarities:
+            terms.append(beta_hat_pairs.to(terms[0].dtype).unsqueeze(1))  # R_BP
+        r_vector = torch.cat(terms, dim=1)  # [K, n]
+        omega = torch.sigmoid(self.weight_net(torch.cat([diffs[name] for name in self.features], dim=1)))
+        r_overall = (omega * r_vector).sum(dim=1, keepdim=True)  # R = omega^T R
+        if k:
+            self.last_weights = omega.detach().mean(dim=0)
+        return self.affinity_net(r_overall).squeeze(1)
+
+    def mean_weights(self) -> dict[str, float]:
+        """The mean fusion weight per similarity over the pairs of the last call ({} before any pair)."""
+        if self.last_weights is None:
+            return {}
+        return {name: float(w) for name, w in zip(self.similarities, self.last_weights)}

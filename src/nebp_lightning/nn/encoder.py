@@ -1,0 +1,74 @@
+"""The encoder D of eqs. (D1), (D2): BEV patches to shape and heat features."""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import torch
+from torch import nn
+
+from nebp_lightning.nn.mlp import Mlp
+
+
+class PatchEncoder(nn.Module):
+    """Two 3x3 convolutions (the second with stride 2) and an MLP: [N, C, S, S] -> [N, out_dim]."""
+
+    def __init__(self, in_channels: int, patch_size: int, out_dim: int, conv_channels: Sequence[int] = (32, 32),
+                 hidden: Sequence[int] = (128,), negative_slope: float = 0.01, name: str = "patch"):
+        super().__init__()
+        if len(conv_channels) != 2:
+            raise ValueError(f"{name} encoder: conv_channels must list the two convolution widths, "
+                             f"got {list(conv_channels)}")
+        if patch_size < 1:
+            raise ValueError(f"{name} encoder: patch_size must be positive, got {patch_size}")
+        self.name, self.in_channels, self.patch_size = name, int(in_channels), int(patch_size)
+        c1, c2 = (int(c) for c in conv_channels)
+        self.conv = nn.Sequential(
+            nn.Conv2d(self.in_channels, c1, kernel_size=3, padding=1), nn.LeakyReLU(negative_slope),
+            nn.Conv2d(c1, c2, kernel_size=3, stride=2, padding=1), nn.LeakyReLU(negative_slope),
+            nn.Flatten(),
+        )
+        reduced = (self.patch_size + 1) // 2
+        self.mlp = Mlp(c2 * reduced * reduced, hidden, out_dim, negative_slope)
+
+    def forward(self, patch: torch.Tensor) -> torch.Tensor:
+        expected = [self.in_channels, self.patch_size, self.patch_size]
+        if patch.dim() != 4 or list(patch.shape[1:]) != expected:
+            raise ValueError(f"{self.name}_patch must have shape [N, {', '.join(map(str, expected))}], "
+                             f"got {list(patch.shape)}")
+        return self.mlp(self.conv(patch))
+
+
+class BevEncoder(nn.Module):
+    """The trainable part of D in eqs. (D1)/(D2), after the detector's (frozen, offline) backbone.
+
+    shape_patch [N, shape_channels, S, S] (BEV feature map) -> shape [N, shape_dim];
+    heat_patch [N, heat_channels, S, S] (BEV heatmap) -> heat [N, heat_dim].
+    The paper specifies "two convolution layers followed by an MLP" without saying whether the two maps
+    share them; here each map has its own trunk, because the feature map (geometry) and the heatmap
+    (class presence) have unrelated channels, and a switched-off feature then has no parameters at all.
+    """
+
+    def __init__(self, use_shape: bool = True, use_heat: bool = True, shape_channels: int = 64,
+                 heat_channels: int = 32, patch_size: int = 8, shape_dim: int = 64, heat_dim: int = 32,
+                 conv_channels: Sequence[int] = (32, 32), hidden: Sequence[int] = (128,),
+                 negative_slope: float = 0.01):
+        super().__init__()
+        self.shape = (PatchEncoder(shape_channels, patch_size, shape_dim, conv_channels, hidden, negative_slope,
+                                   name="shape") if use_shape else None)
+        self.heat = (PatchEncoder(heat_channels, patch_size, heat_dim, conv_channels, hidden, negative_slope,
+                                  name="heat") if use_heat else None)
+
+    def forward(self, shape_patch: torch.Tensor | None, heat_patch: torch.Tensor | None
+                ) -> tuple[torch.Tensor | None, torch.Tensor | None]:
+        return self._encode(self.shape, shape_patch, "shape"), self._encode(self.heat, heat_patch, "heat")
+
+    @staticmethod
+    def _encode(trunk: PatchEncoder | None, patch: torch.Tensor | None, name: str) -> torch.Tensor | None:
+        if trunk is None:
+            return None
+        if patch is None:
+            raise ValueError(f"BevEncoder: {name}_patch is None, but the {name} feature is switched on "
+                             f"(build the networks with bev_available=False for data without BEV maps)")
+        weight = trunk.mlp[0].weight
+        return trunk(patch.to(dtype=weight.dtype, device=weight.device))

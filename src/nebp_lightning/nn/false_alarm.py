@@ -1,0 +1,54 @@
+"""The false-alarm rejection network D_Far (paper Sec. III-B-3)."""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import torch
+from torch import nn
+
+from nebp_lightning.nn.features import MeasurementFeatures, feature_scale
+from nebp_lightning.nn.mlp import Mlp
+
+
+class FalseAlarmNetwork(nn.Module):
+    """f_omega^j = D_Far(B_j, S_j, H_j) in (0, 1), an MLP with a sigmoid output.
+
+    Inputs are the measurement's box (divided by box_scale), shape and heat features, each only when
+    switched on. use_score (default off; not in the paper) appends the detection score, for data sets
+    without BEV maps where the box alone says little about a false alarm.
+    """
+
+    def __init__(self, use_box: bool = True, use_shape: bool = True, use_heat: bool = True, use_score: bool = False,
+                 shape_dim: int = 64, heat_dim: int = 32, hidden: Sequence[int] = (128, 64),
+                 box_scale: float | Sequence[float] = 1.0, negative_slope: float = 0.01):
+        super().__init__()
+        switches = dict(box=use_box, shape=use_shape, heat=use_heat, score=use_score)
+        self.inputs = tuple(name for name in ("box", "shape", "heat", "score") if switches[name])
+        if not self.inputs:
+            raise ValueError("FalseAlarmNetwork: at least one of use_box, use_shape, use_heat, use_score must be on")
+        self.dims = {name: d for name, d in dict(box=3, shape=int(shape_dim), heat=int(heat_dim), score=1).items()
+                     if name in self.inputs}
+        self.net = Mlp(sum(self.dims.values()), hidden, 1, negative_slope)
+        self.register_buffer("box_scale", feature_scale(box_scale, 3, "box_scale"), persistent=False)
+
+    def logit(self, meas: MeasurementFeatures) -> torch.Tensor:
+        """The pre-sigmoid output [J] (keep it for a numerically stable L_F)."""
+        dtype = self.net[0].weight.dtype
+        parts = []
+        for name in self.inputs:
+            value = getattr(meas, name)
+            if value is None:
+                raise ValueError(f"FalseAlarmNetwork uses the {name} feature, but MeasurementFeatures.{name} is None")
+            if name == "score":
+                value = value.unsqueeze(1)
+            elif name == "box":
+                value = value / self.box_scale.to(value.dtype)
+            if value.shape[1] != self.dims[name]:
+                raise ValueError(f"MeasurementFeatures.{name} has {value.shape[1]} columns, FalseAlarmNetwork "
+                                 f"expects {self.dims[name]}")
+            parts.append(value.to(dtype))
+        return self.net(torch.cat(parts, dim=1)).squeeze(1)
+
+    def forward(self, meas: MeasurementFeatures) -> torch.Tensor:
+        return torch.sigmoid(self.logit(meas))

@@ -1,0 +1,99 @@
+"""Per-PO and per-measurement feature containers (paper Sec. III-B-1).
+
+Motion and box features stay in the tracker's dtype (float64, global coordinates); the networks take
+differences first and cast afterwards, so that positions of hundreds of metres lose no precision.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Sequence
+
+import torch
+
+from nebp_lightning.data.frames import ClassDetections
+
+
+def feature_scale(value: float | Sequence[float], size: int, name: str) -> torch.Tensor:
+    """A positive per-column divisor [size] for a low-dimensional feature, from one number or size numbers."""
+    scale = torch.as_tensor(value, dtype=torch.float64).flatten()
+    if scale.numel() == 1:
+        scale = scale.expand(size).clone()
+    if scale.numel() != size or not bool((scale > 0).all()):
+        raise ValueError(f"{name} must be a positive number or {size} positive numbers, got {value!r}")
+    return scale
+
+
+def _check(container: object, name: str, columns: dict[str, int | None], optional: tuple[str, ...]) -> int:
+    """Check that every tensor field is [N, width] with one N for all fields; return N.
+
+    A width of 0 accepts any number of columns, None asks for a vector [N].
+    """
+    n = None
+    for field, width in columns.items():
+        value = getattr(container, field)
+        if value is None:
+            if field in optional:
+                continue
+            raise ValueError(f"{name}.{field} is required, got None")
+        if not isinstance(value, torch.Tensor):
+            raise TypeError(f"{name}.{field} must be a torch.Tensor, got {type(value).__name__}")
+        expected_dim = 1 if width is None else 2
+        if value.dim() != expected_dim or (width is not None and width > 0 and value.shape[1] != width):
+            want = "[N]" if width is None else f"[N, {width if width > 0 else 'D'}]"
+            raise ValueError(f"{name}.{field} must have shape {want}, got {list(value.shape)}")
+        if n is None:
+            n = int(value.shape[0])
+        elif value.shape[0] != n:
+            raise ValueError(f"{name}.{field} has {value.shape[0]} rows, but {name}.motion has {n}")
+    return int(n or 0)
+
+
+@dataclass
+class PoFeatures:
+    """Features of the I legacy POs of one class at time k.
+
+    motion: [I, 4] MMSE estimate (x, y, vx, vy) of the predicted state (the paper's underline-M).
+    box: [I, 3] (width, length, height) stored at the PO's birth from the measurement that initiated it.
+    shape: [I, D_s] and heat: [I, D_h] from `BevEncoder` on the BEV patches of frame k-1 taken at the PO's
+        estimate at k-1 (eq. D1); None when the data set has no BEV maps or the features are switched off.
+    """
+
+    motion: torch.Tensor
+    box: torch.Tensor
+    shape: torch.Tensor | None = None
+    heat: torch.Tensor | None = None
+
+    def __post_init__(self) -> None:
+        self._n = _check(self, "PoFeatures", {"motion": 4, "box": 3, "shape": 0, "heat": 0}, ("shape", "heat"))
+
+    def __len__(self) -> int:
+        return self._n
+
+
+@dataclass
+class MeasurementFeatures:
+    """Features of the J measurements of one class at time k.
+
+    motion: [J, 4] the measurement z_j = (x, y, vx, vy) itself; box: [J, 3] (width, length, height) from
+    the detector; shape: [J, D_s], heat: [J, D_h] from `BevEncoder` on patches of frame k at z_j (eq. D2)
+    or None; score: [J] detection score, used by `FalseAlarmNetwork` only with use_score=True.
+    """
+
+    motion: torch.Tensor
+    box: torch.Tensor
+    shape: torch.Tensor | None = None
+    heat: torch.Tensor | None = None
+    score: torch.Tensor | None = None
+
+    def __post_init__(self) -> None:
+        self._n = _check(self, "MeasurementFeatures", {"motion": 4, "box": 3, "shape": 0, "heat": 0, "score": None},
+                         ("shape", "heat", "score"))
+
+    def __len__(self) -> int:
+        return self._n
+
+    @classmethod
+    def from_detections(cls, detections: ClassDetections, shape: torch.Tensor | None = None,
+                        heat: torch.Tensor | None = None) -> "MeasurementFeatures":
+        return cls(motion=detections.z, box=detections.size, shape=shape, heat=heat, score=detections.score)

@@ -1,0 +1,76 @@
+"""The class-balanced binary cross-entropy losses L_A and L_F (paper Sec. III-D)."""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import torch
+import torch.nn.functional as F
+
+
+class AffinityLoss(NamedTuple):
+    total: torch.Tensor  # L_A = L_A1 + L_A2
+    l_a1: torch.Tensor
+    l_a2: torch.Tensor
+
+
+class FalseAlarmLoss(NamedTuple):
+    total: torch.Tensor  # L_F = L_F1 + L_F2
+    l_f1: torch.Tensor
+    l_f2: torch.Tensor  # already contains the factor u, as in the paper
+
+
+def _targets(values: torch.Tensor, target: torch.Tensor, name: str) -> torch.Tensor:
+    if target.shape != values.shape:
+        raise ValueError(f"{name}: target must have the shape of the coefficients {list(values.shape)}, "
+                         f"got {list(target.shape)}")
+    target = target.to(values.dtype)
+    if target.numel() and not bool(((target >= 0) & (target <= 1)).all()):
+        raise ValueError(f"{name}: target values must lie in [0, 1] (1 = true association / true detection)")
+    return target
+
+
+def _balanced(log_p: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
+    """-sum(weight * log_p) / sum(weight), and 0 (still on the autograd graph) when sum(weight) = 0."""
+    count = weight.sum()
+    return -(weight * log_p).sum() / torch.where(count > 0, count, torch.ones_like(count))
+
+
+def affinity_loss(f_rho: torch.Tensor, target: torch.Tensor) -> AffinityLoss:
+    """L_A = L_A1 + L_A2 (eqs. L_A1, L_A2) on the affinity coefficients of the scored pairs.
+
+    f_rho: affinity coefficients (any shape; pass the pairs inside the gate, e.g. f_rho[pair_mask]),
+    target: f_gt,rho of the same shape, 1 where PO i and measurement j carry the same identity.
+    L_A1 = -sum(t log sigmoid(f)) / sum(t), L_A2 = -sum((1 - t) log(1 - sigmoid(f))) / sum(1 - t), with
+    log(1 - sigmoid(f)) = logsigmoid(-f); a term without pairs of its class is 0.
+    """
+    target = _targets(f_rho, target, "affinity_loss")
+    l_a1 = _balanced(F.logsigmoid(f_rho), target)
+    l_a2 = _balanced(F.logsigmoid(-f_rho), 1.0 - target)
+    return AffinityLoss(l_a1 + l_a2, l_a1, l_a2)
+
+
+def false_alarm_loss(f_omega: torch.Tensor, target: torch.Tensor, u: float,
+                     logit: torch.Tensor | None = None) -> FalseAlarmLoss:
+    """L_F = L_F1 + L_F2 on the false-alarm rejection coefficients f_omega [J].
+
+    target: f_gt,omega [J], 1 for a true detection, 0 for a false alarm. u in [0, 1] down-weights the
+    false-alarm class: L_F1 = -sum(t log f) / sum(t), L_F2 = -u sum((1 - t) log(1 - f)) / sum(1 - t).
+    logit: D_Far's pre-sigmoid output (`FalseAlarmNetwork.logit`); when given, the logarithms are taken as
+    logsigmoid(+-logit), otherwise log f_omega and log(1 - f_omega) are clamped at log(1e-12).
+    """
+    if not 0.0 <= float(u) <= 1.0:
+        raise ValueError(f"false_alarm_loss: u must lie in [0, 1], got {u!r}")
+    target = _targets(f_omega, target, "false_alarm_loss")
+    if logit is not None:
+        if logit.shape != f_omega.shape:
+            raise ValueError(f"false_alarm_loss: logit must have the shape of f_omega {list(f_omega.shape)}, "
+                             f"got {list(logit.shape)}")
+        log_true, log_false = F.logsigmoid(logit), F.logsigmoid(-logit)
+        target = target.to(logit.dtype)
+    else:
+        log_true = torch.log(f_omega.clamp_min(1e-12))
+        log_false = torch.log((1.0 - f_omega).clamp_min(1e-12))
+    l_f1 = _balanced(log_true, target)
+    l_f2 = float(u) * _balanced(log_false, 1.0 - target)
+    return FalseAlarmLoss(l_f1 + l_f2, l_f1, l_f2)
