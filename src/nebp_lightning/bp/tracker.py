@@ -1,0 +1,259 @@
+"""The particle-based BP multiobject tracker (paper Sec. II and III-A; bp-mot.md, "One time step").
+
+`ClassTracker` tracks one class: prediction, legacy-PO messages beta and new-PO messages xi, iterative data
+association, belief update, resampling, new-PO creation, pruning (T_pru), declaration (T_dec), MMSE
+estimates and persistent identities. `MultiClassTracker` runs one per tracking class.
+
+The NEBP+ networks plug in between the messages and the data association: `step(..., enhance=fn)` calls
+`fn(context) -> (beta, xi)` with a `StepContext`; gradients flow from the returned messages through every
+data-association iteration into the updated existence probabilities. Resampling, pruning and declaration
+are outside the gradient path.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Callable, Iterable, Iterator, Mapping
+
+import torch
+
+from nebp_lightning.bp.association import association_marginals
+from nebp_lightning.bp.messages import LegacyMessages, legacy_messages, new_po_messages
+from nebp_lightning.bp.models import MotionModel, PositionVelocityMeasurement, make_motion_model
+from nebp_lightning.bp.params import ClassParams
+from nebp_lightning.bp.particles import mmse, posterior_weights, sample_birth_particles, systematic_resample
+from nebp_lightning.data.frames import ClassDetections
+
+
+@dataclass
+class PoSet:
+    """The POs of one class. Particles [N, P, d] (equal weights), existence [N] (may carry gradients),
+    identities [N], the box stored at birth [N, 3] (box feature of the affinity network), the attributes of
+    the detection that last updated the PO (size, height, yaw, score: what a submitted box shows), and the
+    MMSE estimate [N, d] of the last update (a PO's BEV patch is taken there, paper eq. (D1))."""
+
+    particles: torch.Tensor
+    existence: torch.Tensor
+    ids: torch.Tensor
+    birth_box: torch.Tensor
+    size: torch.Tensor
+    height: torch.Tensor
+    yaw: torch.Tensor
+    score: torch.Tensor
+    estimate: torch.Tensor
+
+    def __len__(self) -> int:
+        return int(self.existence.shape[0])
+
+    @staticmethod
+    def empty(num_particles: int, state_dim: int, dtype: torch.dtype) -> "PoSet":
+        z = lambda *s: torch.zeros(*s, dtype=dtype)  # noqa: E731
+        return PoSet(z(0, num_particles, state_dim), z(0), torch.zeros(0, dtype=torch.long), z(0, 3), z(0, 3),
+                     z(0), z(0), z(0), z(0, state_dim))
+
+    def select(self, index: torch.Tensor) -> "PoSet":
+        return PoSet(*(getattr(self, f)[index] for f in self.__dataclass_fields__))
+
+    @staticmethod
+    def cat(a: "PoSet", b: "PoSet") -> "PoSet":
+        return PoSet(*(torch.cat([getattr(a, f), getattr(b, f)]) for f in a.__dataclass_fields__))
+
+
+@dataclass
+class Tracks:
+    """What the tracker reports after a step: every kept PO, with `declared` = existence > T_dec."""
+
+    ids: torch.Tensor
+    state: torch.Tensor
+    existence: torch.Tensor
+    declared: torch.Tensor
+    size: torch.Tensor
+    height: torch.Tensor
+    yaw: torch.Tensor
+    score: torch.Tensor
+
+    def __len__(self) -> int:
+        return int(self.ids.shape[0])
+
+    def only_declared(self) -> "Tracks":
+        return Tracks(*(getattr(self, f)[self.declared] for f in self.__dataclass_fields__))
+
+
+@dataclass
+class StepContext:
+    """What an enhancement hook sees: the predicted legacy POs, the measurements inside the ROI, the BP
+    messages beta (row-normalised, the paper's beta_hat) with their gated pairs, and xi."""
+
+    legacy: PoSet
+    predicted_estimate: torch.Tensor
+    detections: ClassDetections
+    messages: LegacyMessages
+    xi: torch.Tensor
+    pair_mask: torch.Tensor
+
+
+Enhance = Callable[[StepContext], "tuple[torch.Tensor, torch.Tensor]"]
+
+
+class ClassTracker:
+    """Particle-based BP tracker for one class. Construct, feed frames with `step`, read `tracks()`.
+
+    >>> tracker = ClassTracker(ClassParams(num_particles=500))
+    >>> tracks = tracker.step(torch.tensor([[0.0, 0.0, 1.0, 0.0]], dtype=torch.float64), timestamp=0.0)
+    """
+
+    def __init__(self, params: ClassParams, motion_model: str | MotionModel = "constant_acceleration",
+                 seed: int = 0, dtype: torch.dtype = torch.float64) -> None:
+        self.params = params
+        self.motion = motion_model if isinstance(motion_model, MotionModel) else \
+            make_motion_model(motion_model, params.driving_noise_std)
+        self.measurement = PositionVelocityMeasurement(params.meas_std_pos, params.meas_std_vel)
+        self.dtype = dtype
+        self.generator = torch.Generator().manual_seed(seed)
+        self.reset()
+
+    def reset(self) -> None:
+        self.pos = PoSet.empty(self.params.num_particles, self.motion.state_dim, self.dtype)
+        self.last_timestamp: float | None = None
+        self.next_id = 0
+
+    def detach(self) -> None:
+        """Cut the gradient history of the beliefs (truncated backpropagation between windows)."""
+        self.pos.existence = self.pos.existence.detach()
+
+    def predict(self, dt: float) -> None:
+        """Prediction (paper eq. for alpha): particles through the motion model, r <- p_s r."""
+        if len(self.pos) == 0:
+            return
+        self.pos.particles = self.motion.predict_particles(self.pos.particles, dt, self.generator)
+        self.pos.existence = self.params.survival_prob * self.pos.existence
+
+    def _inside_roi(self, detections: ClassDetections, ego_xy) -> ClassDetections:
+        if ego_xy is None or len(detections) == 0:
+            return detections
+        ego = torch.as_tensor(ego_xy, dtype=self.dtype)
+        inside = ((detections.z[:, :2] - ego).abs() <= self.params.roi_half_width).all(1)
+        return detections if bool(inside.all()) else detections.select(inside)
+
+    def _as_detections(self, detections: ClassDetections | torch.Tensor) -> ClassDetections:
+        if isinstance(detections, torch.Tensor):
+            detections = ClassDetections.from_z(detections)
+        z = detections.z
+        if z.dim() != 2 or z.shape[1] != 4:
+            raise ValueError(f"measurements must be [J, 4] (x, y, vx, vy), got shape {tuple(z.shape)}")
+        if not torch.isfinite(z).all():
+            raise ValueError("measurements contain NaN or inf")
+        if z.dtype != self.dtype:
+            detections = ClassDetections(**{k: (v.to(self.dtype) if v is not None and v.is_floating_point() else v)
+                                            for k, v in vars(detections).items()})
+        return detections
+
+    def step(self, detections: ClassDetections | torch.Tensor, timestamp: float,
+             ego_xy: tuple[float, float] | torch.Tensor | None = None, enhance: Enhance | None = None) -> Tracks:
+        """One time step with the detections of this class (inside the ROI around ego_xy, when given)."""
+        params = self.params
+        detections = self._inside_roi(self._as_detections(detections), ego_xy)
+        if self.last_timestamp is not None:
+            dt = float(timestamp) - self.last_timestamp
+            if dt <= 0.0:
+                raise ValueError(f"timestamps must increase: got {timestamp} after {self.last_timestamp}")
+            self.predict(dt)
+        self.last_timestamp = float(timestamp)
+
+        z = detections.z
+        legacy = self.pos
+        messages = legacy_messages(legacy.particles, legacy.existence, z, params, self.measurement)
+        xi = new_po_messages(z, params)
+        beta = messages.beta
+        if enhance is not None and len(legacy) and len(detections):
+            pair_mask = torch.zeros(len(legacy), len(detections), dtype=torch.bool)
+            pair_mask[messages.pair_index[:, 0], messages.pair_index[:, 1]] = True
+            context = StepContext(legacy, mmse(legacy.particles), detections, messages, xi, pair_mask)
+            beta, xi = enhance(context)
+        elif enhance is not None and len(detections):
+            context = StepContext(legacy, mmse(legacy.particles), detections, messages, xi,
+                                  torch.zeros(0, len(detections), dtype=torch.bool))
+            _, xi = enhance(context)
+        p_legacy, p_new = association_marginals(beta, xi, params.num_iterations, params.tolerance)
+        self.last_association = p_legacy
+        self.pos = self._update(legacy, messages, p_legacy, p_new, xi, detections)
+        return self.tracks()
+
+    def _update(self, legacy: PoSet, messages: LegacyMessages, p_legacy: torch.Tensor, p_new: torch.Tensor,
+                xi: torch.Tensor, detections: ClassDetections) -> PoSet:
+        params, num_particles = self.params, self.params.num_particles
+        existence, weights = posterior_weights(messages.log_shape, messages.pair_index, p_legacy,
+                                               messages.missed_detection_share, num_particles)
+        legacy.particles = systematic_resample(legacy.particles, weights, self.generator)
+        legacy.existence = existence
+        if len(legacy) and len(detections):
+            best_prob, best = p_legacy[:, 1:].detach().max(1)
+            updated = best_prob > p_legacy[:, 0].detach()
+            for name in ("size", "height", "yaw", "score"):
+                value = getattr(detections, name)[best]
+                current = getattr(legacy, name)
+                mask = updated.view(-1, *([1] * (value.dim() - 1)))
+                setattr(legacy, name, torch.where(mask, value, current))
+        legacy.estimate = mmse(legacy.particles)
+
+        # New POs (one per measurement): r_j = p(b_j = 0) (xi_j - 1) / xi_j, i.e. C_j / (1 + C_j + sum_i mu_ij).
+        born = sample_birth_particles(detections.z, params, self.motion, num_particles, self.generator)
+        new = PoSet(particles=born, existence=p_new * (xi - 1.0) / xi,
+                    ids=torch.full((len(detections),), -1, dtype=torch.long), birth_box=detections.size.clone(),
+                    size=detections.size.clone(), height=detections.height.clone(), yaw=detections.yaw.clone(),
+                    score=detections.score.clone(), estimate=mmse(born))
+        pos = PoSet.cat(legacy, new)
+        pos = pos.select(torch.nonzero(pos.existence.detach() >= params.prune_threshold).squeeze(1))
+        unnamed = pos.ids < 0
+        count = int(unnamed.sum())
+        pos.ids = pos.ids.clone()
+        pos.ids[unnamed] = torch.arange(self.next_id, self.next_id + count)
+        self.next_id += count
+        return pos
+
+    def tracks(self) -> Tracks:
+        pos = self.pos
+        return Tracks(ids=pos.ids, state=pos.estimate, existence=pos.existence,
+                      declared=pos.existence.detach() > self.params.declare_threshold, size=pos.size,
+                      height=pos.height, yaw=pos.yaw, score=pos.score)
+
+
+@dataclass
+class MultiClassTracker:
+    """One `ClassTracker` per class. `step` takes {class: detections} of one frame."""
+
+    params: Mapping[str, ClassParams]
+    motion_model: str = "constant_acceleration"
+    seed: int = 0
+    dtype: torch.dtype = torch.float64
+    trackers: dict[str, ClassTracker] = field(init=False)
+
+    def __post_init__(self) -> None:
+        self.trackers = {name: ClassTracker(p, self.motion_model, seed=self.seed + k, dtype=self.dtype)
+                         for k, (name, p) in enumerate(self.params.items())}
+
+    def reset(self) -> None:
+        for tracker in self.trackers.values():
+            tracker.reset()
+
+    def detach(self) -> None:
+        for tracker in self.trackers.values():
+            tracker.detach()
+
+    def step(self, detections: Mapping[str, ClassDetections | torch.Tensor], timestamp: float,
+             ego_xy=None, enhance: Mapping[str, Enhance] | None = None) -> dict[str, Tracks]:
+        unknown = sorted(set(detections) - set(self.trackers))
+        if unknown:
+            raise ValueError(f"detections of unknown class(es) {unknown}; tracked: {sorted(self.trackers)}")
+        out = {}
+        for name, tracker in self.trackers.items():
+            dets = detections.get(name)
+            if dets is None:
+                dets = ClassDetections.empty(self.dtype)
+            out[name] = tracker.step(dets, timestamp, ego_xy, None if enhance is None else enhance.get(name))
+        return out
+
+    def run(self, frames: Iterable) -> Iterator[tuple[object, dict[str, Tracks]]]:
+        """Stone Soup-style loop over `nebp_lightning.data.frames.Frame`s: `for frame, tracks in tracker.run(frames)`."""
+        for frame in frames:
+            yield frame, self.step(frame.detections, frame.timestamp, frame.ego_xy)
