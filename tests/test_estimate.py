@@ -1,0 +1,105 @@
+"""Per-class parameter estimation recovers the parameters of the data it is given."""
+
+import logging
+
+import numpy as np
+import pytest
+import torch
+
+from nebp_lightning.bp.params import ClassParams, load_class_params
+from nebp_lightning.data.classes import TRACKING_CLASSES
+from nebp_lightning.data.estimate import estimate_from_frames, save_class_params
+from nebp_lightning.data.frames import ClassDetections, Frame, GroundTruthBox
+from nebp_lightning.data.nuscenes import label_detections
+
+TRUTH = dict(detection_prob=0.8, clutter_mean=2.0, meas_std_pos=0.3, meas_std_vel=0.5, birth_mean=0.6,
+             survival_prob=0.95, birth_vel_std=3.0, driving_noise_std=0.8)
+DT = 0.5
+HALF = 54.0
+
+
+def _simulate(seed=0, num_scenes=12, num_frames=40):
+    """An independent model-exact simulator: white-jerk CA motion, Poisson births, geometric deaths,
+    Bernoulli detections with Gaussian noise, Poisson clutter uniform on the ROI (ego fixed at 0)."""
+    rng = np.random.default_rng(seed)
+    t = TRUTH
+    gain = np.array([DT**3 / 6, DT**2 / 2, DT])
+    transition = np.array([[1, DT, DT**2 / 2], [0, 1, DT], [0, 0, 1]])
+    scenes, instance = [], 0
+    for s in range(num_scenes):
+        objects = {}  # instance -> state [3, 2] (position, velocity, acceleration per axis)
+        frames = []
+        for k in range(num_frames):
+            for i in list(objects):
+                if rng.random() > t["survival_prob"]:
+                    del objects[i]
+                else:
+                    objects[i] = transition @ objects[i] + np.outer(gain, rng.normal(0, t["driving_noise_std"], 2))
+            for _ in range(rng.poisson(6.0 if k == 0 else t["birth_mean"])):
+                state = np.zeros((3, 2))
+                state[0] = rng.uniform(-45, 45, 2)
+                state[1] = rng.normal(0, t["birth_vel_std"], 2)
+                objects[instance] = state
+                instance += 1
+            gt, z = [], []
+            for i, x in objects.items():
+                # velocity as the devkit would see it is the annotation's own; use the true velocity
+                gt.append(GroundTruthBox(i, "car", tuple(x[0]), tuple(x[1]), (1.9, 4.5, 1.6), 0.0))
+                if rng.random() < t["detection_prob"]:
+                    z.append(np.concatenate([x[0] + rng.normal(0, t["meas_std_pos"], 2),
+                                             x[1] + rng.normal(0, t["meas_std_vel"], 2)]))
+            for _ in range(rng.poisson(t["clutter_mean"])):
+                z.append(np.concatenate([rng.uniform(-HALF, HALF, 2), rng.normal(0, 2, 2)]))
+            z = torch.tensor(np.array(z).reshape(-1, 4))
+            detections = {name: ClassDetections.empty() for name in TRACKING_CLASSES}
+            detections["car"] = ClassDetections.from_z(z)
+            detections = {name: label_detections(d, gt, name) for name, d in detections.items()}
+            frames.append(Frame(f"scene{s}", f"s{s}-{k}", k * DT, (0.0, 0.0), detections, gt))
+        scenes.append(frames)
+    return scenes
+
+
+@pytest.fixture(scope="module")
+def simulated():
+    return _simulate()
+
+
+# Stated tolerances (relative): the estimators are consistent for this model; the remaining bias comes from
+# the gate (clutter inside an undetected object's gate counts as a detection, residuals are cut at 2 m)
+# and objects leaving the ROI.
+TOLERANCE = dict(detection_prob=0.03, clutter_mean=0.1, meas_std_pos=0.08, meas_std_vel=0.08, birth_mean=0.2,
+                 survival_prob=0.01, birth_vel_std=0.1, driving_noise_std=0.15)
+
+
+def test_recovers_simulated_parameters(simulated):
+    params = estimate_from_frames(simulated, roi_half_width=HALF)
+    car = params["car"]
+    assert set(car) == set(TRUTH)
+    for key, truth in TRUTH.items():
+        assert car[key] == pytest.approx(truth, rel=TOLERANCE[key]), key
+    ClassParams(**car)  # every estimate is a valid parameter value
+
+
+def test_classes_without_samples_keep_defaults_with_a_warning(simulated, caplog):
+    with caplog.at_level(logging.WARNING, logger="nebp_lightning.data.estimate"):
+        params = estimate_from_frames(simulated[:2], roi_half_width=HALF)
+    # no pedestrian annotation and no pedestrian detection: only the per-frame rates can be estimated
+    assert set(params["pedestrian"]) == {"clutter_mean", "birth_mean"}
+    assert "class pedestrian: fewer than 20 samples" in caplog.text
+    assert "detection_prob (0 samples)" in caplog.text
+
+
+def test_save_round_trip(tmp_path, simulated):
+    params = estimate_from_frames(simulated[:3], roi_half_width=HALF)
+    for suffix in (".yaml", ".json"):
+        path = save_class_params(params, tmp_path / f"sub/params{suffix}")
+        loaded = load_class_params(path)
+        assert loaded == params
+        assert all(isinstance(v, float) for values in loaded.values() for v in values.values())
+
+
+def test_unlabelled_frames_are_rejected():
+    dets = {name: ClassDetections.empty() for name in TRACKING_CLASSES}
+    frame = Frame("sc", "tok1", 0.0, (0.0, 0.0), dets, [])
+    with pytest.raises(ValueError, match="frame tok1: detections of bicycle carry no labels"):
+        estimate_from_frames([[frame]])
