@@ -1,0 +1,189 @@
+"""The NEBP+ networks: output shapes and ranges, feature switches (Table II), wiring, gradients."""
+
+import warnings
+
+import pytest
+import torch
+
+from nebp_lightning.data.frames import ClassDetections
+from nebp_lightning.nn import (TABLE_II_ROWS, AffinityNetwork, BevEncoder, FalseAlarmNetwork, MeasurementFeatures,
+                               NebpPlusNetworks, PoFeatures, affinity_loss, false_alarm_loss, normalise_beta)
+
+D = torch.float64
+SMALL = dict(encoder_conv_channels=(4, 4), encoder_hidden=(16,), similarity_hidden=(8,), weight_hidden=(16,),
+             affinity_hidden=(4,), false_alarm_hidden=(8,))
+
+
+def inputs(num_po=3, num_meas=4, seed=0, patch_size=8):
+    """Random tracker outputs and BEV patches of one class and frame; some pairs gated out."""
+    gen = torch.Generator().manual_seed(seed)
+    beta = torch.rand(num_po, num_meas + 1, dtype=D, generator=gen)
+    beta[:, 1:] *= torch.rand(num_po, num_meas, generator=gen, dtype=D) > 0.3
+    return dict(
+        beta=beta, xi=1 + 3 * torch.rand(num_meas, dtype=D, generator=gen),
+        po_motion=100 + torch.randn(num_po, 4, dtype=D, generator=gen), po_box=1 + torch.rand(num_po, 3, dtype=D),
+        det=ClassDetections(z=100 + torch.randn(num_meas, 4, dtype=D, generator=gen),
+                            size=1 + torch.rand(num_meas, 3, dtype=D, generator=gen), height=torch.zeros(num_meas),
+                            yaw=torch.zeros(num_meas), score=torch.rand(num_meas, dtype=D, generator=gen)),
+        po_patches=(torch.randn(num_po, 64, patch_size, patch_size, generator=gen),
+                    torch.randn(num_po, 32, patch_size, patch_size, generator=gen)),
+        meas_patches=(torch.randn(num_meas, 64, patch_size, patch_size, generator=gen),
+                      torch.randn(num_meas, 32, patch_size, patch_size, generator=gen)),
+    )
+
+
+def features(nets, data, bev=True):
+    po = nets.po_features(data["po_motion"], data["po_box"], *(data["po_patches"] if bev else (None, None)))
+    meas = nets.measurement_features(data["det"], *(data["meas_patches"] if bev else (None, None)))
+    return po, meas
+
+
+@pytest.mark.parametrize("patch_size, n", [(8, 5), (5, 1), (8, 0)])
+def test_bev_encoder_output_shapes(patch_size, n):
+    encoder = BevEncoder(patch_size=patch_size, conv_channels=(4, 4), hidden=(16,))
+    shape, heat = encoder(torch.randn(n, 64, patch_size, patch_size), torch.randn(n, 32, patch_size, patch_size))
+    assert shape.shape == (n, 64) and heat.shape == (n, 32)
+    assert bool(torch.isfinite(shape).all() and torch.isfinite(heat).all())
+
+
+def test_bev_encoder_rejects_wrong_patches():
+    encoder = BevEncoder(conv_channels=(4, 4), hidden=(16,))
+    with pytest.raises(ValueError, match=r"shape_patch must have shape \[N, 64, 8, 8\]"):
+        encoder(torch.randn(2, 64, 6, 6), torch.randn(2, 32, 8, 8))
+    with pytest.raises(ValueError, match="heat_patch is None"):
+        encoder(torch.randn(2, 64, 8, 8), None)
+
+
+@pytest.mark.parametrize("row", sorted(TABLE_II_ROWS))
+@pytest.mark.parametrize("num_po, num_meas", [(3, 4), (0, 2), (2, 0)])
+def test_every_table_row_builds_and_gives_valid_coefficients(row, num_po, num_meas):
+    nets = NebpPlusNetworks.from_table_row(row, **SMALL)
+    data = inputs(num_po, num_meas)
+    po, meas = features(nets, data)
+    mask = data["beta"][:, 1:] > 0
+    out = nets(data["beta"], data["xi"], po, meas, mask)
+    assert out.beta_enh.shape == (num_po, num_meas + 1) and out.xi_enh.shape == (num_meas,)
+    assert out.f_rho.shape == (num_po, num_meas) and out.f_omega.shape == (num_meas,)
+    assert out.f_rho.dtype == D and out.f_omega.dtype == D
+    assert bool(torch.isfinite(out.beta_enh).all() and (out.beta_enh >= 0).all())
+    assert bool((out.xi_enh >= 1).all())
+    assert bool((out.f_rho[~mask] == 0).all())
+    if TABLE_II_ROWS[row]["use_false_alarm"]:
+        assert bool(((out.f_omega > 0) & (out.f_omega < 1)).all())
+        torch.testing.assert_close(out.f_omega, torch.sigmoid(out.f_omega_logit.to(D)))
+    else:
+        assert torch.equal(out.f_omega, torch.ones(num_meas, dtype=D)) and out.f_omega_logit is None
+    if not TABLE_II_ROWS[row]["use_affinity"]:
+        assert torch.equal(out.f_rho, torch.zeros(num_po, num_meas, dtype=D))
+    f_rho, f_omega = nets.coefficients(po, meas, data["beta"], mask)
+    torch.testing.assert_close(f_rho, out.f_rho)
+    torch.testing.assert_close(f_omega, out.f_omega)
+
+
+@pytest.mark.parametrize("switches, omega_in, similarities", [
+    (dict(), 103, ("motion", "box", "shape", "heat", "bp")),
+    (TABLE_II_ROWS["affinity_motion_bp"], 4, ("motion", "bp")),
+    (TABLE_II_ROWS["affinity_shape_bp"], 96, ("shape", "heat", "bp")),
+    (dict(use_bp=False, use_shape=False), 39, ("motion", "box", "heat")),
+])
+def test_weight_network_size_follows_the_switches(switches, omega_in, similarities):
+    nets = NebpPlusNetworks(**{**switches, **SMALL})
+    d_w = nets.affinity.weight_net
+    assert (d_w[0].in_features, d_w[-1].out_features) == (omega_in, len(similarities))
+    assert nets.affinity.similarities == similarities
+    po, meas = features(nets, inputs())
+    nets(inputs()["beta"], inputs()["xi"], po, meas)
+    weights = nets.fusion_weights()
+    assert tuple(weights) == similarities and all(0 < w < 1 for w in weights.values())
+
+
+def test_affinity_network_matches_its_equations_pair_by_pair():
+    torch.manual_seed(1)
+    net = AffinityNetwork(similarity_hidden=(8,), weight_hidden=(16,), affinity_hidden=(4,), motion_scale=2.0)
+    gen = torch.Generator().manual_seed(2)
+    po = PoFeatures(*(torch.randn(2, d, dtype=D, generator=gen) for d in (4, 3, 64, 32)))
+    meas = MeasurementFeatures(*(torch.randn(3, d, dtype=D, generator=gen) for d in (4, 3, 64, 32)))
+    pairs = torch.tensor([[1, 2], [0, 0], [1, 0]])
+    beta_hat = torch.tensor([0.7, 0.1, 0.25])
+    f_rho = net(po, meas, beta_hat, pairs)
+    assert f_rho.shape == (3,)
+    for k, (i, j) in enumerate(pairs.tolist()):
+        l_m = ((po.motion[i] - meas.motion[j]) / 2.0).float()
+        l_b, l_s, l_h = ((getattr(po, n)[i] - getattr(meas, n)[j]).float() for n in ("box", "shape", "heat"))
+        r = torch.cat([net.similarity_nets["motion"](l_m), net.similarity_nets["box"](l_b),
+                       net.similarity_nets["shape"](l_s), net.similarity_nets["heat"](l_h), beta_hat[k:k + 1]])
+        omega = torch.sigmoid(net.weight_net(torch.cat([l_m, l_b, l_s, l_h])))
+        torch.testing.assert_close(f_rho[k], net.affinity_net((omega * r).sum().unsqueeze(0))[0])
+        # A pair's coefficient does not depend on which other pairs are scored with it.
+        torch.testing.assert_close(net(po, meas, beta_hat[k:k + 1], pairs[k:k + 1])[0], f_rho[k])
+
+
+def test_false_alarm_network_inputs_follow_the_switches():
+    gen = torch.Generator().manual_seed(3)
+    meas = MeasurementFeatures(*(torch.randn(5, d, dtype=D, generator=gen) for d in (4, 3, 64, 32)),
+                               score=torch.rand(5, dtype=D, generator=gen))
+    for kwargs, width in ((dict(), 99), (dict(use_shape=False, use_heat=False), 3),
+                          (dict(use_shape=False, use_heat=False, use_score=True), 4)):
+        net = FalseAlarmNetwork(hidden=(8,), **kwargs)
+        assert net.net[0].in_features == width
+        f_omega = net(meas)
+        assert f_omega.shape == (5,) and bool(((f_omega > 0) & (f_omega < 1)).all())
+    with pytest.raises(ValueError, match="at least one of use_box"):
+        FalseAlarmNetwork(use_box=False, use_shape=False, use_heat=False)
+
+
+def test_data_without_bev_runs_with_a_warning():
+    with pytest.warns(UserWarning, match="no BEV feature maps"):
+        nets = NebpPlusNetworks(bev_available=False, **SMALL)
+    assert nets.encoder is None and nets.affinity.similarities == ("motion", "box", "bp")
+    data = inputs()
+    po, meas = features(nets, data, bev=False)
+    out = nets(data["beta"], data["xi"], po, meas)
+    assert bool(torch.isfinite(out.beta_enh).all())
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        NebpPlusNetworks(bev_available=False, use_shape=False, use_heat=False, **SMALL)  # nothing to warn about
+
+
+def test_missing_features_and_bad_configs_raise_clear_errors():
+    nets = NebpPlusNetworks(**SMALL)
+    data = inputs()
+    po = PoFeatures(motion=data["po_motion"], box=data["po_box"])
+    _, meas = features(nets, data)
+    with pytest.raises(ValueError, match="PoFeatures.shape is None"):
+        nets(data["beta"], data["xi"], po, meas)
+    with pytest.raises(ValueError, match=r"beta must have shape \[I, J\+1\] = \[3, 5\]"):
+        nets(data["beta"][:, :3], data["xi"], *features(nets, data))
+    with pytest.raises(ValueError, match="PoFeatures.box must have shape"):
+        PoFeatures(motion=torch.zeros(2, 4), box=torch.zeros(2, 2))
+    with pytest.raises(ValueError, match="MeasurementFeatures.score has 3 rows"):
+        MeasurementFeatures(motion=torch.zeros(2, 4), box=torch.zeros(2, 3), score=torch.zeros(3))
+    with pytest.raises(ValueError, match="Omega would be empty"):
+        NebpPlusNetworks(use_motion=False, use_box=False, use_shape=False, use_heat=False, **SMALL)
+    with pytest.raises(ValueError, match="motion_scale"):
+        AffinityNetwork(motion_scale=(1.0, 0.0, 1.0, 1.0))
+    with pytest.raises(KeyError, match="unknown Table II row"):
+        NebpPlusNetworks.from_table_row("nebp")
+
+
+def test_gradients_reach_every_parameter_of_the_full_model():
+    torch.manual_seed(0)
+    nets = NebpPlusNetworks(**SMALL)
+    data = inputs(4, 5, seed=4)
+    po, meas = features(nets, data)
+    mask = data["beta"][:, 1:] > 0
+    out = nets(data["beta"], data["xi"], po, meas, mask)
+    gen = torch.Generator().manual_seed(5)
+    target_rho = torch.rand(mask.shape, generator=gen) > 0.7
+    l_a = affinity_loss(out.f_rho[mask], target_rho[mask])
+    l_f = false_alarm_loss(out.f_omega, data["det"].score > 0.5, u=0.5, logit=out.f_omega_logit)
+    # A stand-in for the tracking loss on the enhanced messages: mass of the (made-up) true pairs.
+    p = normalise_beta(out.beta_enh)[:, 1:]
+    loss = l_a.total + l_f.total - (p * target_rho).sum() + out.xi_enh.sum()
+    loss.backward()
+    names = [name for name, _ in nets.named_parameters()]
+    assert any(n.startswith("encoder.shape") for n in names) and any(n.startswith("encoder.heat") for n in names)
+    for name, parameter in nets.named_parameters():
+        assert parameter.grad is not None, name
+        assert bool(torch.isfinite(parameter.grad).all()), name
+        assert float(parameter.grad.abs().sum()) > 0, name
