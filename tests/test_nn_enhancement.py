@@ -6,6 +6,7 @@ import math
 import pytest
 import torch
 
+from nebp_lightning.bp import association_marginals
 from nebp_lightning.data.frames import ClassDetections
 from nebp_lightning.nn import NebpPlusNetworks, PoFeatures, enhance_messages, enhancement_factor, normalise_beta
 
@@ -77,6 +78,24 @@ def test_bp_only_networks_keep_the_association_marginals():
     assert torch.equal(xi_enh, xi)
     for got, want in zip(brute_force_marginals(beta_enh, xi_enh), brute_force_marginals(beta, xi)):
         torch.testing.assert_close(got, want, rtol=1e-12, atol=1e-14)
+
+
+def test_brute_force_reference_agrees_with_the_tracker_on_a_tree():
+    # One legacy PO: the association graph is a tree and the tracker's BP is exact.
+    beta_enh, xi_enh = enhance_messages(BETA[1:], XI, F_RHO[1:], F_OMEGA, MASK[1:])
+    for got, want in zip(association_marginals(beta_enh, xi_enh), brute_force_marginals(beta_enh, xi_enh)):
+        torch.testing.assert_close(got, want, rtol=1e-10, atol=1e-12)
+
+
+def test_neutral_coefficients_keep_the_tracker_marginals():
+    gen = torch.Generator().manual_seed(1)
+    beta = torch.rand(5, 7, dtype=D, generator=gen) * (torch.rand(5, 7, dtype=D, generator=gen) > 0.4)
+    beta[:, 0] += 0.1
+    xi = 1 + 10 * torch.rand(6, dtype=D, generator=gen)
+    beta_enh, xi_enh = enhance_messages(beta, xi, torch.randn(5, 6, dtype=D, generator=gen).clamp_max(0),
+                                        torch.ones(6, dtype=D))
+    for got, want in zip(association_marginals(beta_enh, xi_enh), association_marginals(beta, xi)):
+        torch.testing.assert_close(got, want, rtol=1e-10, atol=1e-12)
 
 
 def test_small_false_alarm_coefficient_makes_the_measurement_clutter():

@@ -145,6 +145,17 @@ def test_data_without_bev_runs_with_a_warning():
         NebpPlusNetworks(bev_available=False, use_shape=False, use_heat=False, **SMALL)  # nothing to warn about
 
 
+def test_hydra_config_builds_the_networks():
+    from hydra.utils import instantiate
+    from omegaconf import OmegaConf
+
+    cfg = OmegaConf.create({"_target_": "nebp_lightning.nn.NebpPlusNetworks", **TABLE_II_ROWS["affinity_motion_bp"],
+                            "similarity_hidden": [8, 8], "weight_hidden": [8], "motion_scale": [1.0, 1.0, 2.0, 2.0]})
+    nets = instantiate(cfg)
+    assert nets.affinity.motion_scale.tolist() == [1.0, 1.0, 2.0, 2.0] and nets.false_alarm is None
+    assert [layer.out_features for layer in nets.affinity.similarity_nets["motion"][::2]] == [8, 8, 1]
+
+
 def test_missing_features_and_bad_configs_raise_clear_errors():
     nets = NebpPlusNetworks(**SMALL)
     data = inputs()

@@ -6,11 +6,11 @@ from nebp_lightning.nn.enhancement import enhance_messages, enhancement_factor, 
 from nebp_lightning.nn.false_alarm import FalseAlarmNetwork
 from nebp_lightning.nn.features import MeasurementFeatures, PoFeatures
 from nebp_lightning.nn.losses import AffinityLoss, FalseAlarmLoss, affinity_loss, false_alarm_loss
-from nebp_lightning.nn.mlp import Mlp
+from nebp_lightning.nn.mlp import mlp
 from nebp_lightning.nn.nebp_plus import TABLE_II_ROWS, Enhanced, NebpPlusNetworks
 
 __all__ = [
     "AffinityLoss", "AffinityNetwork", "BevEncoder", "Enhanced", "FalseAlarmLoss", "FalseAlarmNetwork",
-    "MeasurementFeatures", "Mlp", "NebpPlusNetworks", "PoFeatures", "TABLE_II_ROWS", "affinity_loss",
-    "enhance_messages", "enhancement_factor", "false_alarm_loss", "normalise_beta",
+    "MeasurementFeatures", "NebpPlusNetworks", "PoFeatures", "TABLE_II_ROWS", "affinity_loss",
+    "enhance_messages", "enhancement_factor", "false_alarm_loss", "mlp", "normalise_beta",
 ]

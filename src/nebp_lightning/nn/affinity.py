@@ -8,7 +8,7 @@ import torch
 from torch import nn
 
 from nebp_lightning.nn.features import MeasurementFeatures, PoFeatures, feature_scale
-from nebp_lightning.nn.mlp import Mlp
+from nebp_lightning.nn.mlp import mlp
 
 FEATURES = ("motion", "box", "shape", "heat")
 SIMILARITIES = FEATURES + ("bp",)
@@ -45,10 +45,10 @@ class AffinityNetwork(nn.Module):
         dims = dict(motion=4, box=3, shape=int(shape_dim), heat=int(heat_dim))
         # D_m, D_b, D_s, D_h: difference -> scalar similarity R_*.
         self.similarity_nets = nn.ModuleDict(
-            {name: Mlp(dims[name], similarity_hidden, 1, negative_slope) for name in self.features})
-        self.weight_net = Mlp(sum(dims[name] for name in self.features), weight_hidden, len(self.similarities),
+            {name: mlp(dims[name], similarity_hidden, 1, negative_slope) for name in self.features})
+        self.weight_net = mlp(sum(dims[name] for name in self.features), weight_hidden, len(self.similarities),
                               negative_slope)  # D_w
-        self.affinity_net = Mlp(1, affinity_hidden, 1, negative_slope)  # D_Aff
+        self.affinity_net = mlp(1, affinity_hidden, 1, negative_slope)  # D_Aff
         self.dims = {name: dims[name] for name in self.features}
         self.register_buffer("motion_scale", feature_scale(motion_scale, 4, "motion_scale"), persistent=False)
         self.register_buffer("box_scale", feature_scale(box_scale, 3, "box_scale"), persistent=False)

@@ -7,7 +7,7 @@ from typing import Sequence
 import torch
 from torch import nn
 
-from nebp_lightning.nn.mlp import Mlp
+from nebp_lightning.nn.mlp import mlp
 
 
 class PatchEncoder(nn.Module):
@@ -29,7 +29,7 @@ class PatchEncoder(nn.Module):
             nn.Flatten(),
         )
         reduced = (self.patch_size + 1) // 2
-        self.mlp = Mlp(c2 * reduced * reduced, hidden, out_dim, negative_slope)
+        self.mlp = mlp(c2 * reduced * reduced, hidden, out_dim, negative_slope)
 
     def forward(self, patch: torch.Tensor) -> torch.Tensor:
         expected = [self.in_channels, self.patch_size, self.patch_size]

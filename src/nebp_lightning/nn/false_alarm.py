@@ -8,7 +8,7 @@ import torch
 from torch import nn
 
 from nebp_lightning.nn.features import MeasurementFeatures, feature_scale
-from nebp_lightning.nn.mlp import Mlp
+from nebp_lightning.nn.mlp import mlp
 
 
 class FalseAlarmNetwork(nn.Module):
@@ -29,7 +29,7 @@ class FalseAlarmNetwork(nn.Module):
             raise ValueError("FalseAlarmNetwork: at least one of use_box, use_shape, use_heat, use_score must be on")
         self.dims = {name: d for name, d in dict(box=3, shape=int(shape_dim), heat=int(heat_dim), score=1).items()
                      if name in self.inputs}
-        self.net = Mlp(sum(self.dims.values()), hidden, 1, negative_slope)
+        self.net = mlp(sum(self.dims.values()), hidden, 1, negative_slope)
         self.register_buffer("box_scale", feature_scale(box_scale, 3, "box_scale"), persistent=False)
 
     def logit(self, meas: MeasurementFeatures) -> torch.Tensor:
