@@ -7,13 +7,18 @@ Sharp edges of devkit 1.2.0 handled here (nuscenes-format.md):
 - classes absent from the ground truth get NaN in the devkit summary: they are left out of ``per_class``
   of the returned dict (``metrics_summary.json`` itself is left exactly as the devkit wrote it);
 - the devkit prints to stdout and draws tqdm bars on stderr: both are silenced unless ``verbose``;
-- the devkit's asserts (e.g. a split that does not match the version) become ``DevkitEvaluationError``.
+- the devkit's asserts (e.g. a split that does not match the version) become ``DevkitEvaluationError``;
+- the devkit ignores ``<dataroot>/<version>/splits.json`` for official split names (``val``, ``train``, ...)
+  and then demands the official scenes and a ``*trainval`` version, while the project's loader lets
+  ``splits.json`` override them (``data.nuscenes.available_splits``); for such a split we evaluate through a
+  scratch data root of symbolic links whose ``splits.json`` holds the same scenes under a custom name.
 """
 
 from __future__ import annotations
 
 import contextlib
 import io
+import json
 import math
 import os
 import tempfile
@@ -72,7 +77,9 @@ def evaluate_tracking(
             evaluated = _write_stand_in(submission, Path(scratch) / "no_box_stand_in.json")
         elif score_decimals is not None:
             evaluated = _write_rounded(submission, score_decimals, Path(scratch) / "rounded_scores.json")
-        summary = _run_devkit(evaluated, dataroot, version, split, output_dir, verbose)
+        devkit_root, devkit_split = _custom_split_root(dataroot, version, split, Path(scratch) / "dataroot")
+        where = f"submission {result_path}, split {split!r} of {dataroot / version}"
+        summary = _run_devkit(evaluated, devkit_root, version, devkit_split, output_dir, verbose, where)
     return summarize(summary)
 
 
@@ -120,14 +127,38 @@ def _write_rounded(submission: TrackingSubmission, decimals: int, path: Path) ->
     return submission.write(path)
 
 
+def _custom_split_root(dataroot: Path, version: str, split: str, scratch: Path) -> tuple[Path, str]:
+    """(data root, split name) under which the devkit evaluates the scenes ``splits.json`` gives ``split``."""
+    from nuscenes.utils.splits import is_predefined_split
+
+    custom = dataroot / version / "splits.json"
+    if not (is_predefined_split(split) and custom.is_file()):
+        return dataroot, split
+    with custom.open() as file:
+        splits = json.load(file)
+    if not isinstance(splits, dict) or split not in splits:
+        return dataroot, split
+    alias = f"custom_{split}"
+    while alias in splits or is_predefined_split(alias):
+        alias = f"custom_{alias}"
+    (scratch / version).mkdir(parents=True)
+    for entry in dataroot.iterdir():
+        if entry.name != version:
+            (scratch / entry.name).symlink_to(entry.resolve())
+    for entry in (dataroot / version).iterdir():
+        if entry.name != "splits.json":
+            (scratch / version / entry.name).symlink_to(entry.resolve())
+    (scratch / version / "splits.json").write_text(json.dumps({**splits, alias: splits[split]}))
+    return scratch, alias
+
+
 def _run_devkit(
-    result_path: Path, dataroot: Path, version: str, split: str, output_dir: Path, verbose: bool
+    result_path: Path, dataroot: Path, version: str, split: str, output_dir: Path, verbose: bool, where: str
 ) -> dict[str, Any]:
     os.environ.setdefault("MPLBACKEND", "Agg")
     from nuscenes.eval.common.config import config_factory
     from nuscenes.eval.tracking.evaluate import TrackingEval
 
-    where = f"submission {result_path}, split {split!r} of {dataroot / version}"
     quiet = contextlib.nullcontext() if verbose else _silenced()
     try:
         with quiet:
@@ -143,6 +174,11 @@ def _run_devkit(
             return evaluation.main(render_curves=False)
     except AssertionError as error:
         raise DevkitEvaluationError(f"nuscenes-devkit rejected {where}: {error}") from error
+    except KeyError as error:
+        raise DevkitEvaluationError(
+            f"nuscenes-devkit could not find {error} for {where}: a sample token of the split missing from the "
+            "submission, or a missing table entry (e.g. a sample without a LIDAR_TOP key frame)"
+        ) from error
     except Exception as error:
         if "Invalid box type: None" in str(error):
             raise DevkitEvaluationError(
