@@ -198,3 +198,37 @@ def test_gradients_reach_every_parameter_of_the_full_model():
         assert parameter.grad is not None, name
         assert bool(torch.isfinite(parameter.grad).all()), name
         assert float(parameter.grad.abs().sum()) > 0, name
+
+
+def tracker_hook(nets):
+    """The enhancement hook of `ClassTracker.step` built from the networks (no BEV maps)."""
+    def hook(context):
+        po = nets.po_features(context.predicted_estimate[:, :4], context.legacy.birth_box)
+        out = nets(context.messages.beta, context.xi, po, nets.measurement_features(context.detections),
+                   context.pair_mask)
+        return out.beta_enh, out.xi_enh
+    return hook
+
+
+def run_tracker(hook):
+    from nebp_lightning.bp.params import ClassParams
+    from nebp_lightning.bp.tracker import ClassTracker
+
+    tracker = ClassTracker(ClassParams(num_particles=100), seed=3)
+    start = torch.tensor([[0.0, 0.0, 1.0, 0.0], [6.0, 5.0, 0.0, 1.0]], dtype=D)
+    for k in range(3):
+        tracks = tracker.step(start + 0.5 * k * torch.cat([start[:, 2:], torch.zeros(2, 2, dtype=D)], 1),
+                              timestamp=0.5 * k, enhance=hook)
+    return tracks
+
+
+def test_bp_only_networks_in_the_tracker_change_nothing_and_full_networks_run():
+    plain = run_tracker(None)
+    same = run_tracker(tracker_hook(NebpPlusNetworks.from_table_row("bp")))
+    torch.testing.assert_close(same.existence, plain.existence, rtol=1e-10, atol=1e-12)
+    torch.testing.assert_close(same.state, plain.state, rtol=1e-10, atol=1e-12)
+    with pytest.warns(UserWarning, match="no BEV"):
+        nets = NebpPlusNetworks(bev_available=False, use_score=True, **SMALL)
+    enhanced = run_tracker(tracker_hook(nets))
+    assert len(enhanced) == len(plain) and bool(torch.isfinite(enhanced.existence).all())
+    assert enhanced.existence.requires_grad

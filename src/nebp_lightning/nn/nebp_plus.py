@@ -46,6 +46,13 @@ class NebpPlusNetworks(nn.Module):
     use_bp select the features (motion and BP enter the affinity network only; box, shape and heat both).
     bev_available=False (a data set without BEV maps) switches shape and heat off with a warning.
     Coefficients are computed in the networks' dtype (float32 by default) and returned in beta's dtype.
+
+    As the enhancement hook of `ClassTracker.step` (a `StepContext` in, (beta, xi) out):
+        po = nets.po_features(ctx.predicted_estimate[:, :4], ctx.legacy.birth_box, *po_patches)
+        out = nets(ctx.messages.beta, ctx.xi, po, nets.measurement_features(ctx.detections, *meas_patches),
+                   ctx.pair_mask)
+        return out.beta_enh, out.xi_enh
+    and the losses take out.f_rho[ctx.pair_mask] and out.f_omega with out.f_omega_logit.
     """
 
     def __init__(self, use_affinity: bool = True, use_false_alarm: bool = True, use_motion: bool = True,
