@@ -30,13 +30,14 @@ def normalise_beta(beta: torch.Tensor) -> torch.Tensor:
     return beta / torch.where(total > 0, total, torch.ones_like(total))
 
 
-def _check(beta: torch.Tensor, xi: torch.Tensor, f_rho: torch.Tensor, f_omega: torch.Tensor,
+def _check(beta: torch.Tensor, xi: torch.Tensor | None, f_rho: torch.Tensor, f_omega: torch.Tensor,
            pair_mask: torch.Tensor | None) -> torch.Tensor:
+    """Check the shapes against beta [I, J+1]; return pair_mask (all True when None)."""
     if beta.dim() != 2 or beta.shape[1] < 1:
         raise ValueError(f"beta must have shape [I, J+1], got {list(beta.shape)}")
     i, j = beta.shape[0], beta.shape[1] - 1
     for name, value, shape in (("xi", xi, (j,)), ("f_rho", f_rho, (i, j)), ("f_omega", f_omega, (j,))):
-        if value.shape != shape:
+        if value is not None and value.shape != shape:
             raise ValueError(f"{name} must have shape {list(shape)} for beta of shape {list(beta.shape)}, "
                              f"got {list(value.shape)}")
     if pair_mask is None:
@@ -52,8 +53,8 @@ def enhance_messages(beta: torch.Tensor, xi: torch.Tensor, f_rho: torch.Tensor, 
     """The enhanced messages (beta_enh [I, J+1], xi_enh [J]) of Sec. III-C (derivation in the module doc).
 
     beta [I, J+1] (column 0: a^i = 0), xi [J] (ratio >= 1), f_rho [I, J], f_omega [J]; pair_mask [I, J]
-    bool marks the pairs inside the gate (default all): outside it relu(f_rho) does not contribute, so
-    beta_enh stays 0 where beta is 0. Results have beta's dtype; differentiable in every input.
+    bool marks the pairs inside the gate (default all): outside it relu(f_rho) does not contribute, so a
+    gated-out pair (beta = 0) keeps beta_enh = 0. Results have beta's dtype; differentiable in every input.
     """
     mask = _check(beta, xi, f_rho, f_omega, pair_mask)
     f_rho, f_omega = f_rho.to(beta.dtype), f_omega.to(beta.dtype)
@@ -71,8 +72,7 @@ def enhancement_factor(beta: torch.Tensor, f_rho: torch.Tensor, f_omega: torch.T
 
     Where beta_hat^{ij} = 0 the factor is f_omega^j if relu(f_rho^{ij}) contributes nothing there, else +inf.
     """
-    xi_placeholder = torch.ones(beta.shape[1] - 1, dtype=beta.dtype, device=beta.device) if beta.dim() == 2 else beta
-    mask = _check(beta, xi_placeholder, f_rho, f_omega, pair_mask)
+    mask = _check(beta, None, f_rho, f_omega, pair_mask)
     f_rho, f_omega = f_rho.to(beta.dtype), f_omega.to(beta.dtype)
     beta_hat = normalise_beta(beta)[:, 1:]
     boost = torch.relu(f_rho) * mask

@@ -142,8 +142,7 @@ class NebpPlusNetworks(nn.Module):
                      pair_mask: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """(f_rho [I, J], f_omega [J]): zeros outside pair_mask or with the affinity network off, ones with
         the false-alarm network off."""
-        xi = beta.new_ones(beta.shape[1] - 1) if beta.dim() == 2 else beta
-        out = self(beta, xi, po, meas, pair_mask)
+        out = self(beta, beta.new_ones(len(meas)), po, meas, pair_mask)
         return out.f_rho, out.f_omega
 
     def enhance(self, beta: torch.Tensor, xi: torch.Tensor, po: PoFeatures, meas: MeasurementFeatures,
