@@ -85,20 +85,52 @@ def _check_box(box: Any, where: str, sample_token: str) -> str:
     return name
 
 
-def class_detections_from_boxes(boxes: list[dict]) -> ClassDetections:
-    """Stack validated boxes of one class into ClassDetections (float64)."""
-    if not boxes:
+def _stack(boxes: list[dict], name: str, length: int | None) -> np.ndarray | None:
+    """[N, length] (or [N]) float64 array of one numeric field, or None if any box is not well formed."""
+    try:
+        values = np.array([b[name] for b in boxes])
+    except (KeyError, TypeError, ValueError):
+        return None
+    shape = (len(boxes),) if length is None else (len(boxes), length)
+    if values.shape != shape or values.dtype.kind not in "fi":
+        return None
+    values = values.astype(np.float64)
+    return values if np.isfinite(values).all() else None
+
+
+def _sample_arrays(boxes: list, where: str, sample_token: str) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    """Validated detection names [N] and numeric fields of one sample; a vectorised fast path, with a
+    box-by-box check that names the first bad box and field when the fast path finds a problem."""
+    arrays, names = None, None
+    if all(isinstance(b, dict) for b in boxes):
+        arrays = {name: _stack(boxes, name, length) for name, length in _NUMERIC_FIELDS.items()}
+        try:
+            names = np.array([b["detection_name"] for b in boxes], dtype=object)
+            tokens_ok = all(b["sample_token"] == sample_token for b in boxes)
+        except KeyError:
+            tokens_ok = False
+        ok = (tokens_ok and all(a is not None for a in arrays.values())
+              and set(names.tolist()) <= DETECTION_CLASSES and (arrays["size"] >= 0).all()
+              and ((arrays["rotation"] ** 2).sum(axis=1) >= 1e-12).all())
+        if ok:
+            return names, arrays
+    for index, box in enumerate(boxes):
+        _check_box(box, f"{where}[{index}]", sample_token)
+    raise DetectionsFormatError(f"{where}: malformed boxes")  # not reached: _check_box raised
+
+
+def _class_detections(arrays: dict[str, np.ndarray], mask: np.ndarray) -> ClassDetections:
+    if not mask.any():
         return ClassDetections.empty()
-    translation = np.array([b["translation"] for b in boxes], dtype=np.float64)
-    velocity = np.array([b["velocity"] for b in boxes], dtype=np.float64)
-    rotation = np.array([b["rotation"] for b in boxes], dtype=np.float64)
-    rotation /= np.linalg.norm(rotation, axis=1, keepdims=True)
+    translation = arrays["translation"][mask]
+    rotation = arrays["rotation"][mask]
+    rotation = rotation / np.linalg.norm(rotation, axis=1, keepdims=True)
     return ClassDetections(
-        z=torch.from_numpy(np.concatenate([translation[:, :2], velocity], axis=1)),
-        size=torch.tensor([b["size"] for b in boxes], dtype=torch.float64),
+        z=torch.from_numpy(np.concatenate([translation[:, :2], arrays["velocity"][mask]], axis=1)),
+        size=torch.from_numpy(arrays["size"][mask]),
         height=torch.from_numpy(translation[:, 2].copy()),
         yaw=torch.from_numpy(yaw_of_quaternion(rotation)),
-        score=torch.tensor([b["detection_score"] for b in boxes], dtype=torch.float64),
+        score=torch.from_numpy(arrays["detection_score"][mask]),
     )
 
 
@@ -138,10 +170,9 @@ def load_detections(
             )
         if not isinstance(boxes, list):
             raise DetectionsFormatError(f"{path}: results[{sample_token!r}]: expected a list of boxes")
-        per_class: dict[str, list[dict]] = {name: [] for name in TRACKING_CLASSES}
-        for index, box in enumerate(boxes):
-            name = _check_box(box, f"{path}: results[{sample_token!r}][{index}]", sample_token)
-            if name in per_class:
-                per_class[name].append(box)
-        out[sample_token] = {name: class_detections_from_boxes(b) for name, b in per_class.items()}
+        if not boxes:
+            out[sample_token] = {name: ClassDetections.empty() for name in TRACKING_CLASSES}
+            continue
+        names, arrays = _sample_arrays(boxes, f"{path}: results[{sample_token!r}]", sample_token)
+        out[sample_token] = {name: _class_detections(arrays, names == name) for name in TRACKING_CLASSES}
     return out
