@@ -1,0 +1,271 @@
+"""Bird's-eye-view (BEV) feature patches: the shape and heat features of paper Sec. III-B (eqs. D1, D2).
+
+The detector backbone's BEV feature map (64 shape channels) and heat map (32 channels) are sampled in a
+square patch of S x S cells around query positions (a PO's previous estimate, a measurement's position).
+
+Patch layout (every BevSource): `patches(sample_token, xy)` with xy [N, 2] global positions returns
+(shape [N, 64, S, S], heat [N, 32, S, S]) float32. The patch is aligned with the global axes: cell
+[r, c] is centred at xy + ((c - (S - 1) / 2) * resolution, (r - (S - 1) / 2) * resolution), i.e. columns
+run along global x and rows along global y. N may be 0.
+
+On-disk format of exported maps (MapBev), one file per sample: `<directory>/<sample_token>.npz` holding
+  shape       [64, H, W] float16 or float32, the BEV feature map
+  heat        [32, H, W] float16 or float32, the BEV heat map (same H, W)
+  resolution  scalar, metres per cell
+  origin      [2], global (x, y) of the centre of cell [0, 0]
+  yaw         scalar, radians: the column index j grows along u = (cos yaw, sin yaw), the row index i along
+              v = (-sin yaw, cos yaw); 0 for a map aligned with the global axes
+so cell [i, j] is centred at origin + j * resolution * u + i * resolution * v. A detector exporting its
+ego-frame map writes the ego position minus the map's half extent as origin and the ego yaw as yaw.
+Patches are sampled bilinearly (torch.nn.functional.grid_sample), zeros outside the map. `write_map`
+writes this format.
+
+SyntheticBev renders patches of the synthetic world on demand from `root/bev/world.npz` (written by
+nebp_lightning.data.synthetic): each emitter (object, false alarm, duplicate) of a sample adds a feature
+vector times a Gaussian footprint of its size (standard deviations length / 4 + 0.25 m and width / 4 +
+0.25 m along and across its heading), scaled by its amplitude (weak for occluded objects and false
+evidence), on top of a smooth random background field (random Fourier features, std
+background_noise per channel).
+- shape: an object's 64-d appearance signature cos(w t) b_i + sin(w t) d_i (b_i, d_i orthogonal,
+  unit-variance channels; w = signature_drift_per_s; t the sample time in its scene), persistent and
+  slowly drifting, plus per-frame noise N(0, signature_noise^2); false evidence gets a fresh random
+  signature every frame (inconsistent).
+- heat: class evidence in channel group 4c..4c+3 of tracking class c (index into TRACKING_CLASSES) and
+  objectness in channels 28..31, each times (1 + N(0, heat_noise^2)); false evidence has half the class
+  evidence and a random second class group.
+Values are a deterministic function of (seed, sample, position): repeated and overlapping queries agree.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import OrderedDict
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from nebp_lightning.data.classes import TRACKING_CLASSES
+
+SHAPE_CHANNELS = 64
+HEAT_CHANNELS = 32
+HEAT_GROUP = 4  # heat channels per tracking class; the last 4 channels are objectness
+_BACKGROUND_WAVES = 16
+
+
+class BevMapError(ValueError):
+    """A BEV map file that does not follow the format of this module."""
+
+
+class BevSource:
+    """Where shape and heat patches come from. Subclasses implement `patches`."""
+
+    has_features: bool = True
+
+    def __init__(self, patch_size: int = 8, resolution: float = 0.5):
+        if int(patch_size) != patch_size or patch_size < 1:
+            raise ValueError(f"BEV patch_size must be a positive integer, got {patch_size!r}")
+        if not resolution > 0:
+            raise ValueError(f"BEV resolution must be positive, got {resolution!r}")
+        self.patch_size = int(patch_size)
+        self.resolution = float(resolution)
+
+    def patches(self, sample_token: str, xy: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        raise NotImplementedError
+
+    def patch_points(self, xy: torch.Tensor) -> torch.Tensor:
+        """[N, S, S, 2] global positions of the patch cell centres around xy [N, 2] (float64)."""
+        xy = torch.as_tensor(xy, dtype=torch.float64)
+        if xy.ndim != 2 or xy.shape[1] != 2:
+            raise ValueError(f"BEV query positions must have shape [N, 2], got {tuple(xy.shape)}")
+        s = self.patch_size
+        offset = (torch.arange(s, dtype=torch.float64) - (s - 1) / 2) * self.resolution
+        rows, cols = torch.meshgrid(offset, offset, indexing="ij")
+        return xy[:, None, None, :] + torch.stack([cols, rows], dim=-1)[None]
+
+
+class NoBev(BevSource):
+    """A data set without BEV maps: has_features is False, patches are empty ([N, 0, S, S])."""
+
+    has_features = False
+
+    def patches(self, sample_token: str, xy: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        n = int(torch.as_tensor(xy).shape[0])
+        empty = torch.zeros(n, 0, self.patch_size, self.patch_size)
+        return empty, empty.clone()
+
+
+def write_map(path: str | Path, shape: np.ndarray, heat: np.ndarray, resolution: float,
+              origin: tuple[float, float], yaw: float = 0.0) -> Path:
+    """Write one sample's maps in the MapBev format (module docstring); returns the path."""
+    path = Path(path)
+    shape, heat = np.asarray(shape), np.asarray(heat)
+    _check_map_arrays(path, shape, heat)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    np.savez_compressed(path, shape=shape, heat=heat, resolution=np.float64(resolution),
+                        origin=np.asarray(origin, dtype=np.float64), yaw=np.float64(yaw))
+    return path
+
+
+def _check_map_arrays(path: Path, shape: np.ndarray, heat: np.ndarray) -> None:
+    for key, value, channels in (("shape", shape, SHAPE_CHANNELS), ("heat", heat, HEAT_CHANNELS)):
+        if value.ndim != 3 or value.shape[0] != channels:
+            raise BevMapError(f"{path}: array {key!r} must have shape [{channels}, H, W], got {value.shape}")
+    if shape.shape[1:] != heat.shape[1:]:
+        raise BevMapError(f"{path}: arrays 'shape' {shape.shape} and 'heat' {heat.shape} differ in H, W")
+
+
+class MapBev(BevSource):
+    """Patches from exported BEV maps, `<directory>/<sample_token>.npz` (format in the module docstring)."""
+
+    def __init__(self, directory: str | Path, patch_size: int = 8, resolution: float = 0.5, cache_size: int = 4):
+        super().__init__(patch_size, resolution)
+        self.directory = Path(directory)
+        if not self.directory.is_dir():
+            raise FileNotFoundError(f"BEV map directory {self.directory} does not exist")
+        self._cache: OrderedDict[str, tuple] = OrderedDict()
+        self._cache_size = cache_size
+
+    def load(self, sample_token: str) -> tuple[torch.Tensor, torch.Tensor, float, np.ndarray, float]:
+        """(shape [64, H, W], heat [32, H, W] float32 tensors, resolution, origin [2], yaw), validated."""
+        if sample_token in self._cache:
+            self._cache.move_to_end(sample_token)
+            return self._cache[sample_token]
+        path = self.directory / f"{sample_token}.npz"
+        if not path.is_file():
+            raise FileNotFoundError(f"no BEV map for sample {sample_token}: {path} does not exist")
+        with np.load(path, allow_pickle=False) as data:
+            for key in ("shape", "heat", "resolution", "origin", "yaw"):
+                if key not in data.files:
+                    raise BevMapError(f"{path}: missing array {key!r} (has {sorted(data.files)})")
+            shape, heat = data["shape"], data["heat"]
+            resolution, origin, yaw = data["resolution"], data["origin"], data["yaw"]
+        _check_map_arrays(path, shape, heat)
+        if resolution.size != 1 or not float(resolution) > 0 or not math.isfinite(float(resolution)):
+            raise BevMapError(f"{path}: 'resolution' must be a positive scalar, got {resolution}")
+        if origin.shape != (2,) or not np.isfinite(origin).all():
+            raise BevMapError(f"{path}: 'origin' must be 2 finite numbers (global x, y), got {origin}")
+        if yaw.size != 1 or not math.isfinite(float(yaw)):
+            raise BevMapError(f"{path}: 'yaw' must be a finite scalar, got {yaw}")
+        entry = (torch.from_numpy(shape.astype(np.float32)), torch.from_numpy(heat.astype(np.float32)),
+                 float(resolution), origin.astype(np.float64), float(yaw))
+        self._cache[sample_token] = entry
+        if len(self._cache) > self._cache_size:
+            self._cache.popitem(last=False)
+        return entry
+
+    def patches(self, sample_token: str, xy: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        shape, heat, resolution, origin, yaw = self.load(sample_token)
+        points = self.patch_points(xy)  # [N, S, S, 2]
+        n, s = points.shape[0], self.patch_size
+        delta = points - torch.as_tensor(origin)
+        u = torch.tensor([math.cos(yaw), math.sin(yaw)], dtype=torch.float64)
+        v = torch.tensor([-math.sin(yaw), math.cos(yaw)], dtype=torch.float64)
+        col, row = (delta @ u) / resolution, (delta @ v) / resolution
+        height, width = shape.shape[1:]
+        # grid_sample, align_corners=False: the centre of cell j sits at (2 j + 1) / W - 1.
+        grid = torch.stack([(2 * col + 1) / width - 1, (2 * row + 1) / height - 1], dim=-1)
+        grid = grid.reshape(1, n * s, s, 2).to(torch.float32)
+        both = torch.cat([shape, heat])[None]
+        sampled = F.grid_sample(both, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+        sampled = sampled[0].reshape(-1, n, s, s).permute(1, 0, 2, 3).contiguous()
+        return sampled[:, :SHAPE_CHANNELS], sampled[:, SHAPE_CHANNELS:]
+
+
+class SyntheticBev(BevSource):
+    """Renders patches of the synthetic world from `root/bev/world.npz` (model in the module docstring)."""
+
+    def __init__(self, root: str | Path, patch_size: int | None = None, resolution: float | None = None):
+        self.path = Path(root) / "bev" / "world.npz"
+        if not self.path.is_file():
+            raise FileNotFoundError(f"synthetic BEV world file {self.path} does not exist")
+        with np.load(self.path, allow_pickle=False) as data:
+            self.world = {key: data[key] for key in data.files}
+        super().__init__(patch_size or int(self.world["patch_size"]), resolution or float(self.world["resolution"]))
+        self.index = {str(t): i for i, t in enumerate(self.world["sample_token"])}
+
+    def _sample_index(self, sample_token: str) -> int:
+        if sample_token not in self.index:
+            raise KeyError(f"{self.path}: unknown sample token {sample_token!r}")
+        return self.index[sample_token]
+
+    def emitter_features(self, sample_index: int) -> tuple[np.ndarray, np.ndarray, np.random.Generator]:
+        """Per-emitter shape [E, 64] and heat [E, 32] vectors of a sample, and its background stream."""
+        w = self.world
+        lo, hi = w["emitter_offsets"][sample_index], w["emitter_offsets"][sample_index + 1]
+        inst, cls = w["emitter_instance"][lo:hi], w["emitter_class"][lo:hi].astype(np.int64)
+        e = hi - lo
+        rng = np.random.default_rng([int(w["seed"]), 2, sample_index])
+        angle = float(w["signature_drift_per_s"]) * float(w["sample_time"][sample_index])
+        real = inst >= 0
+        shape = rng.normal(size=(e, SHAPE_CHANNELS))  # fresh signatures for false evidence
+        shape[real] = (math.cos(angle) * w["signature_base"][inst[real]]
+                       + math.sin(angle) * w["signature_drift"][inst[real]])
+        shape += rng.normal(0.0, float(w["signature_noise"]), size=shape.shape)
+        heat = np.zeros((e, HEAT_CHANNELS))
+        group = np.arange(HEAT_GROUP)
+        rows = np.arange(e)[:, None]
+        heat[rows, cls[:, None] * HEAT_GROUP + group] = np.where(real, 1.0, 0.5)[:, None]
+        other = rng.integers(0, len(TRACKING_CLASSES), size=e)
+        fake = ~real
+        heat[rows[fake], other[fake, None] * HEAT_GROUP + group] += rng.uniform(0.0, 0.5, size=(int(fake.sum()), 1))
+        heat[:, len(TRACKING_CLASSES) * HEAT_GROUP:] = 1.0
+        heat *= 1.0 + rng.normal(0.0, float(w["heat_noise"]), size=heat.shape)
+        return shape, heat, rng
+
+    def values_at(self, sample_token: str, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """shape [M, 64] and heat [M, 32] (float32) of the rendered maps at global points [M, 2]."""
+        k = self._sample_index(sample_token)
+        points = torch.as_tensor(points, dtype=torch.float64).reshape(-1, 2)
+        shape_vec, heat_vec, rng = self.emitter_features(k)
+        w = self.world
+        lo, hi = w["emitter_offsets"][k], w["emitter_offsets"][k + 1]
+        delta = (points[:, None, :] - torch.from_numpy(w["emitter_xy"][lo:hi])[None]).to(torch.float32)  # [M, E, 2]
+        yaw = torch.from_numpy(w["emitter_yaw"][lo:hi])
+        along = delta[..., 0] * torch.cos(yaw) + delta[..., 1] * torch.sin(yaw)
+        across = -delta[..., 0] * torch.sin(yaw) + delta[..., 1] * torch.cos(yaw)
+        wl = torch.from_numpy(w["emitter_wl"][lo:hi])
+        sigma_w, sigma_l = wl[:, 0] / 4 + 0.25, wl[:, 1] / 4 + 0.25
+        amplitude = torch.from_numpy(w["emitter_amplitude"][lo:hi])
+        weight = amplitude * torch.exp(-0.5 * ((along / sigma_l) ** 2 + (across / sigma_w) ** 2))
+        local = (points - points.mean(0)) if len(points) else points  # keep float32 phases accurate
+        shape = weight @ torch.from_numpy(shape_vec).float() + self._background(rng, points, local, SHAPE_CHANNELS)
+        heat = weight @ torch.from_numpy(heat_vec).float() + self._background(rng, points, local, HEAT_CHANNELS)
+        return shape, heat
+
+    def _background(self, rng: np.random.Generator, points: torch.Tensor, local: torch.Tensor,
+                    channels: int) -> torch.Tensor:
+        """Smooth random field, std background_noise per channel (random Fourier features)."""
+        m = _BACKGROUND_WAVES
+        direction = rng.uniform(0.0, 2 * np.pi, size=m)
+        wavenumber = 2 * np.pi / rng.uniform(1.5, 8.0, size=m)
+        k = torch.from_numpy(wavenumber[:, None] * np.stack([np.cos(direction), np.sin(direction)], axis=1))
+        amplitude = rng.normal(size=(m, channels)) * math.sqrt(2.0 / m) * float(self.world["background_noise"])
+        phase = rng.uniform(0.0, 2 * np.pi, size=(m, channels))
+        # The phase at a point is k . p; split into a float64 part at the mean point and a float32 offset.
+        centre = (points - local)[:1] @ k.T if len(points) else torch.zeros(1, m, dtype=torch.float64)
+        shift = torch.from_numpy(phase) + centre.reshape(m, 1)
+        arg = (local @ k.T).float()
+        a_cos = torch.from_numpy(amplitude) * torch.cos(shift)
+        a_sin = torch.from_numpy(amplitude) * torch.sin(shift)
+        return torch.cos(arg) @ a_cos.float() - torch.sin(arg) @ a_sin.float()
+
+    def patches(self, sample_token: str, xy: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        points = self.patch_points(xy)
+        n, s = points.shape[0], self.patch_size
+        shape, heat = self.values_at(sample_token, points.reshape(-1, 2))
+        shape = shape.reshape(n, s, s, SHAPE_CHANNELS).permute(0, 3, 1, 2).contiguous()
+        heat = heat.reshape(n, s, s, HEAT_CHANNELS).permute(0, 3, 1, 2).contiguous()
+        return shape, heat
+
+    def render_map(self, sample_token: str, origin: tuple[float, float], height: int, width: int,
+                   resolution: float, yaw: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+        """Full maps shape [64, H, W], heat [32, H, W] on the grid of the MapBev format (for export)."""
+        i, j = np.meshgrid(np.arange(height), np.arange(width), indexing="ij")
+        u = np.array([math.cos(yaw), math.sin(yaw)])
+        v = np.array([-math.sin(yaw), math.cos(yaw)])
+        points = np.asarray(origin, dtype=np.float64) + resolution * (j[..., None] * u + i[..., None] * v)
+        shape, heat = self.values_at(sample_token, torch.from_numpy(points.reshape(-1, 2)))
+        return (shape.T.reshape(SHAPE_CHANNELS, height, width).numpy(),
+                heat.T.reshape(HEAT_CHANNELS, height, width).numpy())
