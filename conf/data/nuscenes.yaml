@@ -1,0 +1,12 @@
+# Any nuScenes-format data set and any detector's detection-results JSON.
+kind: nuscenes
+dataroot: ???           # DIR holding <version>/ (the 13 tables) and maps/
+version: ???            # e.g. v1.0-trainval, v1.0-mini
+split: ???              # official (val, mini_val, ...) or custom from <dataroot>/<version>/splits.json
+detections: ???         # detection-results JSON covering the split
+train_split: null       # with train_detections: estimate the BP parameters / train on this split
+train_detections: null
+bev: none               # none | DIR of exported BEV maps (one <sample_token>.npz each)
+roi_half_width: 54.0
+window_length: 8
+seed: ${seed}

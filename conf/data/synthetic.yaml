@@ -1,0 +1,14 @@
+# The embedded default data set: synthetic scenes written in the real nuScenes format, generated on first
+# use into .cache/synthetic/<hash> (or $NEBP_DATA_CACHE) and reused afterwards.
+kind: synthetic
+dataroot: null          # null: the cached embedded data set
+version: v1.0-synthetic
+split: synth_val        # tracked by eval.py, validated on by train.py
+detections: null        # null: <dataroot>/detections/<split>.json
+train_split: synth_train # learning split; also the split the BP parameters are estimated from
+train_detections: null  # null: <dataroot>/detections/<train_split>.json
+bev: synthetic          # synthetic | none | DIR of exported BEV maps (one <sample_token>.npz each)
+roi_half_width: 54.0
+window_length: 8        # frames per training window
+seed: ${seed}
+synthetic: {}           # SyntheticConfig fields, e.g. data.synthetic.num_val_scenes=2

@@ -1,0 +1,28 @@
+"""Track a split with the BP tracker (or a trained NEBP+ model) and evaluate it with the nuscenes-devkit.
+
+    python eval.py experiment=bp
+    python eval.py experiment=bp data=nuscenes data.dataroot=DIR data.version=VERSION data.split=SPLIT \
+        data.detections=DETECTIONS.json [data.train_split=SPLIT data.train_detections=DETECTIONS.json]
+    python eval.py experiment=nebp_plus ckpt_path=CKPT
+"""
+
+import os
+from pathlib import Path
+
+os.environ.setdefault("MPLBACKEND", "Agg")
+
+import hydra  # noqa: E402
+from hydra.core.hydra_config import HydraConfig  # noqa: E402
+from omegaconf import DictConfig  # noqa: E402
+
+
+@hydra.main(version_base="1.3", config_path="conf", config_name="eval")
+def main(cfg: DictConfig) -> float:
+    from nebp_lightning.cli import run_eval
+
+    metrics = run_eval(cfg, Path(HydraConfig.get().runtime.output_dir))
+    return float(metrics["amota"])
+
+
+if __name__ == "__main__":
+    main()

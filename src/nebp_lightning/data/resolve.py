@@ -1,0 +1,70 @@
+"""Resolve a data config (Hydra `data` group) to concrete paths: the synthetic default or a nuScenes root."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+from pathlib import Path
+from typing import Any, Mapping
+
+
+@dataclass(frozen=True)
+class DataPaths:
+    """Where one data set lives: the split to track/validate and, optionally, a split to learn from."""
+
+    dataroot: Path
+    version: str
+    split: str
+    detections: Path
+    train_split: str | None
+    train_detections: Path | None
+    bev: str | None
+    roi_half_width: float
+
+
+def _synthetic_config(values: Mapping[str, Any] | None):
+    from nebp_lightning.data.synthetic import SyntheticConfig
+
+    values = dict(values or {})
+    known = {f.name for f in fields(SyntheticConfig)}
+    unknown = sorted(set(values) - known)
+    if unknown:
+        raise ValueError(f"data.synthetic: unknown field(s) {unknown}; known: {sorted(known)}")
+    return SyntheticConfig(**values)
+
+
+def resolve_data(cfg: Mapping[str, Any]) -> DataPaths:
+    """Concrete paths for `cfg` (a plain mapping of the data config).
+
+    kind=synthetic: the cached embedded data set (generated on first use) unless `dataroot` is given;
+    detections default to the generated ones of each split. kind=nuscenes: every path must be given.
+    """
+    kind = cfg.get("kind", "nuscenes")
+    missing = [k for k in ("version", "split") if cfg.get(k) in (None, "???")]
+    if kind == "synthetic":
+        from nebp_lightning.data.synthetic import VAL_SPLIT, detections_path, ensure_dataset
+
+        config = _synthetic_config(cfg.get("synthetic"))
+        root = ensure_dataset(config, cfg.get("dataroot"))
+        version = cfg.get("version") or config.version
+        split = cfg.get("split") or VAL_SPLIT
+        detections = Path(cfg["detections"]) if cfg.get("detections") else detections_path(root, split)
+        train_split = cfg.get("train_split")
+        train_detections = cfg.get("train_detections")
+        if train_split and not train_detections:
+            train_detections = detections_path(root, train_split)
+        return DataPaths(root, version, split, detections, train_split,
+                         Path(train_detections) if train_detections else None, cfg.get("bev", "synthetic"),
+                         float(cfg.get("roi_half_width", 54.0)))
+    if kind != "nuscenes":
+        raise ValueError(f"data.kind must be 'synthetic' or 'nuscenes', got {kind!r}")
+    missing += [k for k in ("dataroot", "detections") if cfg.get(k) in (None, "???")]
+    if missing:
+        raise ValueError(f"data=nuscenes needs {', '.join('data.' + k for k in missing)} "
+                         f"(e.g. data.dataroot=/data/nuscenes data.version=v1.0-trainval data.split=val "
+                         f"data.detections=results_val.json)")
+    train_split, train_detections = cfg.get("train_split"), cfg.get("train_detections")
+    if bool(train_split) != bool(train_detections):
+        raise ValueError("data.train_split and data.train_detections go together: give both or neither")
+    return DataPaths(Path(cfg["dataroot"]), cfg["version"], cfg["split"], Path(cfg["detections"]), train_split,
+                     Path(train_detections) if train_detections else None, cfg.get("bev"),
+                     float(cfg.get("roi_half_width", 54.0)))
