@@ -23,7 +23,6 @@ import math
 import os
 import tempfile
 import warnings
-from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -47,16 +46,18 @@ def evaluate_tracking(
     split: str,
     output_dir: str | os.PathLike,
     verbose: bool = False,
-    score_decimals: int | None = None,
 ) -> dict[str, Any]:
     """Evaluate a tracking submission with the devkit's ``TrackingEval`` (config ``tracking_nips_2019``).
 
     Returns ``{"amota", "amotp", "mota", "ids", "recall", "per_class": {class: {same keys}}}``; overall
     values are the devkit's (mean over the classes present in the ground truth, IDS summed), ``per_class``
     holds the classes present in the ground truth. ``output_dir/metrics_summary.json`` is the devkit's
-    summary. ``score_decimals``: when given, scores are rounded to that many decimals in a copy of the
-    submission before evaluation, which cuts the devkit's threshold sweep (its cost grows with the number
-    of distinct scores); off by default because it can change the metric slightly.
+    summary.
+
+    Cost: the devkit sweeps up to 40 score thresholds per class over the track-mean scores. Rounding box
+    scores before evaluation does not shrink that sweep (the means of rounded scores stay distinct): on
+    two synthetic scenes (greedy baseline) 3 decimals left AMOTA unchanged (0.9023) and the run time within
+    the machine's noise, 2 decimals moved AMOTA by 3e-3; so scores are evaluated as submitted.
     """
     result_path, dataroot, output_dir = Path(result_path), Path(dataroot), Path(output_dir)
     if not result_path.is_file():
@@ -75,8 +76,6 @@ def evaluate_tracking(
                 stacklevel=2,
             )
             evaluated = _write_stand_in(submission, Path(scratch) / "no_box_stand_in.json")
-        elif score_decimals is not None:
-            evaluated = _write_rounded(submission, score_decimals, Path(scratch) / "rounded_scores.json")
         devkit_root, devkit_split = _custom_split_root(dataroot, version, split, Path(scratch) / "dataroot")
         where = f"submission {result_path}, split {split!r} of {dataroot / version}"
         summary = _run_devkit(evaluated, devkit_root, version, devkit_split, output_dir, verbose, where)
@@ -118,12 +117,6 @@ def _write_stand_in(submission: TrackingSubmission, path: Path) -> Path:
             )
         ]
     )
-    return submission.write(path)
-
-
-def _write_rounded(submission: TrackingSubmission, decimals: int, path: Path) -> Path:
-    for token, boxes in submission.results.items():
-        submission.results[token] = [replace(box, tracking_score=round(box.tracking_score, decimals)) for box in boxes]
     return submission.write(path)
 
 
