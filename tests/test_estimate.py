@@ -11,6 +11,7 @@ from nebp_lightning.data.classes import TRACKING_CLASSES
 from nebp_lightning.data.estimate import estimate_from_frames, save_class_params
 from nebp_lightning.data.frames import ClassDetections, Frame, GroundTruthBox
 from nebp_lightning.data.nuscenes import label_detections
+from test_nuscenes_loader import SMALL, synthetic_root  # noqa: F401 (shared generated data root)
 
 TRUTH = dict(detection_prob=0.8, clutter_mean=2.0, meas_std_pos=0.3, meas_std_vel=0.5, birth_mean=0.6,
              survival_prob=0.95, birth_vel_std=3.0, driving_noise_std=0.8)
@@ -103,3 +104,51 @@ def test_unlabelled_frames_are_rejected():
     frame = Frame("sc", "tok1", 0.0, (0.0, 0.0), dets, [])
     with pytest.raises(ValueError, match="frame tok1: detections of bicycle carry no labels"):
         estimate_from_frames([[frame]])
+
+
+def test_recovers_the_synthetic_detector_model(synthetic_root):
+    """On the synthetic data set, the estimates of the car class agree with what the simulator's detector
+    model (nebp_lightning.data.synthetic.detector) implies for the annotations of the training split.
+
+    Tolerances: detection probability 0.04 absolute (binomial std ~0.011 here), noise stds 10 %, clutter
+    10 % of the implied rate (the class's clutter knob plus the duplicates, which are unmatched detections).
+    Small classes are not compared: a pedestrian's 0.6 m gate cuts off far detections (noise grows with
+    distance), which lowers its estimated p_d and std and raises its clutter, as it does on real data.
+    """
+    from nebp_lightning.data.estimate import estimate_class_params
+    from nebp_lightning.data.nuscenes import NuScenesSource
+    from nebp_lightning.data.synthetic import TRAIN_SPLIT, detections_path
+    from nebp_lightning.data.synthetic.detector import correct_class_detection_prob, pos_noise_std, vel_noise_std
+
+    source = NuScenesSource(synthetic_root, SMALL.version, TRAIN_SPLIT, detections_path(synthetic_root, TRAIN_SPLIT))
+    car = estimate_class_params(source)["car"]
+    p_d, s_p, s_v = [], [], []
+    for scene in source.scene_tokens:
+        for frame in source.frames(scene):
+            for box in frame.ground_truth:
+                offset = np.asarray(box.xy) - np.asarray(frame.ego_xy)
+                if box.tracking_name == "car" and np.all(np.abs(offset) <= source.roi_half_width):
+                    d = float(np.linalg.norm(offset))
+                    # the devkit's ground truth only holds boxes with points; occluded ones have radar points only
+                    ann = _annotation(source, frame.sample_token, box)
+                    p_d.append(float(correct_class_detection_prob(SMALL, "car", d, ann["num_lidar_pts"] == 0)))
+                    s_p.append(float(pos_noise_std(SMALL, d)))
+                    s_v.append(float(vel_noise_std(SMALL, d)))
+    p_d, s_p, s_v = map(np.asarray, (p_d, s_p, s_v))
+    assert len(p_d) > 500
+    num_frames = len(source.sample_tokens())
+    assert car["detection_prob"] == pytest.approx(p_d.mean(), abs=0.04)
+    # matched detections are weighted by their detection probability
+    assert car["meas_std_pos"] == pytest.approx(np.sqrt((p_d * s_p**2).sum() / p_d.sum()), rel=0.1)
+    assert car["meas_std_vel"] == pytest.approx(np.sqrt((p_d * s_v**2).sum() / p_d.sum()), rel=0.1)
+    implied_clutter = SMALL.clutter_mean["car"] + SMALL.duplicate_prob * p_d.sum() / num_frames
+    assert car["clutter_mean"] == pytest.approx(implied_clutter, rel=0.1)
+
+
+def _annotation(source, sample_token, box):
+    nusc = source.nusc
+    for token in nusc.get("sample", sample_token)["anns"]:
+        ann = nusc.get("sample_annotation", token)
+        if ann["translation"][:2] == list(box.xy):
+            return ann
+    raise AssertionError(f"no annotation at {box.xy} in sample {sample_token}")
