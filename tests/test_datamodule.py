@@ -101,6 +101,20 @@ def test_synthetic_defaults_train_and_val(datamodule):
     assert all(w.is_first and w.is_last and w.frames == datamodule.val_source.frames(w.scene_token) for w in val)
 
 
+def test_hydra_data_node_as_keywords(synthetic_root):
+    # the shape of conf/data/synthetic.yaml with an explicit root
+    dm = SceneWindowDataModule(kind="synthetic", dataroot=synthetic_root, version=SMALL.version, split="synth_val",
+                               detections=None, train_split="synth_train", train_detections=None, bev="synthetic",
+                               roi_half_width=54.0, window_length=8, seed=0, synthetic=SMALL.to_dict())
+    dm.setup("fit")
+    assert dm.detections == synthetic_root / "detections" / "val.json"
+    assert dm.train_detections == synthetic_root / "detections" / "train.json"
+    with pytest.raises(ValueError, match="data.kind must be 'synthetic' or 'nuscenes'"):
+        SceneWindowDataModule(kind="kitti")
+    with pytest.raises(ValueError, match="data.kind=nuscenes needs data.dataroot"):
+        SceneWindowDataModule(kind="nuscenes")
+
+
 def test_nuscenes_root_needs_version_and_split(synthetic_root):
     with pytest.raises(ValueError, match="data.version and data.split must be given"):
         SceneWindowDataModule(dataroot=synthetic_root).setup("fit")

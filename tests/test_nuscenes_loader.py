@@ -185,3 +185,17 @@ def test_detections_missing_a_sample_of_the_split(copied_root):
 def test_bad_roi(synthetic_root):
     with pytest.raises(ValueError, match="roi_half_width"):
         NuScenesSource(synthetic_root, SMALL.version, TRAIN_SPLIT, None, roi_half_width=0.0)
+
+
+def test_split_without_annotations_has_no_labels(copied_root):
+    from nebp_lightning.data.estimate import estimate_class_params
+
+    (copied_root / SMALL.version / "sample_annotation.json").write_text("[]")  # like the official test split
+    source = NuScenesSource(copied_root, SMALL.version, VAL_SPLIT, detections_path(copied_root, VAL_SPLIT))
+    assert not source.has_annotations
+    frame = source.frames(source.scene_tokens[0])[0]
+    assert frame.ground_truth == []
+    assert sum(len(d) for d in frame.detections.values()) > 0
+    assert all(d.is_true is None and d.gt_instance is None for d in frame.detections.values())
+    with pytest.raises(ValueError, match="has no annotations; parameters cannot be estimated"):
+        estimate_class_params(source)

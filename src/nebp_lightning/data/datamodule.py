@@ -126,21 +126,30 @@ class _EpochDataLoader(DataLoader):
 class SceneWindowDataModule(LightningDataModule):
     """Scene windows of any nuScenes-format data set, or of the embedded synthetic one by default.
 
-    With dataroot None the synthetic data set of `synthetic` (a SyntheticConfig, a mapping of its fields,
-    or None for the default) is generated on first use (`ensure_dataset`, at `synthetic_root` or the
-    cache) and split/detections default to its validation split, train_split/train_detections to its
-    training split. Otherwise split (+ detections) name the evaluated split and train_split +
+    With kind "synthetic" (the default when dataroot is None) the synthetic data set of `synthetic` (a
+    SyntheticConfig, a mapping of its fields, or None for the default) is generated on first use
+    (`ensure_dataset`, at dataroot or synthetic_root or the cache) and split/detections default to its
+    validation split, train_split/train_detections to its training split. Otherwise split (+ detections) name the evaluated split and train_split +
     train_detections the training split (needed for training and for parameter estimation).
     window_length: frames per training window (0/None: whole scenes). shard_val: split the validation
-    scenes across DDP ranks (default: every rank gets every scene).
+    scenes across DDP ranks (default: every rank gets every scene). bev is kept as given (the BEV source
+    of the data config, for the code that builds the BEV features), so a Hydra `data` node can be passed
+    as keyword arguments.
     """
 
     def __init__(self, dataroot: str | Path | None = None, version: str | None = None, split: str | None = None,
                  detections: str | Path | None = None, train_split: str | None = None,
                  train_detections: str | Path | None = None, window_length: int | None = 10, seed: int = 0,
                  roi_half_width: float = 54.0, num_workers: int = 0, synthetic: Any = None,
-                 synthetic_root: str | Path | None = None, shard_val: bool = False) -> None:
+                 synthetic_root: str | Path | None = None, shard_val: bool = False, kind: str | None = None,
+                 bev: str | None = None) -> None:
         super().__init__()
+        kind = kind or ("synthetic" if dataroot is None else "nuscenes")
+        if kind not in ("synthetic", "nuscenes"):
+            raise ValueError(f"data.kind must be 'synthetic' or 'nuscenes', got {kind!r}")
+        if kind == "nuscenes" and dataroot is None:
+            raise ValueError("data.kind=nuscenes needs data.dataroot")
+        self.kind, self.bev = kind, bev
         self.dataroot, self.version = dataroot, version
         self.split, self.detections = split, detections
         self.train_split, self.train_detections = train_split, train_detections
@@ -166,11 +175,11 @@ class SceneWindowDataModule(LightningDataModule):
         """Fill dataroot, version, splits and detection paths (generating the synthetic data if needed)."""
         if self._resolved:
             return
-        if self.dataroot is None:
+        if self.kind == "synthetic":
             from nebp_lightning.data.synthetic import TRAIN_SPLIT, VAL_SPLIT, detections_path, ensure_dataset
 
             config = self._synthetic_config()
-            self.dataroot = ensure_dataset(config, self.synthetic_root)
+            self.dataroot = ensure_dataset(config, self.dataroot or self.synthetic_root)
             self.version = self.version or config.version
             self.split = self.split or VAL_SPLIT
             self.train_split = self.train_split or TRAIN_SPLIT
