@@ -229,23 +229,25 @@ class SyntheticBev(BevSource):
         sigma_w, sigma_l = wl[:, 0] / 4 + 0.25, wl[:, 1] / 4 + 0.25
         amplitude = torch.from_numpy(w["emitter_amplitude"][lo:hi])
         weight = amplitude * torch.exp(-0.5 * ((along / sigma_l) ** 2 + (across / sigma_w) ** 2))
-        local = (points - points.mean(0)) if len(points) else points  # keep float32 phases accurate
-        shape = weight @ torch.from_numpy(shape_vec).float() + self._background(rng, points, local, SHAPE_CHANNELS)
-        heat = weight @ torch.from_numpy(heat_vec).float() + self._background(rng, points, local, HEAT_CHANNELS)
+        # Background phases: float64 at a fixed reference point of the sample plus float32 offsets from it.
+        reference = torch.from_numpy(w["emitter_xy"][lo:hi].mean(0) if hi > lo else np.zeros(2))
+        local = points - reference
+        shape = weight @ torch.from_numpy(shape_vec).float() + self._background(rng, local, reference, SHAPE_CHANNELS)
+        heat = weight @ torch.from_numpy(heat_vec).float() + self._background(rng, local, reference, HEAT_CHANNELS)
         return shape, heat
 
-    def _background(self, rng: np.random.Generator, points: torch.Tensor, local: torch.Tensor,
+    def _background(self, rng: np.random.Generator, local: torch.Tensor, reference: torch.Tensor,
                     channels: int) -> torch.Tensor:
-        """Smooth random field, std background_noise per channel (random Fourier features)."""
+        """Smooth random field at reference + local, std background_noise per channel (random Fourier features).
+
+        The phase k . p is split into k . reference (float64) and k . local (float32, small offsets).
+        """
         m = _BACKGROUND_WAVES
         direction = rng.uniform(0.0, 2 * np.pi, size=m)
         wavenumber = 2 * np.pi / rng.uniform(1.5, 8.0, size=m)
         k = torch.from_numpy(wavenumber[:, None] * np.stack([np.cos(direction), np.sin(direction)], axis=1))
         amplitude = rng.normal(size=(m, channels)) * math.sqrt(2.0 / m) * float(self.world["background_noise"])
-        phase = rng.uniform(0.0, 2 * np.pi, size=(m, channels))
-        # The phase at a point is k . p; split into a float64 part at the mean point and a float32 offset.
-        centre = (points - local)[:1] @ k.T if len(points) else torch.zeros(1, m, dtype=torch.float64)
-        shift = torch.from_numpy(phase) + centre.reshape(m, 1)
+        shift = torch.from_numpy(rng.uniform(0.0, 2 * np.pi, size=(m, channels))) + (k @ reference)[:, None]
         arg = (local @ k.T).float()
         a_cos = torch.from_numpy(amplitude) * torch.cos(shift)
         a_sin = torch.from_numpy(amplitude) * torch.sin(shift)

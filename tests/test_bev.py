@@ -1,0 +1,182 @@
+"""BEV patches: synthetic appearance that identifies instances over time; exported maps round-trip."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from nebp_lightning.data.bev import BevMapError, MapBev, NoBev, SyntheticBev, write_map
+from nebp_lightning.data.classes import TRACKING_CLASSES, tracking_class_of_category
+from nebp_lightning.data.synthetic import VAL_SPLIT, SyntheticConfig, detections_path, generate
+
+CONFIG = SyntheticConfig(seed=11, num_train_scenes=1, num_val_scenes=1, scene_seconds=5.0)
+
+
+@pytest.fixture(scope="session")
+def root(tmp_path_factory) -> Path:
+    return generate(tmp_path_factory.mktemp("bev") / "root", CONFIG)
+
+
+@pytest.fixture(scope="session")
+def bev(root) -> SyntheticBev:
+    return SyntheticBev(root)
+
+
+@pytest.fixture(scope="session")
+def tables(root):
+    version = root / CONFIG.version
+    anns = json.loads((version / "sample_annotation.json").read_text())
+    categories = {c["token"]: c["name"] for c in json.loads((version / "category.json").read_text())}
+    instance_class = {i["token"]: tracking_class_of_category(categories[i["category_token"]])
+                      for i in json.loads((version / "instance.json").read_text())}
+    return {a["token"]: a for a in anns}, instance_class
+
+
+def cosine(a: torch.Tensor, b: torch.Tensor) -> float:
+    return float(torch.nn.functional.cosine_similarity(a.flatten(), b.flatten(), dim=0))
+
+
+def true_detections(root, tables):
+    """(detection, annotation) pairs of the val split: same class, the nearest visible annotation within 1 m."""
+    anns, instance_class = tables
+    by_sample: dict[str, list[dict]] = {}
+    for a in anns.values():
+        by_sample.setdefault(a["sample_token"], []).append(a)
+    pairs, false_alarms = [], []
+    for token, boxes in json.loads(detections_path(root, VAL_SPLIT).read_text())["results"].items():
+        for b in boxes:
+            if b["detection_name"] not in TRACKING_CLASSES:
+                continue
+            candidates = [a for a in by_sample.get(token, []) if instance_class[a["instance_token"]] == b["detection_name"]]
+            dist = [np.linalg.norm(np.subtract(a["translation"][:2], b["translation"][:2])) for a in candidates]
+            if dist and min(dist) < 1.0 and candidates[int(np.argmin(dist))]["num_lidar_pts"] > 0:
+                pairs.append((b, candidates[int(np.argmin(dist))]))
+            elif not dist or min(dist) > 5.0:
+                false_alarms.append(b)
+    return pairs, false_alarms, by_sample
+
+
+def test_detection_patch_resembles_the_same_instance_in_the_previous_frame(root, bev, tables):
+    anns, instance_class = tables
+    pairs, _, by_sample = true_detections(root, tables)
+    same, other = [], []
+    for det, ann in pairs:
+        if not ann["prev"]:
+            continue
+        prev = anns[ann["prev"]]
+        rivals = [a for a in by_sample[prev["sample_token"]] if a["instance_token"] != ann["instance_token"]
+                  and instance_class[a["instance_token"]] == instance_class[ann["instance_token"]]
+                  and a["num_lidar_pts"] > 0]
+        if not rivals:
+            continue
+        now, _ = bev.patches(det["sample_token"], torch.tensor([det["translation"][:2]]))
+        before, _ = bev.patches(prev["sample_token"],
+                                torch.tensor([prev["translation"][:2], rivals[0]["translation"][:2]]))
+        same.append(cosine(now[0], before[0]))
+        other.append(cosine(now[0], before[1]))
+    same, other = np.array(same), np.array(other)
+    assert len(same) > 50
+    assert (same > other).mean() > 0.9
+    assert same.mean() - other.mean() > 0.2
+
+
+def test_false_alarms_carry_weak_signatures_and_heat_carries_the_class(root, bev, tables):
+    pairs, false_alarms, _ = true_detections(root, tables)
+    assert len(false_alarms) > 20
+
+    def centre_norms(boxes):
+        out = []
+        for b in boxes:
+            shape, _ = bev.patches(b["sample_token"], torch.tensor([b["translation"][:2]]))
+            out.append(float(shape[0, :, 3:5, 3:5].norm()))
+        return np.array(out)
+
+    assert np.median(centre_norms([d for d, _ in pairs])) > 1.5 * np.median(centre_norms(false_alarms))
+    hits = []
+    for det, _ in pairs:
+        _, heat = bev.patches(det["sample_token"], torch.tensor([det["translation"][:2]]))
+        groups = heat[0, :28, 3:5, 3:5].mean(dim=(1, 2)).reshape(7, 4).mean(dim=1)
+        hits.append(TRACKING_CLASSES[int(groups.argmax())] == det["detection_name"])
+    assert np.mean(hits) > 0.8
+
+
+def test_synthetic_patches_are_a_function_of_position(bev):
+    token = next(iter(bev.index))
+    xy = torch.tensor([[10.0, -3.0], [10.5, -3.0]], dtype=torch.float64) + torch.tensor(bev.world["emitter_xy"][0])
+    shape, heat = bev.patches(token, xy)
+    assert shape.shape == (2, 64, 8, 8) and heat.shape == (2, 32, 8, 8) and shape.dtype == torch.float32
+    again, _ = bev.patches(token, xy[1:])
+    assert torch.allclose(again[0], shape[1], atol=1e-6)
+    # The second patch is the first shifted by one cell (0.5 m) along x: 7 shared columns.
+    assert torch.allclose(shape[0, :, :, 1:], shape[1, :, :, :-1], atol=1e-4)
+    empty_shape, empty_heat = bev.patches(token, torch.zeros(0, 2))
+    assert empty_shape.shape == (0, 64, 8, 8) and empty_heat.shape == (0, 32, 8, 8)
+    with pytest.raises(KeyError, match="unknown sample token 'nope'"):
+        bev.patches("nope", xy)
+    with pytest.raises(ValueError, match=r"shape \[N, 2\]"):
+        bev.patches(token, torch.zeros(3))
+
+
+@pytest.mark.parametrize("yaw, dtype", [(0.0, np.float32), (0.4, np.float16)])
+def test_map_bev_round_trip_of_exported_synthetic_maps(bev, tmp_path, yaw, dtype):
+    token = list(bev.index)[3]
+    ego = bev.world["emitter_xy"][bev.world["emitter_offsets"][3]]
+    res, height, width = 0.5, 40, 48
+    origin = ego - np.array([12.0, 10.0])
+    shape, heat = bev.render_map(token, origin, height, width, res, yaw)
+    write_map(tmp_path / f"{token}.npz", shape.astype(dtype), heat.astype(dtype), res, origin, yaw)
+    maps = MapBev(tmp_path, patch_size=8, resolution=res)
+    # Queries whose patch cells fall on map cell centres: cell c of the patch on map column j0 + c.
+    u, v = np.array([np.cos(yaw), np.sin(yaw)]), np.array([-np.sin(yaw), np.cos(yaw)])
+    starts = [(5, 7), (20, 30), (0, 0)]
+    xy = torch.tensor(np.array([origin + res * ((j + 3.5) * u + (i + 3.5) * v) for i, j in starts]))
+    if yaw == 0.0:  # axis-aligned: the patch grid is the map grid
+        got_shape, got_heat = maps.patches(token, xy)
+        want_shape, want_heat = bev.patches(token, xy)
+        assert torch.allclose(got_shape, want_shape, atol=1e-5) and torch.allclose(got_heat, want_heat, atol=1e-5)
+        for n, (i, j) in enumerate(starts):
+            assert np.allclose(got_shape[n].numpy(), shape[:, i:i + 8, j:j + 8], atol=1e-6)
+    # Between cells the value is the bilinear mix of the 4 neighbouring cells (independent computation).
+    i, j, fi, fj = 10, 12, 0.25, 0.6
+    point = origin + res * ((j + fj) * u + (i + fi) * v)
+    one = MapBev(tmp_path, patch_size=1, resolution=res)
+    got, _ = one.patches(token, torch.tensor(point[None]))
+    s = shape.astype(np.float32)
+    want = ((1 - fi) * ((1 - fj) * s[:, i, j] + fj * s[:, i, j + 1])
+            + fi * ((1 - fj) * s[:, i + 1, j] + fj * s[:, i + 1, j + 1]))
+    assert np.allclose(got[0, :, 0, 0].numpy(), want, atol=1e-4)
+    # Rendered values at the cell centres equal the synthetic renderer's (up to float16 storage).
+    direct, _ = bev.values_at(token, torch.tensor(origin + res * (j * u + i * v))[None])
+    assert np.allclose(s[:, i, j], direct[0].numpy(), atol=2e-2 if dtype == np.float16 else 1e-6)
+    far, far_heat = maps.patches(token, torch.tensor([origin + 500.0]))
+    assert torch.count_nonzero(far) == 0 and torch.count_nonzero(far_heat) == 0
+
+
+def test_map_bev_errors_name_the_sample_file_and_key(tmp_path):
+    with pytest.raises(FileNotFoundError, match="missing-dir"):
+        MapBev(tmp_path / "missing-dir")
+    maps = MapBev(tmp_path)
+    with pytest.raises(FileNotFoundError, match=f"sample tok1: {tmp_path / 'tok1.npz'}"):
+        maps.patches("tok1", torch.zeros(1, 2))
+    good = dict(shape=np.zeros((64, 4, 4), np.float32), heat=np.zeros((32, 4, 4), np.float32),
+                resolution=np.float64(0.5), origin=np.zeros(2), yaw=np.float64(0.0))
+    np.savez(tmp_path / "wrong_channels.npz", **{**good, "shape": np.zeros((63, 4, 4), np.float32)})
+    with pytest.raises(BevMapError, match=r"wrong_channels.npz: array 'shape' must have shape \[64, H, W\]"):
+        maps.patches("wrong_channels", torch.zeros(1, 2))
+    np.savez(tmp_path / "no_origin.npz", **{k: v for k, v in good.items() if k != "origin"})
+    with pytest.raises(BevMapError, match="no_origin.npz: missing array 'origin'"):
+        maps.patches("no_origin", torch.zeros(1, 2))
+    np.savez(tmp_path / "bad_heat.npz", **{**good, "heat": np.zeros((32, 5, 4), np.float32)})
+    with pytest.raises(BevMapError, match="bad_heat.npz.*differ"):
+        maps.patches("bad_heat", torch.zeros(1, 2))
+    with pytest.raises(BevMapError, match=r"x.npz: array 'heat'"):
+        write_map(tmp_path / "x.npz", good["shape"], np.zeros((3, 4, 4)), 0.5, (0.0, 0.0))
+
+
+def test_no_bev_has_no_features():
+    source = NoBev(patch_size=8)
+    shape, heat = source.patches("any", torch.zeros(5, 2))
+    assert source.has_features is False and shape.shape == (5, 0, 8, 8) and heat.shape == (5, 0, 8, 8)
+    assert SyntheticBev.has_features and MapBev.has_features
