@@ -147,4 +147,9 @@ def test_lightning_fit_gets_one_window_per_step_and_a_new_order_each_epoch(datam
     per_epoch = [[s for e, s, w, _ in model.seen if e == epoch and w == 0] for epoch in (0, 1)]
     assert sorted(per_epoch[0]) == sorted(per_epoch[1]) == sorted(datamodule.train_source.scene_tokens)
     assert per_epoch[0] != per_epoch[1]
+    # epoch e of the fit is the dataset's epoch e (so a resumed run continues the same sequence)
+    dataset = SceneWindowDataset(datamodule.train_source, 15, seed=3)
+    for epoch in (0, 1):
+        dataset.set_epoch(epoch)
+        assert per_epoch[epoch] == [scene for scene, w, *_ in dataset.items() if w == 0]
     assert [n for *_, n in model.seen[:3]] == [15, 15, 10]

@@ -63,6 +63,9 @@ class NuScenesSource:
     (`val`, `mini_val`, ...) or one from `<dataroot>/<version>/splits.json`; detections: a detection-results
     JSON (None: frames without detections); roi_half_width: detections outside the square of this half side
     around the ego position are dropped.
+
+    Ground-truth velocities are the devkit's `box_velocity` (centred differences); they are NaN for an
+    instance annotated in a single sample, as in the devkit.
     """
 
     def __init__(self, dataroot: str | Path, version: str, split: str, detections: str | Path | None,
