@@ -99,20 +99,113 @@ def format_metrics(metrics: Mapping[str, Any]) -> str:
 
 def run_eval(cfg: DictConfig, out_dir: Path) -> dict[str, Any]:
     """eval.py: track the split with BP (or NEBP+ from ckpt_path), write the three files, print the metrics."""
+    apply_threads(cfg)
     paths = resolve_data(to_plain(cfg.data))
-    params = class_params_from_config(cfg, paths, out_dir)
-    tracker = make_tracker(cfg, params)
     enhance_for = None
     if cfg.get("ckpt_path"):
-        from nebp_lightning.lit.module import load_enhancer
+        from nebp_lightning.lit.module import load_module
 
-        enhance_for = load_enhancer(cfg.ckpt_path, paths, tracker)
-    elif cfg.get("model") is not None and cfg.model.get("use_affinity", False) | cfg.model.get("use_false_alarm", False):
-        raise ValueError("experiment with networks needs ckpt_path=CKPT (a checkpoint written by train.py)")
+        module = load_module(cfg.ckpt_path, paths.bev, paths.dataroot)
+        tracker, enhance_for = module.make_tracker(), module.enhancer_factory()
+    elif cfg.get("model") is not None:
+        raise ValueError("eval.py with a trained model (experiment=nebp_plus or an ablation) needs "
+                         "ckpt_path=CKPT, a checkpoint written by train.py")
+    else:
+        tracker = make_tracker(cfg, class_params_from_config(cfg, paths, out_dir))
     source = open_split(paths)
     metrics, stats = track_and_evaluate(cfg, out_dir, tracker, source, enhance_for, bool(cfg.get("progress", True)))
     print(format_metrics(metrics))
     print(f"tracking: {stats['frames']} frames in {stats['tracking_seconds']:.1f} s "
           f"({stats['frames_per_second']:.1f} frames/s), peak RSS {stats['peak_rss_mb']:.0f} MB")
     print(f"results in {out_dir}")
+    return metrics
+
+
+def apply_threads(cfg: DictConfig) -> None:
+    import torch
+
+    threads = cfg.get("torch_threads")
+    if threads:
+        torch.set_num_threads(int(threads))
+
+
+def make_datamodule(cfg: DictConfig):
+    from nebp_lightning.data.datamodule import SceneWindowDataModule
+
+    data = to_plain(cfg.data)
+    data.setdefault("shard_val", True)
+    return SceneWindowDataModule(**data)
+
+
+def _instantiate_group(node) -> list:
+    import hydra
+
+    if not node:
+        return []
+    return [hydra.utils.instantiate(item) for item in node.values() if item is not None and "_target_" in item]
+
+
+def _flat_hparams(cfg: DictConfig) -> dict[str, Any]:
+    flat: dict[str, Any] = {}
+
+    def walk(prefix: str, node: Any) -> None:
+        if isinstance(node, dict):
+            for key, value in node.items():
+                if not str(key).startswith("_"):
+                    walk(f"{prefix}.{key}" if prefix else str(key), value)
+        elif isinstance(node, (int, float, str, bool)) or node is None:
+            flat[prefix] = "null" if node is None else node
+        else:
+            flat[prefix] = str(node)
+
+    walk("", {k: to_plain(cfg[k]) for k in ("model", "tracker", "data") if k in cfg})
+    flat["seed"] = int(cfg.seed)
+    return flat
+
+
+def run_train(cfg: DictConfig, out_dir: Path) -> dict[str, Any]:
+    """train.py: estimate BP parameters on the train split, fit NEBP+, validate the best checkpoint."""
+    import hydra
+    import lightning
+
+    apply_threads(cfg)
+    lightning.seed_everything(int(cfg.seed), workers=True)
+    datamodule = make_datamodule(cfg)
+    datamodule.prepare_data()
+    datamodule.setup("fit")
+    tracker_cfg = to_plain(cfg.tracker)
+    estimated: dict = {}
+    if tracker_cfg.get("params_file"):
+        estimated = load_class_params(tracker_cfg["params_file"])
+    elif tracker_cfg.get("estimate", True) and datamodule.train_source is not None:
+        from nebp_lightning.data.estimate import estimate_class_params, save_class_params
+
+        estimated = estimate_class_params(datamodule.train_source)
+        save_class_params(estimated, out_dir / "class_params.yaml")
+    bev_available = datamodule.bev not in (None, "none", "None", "")
+    model = hydra.utils.instantiate(cfg.model, tracker=tracker_cfg, class_params=estimated,
+                                    bev_available=bev_available)
+    model.output_dir = out_dir
+    callbacks = _instantiate_group(cfg.get("callbacks"))
+    loggers = _instantiate_group(cfg.get("logger"))
+    trainer = hydra.utils.instantiate(cfg.trainer, callbacks=callbacks, logger=loggers or False)
+    trainer.fit(model, datamodule=datamodule, ckpt_path=cfg.get("ckpt_path"))
+
+    metrics = getattr(model, "last_val_metrics", None)
+    if cfg.get("final_validation", True) and not trainer.fast_dev_run:
+        checkpoint = trainer.checkpoint_callback
+        best = checkpoint.best_model_path if checkpoint is not None and checkpoint.best_model_path else None
+        model.final_validation = True
+        trainer.validate(model, datamodule=datamodule, ckpt_path=best, verbose=False)
+        metrics = model.last_val_metrics
+        if trainer.is_global_zero:
+            log.info("final validation of %s written to %s", best or "the last weights", out_dir)
+    if metrics is None:
+        raise RuntimeError("training ran no validation: no metrics to report")
+    if trainer.is_global_zero:
+        for logger in trainer.loggers:
+            logger.log_hyperparams(_flat_hparams(cfg), {f"hp/{k}": float(metrics[k]) for k in
+                                                        ("amota", "amotp", "mota", "ids", "recall")})
+        print(format_metrics(metrics))
+        print(f"results in {out_dir}")
     return metrics

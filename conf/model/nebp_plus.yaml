@@ -1,0 +1,35 @@
+# NEBP+ (paper Sec. III-B to III-D): networks, losses, optimizer. Table II rows switch `networks.use_*`.
+_target_: nebp_lightning.lit.module.NebpPlusModule
+_convert_: all
+networks:
+  use_affinity: true        # the affinity coefficient f_rho
+  use_false_alarm: true     # the false-alarm rejection coefficient f_omega
+  use_motion: true          # affinity features: motion, box, shape, heat differences and the BP message
+  use_box: true
+  use_shape: true
+  use_heat: true
+  use_bp: true
+  use_score: false          # not in the paper: the detection score as an input of D_Far
+  patch_size: 8             # BEV patch side in cells (the synthetic BEV renders 8 x 8 at 0.5 m)
+  encoder_conv_channels: [32, 32]
+  encoder_hidden: [128]
+  similarity_hidden: [64, 32]
+  weight_hidden: [128, 64]
+  affinity_hidden: [16, 16]
+  false_alarm_hidden: [128, 64]
+  motion_scale: [1.0, 1.0, 2.0, 2.0]   # L_m divided by this (m, m, m/s, m/s)
+  box_scale: 1.0
+loss:
+  u: 0.5                    # weight of L_F2 (false alarms), u in [0, 1]
+  affinity_weight: 1.0
+  false_alarm_weight: 1.0
+init_bias:                  # start near plain BP: relu(f_rho) ~ 0, f_omega ~ 1
+  affinity: -3.0
+  false_alarm: 3.0
+optimizer:
+  _target_: torch.optim.Adam
+  _partial_: true
+  lr: 1.0e-3
+  weight_decay: 0.0
+scheduler: null
+seed: ${seed}

@@ -1,0 +1,21 @@
+defaults:
+  - _self_
+  - data: synthetic
+  - tracker: particle
+  - model: nebp_plus
+  - trainer: cpu
+  - logger: tensorboard
+  - callbacks: default
+  - paths: default
+  - hydra: default
+  - experiment: null
+  - hparams_search: null
+  - debug: null
+
+task_name: train
+tags: []
+seed: 0
+ckpt_path: null          # resume training from this checkpoint
+torch_threads: 1         # torch intra-op threads; small tensor programs run fastest single-threaded
+final_validation: true   # validate the best checkpoint after fit, writing OUT/tracking_results.json
+progress: true

@@ -1,0 +1,264 @@
+"""`NebpPlusModule`: the NEBP+ networks in the loop of the BP tracker, trained with L_A and L_F.
+
+A training step unrolls the tracker over a window of consecutive frames (all classes) with the networks'
+enhancement hook in the loop; the beliefs are carried from one window to the next of the same scene and
+detached in between (truncated backpropagation); gradients flow through the enhanced messages and every
+data-association iteration into the existence probabilities, never through resampling or the labels.
+Validation tracks whole scenes, writes the official submission, and logs the devkit's metrics.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from pathlib import Path
+from typing import Any, Callable, Mapping
+
+import torch
+from lightning import LightningModule
+
+from nebp_lightning.bp.params import ClassParams
+from nebp_lightning.bp.tracker import MultiClassTracker
+from nebp_lightning.data.bev import BevSource, NoBev
+from nebp_lightning.data.classes import TRACKING_CLASSES
+from nebp_lightning.data.datamodule import SceneWindow
+from nebp_lightning.data.labels import IdentityLabeler, association_targets, false_alarm_targets
+from nebp_lightning.eval.devkit import evaluate_tracking
+from nebp_lightning.eval.submission import TrackingSubmission
+from nebp_lightning.lit.enhancer import FrameEnhancer, make_bev_source
+from nebp_lightning.lit.plots import SceneTrace
+from nebp_lightning.nn.losses import affinity_loss, false_alarm_loss
+from nebp_lightning.nn.nebp_plus import NebpPlusNetworks
+from nebp_lightning.tracking import build_class_params, tracks_to_boxes
+
+log = logging.getLogger(__name__)
+METRICS = ("amota", "amotp", "mota", "ids", "recall")
+
+
+def _init_near_bp(networks: NebpPlusNetworks, affinity_bias: float, false_alarm_bias: float) -> None:
+    """Start close to plain BP: relu(f_rho) ~ 0 (D_Aff's output bias negative), f_omega ~ 1 (D_Far's positive)."""
+    if networks.affinity is not None:
+        last = [m for m in networks.affinity.affinity_net.modules() if isinstance(m, torch.nn.Linear)][-1]
+        torch.nn.init.constant_(last.bias, affinity_bias)
+    if networks.false_alarm is not None:
+        last = [m for m in networks.false_alarm.net.modules() if isinstance(m, torch.nn.Linear)][-1]
+        torch.nn.init.constant_(last.bias, false_alarm_bias)
+
+
+class NebpPlusModule(LightningModule):
+    """NEBP+ (paper Sec. III): networks, tracker and losses.
+
+    networks: keyword arguments of `NebpPlusNetworks` (feature switches and sizes). tracker: the tracker
+    config (`params` defaults, `classes` overrides, motion_model, submit_threshold). class_params: per-class
+    values estimated from the training split (they sit between defaults and overrides). loss: `u` (the
+    weight of L_F2), `affinity_weight`, `false_alarm_weight`. optimizer / scheduler: factories
+    (Hydra `_partial_` configs). bev_available: False for a data set without BEV maps.
+    """
+
+    def __init__(self, networks: Mapping[str, Any], tracker: Mapping[str, Any],
+                 loss: Mapping[str, float] | None = None, class_params: Mapping[str, Mapping] | None = None,
+                 optimizer: Callable | None = None, scheduler: Callable | None = None, bev_available: bool = True,
+                 init_bias: Mapping[str, float] | None = None, seed: int = 0, plot_every_n_epochs: int = 1) -> None:
+        super().__init__()
+        self.save_hyperparameters(ignore=["optimizer", "scheduler"])
+        self.optimizer_factory, self.scheduler_factory = optimizer, scheduler
+        self.networks = NebpPlusNetworks(bev_available=bev_available, **dict(networks))
+        init_bias = {"affinity": -3.0, "false_alarm": 3.0, **dict(init_bias or {})}
+        _init_near_bp(self.networks, init_bias["affinity"], init_bias["false_alarm"])
+        self.loss_cfg = {"u": 0.5, "affinity_weight": 1.0, "false_alarm_weight": 1.0, **dict(loss or {})}
+        if not 0.0 <= float(self.loss_cfg["u"]) <= 1.0:
+            raise ValueError(f"model.loss.u must lie in [0, 1] (paper Sec. III-D), got {self.loss_cfg['u']!r}")
+        self.tracker_cfg = dict(tracker)
+        self.class_params: dict[str, ClassParams] = build_class_params(
+            self.tracker_cfg["params"], self.tracker_cfg.get("classes"), class_params)
+        self.tracker = self.make_tracker()
+        self.bev: BevSource = NoBev()
+        self.output_dir: Path | None = None
+        self.final_validation = False
+        self._reset_scene(None)
+        self._val_boxes: list = []
+        self._val_trace: SceneTrace | None = None
+
+    # --- tracker and labels -------------------------------------------------------------------------
+    def make_tracker(self) -> MultiClassTracker:
+        return MultiClassTracker(self.class_params, motion_model=self.tracker_cfg.get("motion_model",
+                                                                                       "constant_acceleration"),
+                                 seed=int(self.hparams.seed))
+
+    def _reset_scene(self, scene_token: str | None) -> None:
+        self._scene = scene_token
+        self._prev_token: str | None = None
+        self._labelers = {name: IdentityLabeler() for name in self.class_params}
+        self._po_instance: dict[str, dict[int, int]] = {name: {} for name in self.class_params}
+        self.tracker.reset()
+
+    def _label_pos(self, frame, tracks_by_class) -> None:
+        """PO identities after this frame's update (bp-mot.md, labels): they label the next frame's pairs."""
+        for name, tracks in tracks_by_class.items():
+            boxes = [b for b in frame.ground_truth if b.tracking_name == name]
+            instances = torch.tensor([b.instance for b in boxes], dtype=torch.long)
+            gt_xy = torch.tensor([b.xy for b in boxes], dtype=torch.float64).reshape(-1, 2)
+            gt_size = torch.tensor([b.size for b in boxes], dtype=torch.float64).reshape(-1, 3)
+            po_instance = self._labelers[name].update(tracks.ids, tracks.state[:, :2].detach(), instances, gt_xy,
+                                                      gt_size)
+            self._po_instance[name] = dict(zip(tracks.ids.tolist(), po_instance.tolist()))
+
+    def setup(self, stage: str) -> None:
+        datamodule = getattr(self.trainer, "datamodule", None)
+        if datamodule is not None:
+            datamodule.setup(stage)
+            self.bev = make_bev_source(datamodule.bev, datamodule.dataroot)
+
+    # --- training -----------------------------------------------------------------------------------
+    def _losses(self, record, po_instance: torch.Tensor) -> dict[str, torch.Tensor]:
+        ctx, out = record.context, record.out
+        meas_instance = ctx.detections.gt_instance
+        if meas_instance is None:
+            raise ValueError("training needs labelled detections (a split with annotations): "
+                             f"class {record.class_name} has gt_instance None")
+        terms = {}
+        if self.networks.affinity is not None and bool(ctx.pair_mask.any()):
+            target = association_targets(po_instance, meas_instance, dtype=out.f_rho.dtype)[ctx.pair_mask]
+            terms["L_A"], terms["L_A1"], terms["L_A2"] = affinity_loss(out.f_rho[ctx.pair_mask], target)
+        if self.networks.false_alarm is not None and len(ctx.detections):
+            target = false_alarm_targets(meas_instance, dtype=out.f_omega.dtype)
+            terms["L_F"], terms["L_F1"], terms["L_F2"] = false_alarm_loss(
+                out.f_omega, target, float(self.loss_cfg["u"]), logit=out.f_omega_logit)
+        return terms
+
+    def unroll(self, window: SceneWindow) -> dict[str, torch.Tensor]:
+        """Track the window's frames with the networks in the loop; the mean loss terms over (class, frame)."""
+        if window.is_first or window.scene_token != self._scene:
+            self._reset_scene(window.scene_token)
+        else:
+            self.tracker.detach()
+        sums: dict[str, list[torch.Tensor]] = {}
+        for frame in window.frames:
+            enhancer = FrameEnhancer(self.networks, self.bev, frame.sample_token, self._prev_token, record=True)
+            tracks = self.tracker.step(frame.detections, frame.timestamp, frame.ego_xy,
+                                       enhancer.hooks(self.class_params))
+            for record in enhancer.records:
+                ids = record.context.legacy.ids.tolist()
+                known = self._po_instance[record.class_name]
+                po_instance = torch.tensor([known.get(i, -1) for i in ids], dtype=torch.long)
+                for key, value in self._losses(record, po_instance).items():
+                    sums.setdefault(key, []).append(value)
+            self._label_pos(frame, tracks)
+            self._prev_token = frame.sample_token
+        means = {key: torch.stack(values).mean() for key, values in sums.items()}
+        # A zero-valued term on every parameter keeps the graph (and DDP's reducer) whole on empty windows.
+        total = sum(0.0 * p.sum() for p in self.parameters())
+        total = total + float(self.loss_cfg["affinity_weight"]) * means.get("L_A", 0.0) \
+            + float(self.loss_cfg["false_alarm_weight"]) * means.get("L_F", 0.0)
+        means["loss"] = total
+        return means
+
+    def training_step(self, window: SceneWindow, batch_idx: int) -> torch.Tensor:
+        terms = self.unroll(window)
+        for key, value in terms.items():
+            self.log(f"train/{key}", value.detach().float(), on_step=True, on_epoch=True, batch_size=1,
+                     prog_bar=key == "loss")
+        for name, weight in self.networks.fusion_weights().items():
+            self.log(f"fusion_weight/{name}", float(weight), on_step=False, on_epoch=True, batch_size=1)
+        return terms["loss"]
+
+    def configure_optimizers(self):
+        if self.optimizer_factory is None:
+            optimizer = torch.optim.Adam(self.parameters(), lr=1e-3)
+        else:
+            optimizer = self.optimizer_factory(params=self.parameters())
+        if self.scheduler_factory is None:
+            return optimizer
+        return {"optimizer": optimizer, "lr_scheduler": {"scheduler": self.scheduler_factory(optimizer=optimizer)}}
+
+    # --- validation ---------------------------------------------------------------------------------
+    def enhancer_factory(self) -> "EnhancerFactory":
+        return EnhancerFactory(self.networks, self.bev, list(self.class_params))
+
+    def on_validation_epoch_start(self) -> None:
+        self._val_boxes, self._val_trace = [], None
+        self._val_tracker = self.make_tracker()
+
+    def validation_step(self, window: SceneWindow, batch_idx: int) -> None:
+        tracker, factory = self._val_tracker, self.enhancer_factory()
+        tracker.reset()
+        trace = SceneTrace() if self._val_trace is None and self.global_rank == 0 else None
+        for frame in window.frames:
+            with torch.no_grad():
+                out = tracker.step(frame.detections, frame.timestamp, frame.ego_xy, factory(frame))
+            for name, tracks in out.items():
+                self._val_boxes.extend(tracks_to_boxes(tracks, name, frame.sample_token,
+                                                       float(self.tracker_cfg.get("submit_threshold", 0.01)),
+                                                       id_prefix=f"{window.scene_token[:8]}-"))
+            if trace is not None:
+                trace.add(frame, out)
+        if trace is not None:
+            self._val_trace = trace
+            self._val_trace_scene = window.scene_token
+
+    def _gather_boxes(self) -> list:
+        if self.trainer.world_size <= 1 or not torch.distributed.is_initialized():
+            return self._val_boxes
+        gathered = [None] * self.trainer.world_size
+        torch.distributed.all_gather_object(gathered, self._val_boxes)
+        return [box for part in gathered for box in part]
+
+    def _validation_dir(self) -> Path:
+        root = self.output_dir or Path(self.trainer.default_root_dir)
+        return root if self.final_validation else root / "val" / f"epoch_{self.current_epoch:03d}"
+
+    def on_validation_epoch_end(self) -> None:
+        boxes = self._gather_boxes()
+        metrics = None
+        if self.global_rank == 0:
+            source = self.trainer.datamodule.val_source
+            submission = TrackingSubmission(source.sample_tokens())
+            submission.add(boxes)
+            out_dir = self._validation_dir()
+            result = submission.write(out_dir / "tracking_results.json")
+            metrics = evaluate_tracking(result, source.dataroot, source.version, source.split, out_dir)
+            self._log_figure()
+        if self.trainer.world_size > 1:
+            metrics = self.trainer.strategy.broadcast(metrics, src=0)
+        self.last_val_metrics = metrics
+        for key in METRICS:
+            self.log(f"val/{key}", float(metrics[key]), batch_size=1, prog_bar=key == "amota")
+        for name, values in metrics.get("per_class", {}).items():
+            for key in ("amota", "amotp", "ids", "recall"):
+                value = float(values[key])
+                if math.isfinite(value):
+                    self.log(f"val_{key}/{name}", value, batch_size=1)
+
+    def _log_figure(self) -> None:
+        experiment = getattr(self.logger, "experiment", None)
+        if self._val_trace is None or not hasattr(experiment, "add_figure"):
+            return
+        figure = self._val_trace.figure(f"scene {self._val_trace_scene[:8]}, epoch {self.current_epoch}")
+        experiment.add_figure("val/bev_tracks", figure, global_step=self.global_step)
+
+
+class EnhancerFactory:
+    """`enhance_for(frame)` for `track_scenes`: the per-class hooks of each frame, remembering the previous
+    sample of the same scene (a PO's BEV patch is taken in the previous frame)."""
+
+    def __init__(self, networks: NebpPlusNetworks, bev: BevSource, class_names) -> None:
+        self.networks, self.bev, self.class_names = networks, bev, list(class_names)
+        self._scene, self._prev = None, None
+
+    def __call__(self, frame) -> dict:
+        if frame.scene_token != self._scene:
+            self._scene, self._prev = frame.scene_token, None
+        enhancer = FrameEnhancer(self.networks, self.bev, frame.sample_token, self._prev)
+        self._prev = frame.sample_token
+        return enhancer.hooks(self.class_names)
+
+
+def load_module(ckpt_path: str | Path, bev: str | None, dataroot) -> NebpPlusModule:
+    """A trained module from a checkpoint, on CPU, in eval mode, with the BEV source of the data."""
+    ckpt_path = Path(ckpt_path)
+    if not ckpt_path.is_file():
+        raise FileNotFoundError(f"ckpt_path={ckpt_path} does not exist")
+    module = NebpPlusModule.load_from_checkpoint(ckpt_path, map_location="cpu")
+    module.eval()
+    module.bev = make_bev_source(bev, dataroot) if module.hparams.bev_available else NoBev()
+    return module

@@ -1,0 +1,28 @@
+"""Train NEBP+ (or an ablation) and validate it with the official nuscenes-devkit evaluation.
+
+    python train.py experiment=nebp_plus
+    python train.py -m experiment=nebp_plus model.loss.u=0.1,0.5,1.0
+    python train.py experiment=nebp_plus data=nuscenes data.dataroot=DIR data.version=VERSION \
+        data.train_split=SPLIT data.train_detections=DETECTIONS.json data.split=SPLIT data.detections=DETECTIONS.json
+"""
+
+import os
+from pathlib import Path
+
+os.environ.setdefault("MPLBACKEND", "Agg")
+
+import hydra  # noqa: E402
+from hydra.core.hydra_config import HydraConfig  # noqa: E402
+from omegaconf import DictConfig  # noqa: E402
+
+
+@hydra.main(version_base="1.3", config_path="conf", config_name="train")
+def main(cfg: DictConfig) -> float:
+    from nebp_lightning.cli import run_train
+
+    metrics = run_train(cfg, Path(HydraConfig.get().runtime.output_dir))
+    return float(metrics["amota"])
+
+
+if __name__ == "__main__":
+    main()
