@@ -45,17 +45,44 @@ def log_clutter_density(params: ClassParams) -> float:
     return -math.log(area) - math.log(velocity_volume)
 
 
-def gate_pairs(predicted: torch.Tensor, z: torch.Tensor, meas: PositionVelocityMeasurement, gate_sigma: float
-               ) -> torch.Tensor:
-    """Indices [K, 2] of (PO, measurement) pairs inside the gate.
+def gate_pairs(predicted_mean: torch.Tensor, predicted_var: torch.Tensor, z: torch.Tensor,
+               meas: PositionVelocityMeasurement, gate_sigma: float) -> torch.Tensor:
+    """Indices [K, 2] of (PO, measurement) pairs inside the gate, sorted by PO.
 
-    predicted: [I, P, 4] predicted measurements H x^(p). The gate uses the per-component spread of the
-    predicted measurement plus the measurement noise (a diagonal Mahalanobis distance): cheap, [I, J, 4].
+    predicted_mean, predicted_var: [I, 4] per-component mean and variance of the predicted measurement H x.
+    The gate adds the measurement noise and uses a diagonal Mahalanobis distance: cheap, [I, J, 4].
     """
-    mean = predicted.mean(1)
-    var = predicted.var(1, unbiased=False) + meas.std(z.dtype).to(z.device) ** 2
-    d2 = (((z[None, :, :] - mean[:, None, :]) ** 2) / var[:, None, :]).sum(-1)
+    var = predicted_var + meas.std(z.dtype).to(z.device) ** 2
+    d2 = (((z[None, :, :] - predicted_mean[:, None, :]) ** 2) / var[:, None, :]).sum(-1)
     return torch.nonzero(d2 < gate_sigma**2)
+
+
+def pair_log_likelihood(centred: torch.Tensor, centre: torch.Tensor, z: torch.Tensor, pair_index: torch.Tensor,
+                        meas: PositionVelocityMeasurement) -> torch.Tensor:
+    """log f(z_j | x_i^(p)) [K, P] (eq. lik_legacy_PO) of the gated pairs only, as one batched matrix product.
+
+    The predicted measurements come centred on their PO's mean c_i: y = H x - c_i (small, so float32
+    particles lose nothing). In noise-whitened coordinates (divided by the measurement std) the quadratic
+    form expands into
+        -1/2 |y - d|^2 = -1/2 |y|^2 + y . d - 1/2 |d|^2,   d = z_j - c_i,
+    so the pairs of PO i are one [P, 4] x [4, J_i] product: a batched `baddbmm` over the POs that have
+    gated pairs, padded to the largest J_i (never POs x measurements x particles densely).
+    centred: [I, P, 4] (any float dtype); centre: [I, 4] and z: [J, 4] in float64; pair_index sorted by PO.
+    """
+    num_pairs, num_particles = pair_index.shape[0], centred.shape[1]
+    dtype = centred.dtype
+    if num_pairs == 0:
+        return torch.zeros(0, num_particles, dtype=z.dtype, device=z.device)
+    pi, pj = pair_index[:, 0], pair_index[:, 1]
+    pos, inverse, counts = torch.unique_consecutive(pi, return_inverse=True, return_counts=True)
+    slot = torch.arange(num_pairs, device=z.device) - (torch.cumsum(counts, 0) - counts)[inverse]
+    inv_std = 1.0 / meas.std(z.dtype).to(z.device)
+    y = centred[pos] * inv_std.to(dtype)  # [I', P, 4]
+    d = torch.zeros(len(pos), int(counts.max()), 4, dtype=z.dtype, device=z.device)
+    d[inverse, slot] = (z[pj] - centre[pi]) * inv_std
+    cross = torch.baddbmm(-0.5 * (y * y).sum(-1, keepdim=True), y, d.to(dtype).transpose(1, 2))  # [I', P, Jmax]
+    log_l = cross[inverse, :, slot].to(z.dtype)  # [K, P]
+    return log_l - 0.5 * (d[inverse, slot] ** 2).sum(-1, keepdim=True) + meas.log_normaliser()
 
 
 def legacy_messages(
@@ -64,30 +91,62 @@ def legacy_messages(
     z: torch.Tensor,
     params: ClassParams,
     meas: PositionVelocityMeasurement,
+    predicted_mean: torch.Tensor | None = None,
 ) -> LegacyMessages:
-    """beta for legacy POs with particles [I, P, d] (equal weights) and predicted existence r [I]."""
+    """beta for legacy POs with particles [I, P, d] (equal weights) and predicted existence r [I].
+
+    Particles may be float32; likelihood ratios, beta and the shares are in z's dtype (float64).
+    predicted_mean: [I, 4] mean of H x^(p), if the caller has it already.
+    """
     num_legacy, num_particles = particles.shape[0], particles.shape[1]
     num_meas = z.shape[0]
-    predicted = particles[..., :4]
-    pair_index = gate_pairs(predicted, z, meas, params.gate_sigma) if num_meas and num_legacy else \
-        torch.zeros(0, 2, dtype=torch.long, device=z.device)
+    if num_meas and num_legacy:
+        predicted = particles[..., :4]
+        mean = predicted.mean(1) if predicted_mean is None else predicted_mean
+        centred = predicted - mean.to(predicted.dtype)[:, None, :]
+        var = (centred * centred).mean(1).to(z.dtype)
+        mean = mean.to(z.dtype)
+        pair_index = gate_pairs(mean, var, z, meas, params.gate_sigma)
+        log_lik = pair_log_likelihood(centred, mean, z, pair_index, meas)
+    else:
+        pair_index = torch.zeros(0, 2, dtype=torch.long, device=z.device)
+        log_lik = torch.zeros(0, num_particles, dtype=z.dtype, device=z.device)
+    log_mean_l, log_shape = particle_pair_messages(log_lik, params, num_particles)
+    beta, share = beta_from_likelihoods(existence, log_mean_l, pair_index, num_legacy, num_meas, params)
+    return LegacyMessages(beta=beta, pair_index=pair_index, log_shape=log_shape, missed_detection_share=share)
+
+
+def log_likelihood_ratio_constant(params: ClassParams) -> float:
+    """log p_d - log mu_FA - log f_FA: turns log f(z | x) into log l of eq. (DA_beta)."""
+    return math.log(params.detection_prob) - math.log(params.clutter_mean) - log_clutter_density(params)
+
+
+def particle_pair_messages(log_lik: torch.Tensor, params: ClassParams, num_particles: int
+                   ) -> tuple[torch.Tensor, torch.Tensor]:
+    """(log mean_p l_ij^(p) [K], log of l_ij^(p) / mean_p l_ij^(p) [K, P]) by log-sum-exp."""
+    log_l = log_lik + log_likelihood_ratio_constant(params)
+    log_mean_l = torch.logsumexp(log_l, 1) - math.log(num_particles)
+    return log_mean_l, log_l - log_mean_l[:, None]
+
+
+def beta_from_likelihoods(existence: torch.Tensor, log_mean_l: torch.Tensor, pair_index: torch.Tensor, num_legacy: int,
+          num_meas: int, params: ClassParams) -> tuple[torch.Tensor, torch.Tensor]:
+    """Row-normalised beta [I, J+1] from log mean_p l_ij of the gated pairs, and the missed-detection share.
+
+    Shared by the particle and the Gaussian backends (for the latter log_mean_l is the closed-form
+    log of p_d N(z_j; H m_i, S_i) / (mu_FA f_FA)).
+    """
+    dtype, device = existence.dtype, existence.device
+    tiny = torch.finfo(dtype).tiny
     pi, pj = pair_index[:, 0], pair_index[:, 1]
-
-    log_ratio_const = math.log(params.detection_prob) - math.log(params.clutter_mean) - log_clutter_density(params)
-    log_l = meas.log_likelihood(z[pj][:, None, :], predicted[pi]) + log_ratio_const  # [K, P]
-    log_mean_l = torch.logsumexp(log_l, 1) - math.log(num_particles)  # log mean_p l_ij^(p)
-    log_shape = log_l - log_mean_l[:, None]
-
     r = existence.clamp(0.0, 1.0)
-    log_r = r.clamp_min(torch.finfo(r.dtype).tiny).log()
     missed = r * (1.0 - params.detection_prob)
     beta0 = missed + (1.0 - r)
-    log_beta = torch.full((num_legacy, num_meas + 1), -math.inf, dtype=z.dtype, device=z.device)
-    log_beta = log_beta.index_put((pi, pj + 1), log_r[pi] + log_mean_l)
-    log_beta = torch.cat([beta0.clamp_min(torch.finfo(r.dtype).tiny).log()[:, None], log_beta[:, 1:]], 1)
+    log_beta = torch.full((num_legacy, num_meas + 1), -math.inf, dtype=dtype, device=device)
+    log_beta[:, 0] = beta0.clamp_min(tiny).log()
+    log_beta = log_beta.index_put((pi, pj + 1), r.clamp_min(tiny).log()[pi] + log_mean_l)
     beta = torch.softmax(log_beta, 1) if num_legacy else log_beta.exp()
-    share = missed / beta0.clamp_min(torch.finfo(r.dtype).tiny)
-    return LegacyMessages(beta=beta, pair_index=pair_index, log_shape=log_shape, missed_detection_share=share)
+    return beta, missed / beta0.clamp_min(tiny)
 
 
 def new_po_messages(z: torch.Tensor, params: ClassParams) -> torch.Tensor:

@@ -46,12 +46,13 @@ class MotionModel:
 
     def predict_particles(self, particles: torch.Tensor, dt: float, generator: torch.Generator | None = None
                           ) -> torch.Tensor:
-        """Propagate particles [..., P, state_dim] one step, with sampled driving noise."""
+        """Propagate particles [..., P, state_dim] one step, with sampled driving noise (one fused addmm)."""
         f = self.transition_matrix(dt, particles.dtype).to(particles.device)
         w = self.noise_gain(dt, particles.dtype).to(particles.device)
-        noise = torch.randn(*particles.shape[:-1], 2, dtype=particles.dtype, device=particles.device,
+        noise = torch.randn(particles.numel() // self.state_dim, 2, dtype=particles.dtype, device=particles.device,
                             generator=generator)
-        return particles @ f.T + (self.driving_noise_std * noise) @ w.T
+        flat = torch.addmm(noise @ (self.driving_noise_std * w).T, particles.reshape(-1, self.state_dim), f.T)
+        return flat.reshape(particles.shape)
 
 
 class ConstantAcceleration(MotionModel):

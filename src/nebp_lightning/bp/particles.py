@@ -12,24 +12,28 @@ from nebp_lightning.bp.params import ClassParams
 
 
 def sample_birth_particles(z: torch.Tensor, params: ClassParams, motion: MotionModel, num_particles: int,
-                           generator: torch.Generator | None = None) -> torch.Tensor:
+                           generator: torch.Generator | None = None, dtype: torch.dtype | None = None
+                           ) -> torch.Tensor:
     """Particles [J, P, d] of the new POs: samples of f_u(x) f(z_j | x), normalised.
 
     Position ~ N(z_p, s_p^2 I) (f_u uniform in position); velocity ~ the Gaussian posterior of the prior
     N(0, s_b^2 I) and the measured velocity; acceleration (if in the state) ~ N(0, s_a^2 I).
+    dtype: of the particles (default z's).
     """
     num_meas = z.shape[0]
-    noise = torch.randn(num_meas, num_particles, motion.state_dim, dtype=z.dtype, device=z.device,
+    dtype = dtype or z.dtype
+    noise = torch.randn(num_meas, num_particles, motion.state_dim, dtype=dtype, device=z.device,
                         generator=generator)
+    z = z.to(dtype)
     prior_var, meas_var = params.birth_vel_std**2, params.meas_std_vel**2
     gain = prior_var / (prior_var + meas_var)
     vel_std = (prior_var * meas_var / (prior_var + meas_var)) ** 0.5
-    x = torch.empty_like(noise)
-    x[..., 0:2] = z[:, None, 0:2] + params.meas_std_pos * noise[..., 0:2]
-    x[..., 2:4] = gain * z[:, None, 2:4] + vel_std * noise[..., 2:4]
-    if motion.state_dim > 4:
-        x[..., 4:] = params.birth_acc_std * noise[..., 4:]
-    return x
+    std = torch.tensor([params.meas_std_pos] * 2 + [vel_std] * 2 + [params.birth_acc_std] * (motion.state_dim - 4),
+                       dtype=dtype, device=z.device)
+    mean = torch.zeros(num_meas, 1, motion.state_dim, dtype=dtype, device=z.device)
+    mean[:, 0, 0:2] = z[:, 0:2]
+    mean[:, 0, 2:4] = gain * z[:, 2:4]
+    return noise.mul_(std).add_(mean)
 
 
 def posterior_weights(log_shape: torch.Tensor, pair_index: torch.Tensor, p_legacy: torch.Tensor,
@@ -56,20 +60,31 @@ def systematic_resample(particles: torch.Tensor, weights: torch.Tensor,
                         generator: torch.Generator | None = None) -> torch.Tensor:
     """Systematic resampling of every PO at once: particles [N, P, d], weights [N, P] summing to 1.
 
-    Outside the gradient path (the indices are discrete): the result is detached.
+    With one offset u_n ~ U[0, 1) per PO, particle k is copied floor(P c_k - u) - floor(P c_{k-1} - u) times
+    (c the cumulative weights), which is searchsorted((m + u) / P) for m = 0..P-1 computed as counts and
+    one `repeat_interleave` (O(N P), no search). Outside the gradient path (the indices are discrete): the
+    result is detached.
     """
     num, num_particles = weights.shape
     if num == 0:
         return particles.detach()
-    w = weights.detach()
+    w = weights.detach().to(torch.float64)
     cdf = torch.cumsum(w, 1)
     cdf = cdf / cdf[:, -1:].clamp_min(torch.finfo(w.dtype).tiny)
+    cdf[:, -1] = 1.0
     offsets = torch.rand(num, 1, dtype=w.dtype, device=w.device, generator=generator)
-    positions = (torch.arange(num_particles, dtype=w.dtype, device=w.device)[None, :] + offsets) / num_particles
-    index = torch.searchsorted(cdf.contiguous(), positions.contiguous()).clamp_max(num_particles - 1)
-    return torch.gather(particles.detach(), 1, index[..., None].expand(-1, -1, particles.shape[-1]))
+    taken = (torch.floor(num_particles * cdf - offsets) + 1.0).clamp(0.0, num_particles)  # positions <= c_k
+    counts = torch.diff(taken, dim=1, prepend=torch.zeros(num, 1, dtype=w.dtype, device=w.device)).long()
+    flat = particles.detach().reshape(num * num_particles, -1)
+    index = torch.repeat_interleave(torch.arange(num * num_particles, device=w.device), counts.reshape(-1),
+                                    output_size=num * num_particles)
+    return flat[index].reshape(particles.shape)
 
 
-def mmse(particles: torch.Tensor) -> torch.Tensor:
-    """MMSE estimates [N, d] of equally weighted particles [N, P, d]."""
-    return particles.mean(1)
+def mmse(particles: torch.Tensor, dtype: torch.dtype = torch.float64) -> torch.Tensor:
+    """MMSE estimates [N, d] of equally weighted particles [N, P, d], returned in dtype.
+
+    Summed in the particles' own dtype (torch's cascade summation keeps float32 means of 10^4 particles at
+    2 km from the origin within 3e-4 m) and then converted: accumulating in float64 is 4x slower.
+    """
+    return particles.mean(1).to(dtype)

@@ -25,8 +25,22 @@ from nebp_lightning.bp.particles import mmse, posterior_weights, sample_birth_pa
 from nebp_lightning.data.frames import ClassDetections
 
 
+class _PoFields:
+    """Generic length / select / concatenate over the tensor fields of a PO-set dataclass."""
+
+    def __len__(self) -> int:
+        return int(self.existence.shape[0])
+
+    def select(self, index: torch.Tensor):
+        return type(self)(*(getattr(self, f)[index] for f in self.__dataclass_fields__))
+
+    @classmethod
+    def cat(cls, a, b):
+        return cls(*(torch.cat([getattr(a, f), getattr(b, f)]) for f in a.__dataclass_fields__))
+
+
 @dataclass
-class PoSet:
+class PoSet(_PoFields):
     """The POs of one class. Particles [N, P, d] (equal weights), existence [N] (may carry gradients),
     identities [N], the box stored at birth [N, 3] (box feature of the affinity network), the attributes of
     the detection that last updated the PO (size, height, yaw, score: what a submitted box shows), and the
@@ -42,21 +56,12 @@ class PoSet:
     score: torch.Tensor
     estimate: torch.Tensor
 
-    def __len__(self) -> int:
-        return int(self.existence.shape[0])
-
     @staticmethod
-    def empty(num_particles: int, state_dim: int, dtype: torch.dtype) -> "PoSet":
+    def empty(num_particles: int, state_dim: int, dtype: torch.dtype,
+              particle_dtype: torch.dtype | None = None) -> "PoSet":
         z = lambda *s: torch.zeros(*s, dtype=dtype)  # noqa: E731
-        return PoSet(z(0, num_particles, state_dim), z(0), torch.zeros(0, dtype=torch.long), z(0, 3), z(0, 3),
-                     z(0), z(0), z(0), z(0, state_dim))
-
-    def select(self, index: torch.Tensor) -> "PoSet":
-        return PoSet(*(getattr(self, f)[index] for f in self.__dataclass_fields__))
-
-    @staticmethod
-    def cat(a: "PoSet", b: "PoSet") -> "PoSet":
-        return PoSet(*(torch.cat([getattr(a, f), getattr(b, f)]) for f in a.__dataclass_fields__))
+        return PoSet(torch.zeros(0, num_particles, state_dim, dtype=particle_dtype or dtype), z(0),
+                     torch.zeros(0, dtype=torch.long), z(0, 3), z(0, 3), z(0), z(0), z(0), z(0, state_dim))
 
 
 @dataclass
@@ -95,25 +100,21 @@ class StepContext:
 Enhance = Callable[[StepContext], "tuple[torch.Tensor, torch.Tensor]"]
 
 
-class ClassTracker:
-    """Particle-based BP tracker for one class. Construct, feed frames with `step`, read `tracks()`.
-
-    >>> tracker = ClassTracker(ClassParams(num_particles=500))
-    >>> tracks = tracker.step(torch.tensor([[0.0, 0.0, 1.0, 0.0]], dtype=torch.float64), timestamp=0.0)
-    """
+class BpClassTracker:
+    """What both belief backends share for one class: ROI, prediction step, messages, enhancement hook, data
+    association, attribute update, new POs, pruning, identities. A backend supplies the belief
+    representation: `_empty`, `_predict_beliefs`, `_legacy_messages`, `_update_legacy`, `_new_pos`."""
 
     def __init__(self, params: ClassParams, motion_model: str | MotionModel = "constant_acceleration",
-                 seed: int = 0, dtype: torch.dtype = torch.float64) -> None:
+                 dtype: torch.dtype = torch.float64) -> None:
         self.params = params
         self.motion = motion_model if isinstance(motion_model, MotionModel) else \
             make_motion_model(motion_model, params.driving_noise_std)
         self.measurement = PositionVelocityMeasurement(params.meas_std_pos, params.meas_std_vel)
         self.dtype = dtype
-        self.generator = torch.Generator().manual_seed(seed)
-        self.reset()
 
     def reset(self) -> None:
-        self.pos = PoSet.empty(self.params.num_particles, self.motion.state_dim, self.dtype)
+        self.pos = self._empty()
         self.last_timestamp: float | None = None
         self.next_id = 0
 
@@ -122,10 +123,10 @@ class ClassTracker:
         self.pos.existence = self.pos.existence.detach()
 
     def predict(self, dt: float) -> None:
-        """Prediction (paper eq. for alpha): particles through the motion model, r <- p_s r."""
+        """Prediction (paper eq. for alpha): beliefs through the motion model, r <- p_s r."""
         if len(self.pos) == 0:
             return
-        self.pos.particles = self.motion.predict_particles(self.pos.particles, dt, self.generator)
+        self._predict_beliefs(dt)
         self.pos.existence = self.params.survival_prob * self.pos.existence
 
     def _inside_roi(self, detections: ClassDetections, ego_xy) -> ClassDetections:
@@ -162,16 +163,16 @@ class ClassTracker:
 
         z = detections.z
         legacy = self.pos
-        messages = legacy_messages(legacy.particles, legacy.existence, z, params, self.measurement)
+        messages, predicted_estimate = self._legacy_messages(z)
         xi = new_po_messages(z, params)
         beta = messages.beta
         if enhance is not None and len(legacy) and len(detections):
             pair_mask = torch.zeros(len(legacy), len(detections), dtype=torch.bool)
             pair_mask[messages.pair_index[:, 0], messages.pair_index[:, 1]] = True
-            context = StepContext(legacy, mmse(legacy.particles), detections, messages, xi, pair_mask)
+            context = StepContext(legacy, predicted_estimate, detections, messages, xi, pair_mask)
             beta, xi = enhance(context)
         elif enhance is not None and len(detections):
-            context = StepContext(legacy, mmse(legacy.particles), detections, messages, xi,
+            context = StepContext(legacy, predicted_estimate, detections, messages, xi,
                                   torch.zeros(0, len(detections), dtype=torch.bool))
             _, xi = enhance(context)
         p_legacy, p_new = association_marginals(beta, xi, params.num_iterations, params.tolerance)
@@ -179,43 +180,118 @@ class ClassTracker:
         self.pos = self._update(legacy, messages, p_legacy, p_new, xi, detections)
         return self.tracks()
 
-    def _update(self, legacy: PoSet, messages: LegacyMessages, p_legacy: torch.Tensor, p_new: torch.Tensor,
-                xi: torch.Tensor, detections: ClassDetections) -> PoSet:
-        params, num_particles = self.params, self.params.num_particles
-        existence, weights = posterior_weights(messages.log_shape, messages.pair_index, p_legacy,
-                                               messages.missed_detection_share, num_particles)
-        legacy.particles = systematic_resample(legacy.particles, weights, self.generator)
-        legacy.existence = existence
+    def _update(self, legacy, messages, p_legacy: torch.Tensor, p_new: torch.Tensor, xi: torch.Tensor,
+                detections: ClassDetections):
+        params = self.params
+        self._update_legacy(legacy, messages, p_legacy)
         if len(legacy) and len(detections):
             best_prob, best = p_legacy[:, 1:].detach().max(1)
             updated = best_prob > p_legacy[:, 0].detach()
-            for name in ("size", "height", "yaw", "score"):
-                value = getattr(detections, name)[best]
-                current = getattr(legacy, name)
-                mask = updated.view(-1, *([1] * (value.dim() - 1)))
-                setattr(legacy, name, torch.where(mask, value, current))
-        legacy.estimate = mmse(legacy.particles)
+            if bool(updated.any()):
+                for name in ("size", "height", "yaw", "score"):
+                    value = getattr(detections, name)[best]
+                    current = getattr(legacy, name)
+                    mask = updated.view(-1, *([1] * (value.dim() - 1)))
+                    setattr(legacy, name, torch.where(mask, value, current))
+        keep = torch.nonzero(legacy.existence.detach() >= params.prune_threshold).squeeze(1)
+        legacy = legacy if len(keep) == len(legacy) else legacy.select(keep)
 
         # New POs (one per measurement): r_j = p(b_j = 0) (xi_j - 1) / xi_j, i.e. C_j / (1 + C_j + sum_i mu_ij).
-        born = sample_birth_particles(detections.z, params, self.motion, num_particles, self.generator)
-        new = PoSet(particles=born, existence=p_new * (xi - 1.0) / xi,
-                    ids=torch.full((len(detections),), -1, dtype=torch.long), birth_box=detections.size.clone(),
-                    size=detections.size.clone(), height=detections.height.clone(), yaw=detections.yaw.clone(),
-                    score=detections.score.clone(), estimate=mmse(born))
-        pos = PoSet.cat(legacy, new)
-        pos = pos.select(torch.nonzero(pos.existence.detach() >= params.prune_threshold).squeeze(1))
-        unnamed = pos.ids < 0
+        # Pruned before their beliefs are drawn: a PO below T_pru never gets particles.
+        existence = p_new * (xi - 1.0) / xi
+        born = torch.nonzero(existence.detach() >= params.prune_threshold).squeeze(1)
+        if len(born):
+            new = self._new_pos(detections.select(born), existence[born])
+            legacy = type(legacy).cat(legacy, new)
+        unnamed = legacy.ids < 0
         count = int(unnamed.sum())
-        pos.ids = pos.ids.clone()
-        pos.ids[unnamed] = torch.arange(self.next_id, self.next_id + count)
-        self.next_id += count
-        return pos
+        if count:
+            legacy.ids = legacy.ids.clone()
+            legacy.ids[unnamed] = torch.arange(self.next_id, self.next_id + count)
+            self.next_id += count
+        return legacy
 
     def tracks(self) -> Tracks:
         pos = self.pos
         return Tracks(ids=pos.ids, state=pos.estimate, existence=pos.existence,
                       declared=pos.existence.detach() > self.params.declare_threshold, size=pos.size,
                       height=pos.height, yaw=pos.yaw, score=pos.score)
+
+    # The belief representation (one backend each).
+    def _empty(self):
+        raise NotImplementedError
+
+    def _predict_beliefs(self, dt: float) -> None:
+        raise NotImplementedError
+
+    def _legacy_messages(self, z: torch.Tensor):
+        """(messages with .beta [I, J+1] and .pair_index [K, 2], predicted MMSE estimate [I, d])."""
+        raise NotImplementedError
+
+    def _update_legacy(self, legacy, messages, p_legacy: torch.Tensor) -> None:
+        """Belief update of the legacy POs in place: existence, belief, estimate."""
+        raise NotImplementedError
+
+    def _new_pos(self, detections: ClassDetections, existence: torch.Tensor):
+        raise NotImplementedError
+
+
+class ClassTracker(BpClassTracker):
+    """Particle-based BP tracker for one class. Construct, feed frames with `step`, read `tracks()`.
+
+    Particles are stored in `particle_dtype` (float32 by default: the random numbers, the prediction and
+    the resampling dominate the run time and are several times faster in float32; positions are kept to
+    ~1e-4 m at 2 km from the origin, far below any measurement noise). Means, messages, existence and
+    the association are computed in `dtype` (float64).
+
+    >>> tracker = ClassTracker(ClassParams(num_particles=500))
+    >>> tracks = tracker.step(torch.tensor([[0.0, 0.0, 1.0, 0.0]], dtype=torch.float64), timestamp=0.0)
+    """
+
+    def __init__(self, params: ClassParams, motion_model: str | MotionModel = "constant_acceleration",
+                 seed: int = 0, dtype: torch.dtype = torch.float64,
+                 particle_dtype: torch.dtype = torch.float32) -> None:
+        super().__init__(params, motion_model, dtype)
+        self.particle_dtype = particle_dtype
+        self.generator = torch.Generator().manual_seed(seed)
+        self.reset()
+
+    def _empty(self) -> PoSet:
+        return PoSet.empty(self.params.num_particles, self.motion.state_dim, self.dtype, self.particle_dtype)
+
+    def _predict_beliefs(self, dt: float) -> None:
+        self.pos.particles = self.motion.predict_particles(self.pos.particles, dt, self.generator)
+
+    def _legacy_messages(self, z: torch.Tensor) -> tuple[LegacyMessages, torch.Tensor]:
+        legacy = self.pos
+        self._predicted_estimate = mmse(legacy.particles, self.dtype)
+        messages = legacy_messages(legacy.particles, legacy.existence, z, self.params, self.measurement,
+                                   self._predicted_estimate[:, :4])
+        return messages, self._predicted_estimate
+
+    def _update_legacy(self, legacy: PoSet, messages: LegacyMessages, p_legacy: torch.Tensor) -> None:
+        existence, weights = posterior_weights(messages.log_shape, messages.pair_index, p_legacy,
+                                               messages.missed_detection_share, self.params.num_particles)
+        legacy.existence = existence
+        # A PO without gated pairs keeps equal weights, and systematic resampling of equal weights is the
+        # identity: only the POs with gated pairs are resampled (and their MMSE estimates recomputed).
+        estimate = self._predicted_estimate
+        touched = torch.unique(messages.pair_index[:, 0])
+        if len(touched):
+            # In place: the predicted particles are this step's own tensor (predict_particles returns a new one).
+            resampled = systematic_resample(legacy.particles[touched], weights[touched], self.generator)
+            legacy.particles[touched] = resampled
+            estimate = estimate.clone()
+            estimate[touched] = mmse(resampled, self.dtype)
+        legacy.estimate = estimate
+
+    def _new_pos(self, detections: ClassDetections, existence: torch.Tensor) -> PoSet:
+        born = sample_birth_particles(detections.z, self.params, self.motion, self.params.num_particles,
+                                      self.generator, self.particle_dtype)
+        return PoSet(particles=born, existence=existence,
+                     ids=torch.full((len(detections),), -1, dtype=torch.long), birth_box=detections.size.clone(),
+                     size=detections.size.clone(), height=detections.height.clone(), yaw=detections.yaw.clone(),
+                     score=detections.score.clone(), estimate=mmse(born, self.dtype))
 
 
 @dataclass
@@ -226,11 +302,13 @@ class MultiClassTracker:
     motion_model: str = "constant_acceleration"
     seed: int = 0
     dtype: torch.dtype = torch.float64
-    trackers: dict[str, ClassTracker] = field(init=False)
+    trackers: dict[str, BpClassTracker] = field(init=False)
 
     def __post_init__(self) -> None:
-        self.trackers = {name: ClassTracker(p, self.motion_model, seed=self.seed + k, dtype=self.dtype)
-                         for k, (name, p) in enumerate(self.params.items())}
+        self.trackers = {name: self._make(p, k) for k, (name, p) in enumerate(self.params.items())}
+
+    def _make(self, params: ClassParams, index: int) -> BpClassTracker:
+        return ClassTracker(params, self.motion_model, seed=self.seed + index, dtype=self.dtype)
 
     def reset(self) -> None:
         for tracker in self.trackers.values():
