@@ -2,6 +2,7 @@ defaults:
   - _self_
   - data: synthetic
   - tracker: particle
+  - model: null       # experiment=nebp_plus sets it; eval.py then needs ckpt_path
   - paths: default
   - hydra: default
   - experiment: null
@@ -12,4 +13,3 @@ ckpt_path: null      # a trained NEBP+ checkpoint (experiment=nebp_plus)
 progress: true
 torch_threads: 1   # torch intra-op threads; small tensor programs run fastest single-threaded
 verbose_devkit: false
-score_decimals: null # round scores before the devkit's threshold sweep (faster; may change metrics slightly)

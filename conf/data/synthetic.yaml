@@ -11,4 +11,9 @@ bev: synthetic          # synthetic | none | DIR of exported BEV maps (one <samp
 roi_half_width: 54.0
 window_length: 8        # frames per training window
 seed: ${seed}
-synthetic: {}           # SyntheticConfig fields, e.g. data.synthetic.num_val_scenes=2
+synthetic:               # SyntheticConfig fields (any of them may be set here); a new config is a new cached data set
+  seed: 0
+  num_train_scenes: 16
+  num_val_scenes: 4
+  scene_seconds: 20.0
+  objects_per_scene: 32.0

@@ -82,8 +82,7 @@ def track_and_evaluate(cfg: DictConfig, out_dir: Path, tracker: MultiClassTracke
     result_path = submission.write(out_dir / "tracking_results.json")
     write_json(out_dir / "tracking_stats.json", stats.as_dict())
     metrics = evaluate_tracking(result_path, source.dataroot, source.version, source.split, out_dir,
-                                verbose=bool(cfg.get("verbose_devkit", False)),
-                                score_decimals=cfg.get("score_decimals"))
+                                verbose=bool(cfg.get("verbose_devkit", False)))
     return metrics, stats.as_dict()
 
 

@@ -1,0 +1,167 @@
+"""The Gaussian belief backend (`tracker.backend: gaussian`): BP with closed-form messages.
+
+For the linear-Gaussian models of `bp.models` every belief is kept as one Gaussian per PO (mean m_i,
+covariance P_i) instead of particles. The messages of the particle tracker then have closed forms:
+
+- prediction: m <- F m, P <- F P F^T + Q (the particle prediction in expectation);
+- beta (eq. DA_beta with q of eq. lik_legacy_PO): the integral of f(z_j | x) over the predicted belief is
+  the predicted measurement density N(z_j; H m_i, S_i), S_i = H P_i H^T + R, so
+  beta_i(j) = r_i p_d N(z_j; H m_i, S_i) / (mu_FA f_FA(z_j)) for the gated pairs (the same diagonal gate as
+  the particle tracker), beta_i(0) = r_i (1 - p_d) + 1 - r_i;
+- xi (eq. DA_xi): exactly as in the particle tracker (`new_po_messages`);
+- belief update: the belief of PO i is the mixture over its association a_i of the predicted Gaussian
+  (weight p(a_i = 0) s_i) and of the Kalman posteriors given z_j (weight p(a_i = j)); the existence is the
+  mixture's mass (as in `posterior_weights`) and the belief is its moment-matched Gaussian.
+
+Same `step / tracks / reset / detach` interface and the same enhancement hook as `ClassTracker`
+(`StepContext` with `legacy`, `predicted_estimate`, `detections`, `messages.beta`, `messages.pair_index`,
+`xi`, `pair_mask`); gradients flow from the enhanced messages to the updated existence. The moment matching
+uses the detached association probabilities, as the particle tracker's resampling does.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+
+from nebp_lightning.bp.messages import beta_from_likelihoods, gate_pairs, log_likelihood_ratio_constant
+from nebp_lightning.bp.models import MotionModel
+from nebp_lightning.bp.params import ClassParams
+from nebp_lightning.bp.tracker import BpClassTracker, MultiClassTracker, _PoFields
+from nebp_lightning.data.frames import ClassDetections
+
+
+@dataclass
+class GaussianPoSet(_PoFields):
+    """The POs of one class with Gaussian beliefs: mean [N, d], covariance [N, d, d]; the other fields as in
+    `PoSet` (existence, ids, birth_box, size, height, yaw, score, estimate = the mean after the update)."""
+
+    mean: torch.Tensor
+    covariance: torch.Tensor
+    existence: torch.Tensor
+    ids: torch.Tensor
+    birth_box: torch.Tensor
+    size: torch.Tensor
+    height: torch.Tensor
+    yaw: torch.Tensor
+    score: torch.Tensor
+    estimate: torch.Tensor
+
+    @staticmethod
+    def empty(state_dim: int, dtype: torch.dtype) -> "GaussianPoSet":
+        z = lambda *s: torch.zeros(*s, dtype=dtype)  # noqa: E731
+        return GaussianPoSet(z(0, state_dim), z(0, state_dim, state_dim), z(0), torch.zeros(0, dtype=torch.long),
+                             z(0, 3), z(0, 3), z(0), z(0), z(0), z(0, state_dim))
+
+
+@dataclass
+class GaussianMessages:
+    """beta [I, J+1] (row-normalised) and pair_index [K, 2] as in `LegacyMessages`, plus what the Kalman
+    update needs: missed_detection_share [I], residual [K, 4] z_j - H m_i, gain [I, d, 4] and the posterior
+    covariance [I, d, d] (the same for every measurement of a PO)."""
+
+    beta: torch.Tensor
+    pair_index: torch.Tensor
+    missed_detection_share: torch.Tensor
+    residual: torch.Tensor
+    gain: torch.Tensor
+    posterior_covariance: torch.Tensor
+
+
+class GaussianClassTracker(BpClassTracker):
+    """BP tracker for one class with Gaussian beliefs (see the module docstring). `seed` is accepted for
+    interface compatibility with `ClassTracker`; nothing is random."""
+
+    def __init__(self, params: ClassParams, motion_model: str | MotionModel = "constant_acceleration",
+                 seed: int = 0, dtype: torch.dtype = torch.float64) -> None:
+        super().__init__(params, motion_model, dtype)
+        d = self.motion.state_dim
+        self._h = self.measurement.matrix(d, dtype)
+        self._r = self.measurement.covariance(dtype)
+        self._transition: tuple[float, torch.Tensor, torch.Tensor] | None = None
+        self.reset()
+
+    def _empty(self) -> GaussianPoSet:
+        return GaussianPoSet.empty(self.motion.state_dim, self.dtype)
+
+    def _predict_beliefs(self, dt: float) -> None:
+        if self._transition is None or self._transition[0] != dt:
+            self._transition = (dt, self.motion.transition_matrix(dt, self.dtype),
+                                self.motion.noise_covariance(dt, self.dtype))
+        _, f, q = self._transition
+        pos = self.pos
+        pos.mean = pos.mean @ f.T
+        pos.covariance = f @ pos.covariance @ f.T + q
+
+    def _legacy_messages(self, z: torch.Tensor) -> tuple[GaussianMessages, torch.Tensor]:
+        params, legacy = self.params, self.pos
+        num_legacy, num_meas = len(legacy), z.shape[0]
+        predicted_mean = legacy.mean[:, :4]
+        predicted_cov = legacy.covariance[:, :4, :4]
+        if num_legacy and num_meas:
+            pair_index = gate_pairs(predicted_mean, torch.diagonal(predicted_cov, dim1=1, dim2=2), z,
+                                    self.measurement, params.gate_sigma)
+        else:
+            pair_index = torch.zeros(0, 2, dtype=torch.long)
+        pi, pj = pair_index[:, 0], pair_index[:, 1]
+        innovation_cov = predicted_cov + self._r  # S_i [I, 4, 4]
+        chol = torch.linalg.cholesky(innovation_cov)
+        residual = z[pj] - predicted_mean[pi]  # [K, 4]
+        whitened = torch.linalg.solve_triangular(chol[pi], residual[:, :, None], upper=False)[..., 0]
+        log_det_half = torch.log(torch.diagonal(chol, dim1=1, dim2=2)).sum(1)  # log |S_i|^(1/2)
+        log_density = -0.5 * (whitened**2).sum(1) - log_det_half[pi] - 2.0 * math.log(2.0 * math.pi)
+        log_mean_l = log_density + log_likelihood_ratio_constant(params)
+        beta, share = beta_from_likelihoods(legacy.existence, log_mean_l, pair_index, num_legacy, num_meas, params)
+        cross_cov = legacy.covariance[:, :, :4]  # P_i H^T [I, d, 4]
+        gain = torch.linalg.solve(innovation_cov, cross_cov.transpose(1, 2)).transpose(1, 2)  # P H^T S^-1 (S symmetric)
+        posterior_cov = legacy.covariance - gain @ cross_cov.transpose(1, 2)
+        messages = GaussianMessages(beta, pair_index, share, residual, gain, 0.5 * (posterior_cov + posterior_cov.mT))
+        return messages, legacy.mean
+
+    def _update_legacy(self, legacy: GaussianPoSet, messages: GaussianMessages, p_legacy: torch.Tensor) -> None:
+        num_legacy = len(legacy)
+        if num_legacy == 0:
+            return
+        pi, pj = messages.pair_index[:, 0], messages.pair_index[:, 1]
+        missed = p_legacy[:, 0] * messages.missed_detection_share
+        legacy.existence = missed + p_legacy[:, 1:].sum(1)
+        # Moment matching of the mixture {predicted: missed share} + {Kalman posterior given z_j: p(a_i = j)}.
+        w_missed = missed.detach()
+        w_pair = p_legacy[pi, pj + 1].detach()
+        total = w_missed.index_add(0, pi, w_pair).clamp_min(torch.finfo(self.dtype).tiny)
+        w_missed, w_pair = w_missed / total, w_pair / total[pi]
+        prior_mean, prior_cov = legacy.mean, legacy.covariance
+        pair_mean = prior_mean[pi] + (messages.gain[pi] @ messages.residual[:, :, None])[..., 0]  # [K, d]
+        mean = (w_missed[:, None] * prior_mean).index_add(0, pi, w_pair[:, None] * pair_mean)
+        dm0 = prior_mean - mean
+        dm = pair_mean - mean[pi]
+        cov = w_missed[:, None, None] * (prior_cov + dm0[:, :, None] * dm0[:, None, :])
+        cov = cov.index_add(0, pi, w_pair[:, None, None] * (messages.posterior_covariance[pi]
+                                                            + dm[:, :, None] * dm[:, None, :]))
+        legacy.mean, legacy.covariance = mean, 0.5 * (cov + cov.mT)
+        legacy.estimate = mean
+
+    def _new_pos(self, detections: ClassDetections, existence: torch.Tensor) -> GaussianPoSet:
+        """New POs with the Gaussian of f_u(x) f(z_j | x) that `sample_birth_particles` samples from."""
+        params, d, z = self.params, self.motion.state_dim, detections.z
+        prior_var, meas_var = params.birth_vel_std**2, params.meas_std_vel**2
+        mean = torch.zeros(len(detections), d, dtype=self.dtype)
+        mean[:, 0:2] = z[:, 0:2]
+        mean[:, 2:4] = prior_var / (prior_var + meas_var) * z[:, 2:4]
+        var = [params.meas_std_pos**2] * 2 + [prior_var * meas_var / (prior_var + meas_var)] * 2 \
+            + [params.birth_acc_std**2] * (d - 4)
+        cov = torch.diag(torch.tensor(var, dtype=self.dtype)).expand(len(detections), d, d).clone()
+        return GaussianPoSet(mean=mean, covariance=cov, existence=existence,
+                             ids=torch.full((len(detections),), -1, dtype=torch.long),
+                             birth_box=detections.size.clone(), size=detections.size.clone(),
+                             height=detections.height.clone(), yaw=detections.yaw.clone(),
+                             score=detections.score.clone(), estimate=mean.clone())
+
+
+class GaussianMultiClassTracker(MultiClassTracker):
+    """One `GaussianClassTracker` per class; the interface of `MultiClassTracker`."""
+
+    def _make(self, params: ClassParams, index: int) -> GaussianClassTracker:
+        return GaussianClassTracker(params, self.motion_model, seed=self.seed + index, dtype=self.dtype)

@@ -1,0 +1,128 @@
+"""NEBP+ training end to end on a tiny generated data set: fast_dev_run, gradients through the unrolled data
+association, train -> checkpoint -> eval.py, resume, a two-value multirun and a 2-process DDP run."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+
+from nebp_lightning.cli import make_datamodule, run_train, to_plain
+
+ROOT = Path(__file__).resolve().parents[1]
+TINY = [
+    "data.synthetic.num_train_scenes=2", "data.synthetic.num_val_scenes=1", "data.synthetic.scene_seconds=6",
+    "data.synthetic.objects_per_scene=12", "data.window_length=4", "tracker.params.num_particles=100",
+    "trainer.max_epochs=1", "progress=false", "trainer.enable_progress_bar=false",
+]
+
+
+@pytest.fixture(scope="module")
+def cache(tmp_path_factory):
+    path = tmp_path_factory.mktemp("synthetic-cache")
+    old = os.environ.get("NEBP_DATA_CACHE")
+    os.environ["NEBP_DATA_CACHE"] = str(path)
+    yield path
+    if old is None:
+        os.environ.pop("NEBP_DATA_CACHE")
+    else:
+        os.environ["NEBP_DATA_CACHE"] = old
+
+
+def compose_train(overrides, out_dir):
+    with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
+        return compose("train", overrides=[*TINY, f"paths.output_dir={out_dir}", f"paths.root_dir={ROOT}",
+                                           *overrides])
+
+
+def run_cli(script, args, cache, timeout=600):
+    env = {**os.environ, "NEBP_DATA_CACHE": str(cache), "MPLBACKEND": "Agg"}
+    proc = subprocess.run([sys.executable, str(ROOT / script), *args], cwd=ROOT, env=env, capture_output=True,
+                          text=True, timeout=timeout)
+    assert proc.returncode == 0, f"{script} {args} failed:\n{proc.stdout[-3000:]}\n{proc.stderr[-5000:]}"
+    return proc
+
+
+def test_fast_dev_run_trains_and_validates(cache, tmp_path):
+    cfg = compose_train(["experiment=nebp_plus", "debug=fdr"], tmp_path)
+    metrics = run_train(cfg, tmp_path)
+    assert 0.0 <= metrics["amota"] <= 1.0
+
+
+def test_gradients_reach_every_network_parameter_through_the_unrolled_association(cache, tmp_path):
+    import hydra
+
+    cfg = compose_train(["experiment=nebp_plus"], tmp_path)
+    datamodule = make_datamodule(cfg)
+    datamodule.setup("fit")
+    module = hydra.utils.instantiate(cfg.model, tracker=to_plain(cfg.tracker), class_params={},
+                                     bev_available=True, init_bias={"affinity": 0.5, "false_alarm": 0.0})
+    from nebp_lightning.lit.enhancer import make_bev_source
+
+    module.bev = make_bev_source(datamodule.bev, datamodule.dataroot)
+    window = next(iter(datamodule.train_dataloader()))
+    module.unroll(window)
+    # The existence probabilities after the window depend on the networks only through the enhanced
+    # messages and the data-association iterations of every frame.
+    existence = sum(t.pos.existence.sum() for t in module.tracker.trackers.values())
+    module.zero_grad()
+    existence.backward()
+    for name, parameter in module.named_parameters():
+        assert parameter.grad is not None, f"{name}: no gradient"
+        assert torch.isfinite(parameter.grad).all(), f"{name}: non-finite gradient"
+        assert parameter.grad.abs().sum() > 0, f"{name}: zero gradient"
+
+
+def test_train_checkpoint_eval_and_resume(cache, tmp_path):
+    out = tmp_path / "train"
+    run_cli("train.py", ["experiment=nebp_plus", *TINY, f"hydra.run.dir={out}"], cache)
+    for name in ("tracking_results.json", "metrics_summary.json", "class_params.yaml"):
+        assert (out / name).is_file(), name
+    assert list((out / "tensorboard").glob("events.out.tfevents.*"))
+    summary = json.loads((out / "metrics_summary.json").read_text())
+    assert 0.0 <= summary["amota"] <= 1.0
+    last = out / "checkpoints" / "last.ckpt"
+    assert last.is_file()
+
+    evaluated = tmp_path / "eval"
+    run_cli("eval.py", ["experiment=nebp_plus", f"ckpt_path={last}", *TINY[:4], "progress=false",
+                        f"hydra.run.dir={evaluated}"], cache)
+    for name in ("tracking_results.json", "metrics_summary.json", "tracking_stats.json"):
+        assert (evaluated / name).is_file(), name
+    stats = json.loads((evaluated / "tracking_stats.json").read_text())
+    assert stats["frames"] == 12 and stats["frames_per_second"] > 0
+
+    resumed = tmp_path / "resumed"
+    run_cli("train.py", ["experiment=nebp_plus", *TINY, "trainer.max_epochs=2", f"ckpt_path={last}",
+                         f"hydra.run.dir={resumed}"], cache)
+    state = torch.load(resumed / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=False)
+    first = torch.load(last, map_location="cpu", weights_only=False)
+    assert state["epoch"] == 1 and state["global_step"] == 2 * first["global_step"]
+
+
+def test_multirun_over_two_loss_weights(cache, tmp_path):
+    sweep = tmp_path / "sweep"
+    run_cli("train.py", ["-m", "experiment=nebp_plus", "model.loss.u=0.1,1.0", *TINY, "final_validation=false",
+                         f"hydra.sweep.dir={sweep}"], cache)
+    runs = sorted(p for p in sweep.iterdir() if p.is_dir() and p.name.isdigit())
+    assert [p.name for p in runs] == ["0", "1"]
+    for run, u in zip(runs, (0.1, 1.0)):
+        overrides = (run / ".hydra" / "overrides.yaml").read_text()
+        assert f"model.loss.u={u}" in overrides
+        assert list((run / "tensorboard").glob("events.out.tfevents.*"))
+        assert list((run / "val").glob("epoch_*/metrics_summary.json"))
+
+
+@pytest.mark.slow
+def test_ddp_two_processes(cache, tmp_path):
+    out = tmp_path / "ddp"
+    run_cli("train.py", ["experiment=nebp_plus", *TINY, "trainer=ddp", f"hydra.run.dir={out}"], cache)
+    summary = json.loads((out / "metrics_summary.json").read_text())
+    assert 0.0 <= summary["amota"] <= 1.0
+    submission = json.loads((out / "tracking_results.json").read_text())
+    # Both ranks' tracks of the single validation scene are gathered into one submission.
+    assert sum(len(v) for v in submission["results"].values()) > 0
