@@ -120,9 +120,14 @@ def test_multirun_over_two_loss_weights(cache, tmp_path):
 @pytest.mark.slow
 def test_ddp_two_processes(cache, tmp_path):
     out = tmp_path / "ddp"
-    run_cli("train.py", ["experiment=nebp_plus", *TINY, "trainer=ddp", f"hydra.run.dir={out}"], cache)
+    run_cli("train.py", ["experiment=nebp_plus", *TINY, "data.synthetic.num_val_scenes=2", "trainer=ddp",
+                         f"hydra.run.dir={out}"], cache)
     summary = json.loads((out / "metrics_summary.json").read_text())
     assert 0.0 <= summary["amota"] <= 1.0
     submission = json.loads((out / "tracking_results.json").read_text())
-    # Both ranks' tracks of the single validation scene are gathered into one submission.
-    assert sum(len(v) for v in submission["results"].values()) > 0
+    # Each rank tracks one of the two validation scenes; both ranks' boxes are gathered into one submission.
+    scene_of = {}
+    for token, boxes in submission["results"].items():
+        for box in boxes:
+            scene_of.setdefault(box["tracking_id"].split("-")[0], set()).add(token)
+    assert len(scene_of) == 2, sorted(scene_of)

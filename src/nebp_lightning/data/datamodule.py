@@ -247,6 +247,10 @@ class SceneWindowDataModule(LightningDataModule):
 
     def val_dataloader(self) -> DataLoader:
         rank, world_size = self._rank_and_world_size() if self.shard_val else (0, 1)
+        if world_size > len(self.val_source.scene_tokens):
+            raise ValueError(f"validation split {self.split!r} has {len(self.val_source.scene_tokens)} scene(s) "
+                             f"for {world_size} DDP ranks: each rank validates whole scenes, so give at least "
+                             f"{world_size} scenes (or data.shard_val=false)")
         dataset = SceneWindowDataset(self.val_source, None, self.seed, rank, world_size, shuffle=False,
                                      equalize=False)
         return self._loader(dataset)
