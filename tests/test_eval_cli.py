@@ -1,0 +1,81 @@
+"""eval.py as users run it: the BP tracker on a small generated data set, and clear errors on bad configs."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from hydra import compose, initialize_config_dir
+
+from nebp_lightning.cli import run_eval
+from nebp_lightning.nn.nebp_plus import TABLE_II_ROWS
+
+ROOT = Path(__file__).resolve().parents[1]
+SMALL_DATA = ["data.synthetic.num_train_scenes=2", "data.synthetic.num_val_scenes=1",
+              "data.synthetic.scene_seconds=8", "data.synthetic.objects_per_scene=16"]
+
+
+def compose_eval(overrides, out_dir):
+    with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
+        return compose("eval", overrides=[f"paths.output_dir={out_dir}", f"paths.root_dir={ROOT}", *overrides])
+
+
+def test_eval_bp_writes_the_three_files_and_a_plausible_amota(tmp_path):
+    out = tmp_path / "run"
+    env = {**os.environ, "NEBP_DATA_CACHE": str(tmp_path / "cache"), "MPLBACKEND": "Agg"}
+    proc = subprocess.run([sys.executable, str(ROOT / "eval.py"), "experiment=bp", *SMALL_DATA,
+                           "tracker.params.num_particles=200", "progress=false", f"hydra.run.dir={out}"],
+                          cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    assert "amota" in proc.stdout and "frames/s" in proc.stdout
+    submission = json.loads((out / "tracking_results.json").read_text())
+    assert len(submission["results"]) == 16  # every sample token of the 8 s validation scene at 2 Hz
+    summary = json.loads((out / "metrics_summary.json").read_text())
+    assert 0.5 < summary["amota"] <= 1.0, summary["amota"]  # BP on a near-model detector tracks well
+    stats = json.loads((out / "tracking_stats.json").read_text())
+    assert set(stats) == {"frames", "tracking_seconds", "frames_per_second", "peak_rss_mb"}
+    assert stats["frames"] == 16 and stats["frames_per_second"] > 0 and stats["peak_rss_mb"] > 0
+    assert (out / "class_params.yaml").is_file()  # estimated from the train split before tracking
+
+
+def test_nuscenes_data_without_paths_is_a_clear_error(tmp_path):
+    cfg = compose_eval(["experiment=bp", "data=nuscenes"], tmp_path)
+    with pytest.raises(ValueError, match=r"data=nuscenes needs .*data.dataroot.*data.detections"):
+        run_eval(cfg, tmp_path)
+
+
+def test_nuscenes_data_root_that_does_not_exist(tmp_path):
+    cfg = compose_eval(["experiment=bp", "data=nuscenes", f"data.dataroot={tmp_path / 'nope'}",
+                        "data.version=v1.0-mini", "data.split=mini_val", f"data.detections={tmp_path / 'd.json'}"],
+                       tmp_path)
+    with pytest.raises(FileNotFoundError, match="does not exist"):
+        run_eval(cfg, tmp_path)
+
+
+def test_a_trained_experiment_needs_a_checkpoint(tmp_path):
+    cfg = compose_eval(["experiment=nebp_plus"], tmp_path)
+    with pytest.raises(ValueError, match="needs ckpt_path"):
+        run_eval(cfg, tmp_path)
+
+
+def test_unknown_tracker_parameter_names_the_key(tmp_path):
+    cfg = compose_eval(["experiment=bp", "+tracker.classes.car.detection_probability=0.5", *SMALL_DATA,
+                        "tracker.estimate=false"], tmp_path)
+    os.environ["NEBP_DATA_CACHE"] = str(tmp_path / "cache")
+    try:
+        with pytest.raises(ValueError, match="unknown tracker parameter.*detection_probability"):
+            run_eval(cfg, tmp_path)
+    finally:
+        os.environ.pop("NEBP_DATA_CACHE")
+
+
+@pytest.mark.parametrize("row", sorted(set(TABLE_II_ROWS) - {"bp"}))
+def test_every_table_ii_row_is_an_experiment(row, tmp_path):
+    name = "nebp_plus" if row == "nebp_plus" else f"ablation_{row}"
+    with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
+        cfg = compose("train", overrides=[f"experiment={name}", f"paths.output_dir={tmp_path}",
+                                          f"paths.root_dir={ROOT}"])
+    for switch, value in TABLE_II_ROWS[row].items():
+        assert cfg.model.networks[switch] == value, (name, switch)
