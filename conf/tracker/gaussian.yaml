@@ -1,0 +1,27 @@
+# The Gaussian-belief BP tracker (bp/gaussian.py): closed-form messages for the linear-Gaussian models, one
+# mean and covariance per PO (num_particles is ignored). `params` holds ClassParams defaults for every class;
+# `classes.<name>` overrides them per class; parameters estimated from data.train_split sit in between.
+backend: gaussian
+motion_model: constant_acceleration   # or constant_velocity
+submit_threshold: 0.01                # POs with existence >= this are submitted (scored by existence and detection)
+params_file: null                     # a per-class parameter file (YAML/JSON) written by the estimator
+estimate: true                        # estimate per-class parameters from data.train_split when it is given
+params:
+  survival_prob: 0.999
+  detection_prob: 0.9
+  clutter_mean: 5.0
+  birth_mean: 0.01
+  meas_std_pos: 0.5
+  meas_std_vel: 1.0
+  driving_noise_std: 2.0
+  birth_vel_std: 5.0
+  birth_acc_std: 1.0
+  clutter_vel_max: 20.0
+  num_particles: 1000
+  num_iterations: 20
+  tolerance: 1.0e-7
+  prune_threshold: 1.0e-4
+  declare_threshold: 0.5
+  gate_sigma: 5.0
+  roi_half_width: ${data.roi_half_width}
+classes: {}

@@ -1,0 +1,97 @@
+"""The fast paths of the particle tracker against direct evaluations: the batched centred likelihood of the
+gated pairs, beta from it, and the counting form of systematic resampling."""
+
+import math
+
+import pytest
+import torch
+
+from nebp_lightning.bp import ClassParams
+from nebp_lightning.bp.messages import legacy_messages, log_clutter_density, pair_log_likelihood
+from nebp_lightning.bp.models import PositionVelocityMeasurement
+from nebp_lightning.bp.particles import systematic_resample
+
+D = torch.float64
+
+
+def cloud(seed: int, num_pos: int = 6, num_particles: int = 500, offset: float = 1500.0):
+    """Particles [I, P, 6] of POs spread over a few hundred metres far from the origin, and measurements
+    near some of them (plus far-away ones): every PO has 0, 1 or several measurements in its gate."""
+    g = torch.Generator().manual_seed(seed)
+    centres = offset + 30.0 * torch.randn(num_pos, 6, generator=g, dtype=D)
+    centres[:, 2:] = 3.0 * torch.randn(num_pos, 4, generator=g, dtype=D)
+    particles = centres[:, None, :] + torch.randn(num_pos, num_particles, 6, generator=g, dtype=D) * \
+        torch.tensor([0.8, 0.8, 1.0, 1.0, 0.5, 0.5], dtype=D)
+    picks = torch.tensor([0, 0, 0, 2, 3, 3], dtype=torch.long)
+    z = centres[picks, :4] + 0.7 * torch.randn(len(picks), 4, generator=g, dtype=D)
+    z = torch.cat([z, torch.tensor([[offset + 900.0, offset, 0.0, 0.0]], dtype=D)])
+    return particles, z
+
+
+def direct_log_likelihood(particles, z, pair_index, meas):
+    return meas.log_likelihood(z[pair_index[:, 1]][:, None, :], particles[pair_index[:, 0]][..., :4])
+
+
+@pytest.mark.parametrize("particle_dtype", [torch.float64, torch.float32])
+def test_batched_pair_likelihood_matches_direct_evaluation(particle_dtype):
+    meas = PositionVelocityMeasurement(0.4, 0.9)
+    particles, z = cloud(0)
+    particles = particles.to(particle_dtype)
+    predicted = particles[..., :4]
+    mean = predicted.mean(1)
+    # All pairs, gated or not (pair_index sorted by PO), including POs with several measurements.
+    pair_index = torch.cartesian_prod(torch.arange(particles.shape[0]), torch.arange(z.shape[0]))
+    near = (z[pair_index[:, 1], :2] - mean.double()[pair_index[:, 0], :2]).norm(dim=1) < 10.0
+    pair_index = pair_index[near]
+    assert pair_index[:, 0].unique(return_counts=True)[1].max() >= 3
+    fast = pair_log_likelihood(predicted - mean[:, None, :], mean.double(), z, pair_index, meas)
+    direct = direct_log_likelihood(particles.double(), z, pair_index, meas)
+    assert fast.dtype == D and fast.shape == direct.shape
+    # log-space error below 1e-5 = likelihood ratios equal to 1e-5 relative.
+    assert (fast - direct).abs().max() < (1e-9 if particle_dtype == D else 1e-5)
+
+
+def test_beta_equals_the_dense_monte_carlo_average():
+    params = ClassParams(gate_sigma=4.0, detection_prob=0.8, clutter_mean=2.0)
+    meas = PositionVelocityMeasurement(params.meas_std_pos, params.meas_std_vel)
+    particles, z = cloud(1)
+    r = torch.tensor([0.9, 0.5, 0.99, 0.2, 0.7, 0.05], dtype=D)
+    messages = legacy_messages(particles.float(), r, z, params, meas)
+    # Dense, independent: l_ij^(p) = p_d f(z_j | x^(p)) / (mu_FA f_FA) for every pair, in float64.
+    lik = torch.exp(meas.log_likelihood(z[None, :, None, :], particles.double()[:, None, :, :4]))  # [I, J, P]
+    ratio = params.detection_prob * lik.mean(2) / (params.clutter_mean * math.exp(log_clutter_density(params)))
+    gated = torch.zeros_like(ratio, dtype=torch.bool)
+    gated[messages.pair_index[:, 0], messages.pair_index[:, 1]] = True
+    dense = torch.cat([(r * (1 - params.detection_prob) + 1 - r)[:, None], r[:, None] * ratio * gated], 1)
+    dense = dense / dense.sum(1, keepdim=True)
+    torch.testing.assert_close(messages.beta, dense, rtol=1e-5, atol=1e-12)
+    # The gate drops only pairs whose likelihood is negligible, and keeps the near ones.
+    assert float((ratio * ~gated).max()) < 1e-6 * float(ratio.max())
+    assert int(gated.sum()) >= 6
+    # log_shape is the particle re-weighting of each pair: mean_p exp(log_shape) = 1.
+    torch.testing.assert_close(messages.log_shape.exp().mean(1), torch.ones(len(messages.pair_index), dtype=D))
+
+
+def searchsorted_resample(particles, weights, generator):
+    """The textbook form: positions (m + u) / P, first particle whose cumulative weight reaches them."""
+    num, num_particles = weights.shape
+    cdf = torch.cumsum(weights.double(), 1)
+    cdf = cdf / cdf[:, -1:]
+    u = torch.rand(num, 1, dtype=D, generator=generator)
+    positions = (torch.arange(num_particles, dtype=D)[None, :] + u) / num_particles
+    index = torch.searchsorted(cdf, positions).clamp_max(num_particles - 1)
+    return torch.gather(particles, 1, index[..., None].expand(-1, -1, particles.shape[-1]))
+
+
+def test_counting_systematic_resampling_equals_searchsorted():
+    g = torch.Generator().manual_seed(5)
+    particles = torch.randn(4, 300, 3, generator=g, dtype=D)
+    weights = torch.rand(4, 300, generator=g, dtype=D) ** 6
+    weights[1, 100:] = 0.0  # zero weights are never copied
+    weights[2] = 1.0  # equal weights: the identity
+    weights = weights / weights.sum(1, keepdim=True)
+    got = systematic_resample(particles, weights, torch.Generator().manual_seed(9))
+    want = searchsorted_resample(particles, weights, torch.Generator().manual_seed(9))
+    torch.testing.assert_close(got, want, rtol=0, atol=0)
+    torch.testing.assert_close(got[2], particles[2], rtol=0, atol=0)
+    assert got.shape == particles.shape and not got.requires_grad
