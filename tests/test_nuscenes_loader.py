@@ -14,7 +14,9 @@ from nebp_lightning.data.nuscenes import NuScenesFormatError, NuScenesSource
 from nebp_lightning.data.synthetic import TRAIN_SPLIT, VAL_SPLIT, SyntheticConfig, detections_path, ensure_dataset
 
 # Shared by test_estimate.py and test_datamodule.py (same config and path: generated once per session).
-SMALL = SyntheticConfig(num_train_scenes=6, num_val_scenes=2, scene_seconds=20.0)
+# Outliers and phantoms off: the estimator test compares with the base detector model's formulas.
+SMALL = SyntheticConfig(num_train_scenes=6, num_val_scenes=2, scene_seconds=20.0, outlier_prob=0.0,
+                        phantoms_per_scene=0.0)
 
 
 @pytest.fixture(scope="session")

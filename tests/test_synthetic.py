@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from nuscenes import NuScenes
 from scipy.optimize import linear_sum_assignment
 
 import nebp_lightning.data.synthetic as synthetic
@@ -15,7 +16,10 @@ from nebp_lightning.data.synthetic import (TRAIN_SPLIT, VAL_SPLIT, SyntheticConf
                                            detections_path, ensure_dataset, generate)
 from nebp_lightning.data.synthetic.detector import correct_class_detection_prob, pos_noise_std, vel_noise_std
 
-SMALL = SyntheticConfig(seed=7, num_train_scenes=3, num_val_scenes=1, scene_seconds=10.0)
+# The base detector model (no outliers, no phantoms) is what the statistical checks below compare with;
+# outliers and phantoms have tests of their own.
+SMALL = SyntheticConfig(seed=7, num_train_scenes=3, num_val_scenes=1, scene_seconds=10.0, outlier_prob=0.0,
+                        phantoms_per_scene=0.0)
 TINY = SyntheticConfig(seed=1, num_train_scenes=1, num_val_scenes=1, scene_seconds=3.0)
 
 
@@ -300,3 +304,64 @@ def test_tracking_eval_runs_on_the_val_split(root, nusc, tmp_path):
                            output_dir=str(tmp_path / "eval"), nusc_version=SMALL.version,
                            nusc_dataroot=str(root), verbose=False).main(render_curves=False)
     assert 0.9 < summary["amota"] <= 1.0
+
+
+def _unmatched_per_frame(root, config):
+    nusc = NuScenes(config.version, str(root), verbose=False)
+    results = json.loads(detections_path(root, TRAIN_SPLIT).read_text())["results"]
+    out = []
+    for sample in sorted(nusc.sample, key=lambda s: (s["scene_token"], s["timestamp"])):
+        anns = [nusc.get("sample_annotation", t) for t in sample["anns"]]
+        gt = np.array([a["translation"][:2] for a in anns]).reshape(-1, 2)
+        dets = [d for d in results[sample["token"]] if d["detection_name"] == "car"]
+        xy = np.array([d["translation"][:2] for d in dets]).reshape(-1, 2)
+        far = np.linalg.norm(xy[:, None] - gt[None], axis=2).min(1) > 3.0 if len(gt) else np.ones(len(xy), bool)
+        out.append((sample["scene_token"], xy[far]))
+    return out
+
+
+def test_phantoms_are_persistent_false_detections(tmp_path):
+    """Phantoms recur at the same place frame after frame; uniform clutter does not."""
+    base = dict(seed=3, num_train_scenes=2, num_val_scenes=0, scene_seconds=10.0, outlier_prob=0.0,
+                class_mix={c: (1.0 if c == "car" else 0.0) for c in SyntheticConfig().class_mix},
+                clutter_mean={c: 0.0 for c in SyntheticConfig().clutter_mean}, duplicate_prob=0.0,
+                class_confusion_prob=0.0)
+    phantom_cfg = SyntheticConfig(**base, phantoms_per_scene=6.0, phantom_frames_min=15, phantom_frames_max=20)
+    frames = _unmatched_per_frame(generate(tmp_path / "phantoms", phantom_cfg), phantom_cfg)
+    recurring = total = 0
+    for (scene_a, prev), (scene_b, cur) in zip(frames, frames[1:]):
+        if scene_a != scene_b or not len(cur):
+            continue
+        total += len(cur)
+        if len(prev):
+            recurring += int((np.linalg.norm(cur[:, None] - prev[None], axis=2).min(1) < 2.0).sum())
+    assert total > 20 and recurring / total > 0.5, (recurring, total)
+
+    clutter_cfg = SyntheticConfig(**{**base, "clutter_mean": {c: (3.0 if c == "car" else 0.0) for c in base["clutter_mean"]}},
+                                  phantoms_per_scene=0.0)
+    frames = _unmatched_per_frame(generate(tmp_path / "clutter", clutter_cfg), clutter_cfg)
+    recurring = total = 0
+    for (scene_a, prev), (scene_b, cur) in zip(frames, frames[1:]):
+        if scene_a == scene_b and len(cur) and len(prev):
+            total += len(cur)
+            recurring += int((np.linalg.norm(cur[:, None] - prev[None], axis=2).min(1) < 2.0).sum())
+    assert total > 20 and recurring / total < 0.1, (recurring, total)
+
+
+def test_outliers_give_the_position_error_a_heavy_tail(tmp_path):
+    cfg = SyntheticConfig(seed=5, num_train_scenes=2, num_val_scenes=0, scene_seconds=10.0, outlier_prob=0.3,
+                          outlier_std=2.0, phantoms_per_scene=0.0, duplicate_prob=0.0,
+                          clutter_mean={c: 0.0 for c in SyntheticConfig().clutter_mean})
+    root = generate(tmp_path / "outliers", cfg)
+    nusc = NuScenes(cfg.version, str(root), verbose=False)
+    results = json.loads(detections_path(root, TRAIN_SPLIT).read_text())["results"]
+    errors = []
+    for sample in nusc.sample:
+        gt = np.array([nusc.get("sample_annotation", t)["translation"][:2] for t in sample["anns"]]).reshape(-1, 2)
+        for det in results[sample["token"]]:
+            if len(gt) and det["detection_name"] in TRACKING_CLASSES:
+                errors.append(np.linalg.norm(gt - np.array(det["translation"][:2]), axis=1).min())
+    errors = np.array(errors)
+    # Without outliers the error is below 1 m for nearly all detections (noise std <= 0.5 m in the ROI); with
+    # them, 0.3 * P(Rayleigh(2 m) > 1 m) = 0.3 * 0.88 = 0.26 of the detections are farther.
+    assert 0.18 < (errors > 1.0).mean() < 0.34

@@ -32,8 +32,12 @@ class SyntheticConfig:
 
     Detector (see detector.py for the exact model): detection_prob_near, detection_prob_class,
     detection_prob_per_m, occluded_detection_prob, class_confusion_prob; pos/vel noise std at 0 m and its
-    growth per metre; size_noise_rel, yaw_noise_std, yaw_flip_prob; clutter_mean (false alarms per frame in
-    the ROI, per class), false_alarm_vel_std; duplicate_prob, duplicate_offset_std; score Beta parameters;
+    growth per metre; size_noise_rel, yaw_noise_std, yaw_flip_prob; outlier_prob, outlier_std (a share of
+    true detections is displaced by extra N(0, outlier_std^2) per axis: heavier tails than BP's Gaussian);
+    clutter_mean (false alarms per frame in the ROI, per class), false_alarm_vel_std; duplicate_prob,
+    duplicate_offset_std; phantoms_per_scene (Poisson mean of persistent false objects of a scene, each
+    reported with phantom_detection_prob for phantom_frames_min..max consecutive frames: what a LiDAR detector
+    does with a bush or a reflection); score Beta parameters;
     non_tracking_per_frame (barrier / traffic_cone boxes the loader must ignore); roi_half_width (m).
 
     BEV: bev_patch_size cells of bev_resolution m; signature_drift_per_s (rad/s the appearance signature
@@ -78,6 +82,12 @@ class SyntheticConfig:
     false_alarm_vel_std: float = 1.5
     duplicate_prob: float = 0.05
     duplicate_offset_std: float = 1.0
+    outlier_prob: float = 0.08
+    outlier_std: float = 1.2
+    phantoms_per_scene: float = 8.0
+    phantom_detection_prob: float = 0.75
+    phantom_frames_min: int = 6
+    phantom_frames_max: int = 30
     score_true_a: float = 4.0
     score_true_b: float = 2.0
     score_false_a: float = 2.0
@@ -103,7 +113,8 @@ class SyntheticConfig:
             object.__setattr__(self, name, dict(sorted(values.items())))
         if sum(self.class_mix.values()) <= 0:
             raise ValueError("SyntheticConfig.class_mix must have a positive entry")
-        for name in ("num_train_scenes", "num_val_scenes", "bev_patch_size", "seed"):
+        for name in ("num_train_scenes", "num_val_scenes", "bev_patch_size", "seed", "phantom_frames_min",
+                     "phantom_frames_max"):
             value = getattr(self, name)
             if isinstance(value, bool) or int(value) != value or value < 0:
                 raise ValueError(f"SyntheticConfig.{name} must be a non-negative integer, got {value!r}")
@@ -113,8 +124,15 @@ class SyntheticConfig:
         for name in ("scene_seconds", "keyframe_hz", "roi_half_width", "annotation_range", "bev_resolution"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"SyntheticConfig.{name} must be positive, got {getattr(self, name)!r}")
+        if self.phantom_frames_min < 1 or self.phantom_frames_max < self.phantom_frames_min:
+            raise ValueError(f"SyntheticConfig: need 1 <= phantom_frames_min <= phantom_frames_max, got "
+                             f"{self.phantom_frames_min}, {self.phantom_frames_max}")
+        for name in ("outlier_std", "phantoms_per_scene"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"SyntheticConfig.{name} must be non-negative, got {getattr(self, name)!r}")
         for name in ("detection_prob_near", "occluded_detection_prob", "class_confusion_prob", "yaw_flip_prob",
-                     "duplicate_prob", "parked_fraction", "stop_go_fraction"):
+                     "duplicate_prob", "parked_fraction", "stop_go_fraction", "outlier_prob",
+                     "phantom_detection_prob"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"SyntheticConfig.{name} must lie in [0, 1], got {getattr(self, name)!r}")
         if self.num_frames < 2:

@@ -14,6 +14,12 @@ side roi_half_width around the ego position; all knobs are SyntheticConfig field
   vel_noise_std_near + vel_noise_std_per_m * d (the velocity is the true instantaneous velocity plus noise);
   each of w, l, h is multiplied by exp(N(0, size_noise_rel^2)); yaw += N(0, yaw_noise_std^2), and turns by
   pi with probability yaw_flip_prob.
+- Outliers: with probability outlier_prob a true detection's x, y get extra N(0, outlier_std^2) noise
+  (a heavier tail than a Gaussian likelihood models).
+- Phantoms: Poisson(phantoms_per_scene) persistent false objects per scene, class by class_mix, placed
+  around the ego path, static or slow (velocity N(0, 0.3^2)), alive for phantom_frames_min..max consecutive
+  frames, each frame reported with probability phantom_detection_prob with the noise of a true detection,
+  a false-alarm score and weak, inconsistent BEV evidence (a fresh signature every frame).
 - Scores: true detections Beta(score_true_a, score_true_b), false alarms and duplicates
   Beta(score_false_a, score_false_b) (overlapping distributions).
 - A detected object yields in addition, with probability duplicate_prob, a duplicate / ghost of the same
@@ -113,6 +119,36 @@ def _box(xy, z, size, yaw, vel, name, score, attribute) -> dict:
     }
 
 
+@dataclass
+class Phantom:
+    """A persistent false object: reported in frames start..stop-1 (see the module docstring)."""
+
+    cls: str
+    xy: np.ndarray
+    velocity: np.ndarray
+    size: np.ndarray
+    yaw: float
+    start: int
+    stop: int
+
+
+def _phantoms(world: SceneWorld, config: SyntheticConfig, rng: np.random.Generator) -> list[Phantom]:
+    num_frames = len(world.times)
+    classes = list(config.class_mix)
+    mix = np.array([config.class_mix[c] for c in classes], dtype=float)
+    out = []
+    for _ in range(rng.poisson(config.phantoms_per_scene)):
+        cls = str(rng.choice(classes, p=mix / mix.sum()))
+        start = int(rng.integers(0, num_frames))
+        length = int(rng.integers(config.phantom_frames_min, config.phantom_frames_max + 1))
+        xy = world.ego_xy[start] + rng.uniform(-0.8, 0.8, size=2) * config.roi_half_width
+        velocity = rng.normal(0.0, 0.3, size=2) if rng.random() < 0.5 else np.zeros(2)
+        size = np.array(CLASS_MOTION[cls].size) * np.exp(rng.normal(0.0, 0.1, size=3))
+        out.append(Phantom(cls, xy, velocity, size, float(rng.uniform(-np.pi, np.pi)), start,
+                           min(num_frames, start + length)))
+    return out
+
+
 def simulate_detections(world: SceneWorld, lidar_pts: np.ndarray, instance_ids: np.ndarray,
                         config: SyntheticConfig, rng: np.random.Generator) -> tuple[list[list[dict]], list[Emitters]]:
     """Detections (official result-box dicts without sample_token) and BEV emitters of every key frame.
@@ -124,6 +160,7 @@ def simulate_detections(world: SceneWorld, lidar_pts: np.ndarray, instance_ids: 
     distance = world.distance
     frames: list[list[dict]] = []
     emitters: list[Emitters] = []
+    phantoms = _phantoms(world, config, rng)
     for k in range(len(world.times)):
         ego = world.ego_xy[k]
         boxes: list[dict] = []
@@ -145,6 +182,8 @@ def simulate_detections(world: SceneWorld, lidar_pts: np.ndarray, instance_ids: 
                 name = str(rng.choice(CONFUSABLE[cls]))
             s_p, s_v = pos_noise_std(config, d), vel_noise_std(config, d)
             xy = world.xy[k, o] + rng.normal(0.0, s_p, size=2)
+            if rng.random() < config.outlier_prob:
+                xy = xy + rng.normal(0.0, config.outlier_std, size=2)
             z = world.size[o, 2] / 2 + rng.normal(0.0, s_p / 2)
             vel = world.velocity[k, o] + rng.normal(0.0, s_v, size=2)
             size = world.size[o] * np.exp(rng.normal(0.0, config.size_noise_rel, size=3))
@@ -172,6 +211,22 @@ def simulate_detections(world: SceneWorld, lidar_pts: np.ndarray, instance_ids: 
                                   rng.beta(config.score_false_a, config.score_false_b),
                                   attribute_name(cls, float(np.linalg.norm(vel)), False)))
                 false_evidence(xy, yaw, size, cls)
+
+        for phantom in phantoms:
+            if not phantom.start <= k < phantom.stop or rng.random() >= config.phantom_detection_prob:
+                continue
+            true_xy = phantom.xy + phantom.velocity * (world.times[k] - world.times[phantom.start])
+            d = float(np.linalg.norm(true_xy - ego))
+            if np.any(np.abs(true_xy - ego) > roi):
+                continue
+            xy = true_xy + rng.normal(0.0, pos_noise_std(config, d), size=2)
+            vel = phantom.velocity + rng.normal(0.0, vel_noise_std(config, d), size=2)
+            size = phantom.size * np.exp(rng.normal(0.0, config.size_noise_rel, size=3))
+            yaw = phantom.yaw + rng.normal(0.0, config.yaw_noise_std)
+            boxes.append(_box(xy, size[2] / 2, size, yaw, vel, phantom.cls,
+                              rng.beta(config.score_false_a, config.score_false_b),
+                              attribute_name(phantom.cls, float(np.linalg.norm(vel)), False)))
+            false_evidence(xy, yaw, size, phantom.cls)
 
         for _ in range(rng.poisson(config.non_tracking_per_frame)):
             name = str(rng.choice(list(NON_TRACKING_SIZES)))
