@@ -19,6 +19,7 @@ from nebp_lightning.bp.models import PositionVelocityMeasurement
 from nebp_lightning.bp.params import ClassParams
 
 LOG_MAX = 700.0  # exp(700) is still finite in float64
+GATE_SAMPLES = 256  # particles per PO from which the gate's spread is estimated
 
 
 @dataclass
@@ -58,7 +59,7 @@ def gate_pairs(predicted_mean: torch.Tensor, predicted_var: torch.Tensor, z: tor
 
 
 def pair_log_likelihood(centred: torch.Tensor, centre: torch.Tensor, z: torch.Tensor, pair_index: torch.Tensor,
-                        meas: PositionVelocityMeasurement) -> torch.Tensor:
+                        meas: PositionVelocityMeasurement, rows: torch.Tensor | None = None) -> torch.Tensor:
     """log f(z_j | x_i^(p)) [K, P] (eq. lik_legacy_PO) of the gated pairs only, as one batched matrix product.
 
     The predicted measurements come centred on their PO's mean c_i: y = H x - c_i (small, so float32
@@ -68,6 +69,7 @@ def pair_log_likelihood(centred: torch.Tensor, centre: torch.Tensor, z: torch.Te
     so the pairs of PO i are one [P, 4] x [4, J_i] product: a batched `baddbmm` over the POs that have
     gated pairs, padded to the largest J_i (never POs x measurements x particles densely).
     centred: [I, P, 4] (any float dtype); centre: [I, 4] and z: [J, 4] in float64; pair_index sorted by PO.
+    rows: when given, `centred` holds only the POs `rows` (the sorted distinct POs of pair_index), in order.
     """
     num_pairs, num_particles = pair_index.shape[0], centred.shape[1]
     dtype = centred.dtype
@@ -77,7 +79,7 @@ def pair_log_likelihood(centred: torch.Tensor, centre: torch.Tensor, z: torch.Te
     pos, inverse, counts = torch.unique_consecutive(pi, return_inverse=True, return_counts=True)
     slot = torch.arange(num_pairs, device=z.device) - (torch.cumsum(counts, 0) - counts)[inverse]
     inv_std = 1.0 / meas.std(z.dtype).to(z.device)
-    y = centred[pos] * inv_std.to(dtype)  # [I', P, 4]
+    y = (centred if rows is not None else centred[pos]) * inv_std.to(dtype)  # [I', P, 4]
     d = torch.zeros(len(pos), int(counts.max()), 4, dtype=z.dtype, device=z.device)
     d[inverse, slot] = (z[pj] - centre[pi]) * inv_std
     cross = torch.baddbmm(-0.5 * (y * y).sum(-1, keepdim=True), y, d.to(dtype).transpose(1, 2))  # [I', P, Jmax]
@@ -102,12 +104,15 @@ def legacy_messages(
     num_meas = z.shape[0]
     if num_meas and num_legacy:
         predicted = particles[..., :4]
-        mean = predicted.mean(1) if predicted_mean is None else predicted_mean
-        centred = predicted - mean.to(predicted.dtype)[:, None, :]
-        var = (centred * centred).mean(1).to(z.dtype)
-        mean = mean.to(z.dtype)
+        mean = (predicted.mean(1) if predicted_mean is None else predicted_mean).to(z.dtype)
+        # The gate's spread from an evenly strided subset of GATE_SAMPLES particles (exchangeable after the
+        # prediction; striding spans every resampled ancestor): a 5-sigma gate moves by a few percent.
+        sub = predicted[:, :: max(1, num_particles // GATE_SAMPLES)] - mean.to(predicted.dtype)[:, None, :]
+        var = (sub * sub).mean(1).to(z.dtype)
         pair_index = gate_pairs(mean, var, z, meas, params.gate_sigma)
-        log_lik = pair_log_likelihood(centred, mean, z, pair_index, meas)
+        pos = torch.unique_consecutive(pair_index[:, 0])
+        log_lik = pair_log_likelihood(predicted[pos] - mean[pos].to(predicted.dtype)[:, None, :], mean, z,
+                                      pair_index, meas, pos)
     else:
         pair_index = torch.zeros(0, 2, dtype=torch.long, device=z.device)
         log_lik = torch.zeros(0, num_particles, dtype=z.dtype, device=z.device)

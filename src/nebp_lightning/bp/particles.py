@@ -33,7 +33,7 @@ def sample_birth_particles(z: torch.Tensor, params: ClassParams, motion: MotionM
     mean = torch.zeros(num_meas, 1, motion.state_dim, dtype=dtype, device=z.device)
     mean[:, 0, 0:2] = z[:, 0:2]
     mean[:, 0, 2:4] = gain * z[:, 2:4]
-    return noise.mul_(std).add_(mean)
+    return torch.addcmul(mean, noise, std, out=noise)
 
 
 def posterior_weights(log_shape: torch.Tensor, pair_index: torch.Tensor, p_legacy: torch.Tensor,

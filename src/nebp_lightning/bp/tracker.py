@@ -38,6 +38,20 @@ class _PoFields:
     def cat(cls, a, b):
         return cls(*(torch.cat([getattr(a, f), getattr(b, f)]) for f in a.__dataclass_fields__))
 
+    def select_cat(self, keep: torch.Tensor, new):
+        """self.select(keep) followed by cat with new, copying every field once (particles are large)."""
+        out = []
+        for f in self.__dataclass_fields__:
+            a, b = getattr(self, f), getattr(new, f)
+            if a.requires_grad or b.requires_grad:
+                out.append(torch.cat([a[keep], b]))
+                continue
+            value = a.new_empty((len(keep) + b.shape[0], *a.shape[1:]))
+            torch.index_select(a, 0, keep, out=value[: len(keep)])
+            value[len(keep):] = b
+            out.append(value)
+        return type(self)(*out)
+
 
 @dataclass
 class PoSet(_PoFields):
@@ -194,15 +208,15 @@ class BpClassTracker:
                     mask = updated.view(-1, *([1] * (value.dim() - 1)))
                     setattr(legacy, name, torch.where(mask, value, current))
         keep = torch.nonzero(legacy.existence.detach() >= params.prune_threshold).squeeze(1)
-        legacy = legacy if len(keep) == len(legacy) else legacy.select(keep)
 
         # New POs (one per measurement): r_j = p(b_j = 0) (xi_j - 1) / xi_j, i.e. C_j / (1 + C_j + sum_i mu_ij).
         # Pruned before their beliefs are drawn: a PO below T_pru never gets particles.
         existence = p_new * (xi - 1.0) / xi
         born = torch.nonzero(existence.detach() >= params.prune_threshold).squeeze(1)
         if len(born):
-            new = self._new_pos(detections.select(born), existence[born])
-            legacy = type(legacy).cat(legacy, new)
+            legacy = legacy.select_cat(keep, self._new_pos(detections.select(born), existence[born]))
+        elif len(keep) < len(legacy):
+            legacy = legacy.select(keep)
         unnamed = legacy.ids < 0
         count = int(unnamed.sum())
         if count:
