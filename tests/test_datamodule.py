@@ -116,7 +116,7 @@ def test_hydra_data_node_as_keywords(synthetic_root):
 
 
 def test_nuscenes_root_needs_version_and_split(synthetic_root):
-    with pytest.raises(ValueError, match="data.version and data.split must be given"):
+    with pytest.raises(ValueError, match=r"data=nuscenes needs data.version, data.split"):
         SceneWindowDataModule(dataroot=synthetic_root).setup("fit")
     dm = SceneWindowDataModule(dataroot=synthetic_root, version=SMALL.version, split="synth_val",
                                detections=synthetic_root / "detections" / "val.json")

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterator, Mapping
+from typing import Any, Iterator
 
 import numpy as np
 import torch
@@ -18,6 +18,7 @@ from lightning.pytorch import LightningDataModule
 from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
 from nebp_lightning.data.frames import Frame
+from nebp_lightning.data.resolve import resolve_data
 from nebp_lightning.data.nuscenes import NuScenesSource
 
 
@@ -160,35 +161,17 @@ class SceneWindowDataModule(LightningDataModule):
         self._train_source: NuScenesSource | None = None
         self._val_source: NuScenesSource | None = None
 
-    def _synthetic_config(self):
-        from nebp_lightning.data.synthetic import SyntheticConfig
-
-        if self.synthetic is None:
-            return SyntheticConfig()
-        if isinstance(self.synthetic, SyntheticConfig):
-            return self.synthetic
-        if isinstance(self.synthetic, Mapping):
-            return SyntheticConfig.from_dict(dict(self.synthetic), where="data.synthetic")
-        raise TypeError(f"data.synthetic must be a SyntheticConfig or a mapping, got {type(self.synthetic).__name__}")
-
     def _resolve(self) -> None:
         """Fill dataroot, version, splits and detection paths (generating the synthetic data if needed)."""
         if self._resolved:
             return
-        if self.kind == "synthetic":
-            from nebp_lightning.data.synthetic import TRAIN_SPLIT, VAL_SPLIT, detections_path, ensure_dataset
-
-            config = self._synthetic_config()
-            self.dataroot = ensure_dataset(config, self.dataroot or self.synthetic_root)
-            self.version = self.version or config.version
-            self.split = self.split or VAL_SPLIT
-            self.train_split = self.train_split or TRAIN_SPLIT
-            if self.detections is None and self.split in (TRAIN_SPLIT, VAL_SPLIT):
-                self.detections = detections_path(self.dataroot, self.split)
-            if self.train_detections is None and self.train_split in (TRAIN_SPLIT, VAL_SPLIT):
-                self.train_detections = detections_path(self.dataroot, self.train_split)
-        elif self.version is None or self.split is None:
-            raise ValueError(f"data.dataroot={self.dataroot}: data.version and data.split must be given too")
+        paths = resolve_data(dict(
+            kind=self.kind, dataroot=self.dataroot or self.synthetic_root, version=self.version, split=self.split,
+            detections=self.detections, train_split=self.train_split, train_detections=self.train_detections,
+            synthetic=self.synthetic, bev=self.bev, roi_half_width=self.roi_half_width))
+        self.dataroot, self.version, self.split = paths.dataroot, paths.version, paths.split
+        self.detections, self.train_split, self.train_detections = (paths.detections, paths.train_split,
+                                                                    paths.train_detections)
         self._resolved = True
 
     def prepare_data(self) -> None:

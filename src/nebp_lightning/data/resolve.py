@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Mapping
 
@@ -21,15 +21,14 @@ class DataPaths:
     roi_half_width: float
 
 
-def _synthetic_config(values: Mapping[str, Any] | None):
+def _synthetic_config(values):
     from nebp_lightning.data.synthetic import SyntheticConfig
 
-    values = dict(values or {})
-    known = {f.name for f in fields(SyntheticConfig)}
-    unknown = sorted(set(values) - known)
-    if unknown:
-        raise ValueError(f"data.synthetic: unknown field(s) {unknown}; known: {sorted(known)}")
-    return SyntheticConfig(**values)
+    if isinstance(values, SyntheticConfig):
+        return values
+    if values is not None and not isinstance(values, Mapping):
+        raise TypeError(f"data.synthetic must be a SyntheticConfig or a mapping, got {type(values).__name__}")
+    return SyntheticConfig.from_dict(dict(values or {}), where="data.synthetic")
 
 
 def resolve_data(cfg: Mapping[str, Any]) -> DataPaths:
@@ -41,16 +40,16 @@ def resolve_data(cfg: Mapping[str, Any]) -> DataPaths:
     kind = cfg.get("kind", "nuscenes")
     missing = [k for k in ("version", "split") if cfg.get(k) in (None, "???")]
     if kind == "synthetic":
-        from nebp_lightning.data.synthetic import VAL_SPLIT, detections_path, ensure_dataset
+        from nebp_lightning.data.synthetic import TRAIN_SPLIT, VAL_SPLIT, detections_path, ensure_dataset
 
         config = _synthetic_config(cfg.get("synthetic"))
         root = ensure_dataset(config, cfg.get("dataroot"))
         version = cfg.get("version") or config.version
         split = cfg.get("split") or VAL_SPLIT
         detections = Path(cfg["detections"]) if cfg.get("detections") else detections_path(root, split)
-        train_split = cfg.get("train_split")
+        train_split = cfg.get("train_split") or TRAIN_SPLIT
         train_detections = cfg.get("train_detections")
-        if train_split and not train_detections:
+        if not train_detections:
             train_detections = detections_path(root, train_split)
         return DataPaths(root, version, split, detections, train_split,
                          Path(train_detections) if train_detections else None, cfg.get("bev", "synthetic"),
