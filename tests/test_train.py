@@ -47,6 +47,16 @@ def run_cli(script, args, cache, timeout=600):
     return proc
 
 
+def event_tags(directory):
+    from tensorboard.backend.event_processing import event_file_loader
+
+    tags = set()
+    for path in directory.glob("events.out.tfevents.*"):
+        for event in event_file_loader.LegacyEventFileLoader(str(path)).Load():
+            tags.update(value.tag for value in event.summary.value)
+    return tags
+
+
 def test_fast_dev_run_trains_and_validates(cache, tmp_path):
     cfg = compose_train(["experiment=nebp_plus", "debug=fdr"], tmp_path)
     metrics = run_train(cfg, tmp_path)
@@ -82,7 +92,10 @@ def test_train_checkpoint_eval_and_resume(cache, tmp_path):
     run_cli("train.py", ["experiment=nebp_plus", *TINY, f"hydra.run.dir={out}"], cache)
     for name in ("tracking_results.json", "metrics_summary.json", "class_params.yaml"):
         assert (out / name).is_file(), name
-    assert list((out / "tensorboard").glob("events.out.tfevents.*"))
+    tags = event_tags(out / "tensorboard")
+    for tag in ("train/L_A1_epoch", "train/L_A2_epoch", "train/L_F1_epoch", "train/L_F2_epoch", "val/amota",
+                "val_amota/car", "fusion_weight/bp", "val/bev_tracks", "_hparams_/experiment", "hp/amota"):
+        assert tag in tags, f"{tag} not logged to TensorBoard"
     summary = json.loads((out / "metrics_summary.json").read_text())
     assert 0.0 <= summary["amota"] <= 1.0
     last = out / "checkpoints" / "last.ckpt"

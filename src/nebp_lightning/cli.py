@@ -195,6 +195,7 @@ def run_train(cfg: DictConfig, out_dir: Path) -> dict[str, Any]:
         checkpoint = trainer.checkpoint_callback
         best = checkpoint.best_model_path if checkpoint is not None and checkpoint.best_model_path else None
         model.final_validation = True
+        model.run_hparams = _flat_hparams(cfg)
         trainer.validate(model, datamodule=datamodule, ckpt_path=best, verbose=False)
         metrics = model.last_val_metrics
         if trainer.is_global_zero:
@@ -202,9 +203,6 @@ def run_train(cfg: DictConfig, out_dir: Path) -> dict[str, Any]:
     if metrics is None:
         raise RuntimeError("training ran no validation: no metrics to report")
     if trainer.is_global_zero:
-        for logger in trainer.loggers:
-            logger.log_hyperparams(_flat_hparams(cfg), {f"hp/{k}": float(metrics[k]) for k in
-                                                        ("amota", "amotp", "mota", "ids", "recall")})
         print(format_metrics(metrics))
         print(f"results in {out_dir}")
     return metrics

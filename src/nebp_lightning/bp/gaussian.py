@@ -70,6 +70,82 @@ class GaussianMessages:
     posterior_covariance: torch.Tensor
 
 
+def kalman_messages(mean: torch.Tensor, cov: torch.Tensor, existence: torch.Tensor, z: torch.Tensor,
+                    pair_index: torch.Tensor, meas_var: torch.Tensor, log_ratio_const: float | torch.Tensor,
+                    detection_prob: float | torch.Tensor) -> GaussianMessages:
+    """beta of the gated pairs from N(z_j; H m_i, S_i), S_i = H P_i H^T + R (R = diag(meas_var), [4] or
+    per PO [I, 4]), and the Kalman gains. log_ratio_const: log p_d - log mu_FA - log f_FA, a number or one
+    per pair [K]; detection_prob: a number or one per PO [I]."""
+    num_legacy, num_meas = mean.shape[0], z.shape[0]
+    pi, pj = pair_index[:, 0], pair_index[:, 1]
+    innovation_cov = cov[:, :4, :4] + torch.diag_embed(meas_var.expand(num_legacy, 4))  # S_i [I, 4, 4]
+    residual = z[pj] - mean[pi, :4]  # [K, 4]
+    if len(pair_index):
+        chol = torch.linalg.cholesky(innovation_cov[pi])
+        whitened = torch.linalg.solve_triangular(chol, residual[:, :, None], upper=False)[..., 0]
+        log_det_half = torch.log(torch.diagonal(chol, dim1=1, dim2=2)).sum(1)  # log |S_i|^(1/2)
+        log_mean_l = -0.5 * (whitened**2).sum(1) - log_det_half - 2.0 * math.log(2.0 * math.pi) + log_ratio_const
+    else:
+        log_mean_l = residual.new_zeros(0)
+    beta, share = beta_from_likelihoods(existence, log_mean_l, pair_index, num_legacy, num_meas, detection_prob)
+    if len(pair_index):
+        cross_cov = cov[:, :, :4]  # P_i H^T [I, d, 4]
+        gain = torch.linalg.solve(innovation_cov, cross_cov.transpose(1, 2)).transpose(1, 2)  # P H^T S^-1
+        posterior_cov = cov - gain @ cross_cov.transpose(1, 2)
+        posterior_cov = 0.5 * (posterior_cov + posterior_cov.mT)
+    else:
+        gain = posterior_cov = cov
+    return GaussianMessages(beta, pair_index, share, residual, gain, posterior_cov)
+
+
+def moment_matched_update(legacy: GaussianPoSet, messages: GaussianMessages, p_legacy: torch.Tensor) -> None:
+    """Belief update in place: existence = the mixture's mass (as `posterior_weights`), belief = the
+    moment-matched Gaussian of {predicted: p(a_i = 0) s_i} + {Kalman posterior given z_j: p(a_i = j)}."""
+    pi, pj = messages.pair_index[:, 0], messages.pair_index[:, 1]
+    missed = p_legacy[:, 0] * messages.missed_detection_share
+    legacy.existence = missed + p_legacy[:, 1:].sum(1)
+    if len(pi) == 0:  # every PO missed: the belief is the prediction
+        legacy.estimate = legacy.mean
+        return
+    w_missed = missed.detach()
+    w_pair = p_legacy[pi, pj + 1].detach()
+    total = w_missed.index_add(0, pi, w_pair).clamp_min(torch.finfo(w_missed.dtype).tiny)
+    w_missed, w_pair = w_missed / total, w_pair / total[pi]
+    prior_mean, prior_cov = legacy.mean, legacy.covariance
+    pair_mean = prior_mean[pi] + (messages.gain[pi] @ messages.residual[:, :, None])[..., 0]  # [K, d]
+    mean = (w_missed[:, None] * prior_mean).index_add(0, pi, w_pair[:, None] * pair_mean)
+    dm0 = prior_mean - mean
+    dm = pair_mean - mean[pi]
+    cov = w_missed[:, None, None] * (prior_cov + dm0[:, :, None] * dm0[:, None, :])
+    cov = cov.index_add(0, pi, w_pair[:, None, None] * (messages.posterior_covariance[pi]
+                                                        + dm[:, :, None] * dm[:, None, :]))
+    legacy.mean, legacy.covariance = mean, 0.5 * (cov + cov.mT)
+    legacy.estimate = mean
+
+
+def birth_belief(params: ClassParams, state_dim: int, dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor]:
+    """(velocity gain, variances [d]) of the Gaussian of f_u(x) f(z_j | x) that `sample_birth_particles` samples
+    from: mean (z_p, gain z_v, 0), covariance diag(variances)."""
+    prior_var, meas_var = params.birth_vel_std**2, params.meas_std_vel**2
+    var = [params.meas_std_pos**2] * 2 + [prior_var * meas_var / (prior_var + meas_var)] * 2 \
+        + [params.birth_acc_std**2] * (state_dim - 4)
+    return torch.tensor(prior_var / (prior_var + meas_var), dtype=dtype), torch.tensor(var, dtype=dtype)
+
+
+def new_gaussian_pos(detections: ClassDetections, existence: torch.Tensor, gain: torch.Tensor,
+                     var: torch.Tensor) -> GaussianPoSet:
+    """New POs at the measurements: gain [] or [J], var [d] or [J, d] from `birth_belief`."""
+    z, num = detections.z, len(detections)
+    mean = torch.zeros(num, var.shape[-1], dtype=z.dtype)
+    mean[:, 0:2] = z[:, 0:2]
+    mean[:, 2:4] = gain[..., None] * z[:, 2:4] if gain.dim() else gain * z[:, 2:4]
+    cov = torch.diag_embed(var.expand(num, var.shape[-1]))
+    return GaussianPoSet(mean=mean, covariance=cov, existence=existence, ids=torch.full((num,), -1, dtype=torch.long),
+                         birth_box=detections.size.clone(), size=detections.size.clone(),
+                         height=detections.height.clone(), yaw=detections.yaw.clone(),
+                         score=detections.score.clone(), estimate=mean.clone())
+
+
 class GaussianClassTracker(BpClassTracker):
     """BP tracker for one class with Gaussian beliefs (see the module docstring). `seed` is accepted for
     interface compatibility with `ClassTracker`; nothing is random."""
@@ -77,89 +153,43 @@ class GaussianClassTracker(BpClassTracker):
     def __init__(self, params: ClassParams, motion_model: str | MotionModel = "constant_acceleration",
                  seed: int = 0, dtype: torch.dtype = torch.float64) -> None:
         super().__init__(params, motion_model, dtype)
-        d = self.motion.state_dim
-        self._h = self.measurement.matrix(d, dtype)
-        self._r = self.measurement.covariance(dtype)
+        self._meas_var = self.measurement.std(dtype) ** 2
+        self._birth = birth_belief(params, self.motion.state_dim, dtype)
         self._transition: tuple[float, torch.Tensor, torch.Tensor] | None = None
         self.reset()
 
     def _empty(self) -> GaussianPoSet:
         return GaussianPoSet.empty(self.motion.state_dim, self.dtype)
 
-    def _predict_beliefs(self, dt: float) -> None:
+    def transition(self, dt: float) -> tuple[torch.Tensor, torch.Tensor]:
+        """(F(dt), Q(dt)), cached for the last dt."""
         if self._transition is None or self._transition[0] != dt:
             self._transition = (dt, self.motion.transition_matrix(dt, self.dtype),
                                 self.motion.noise_covariance(dt, self.dtype))
-        _, f, q = self._transition
+        return self._transition[1], self._transition[2]
+
+    def _predict_beliefs(self, dt: float) -> None:
+        f, q = self.transition(dt)
         pos = self.pos
         pos.mean = pos.mean @ f.T
         pos.covariance = f @ pos.covariance @ f.T + q
 
     def _legacy_messages(self, z: torch.Tensor) -> tuple[GaussianMessages, torch.Tensor]:
         params, legacy = self.params, self.pos
-        num_legacy, num_meas = len(legacy), z.shape[0]
-        predicted_mean = legacy.mean[:, :4]
-        predicted_cov = legacy.covariance[:, :4, :4]
-        if num_legacy and num_meas:
-            pair_index = gate_pairs(predicted_mean, torch.diagonal(predicted_cov, dim1=1, dim2=2), z,
-                                    self.measurement, params.gate_sigma)
+        if len(legacy) and z.shape[0]:
+            pair_index = gate_pairs(legacy.mean[:, :4], torch.diagonal(legacy.covariance[:, :4, :4], dim1=1, dim2=2),
+                                    z, self.measurement, params.gate_sigma)
         else:
             pair_index = torch.zeros(0, 2, dtype=torch.long)
-        pi, pj = pair_index[:, 0], pair_index[:, 1]
-        innovation_cov = predicted_cov + self._r  # S_i [I, 4, 4]
-        chol = torch.linalg.cholesky(innovation_cov)
-        residual = z[pj] - predicted_mean[pi]  # [K, 4]
-        whitened = torch.linalg.solve_triangular(chol[pi], residual[:, :, None], upper=False)[..., 0]
-        log_det_half = torch.log(torch.diagonal(chol, dim1=1, dim2=2)).sum(1)  # log |S_i|^(1/2)
-        log_density = -0.5 * (whitened**2).sum(1) - log_det_half[pi] - 2.0 * math.log(2.0 * math.pi)
-        log_mean_l = log_density + log_likelihood_ratio_constant(params)
-        beta, share = beta_from_likelihoods(legacy.existence, log_mean_l, pair_index, num_legacy, num_meas, params)
-        cross_cov = legacy.covariance[:, :, :4]  # P_i H^T [I, d, 4]
-        gain = torch.linalg.solve(innovation_cov, cross_cov.transpose(1, 2)).transpose(1, 2)  # P H^T S^-1 (S symmetric)
-        posterior_cov = legacy.covariance - gain @ cross_cov.transpose(1, 2)
-        messages = GaussianMessages(beta, pair_index, share, residual, gain, 0.5 * (posterior_cov + posterior_cov.mT))
+        messages = kalman_messages(legacy.mean, legacy.covariance, legacy.existence, z, pair_index, self._meas_var,
+                                   log_likelihood_ratio_constant(params), params.detection_prob)
         return messages, legacy.mean
 
     def _update_legacy(self, legacy: GaussianPoSet, messages: GaussianMessages, p_legacy: torch.Tensor) -> None:
-        num_legacy = len(legacy)
-        if num_legacy == 0:
-            return
-        pi, pj = messages.pair_index[:, 0], messages.pair_index[:, 1]
-        missed = p_legacy[:, 0] * messages.missed_detection_share
-        legacy.existence = missed + p_legacy[:, 1:].sum(1)
-        # Moment matching of the mixture {predicted: missed share} + {Kalman posterior given z_j: p(a_i = j)}.
-        w_missed = missed.detach()
-        w_pair = p_legacy[pi, pj + 1].detach()
-        total = w_missed.index_add(0, pi, w_pair).clamp_min(torch.finfo(self.dtype).tiny)
-        w_missed, w_pair = w_missed / total, w_pair / total[pi]
-        prior_mean, prior_cov = legacy.mean, legacy.covariance
-        pair_mean = prior_mean[pi] + (messages.gain[pi] @ messages.residual[:, :, None])[..., 0]  # [K, d]
-        mean = (w_missed[:, None] * prior_mean).index_add(0, pi, w_pair[:, None] * pair_mean)
-        dm0 = prior_mean - mean
-        dm = pair_mean - mean[pi]
-        cov = w_missed[:, None, None] * (prior_cov + dm0[:, :, None] * dm0[:, None, :])
-        cov = cov.index_add(0, pi, w_pair[:, None, None] * (messages.posterior_covariance[pi]
-                                                            + dm[:, :, None] * dm[:, None, :]))
-        legacy.mean, legacy.covariance = mean, 0.5 * (cov + cov.mT)
-        legacy.estimate = mean
+        moment_matched_update(legacy, messages, p_legacy)
 
     def _new_pos(self, detections: ClassDetections, existence: torch.Tensor) -> GaussianPoSet:
-        """New POs with the Gaussian of f_u(x) f(z_j | x) that `sample_birth_particles` samples from."""
-        params, d, z = self.params, self.motion.state_dim, detections.z
-        prior_var, meas_var = params.birth_vel_std**2, params.meas_std_vel**2
-        mean = torch.zeros(len(detections), d, dtype=self.dtype)
-        mean[:, 0:2] = z[:, 0:2]
-        mean[:, 2:4] = prior_var / (prior_var + meas_var) * z[:, 2:4]
-        var = [params.meas_std_pos**2] * 2 + [prior_var * meas_var / (prior_var + meas_var)] * 2 \
-            + [params.birth_acc_std**2] * (d - 4)
-        cov = torch.diag(torch.tensor(var, dtype=self.dtype)).expand(len(detections), d, d).clone()
-        return GaussianPoSet(mean=mean, covariance=cov, existence=existence,
-                             ids=torch.full((len(detections),), -1, dtype=torch.long),
-                             birth_box=detections.size.clone(), size=detections.size.clone(),
-                             height=detections.height.clone(), yaw=detections.yaw.clone(),
-                             score=detections.score.clone(), estimate=mean.clone())
-
-
+        return new_gaussian_pos(detections, existence, *self._birth)
 class GaussianMultiClassTracker(MultiClassTracker):
     """One `GaussianClassTracker` per class; the interface of `MultiClassTracker`."""
 

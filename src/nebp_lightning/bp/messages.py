@@ -54,8 +54,12 @@ def gate_pairs(predicted_mean: torch.Tensor, predicted_var: torch.Tensor, z: tor
     The gate adds the measurement noise and uses a diagonal Mahalanobis distance: cheap, [I, J, 4].
     """
     var = predicted_var + meas.std(z.dtype).to(z.device) ** 2
-    d2 = (((z[None, :, :] - predicted_mean[:, None, :]) ** 2) / var[:, None, :]).sum(-1)
-    return torch.nonzero(d2 < gate_sigma**2)
+    return torch.nonzero(gate_distance2(predicted_mean, var, z) < gate_sigma**2)
+
+
+def gate_distance2(predicted_mean: torch.Tensor, total_var: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
+    """[I, J] diagonal Mahalanobis distances^2 of z_j to H m_i with per-component variances total_var [I, 4]."""
+    return (((z[None, :, :] - predicted_mean[:, None, :]) ** 2) / total_var[:, None, :]).sum(-1)
 
 
 def pair_log_likelihood(centred: torch.Tensor, centre: torch.Tensor, z: torch.Tensor, pair_index: torch.Tensor,
@@ -117,7 +121,8 @@ def legacy_messages(
         pair_index = torch.zeros(0, 2, dtype=torch.long, device=z.device)
         log_lik = torch.zeros(0, num_particles, dtype=z.dtype, device=z.device)
     log_mean_l, log_shape = particle_pair_messages(log_lik, params, num_particles)
-    beta, share = beta_from_likelihoods(existence, log_mean_l, pair_index, num_legacy, num_meas, params)
+    beta, share = beta_from_likelihoods(existence, log_mean_l, pair_index, num_legacy, num_meas,
+                                         params.detection_prob)
     return LegacyMessages(beta=beta, pair_index=pair_index, log_shape=log_shape, missed_detection_share=share)
 
 
@@ -134,18 +139,19 @@ def particle_pair_messages(log_lik: torch.Tensor, params: ClassParams, num_parti
     return log_mean_l, log_l - log_mean_l[:, None]
 
 
-def beta_from_likelihoods(existence: torch.Tensor, log_mean_l: torch.Tensor, pair_index: torch.Tensor, num_legacy: int,
-          num_meas: int, params: ClassParams) -> tuple[torch.Tensor, torch.Tensor]:
+def beta_from_likelihoods(existence: torch.Tensor, log_mean_l: torch.Tensor, pair_index: torch.Tensor,
+                          num_legacy: int, num_meas: int, detection_prob: float | torch.Tensor
+                          ) -> tuple[torch.Tensor, torch.Tensor]:
     """Row-normalised beta [I, J+1] from log mean_p l_ij of the gated pairs, and the missed-detection share.
 
     Shared by the particle and the Gaussian backends (for the latter log_mean_l is the closed-form
-    log of p_d N(z_j; H m_i, S_i) / (mu_FA f_FA)).
+    log of p_d N(z_j; H m_i, S_i) / (mu_FA f_FA)). detection_prob: p_d, a number or one per PO [I].
     """
     dtype, device = existence.dtype, existence.device
     tiny = torch.finfo(dtype).tiny
     pi, pj = pair_index[:, 0], pair_index[:, 1]
     r = existence.clamp(0.0, 1.0)
-    missed = r * (1.0 - params.detection_prob)
+    missed = r * (1.0 - detection_prob)
     beta0 = missed + (1.0 - r)
     log_beta = torch.full((num_legacy, num_meas + 1), -math.inf, dtype=dtype, device=device)
     log_beta[:, 0] = beta0.clamp_min(tiny).log()
@@ -154,15 +160,26 @@ def beta_from_likelihoods(existence: torch.Tensor, log_mean_l: torch.Tensor, pai
     return beta, missed / beta0.clamp_min(tiny)
 
 
+def new_po_log_evidence(params: ClassParams) -> tuple[float, float]:
+    """(c, v) with log(xi_j - 1) = c - |z_j,v|^2 / (2 v): the constant and the velocity variance of eq. DA_xi."""
+    var = params.birth_vel_std**2 + params.meas_std_vel**2
+    area = (2.0 * params.roi_half_width) ** 2
+    const = (math.log(params.birth_mean) - math.log(area) - math.log(2.0 * math.pi * var)
+             - math.log(params.clutter_mean) - log_clutter_density(params))
+    return const, var
+
+
 def new_po_messages(z: torch.Tensor, params: ClassParams) -> torch.Tensor:
     """xi [J] = 1 + mu_u int f_u(x) f(z_j | x) dx / (mu_FA f_FA(z_j)) (eq. DA_xi).
 
     With f_u uniform on the ROI in position and N(0, s_b^2 I) in velocity, the integral is
     N(z_v; 0, (s_b^2 + s_v^2) I) / |ROI| (position mass inside the ROI taken as 1).
     """
-    var = params.birth_vel_std**2 + params.meas_std_vel**2
-    log_velocity_marginal = -0.5 * (z[:, 2:4] ** 2).sum(1) / var - math.log(2.0 * math.pi * var)
-    area = (2.0 * params.roi_half_width) ** 2
-    log_evidence = (math.log(params.birth_mean) - math.log(area) + log_velocity_marginal
-                    - math.log(params.clutter_mean) - log_clutter_density(params))
+    const, var = new_po_log_evidence(params)
+    return xi_from_log_evidence(z, const, var)
+
+
+def xi_from_log_evidence(z: torch.Tensor, const: float | torch.Tensor, var: float | torch.Tensor) -> torch.Tensor:
+    """xi_j = 1 + exp(c - |z_j,v|^2 / (2 v)); c and v numbers or one per measurement [J]."""
+    log_evidence = const - 0.5 * (z[:, 2:4] ** 2).sum(1) / var
     return 1.0 + log_evidence.clamp(max=LOG_MAX).exp()

@@ -114,6 +114,20 @@ class StepContext:
 Enhance = Callable[[StepContext], "tuple[torch.Tensor, torch.Tensor]"]
 
 
+def update_attributes(legacy, detections: ClassDetections, p_legacy: torch.Tensor) -> None:
+    """A PO whose most probable association is a measurement takes that detection's size, height, yaw, score."""
+    if not (len(legacy) and len(detections)):
+        return
+    best_prob, best = p_legacy[:, 1:].detach().max(1)
+    updated = best_prob > p_legacy[:, 0].detach()
+    if bool(updated.any()):
+        for name in ("size", "height", "yaw", "score"):
+            value = getattr(detections, name)[best]
+            current = getattr(legacy, name)
+            mask = updated.view(-1, *([1] * (value.dim() - 1)))
+            setattr(legacy, name, torch.where(mask, value, current))
+
+
 class BpClassTracker:
     """What both belief backends share for one class: ROI, prediction step, messages, enhancement hook, data
     association, attribute update, new POs, pruning, identities. A backend supplies the belief
@@ -198,15 +212,7 @@ class BpClassTracker:
                 detections: ClassDetections):
         params = self.params
         self._update_legacy(legacy, messages, p_legacy)
-        if len(legacy) and len(detections):
-            best_prob, best = p_legacy[:, 1:].detach().max(1)
-            updated = best_prob > p_legacy[:, 0].detach()
-            if bool(updated.any()):
-                for name in ("size", "height", "yaw", "score"):
-                    value = getattr(detections, name)[best]
-                    current = getattr(legacy, name)
-                    mask = updated.view(-1, *([1] * (value.dim() - 1)))
-                    setattr(legacy, name, torch.where(mask, value, current))
+        update_attributes(legacy, detections, p_legacy)
         keep = torch.nonzero(legacy.existence.detach() >= params.prune_threshold).squeeze(1)
 
         # New POs (one per measurement): r_j = p(b_j = 0) (xi_j - 1) / xi_j, i.e. C_j / (1 + C_j + sum_i mu_ij).
@@ -217,13 +223,17 @@ class BpClassTracker:
             legacy = legacy.select_cat(keep, self._new_pos(detections.select(born), existence[born]))
         elif len(keep) < len(legacy):
             legacy = legacy.select(keep)
-        unnamed = legacy.ids < 0
+        self.name_new_pos(legacy)
+        return legacy
+
+    def name_new_pos(self, pos) -> None:
+        """Give the POs born in this step (id -1) the next identities of this class, in order."""
+        unnamed = pos.ids < 0
         count = int(unnamed.sum())
         if count:
-            legacy.ids = legacy.ids.clone()
-            legacy.ids[unnamed] = torch.arange(self.next_id, self.next_id + count)
+            pos.ids = pos.ids.clone()
+            pos.ids[unnamed] = torch.arange(self.next_id, self.next_id + count)
             self.next_id += count
-        return legacy
 
     def tracks(self) -> Tracks:
         pos = self.pos
@@ -332,11 +342,14 @@ class MultiClassTracker:
         for tracker in self.trackers.values():
             tracker.detach()
 
-    def step(self, detections: Mapping[str, ClassDetections | torch.Tensor], timestamp: float,
-             ego_xy=None, enhance: Mapping[str, Enhance] | None = None) -> dict[str, Tracks]:
+    def check_classes(self, detections: Mapping) -> None:
         unknown = sorted(set(detections) - set(self.trackers))
         if unknown:
             raise ValueError(f"detections of unknown class(es) {unknown}; tracked: {sorted(self.trackers)}")
+
+    def step(self, detections: Mapping[str, ClassDetections | torch.Tensor], timestamp: float,
+             ego_xy=None, enhance: Mapping[str, Enhance] | None = None) -> dict[str, Tracks]:
+        self.check_classes(detections)
         out = {}
         for name, tracker in self.trackers.items():
             dets = detections.get(name)

@@ -75,6 +75,7 @@ class NebpPlusModule(LightningModule):
         self.bev: BevSource = NoBev()
         self.output_dir: Path | None = None
         self.final_validation = False
+        self.run_hparams: dict | None = None
         self._reset_scene(None)
         self._val_boxes: list = []
         self._val_trace: SceneTrace | None = None
@@ -223,6 +224,10 @@ class NebpPlusModule(LightningModule):
         self.last_val_metrics = metrics
         for key in METRICS:
             self.log(f"val/{key}", float(metrics[key]), batch_size=1, prog_bar=key == "amota")
+        if self.final_validation and self.global_rank == 0 and self.run_hparams is not None:
+            # The HPARAMS tab: the run's configuration with its final metrics (logged while the logger is open).
+            for logger in self.loggers:
+                logger.log_hyperparams(self.run_hparams, {f"hp/{k}": float(metrics[k]) for k in METRICS})
         for name, values in metrics.get("per_class", {}).items():
             for key in ("amota", "amotp", "ids", "recall"):
                 value = float(values[key])
