@@ -63,6 +63,13 @@ def test_fast_dev_run_trains_and_validates(cache, tmp_path):
     assert 0.0 <= metrics["amota"] <= 1.0
 
 
+def test_data_without_bev_features_trains_without_shape_and_heat(cache, tmp_path):
+    cfg = compose_train(["experiment=nebp_plus", "debug=fdr", "data.bev=none"], tmp_path)
+    with pytest.warns(UserWarning, match="no BEV feature maps"):
+        metrics = run_train(cfg, tmp_path)
+    assert 0.0 <= metrics["amota"] <= 1.0
+
+
 def test_gradients_reach_every_network_parameter_through_the_unrolled_association(cache, tmp_path):
     import hydra
 
