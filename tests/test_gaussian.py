@@ -144,3 +144,25 @@ def test_hydra_tracker_gaussian_selects_the_backend():
     assert isinstance(tracker, GaussianMultiClassTracker)
     out = tracker.step({"car": torch.tensor([[1.0, 2.0, 0.0, 0.0]], dtype=D)}, 0.0, (0.0, 0.0))
     assert set(out) == set(params) and len(out["car"]) == 1 and len(out["bus"]) == 0
+
+
+def test_batched_multi_class_step_equals_stepping_every_class_on_its_own():
+    """GaussianMultiClassTracker without hooks runs all classes as one program; with (identity) hooks every
+    class steps on its own. Same detections: same identities, estimates and existence probabilities."""
+    base = dict(clutter_mean=2.0, meas_std_pos=0.3, meas_std_vel=0.5, survival_prob=0.99, clutter_vel_max=10.0)
+    params = {"car": ClassParams(**base, detection_prob=0.9, birth_mean=0.05, driving_noise_std=1.0),
+              "pedestrian": ClassParams(**{**base, "meas_std_pos": 0.2}, detection_prob=0.7, birth_mean=0.1,
+                                        driving_noise_std=0.5, gate_sigma=4.0),
+              "bus": ClassParams()}
+    frames = list(zip(simulate_scene(seed=3, num_frames=20), simulate_scene(seed=4, num_frames=20)))
+    identity = {name: (lambda ctx: (ctx.messages.beta, ctx.xi)) for name in params}
+    batched, single = GaussianMultiClassTracker(params), GaussianMultiClassTracker(params)
+    for k, ((z_car, _), (z_ped, _)) in enumerate(frames):
+        dets = {"car": torch.tensor(z_car, dtype=D), "pedestrian": torch.tensor(z_ped, dtype=D)}
+        a = batched.step(dets, k * DT, (0.0, 0.0))
+        b = single.step(dets, k * DT, (0.0, 0.0), enhance=identity)
+        for name in params:
+            assert torch.equal(a[name].ids, b[name].ids), (k, name)
+            torch.testing.assert_close(a[name].state, b[name].state, rtol=1e-7, atol=1e-7)
+            torch.testing.assert_close(a[name].existence, b[name].existence, rtol=1e-6, atol=1e-9)
+    assert len(a["car"]) > 3 and len(a["pedestrian"]) > 3 and len(a["bus"]) == 0

@@ -26,10 +26,15 @@ from dataclasses import dataclass
 
 import torch
 
-from nebp_lightning.bp.messages import beta_from_likelihoods, gate_pairs, log_likelihood_ratio_constant
+from typing import Mapping
+
+from nebp_lightning.bp.association import association_marginals
+from nebp_lightning.bp.messages import (beta_from_likelihoods, gate_distance2, gate_pairs, log_likelihood_ratio_constant,
+                                        new_po_log_evidence, xi_from_log_evidence)
 from nebp_lightning.bp.models import MotionModel
 from nebp_lightning.bp.params import ClassParams
-from nebp_lightning.bp.tracker import BpClassTracker, MultiClassTracker, _PoFields
+from nebp_lightning.bp.tracker import (BpClassTracker, Enhance, MultiClassTracker, Tracks, _PoFields,
+                                       update_attributes)
 from nebp_lightning.data.frames import ClassDetections
 
 
@@ -191,7 +196,91 @@ class GaussianClassTracker(BpClassTracker):
     def _new_pos(self, detections: ClassDetections, existence: torch.Tensor) -> GaussianPoSet:
         return new_gaussian_pos(detections, existence, *self._birth)
 class GaussianMultiClassTracker(MultiClassTracker):
-    """One `GaussianClassTracker` per class; the interface of `MultiClassTracker`."""
+    """One `GaussianClassTracker` per class; the interface of `MultiClassTracker`.
+
+    Without enhancement hooks, `step` runs all classes as one batched tensor program: the POs and
+    measurements of every class are stacked, per-class parameters are gathered per PO / measurement, the
+    gate never pairs different classes, and one data association runs on the block-diagonal beta (BP on
+    disconnected factor graphs is BP on each: the same marginals). The per-class trackers keep the state, so
+    both paths can be mixed. With hooks (NEBP+) every class steps on its own.
+    """
 
     def _make(self, params: ClassParams, index: int) -> GaussianClassTracker:
         return GaussianClassTracker(params, self.motion_model, seed=self.seed + index, dtype=self.dtype)
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        trackers = list(self.trackers.values())
+        values = lambda fn: torch.tensor([fn(t.params) for t in trackers], dtype=self.dtype)  # noqa: E731
+        self._survival = values(lambda p: p.survival_prob)
+        self._detection = values(lambda p: p.detection_prob)
+        self._ratio_const = values(log_likelihood_ratio_constant)
+        self._gate2 = values(lambda p: p.gate_sigma**2)
+        self._prune = values(lambda p: p.prune_threshold)
+        self._xi_const = values(lambda p: new_po_log_evidence(p)[0])
+        self._xi_var = values(lambda p: new_po_log_evidence(p)[1])
+        self._meas_var = torch.stack([t._meas_var for t in trackers]) if trackers else None
+        self._birth_gain = torch.stack([t._birth[0] for t in trackers]) if trackers else None
+        self._birth_var = torch.stack([t._birth[1] for t in trackers]) if trackers else None
+        params = [t.params for t in trackers]
+        self._association = (max((p.num_iterations for p in params), default=1),
+                             min((p.tolerance for p in params), default=0.0))
+        # One batched program needs one state layout (one motion model for all classes).
+        self._batched = len({t.motion.state_dim for t in trackers}) <= 1
+
+    def step(self, detections: Mapping[str, ClassDetections | torch.Tensor], timestamp: float,
+             ego_xy=None, enhance: Mapping[str, Enhance] | None = None) -> dict[str, Tracks]:
+        trackers = list(self.trackers.values())
+        if enhance is not None or not self._batched or not trackers or \
+                len({t.last_timestamp for t in trackers}) > 1:
+            return super().step(detections, timestamp, ego_xy, enhance)
+        self.check_classes(detections)
+        dets = [t._inside_roi(t._as_detections(detections[name] if detections.get(name) is not None
+                                                  else ClassDetections.empty(self.dtype)), ego_xy)
+                for name, t in self.trackers.items()]
+        dt = trackers[0].elapsed(timestamp)
+        num_classes = len(trackers)
+        classes = torch.arange(num_classes)
+        pos = GaussianPoSet(*(torch.cat([getattr(t.pos, f) for t in trackers]) for f in GaussianPoSet.__dataclass_fields__))
+        cls = torch.repeat_interleave(classes, torch.tensor([len(t.pos) for t in trackers]))
+        if dt is not None and len(pos):  # prediction
+            f, _ = trackers[0].transition(dt)
+            q = torch.stack([t.transition(dt)[1] for t in trackers])
+            pos.mean = pos.mean @ f.T
+            pos.covariance = f @ pos.covariance @ f.T + q[cls]
+            pos.existence = self._survival[cls] * pos.existence
+        for t in trackers:
+            t.last_timestamp = float(timestamp)
+
+        meas = ClassDetections(*(torch.cat([getattr(d, f) for d in dets]) for f in ("z", "size", "height", "yaw", "score")))
+        zcls = torch.repeat_interleave(classes, torch.tensor([len(d) for d in dets]))
+        z = meas.z
+        if len(pos) and len(z):
+            total_var = torch.diagonal(pos.covariance[:, :4, :4], dim1=1, dim2=2) + self._meas_var[cls]
+            inside = gate_distance2(pos.mean[:, :4], total_var, z) < self._gate2[cls][:, None]
+            pair_index = torch.nonzero(inside & (cls[:, None] == zcls[None, :]))
+        else:
+            pair_index = torch.zeros(0, 2, dtype=torch.long)
+        messages = kalman_messages(pos.mean, pos.covariance, pos.existence, z, pair_index, self._meas_var[cls],
+                                   self._ratio_const[cls[pair_index[:, 0]]], self._detection[cls])
+        xi = xi_from_log_evidence(z, self._xi_const[zcls], self._xi_var[zcls])
+        p_legacy, p_new = association_marginals(messages.beta, xi, *self._association)
+        moment_matched_update(pos, messages, p_legacy)
+        update_attributes(pos, meas, p_legacy)
+
+        keep = torch.nonzero(pos.existence.detach() >= self._prune[cls]).squeeze(1)
+        existence = p_new * (xi - 1.0) / xi
+        born = torch.nonzero(existence.detach() >= self._prune[zcls]).squeeze(1)
+        new = new_gaussian_pos(meas.select(born), existence[born], self._birth_gain[zcls[born]],
+                               self._birth_var[zcls[born]])
+        merged, merged_cls = pos.select_cat(keep, new), torch.cat([cls[keep], zcls[born]])
+        order = torch.argsort(merged_cls, stable=True)
+        merged = merged.select(order)
+        bounds = torch.cumsum(torch.bincount(merged_cls, minlength=num_classes), 0).tolist()
+        start, out = 0, {}
+        for (name, t), end in zip(self.trackers.items(), bounds):
+            t.pos = merged.select(slice(start, end))
+            t.name_new_pos(t.pos)
+            start = end
+            out[name] = t.tracks()
+        return out

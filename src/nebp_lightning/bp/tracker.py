@@ -157,6 +157,15 @@ class BpClassTracker:
         self._predict_beliefs(dt)
         self.pos.existence = self.params.survival_prob * self.pos.existence
 
+    def elapsed(self, timestamp: float) -> float | None:
+        """Seconds since the last step (None for the first); timestamps must increase."""
+        if self.last_timestamp is None:
+            return None
+        dt = float(timestamp) - self.last_timestamp
+        if dt <= 0.0:
+            raise ValueError(f"timestamps must increase: got {timestamp} after {self.last_timestamp}")
+        return dt
+
     def _inside_roi(self, detections: ClassDetections, ego_xy) -> ClassDetections:
         if ego_xy is None or len(detections) == 0:
             return detections
@@ -182,10 +191,8 @@ class BpClassTracker:
         """One time step with the detections of this class (inside the ROI around ego_xy, when given)."""
         params = self.params
         detections = self._inside_roi(self._as_detections(detections), ego_xy)
-        if self.last_timestamp is not None:
-            dt = float(timestamp) - self.last_timestamp
-            if dt <= 0.0:
-                raise ValueError(f"timestamps must increase: got {timestamp} after {self.last_timestamp}")
+        dt = self.elapsed(timestamp)
+        if dt is not None:
             self.predict(dt)
         self.last_timestamp = float(timestamp)
 
