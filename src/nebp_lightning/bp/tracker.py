@@ -310,7 +310,8 @@ class ClassTracker(BpClassTracker):
         touched = torch.unique(messages.pair_index[:, 0])
         if len(touched):
             # In place: the predicted particles are this step's own tensor (predict_particles returns a new one).
-            resampled = systematic_resample(legacy.particles[touched], weights[touched], self.generator)
+            resampled = systematic_resample(torch.index_select(legacy.particles, 0, touched),
+                                            torch.index_select(weights, 0, touched), self.generator)
             legacy.particles[touched] = resampled
             estimate = estimate.clone()
             estimate[touched] = mmse(resampled, self.dtype)
