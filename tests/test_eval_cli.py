@@ -79,3 +79,20 @@ def test_every_table_ii_row_is_an_experiment(row, tmp_path):
                                           f"paths.root_dir={ROOT}"])
     for switch, value in TABLE_II_ROWS[row].items():
         assert cfg.model.networks[switch] == value, (name, switch)
+
+
+@pytest.mark.parametrize("scheduler", ["cosine", "step"])
+def test_optimizer_and_scheduler_come_from_the_config(scheduler, tmp_path):
+    import hydra
+
+    with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
+        cfg = compose("train", overrides=["experiment=nebp_plus", f"model/scheduler={scheduler}",
+                                          "model.optimizer.lr=0.005", f"paths.output_dir={tmp_path}",
+                                          f"paths.root_dir={ROOT}"])
+    from nebp_lightning.cli import to_plain
+
+    module = hydra.utils.instantiate(cfg.model, tracker=to_plain(cfg.tracker), class_params={}, bev_available=True)
+    configured = module.configure_optimizers()
+    assert configured["optimizer"].param_groups[0]["lr"] == 0.005
+    expected = {"cosine": "CosineAnnealingLR", "step": "StepLR"}[scheduler]
+    assert type(configured["lr_scheduler"]["scheduler"]).__name__ == expected

@@ -1,4 +1,7 @@
 # NEBP+ (paper Sec. III-B to III-D): networks, losses, optimizer. Table II rows switch `networks.use_*`.
+defaults:
+  - scheduler: null        # model/scheduler=cosine or step
+
 _target_: nebp_lightning.lit.module.NebpPlusModule
 _convert_: all
 networks:
@@ -31,5 +34,4 @@ optimizer:
   _partial_: true
   lr: 1.0e-3
   weight_decay: 0.0
-scheduler: null
 seed: ${seed}
