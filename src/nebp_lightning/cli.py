@@ -105,7 +105,8 @@ def run_eval(cfg: DictConfig, out_dir: Path) -> dict[str, Any]:
         from nebp_lightning.lit.module import load_module
 
         module = load_module(cfg.ckpt_path, paths.bev, paths.dataroot)
-        tracker, enhance_for = module.make_tracker(), module.enhancer_factory()
+        tracker = module.make_tracker()
+        enhance_for = module.enhancer_factory(tracker)
     elif cfg.get("model") is not None:
         raise ValueError("eval.py with a trained model (experiment=nebp_plus or an ablation) needs "
                          "ckpt_path=CKPT, a checkpoint written by train.py")

@@ -85,7 +85,8 @@ def track_scenes(scenes: Iterable[tuple[str, list[Frame]]], tracker: MultiClassT
     """Track every scene from scratch (tracker reset per scene) and add the boxes to `submission`.
 
     `enhance_for(frame)` returns the per-class enhancement hooks of a frame (NEBP+), or None for plain BP.
-    Only the tracker steps are timed (not loading, not building boxes).
+    Only the tracker steps (with the networks' feature encoding for NEBP+) are timed, not loading and not
+    building boxes.
     """
     stats = stats or TrackingStats()
     scenes = list(scenes)
@@ -93,9 +94,9 @@ def track_scenes(scenes: Iterable[tuple[str, list[Frame]]], tracker: MultiClassT
     for scene_index, (scene_token, frames) in enumerate(bar):
         tracker.reset()
         for frame in frames:
-            enhance = enhance_for(frame) if enhance_for is not None else None
             start = time.perf_counter()
             with torch.no_grad():
+                enhance = enhance_for(frame) if enhance_for is not None else None
                 out = tracker.step(frame.detections, frame.timestamp, frame.ego_xy, enhance)
             elapsed = time.perf_counter() - start
             stats.frames += 1

@@ -26,15 +26,11 @@ from dataclasses import dataclass
 
 import torch
 
-from typing import Mapping
-
-from nebp_lightning.bp.association import association_marginals
-from nebp_lightning.bp.messages import (beta_from_likelihoods, gate_distance2, gate_pairs, log_likelihood_ratio_constant,
-                                        new_po_log_evidence, xi_from_log_evidence)
+from nebp_lightning.bp.messages import beta_from_likelihoods, gate_pairs, log_likelihood_ratio_constant
 from nebp_lightning.bp.models import MotionModel
 from nebp_lightning.bp.params import ClassParams
-from nebp_lightning.bp.tracker import (BpClassTracker, Enhance, MultiClassTracker, Tracks, _PoFields,
-                                       update_attributes)
+from nebp_lightning.bp.particles import birth_belief
+from nebp_lightning.bp.tracker import BpClassTracker, MultiClassTracker, _PoFields
 from nebp_lightning.data.frames import ClassDetections
 
 
@@ -128,15 +124,6 @@ def moment_matched_update(legacy: GaussianPoSet, messages: GaussianMessages, p_l
     legacy.estimate = mean
 
 
-def birth_belief(params: ClassParams, state_dim: int, dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor]:
-    """(velocity gain, variances [d]) of the Gaussian of f_u(x) f(z_j | x) that `sample_birth_particles` samples
-    from: mean (z_p, gain z_v, 0), covariance diag(variances)."""
-    prior_var, meas_var = params.birth_vel_std**2, params.meas_std_vel**2
-    var = [params.meas_std_pos**2] * 2 + [prior_var * meas_var / (prior_var + meas_var)] * 2 \
-        + [params.birth_acc_std**2] * (state_dim - 4)
-    return torch.tensor(prior_var / (prior_var + meas_var), dtype=dtype), torch.tensor(var, dtype=dtype)
-
-
 def new_gaussian_pos(detections: ClassDetections, existence: torch.Tensor, gain: torch.Tensor,
                      var: torch.Tensor) -> GaussianPoSet:
     """New POs at the measurements: gain [] or [J], var [d] or [J, d] from `birth_belief`."""
@@ -196,91 +183,32 @@ class GaussianClassTracker(BpClassTracker):
     def _new_pos(self, detections: ClassDetections, existence: torch.Tensor) -> GaussianPoSet:
         return new_gaussian_pos(detections, existence, *self._birth)
 class GaussianMultiClassTracker(MultiClassTracker):
-    """One `GaussianClassTracker` per class; the interface of `MultiClassTracker`.
-
-    Without enhancement hooks, `step` runs all classes as one batched tensor program: the POs and
-    measurements of every class are stacked, per-class parameters are gathered per PO / measurement, the
-    gate never pairs different classes, and one data association runs on the block-diagonal beta (BP on
-    disconnected factor graphs is BP on each: the same marginals). The per-class trackers keep the state, so
-    both paths can be mixed. With hooks (NEBP+) every class steps on its own.
-    """
+    """One `GaussianClassTracker` per class; the interface of `MultiClassTracker`, and like it, all classes
+    step as one batched tensor program when no enhancement hook is given (equal to per-class stepping)."""
 
     def _make(self, params: ClassParams, index: int) -> GaussianClassTracker:
         return GaussianClassTracker(params, self.motion_model, seed=self.seed + index, dtype=self.dtype)
 
-    def __post_init__(self) -> None:
-        super().__post_init__()
-        trackers = list(self.trackers.values())
-        values = lambda fn: torch.tensor([fn(t.params) for t in trackers], dtype=self.dtype)  # noqa: E731
-        self._survival = values(lambda p: p.survival_prob)
-        self._detection = values(lambda p: p.detection_prob)
-        self._ratio_const = values(log_likelihood_ratio_constant)
-        self._gate2 = values(lambda p: p.gate_sigma**2)
-        self._prune = values(lambda p: p.prune_threshold)
-        self._xi_const = values(lambda p: new_po_log_evidence(p)[0])
-        self._xi_var = values(lambda p: new_po_log_evidence(p)[1])
-        self._meas_var = torch.stack([t._meas_var for t in trackers]) if trackers else None
-        self._birth_gain = torch.stack([t._birth[0] for t in trackers]) if trackers else None
-        self._birth_var = torch.stack([t._birth[1] for t in trackers]) if trackers else None
-        params = [t.params for t in trackers]
-        self._association = (max((p.num_iterations for p in params), default=1),
-                             min((p.tolerance for p in params), default=0.0))
-        # One batched program needs one state layout (one motion model for all classes).
-        self._batched = len({t.motion.state_dim for t in trackers}) <= 1
+    def _batchable(self, trackers: list) -> bool:
+        return len({(type(t.motion), t.motion.state_dim) for t in trackers}) == 1
 
-    def step(self, detections: Mapping[str, ClassDetections | torch.Tensor], timestamp: float,
-             ego_xy=None, enhance: Mapping[str, Enhance] | None = None) -> dict[str, Tracks]:
+    def _batch_predict(self, pos: GaussianPoSet, cls: torch.Tensor, dt: float) -> None:
         trackers = list(self.trackers.values())
-        if enhance is not None or not self._batched or not trackers or \
-                len({t.last_timestamp for t in trackers}) > 1:
-            return super().step(detections, timestamp, ego_xy, enhance)
-        self.check_classes(detections)
-        dets = [t._inside_roi(t._as_detections(detections[name] if detections.get(name) is not None
-                                                  else ClassDetections.empty(self.dtype)), ego_xy)
-                for name, t in self.trackers.items()]
-        dt = trackers[0].elapsed(timestamp)
-        num_classes = len(trackers)
-        classes = torch.arange(num_classes)
-        pos = GaussianPoSet(*(torch.cat([getattr(t.pos, f) for t in trackers]) for f in GaussianPoSet.__dataclass_fields__))
-        cls = torch.repeat_interleave(classes, torch.tensor([len(t.pos) for t in trackers]))
-        if dt is not None and len(pos):  # prediction
-            f, _ = trackers[0].transition(dt)
-            q = torch.stack([t.transition(dt)[1] for t in trackers])
-            pos.mean = pos.mean @ f.T
-            pos.covariance = f @ pos.covariance @ f.T + q[cls]
-            pos.existence = self._survival[cls] * pos.existence
-        for t in trackers:
-            t.last_timestamp = float(timestamp)
+        f, _ = trackers[0].transition(dt)
+        q = torch.stack([t.transition(dt)[1] for t in trackers])
+        pos.mean = pos.mean @ f.T
+        pos.covariance = f @ pos.covariance @ f.T + q[cls]
 
-        meas = ClassDetections(*(torch.cat([getattr(d, f) for d in dets]) for f in ("z", "size", "height", "yaw", "score")))
-        zcls = torch.repeat_interleave(classes, torch.tensor([len(d) for d in dets]))
-        z = meas.z
-        if len(pos) and len(z):
-            total_var = torch.diagonal(pos.covariance[:, :4, :4], dim1=1, dim2=2) + self._meas_var[cls]
-            inside = gate_distance2(pos.mean[:, :4], total_var, z) < self._gate2[cls][:, None]
-            pair_index = torch.nonzero(inside & (cls[:, None] == zcls[None, :]))
-        else:
-            pair_index = torch.zeros(0, 2, dtype=torch.long)
-        messages = kalman_messages(pos.mean, pos.covariance, pos.existence, z, pair_index, self._meas_var[cls],
-                                   self._ratio_const[cls[pair_index[:, 0]]], self._detection[cls])
-        xi = xi_from_log_evidence(z, self._xi_const[zcls], self._xi_var[zcls])
-        p_legacy, p_new = association_marginals(messages.beta, xi, *self._association)
+    def _batch_messages(self, pos: GaussianPoSet, cls: torch.Tensor, z: torch.Tensor, zcls: torch.Tensor
+                        ) -> GaussianMessages:
+        table = self._table
+        pair_index = self._batch_pairs(pos.mean[:, :4], torch.diagonal(pos.covariance[:, :4, :4], dim1=1, dim2=2),
+                                       cls, z, zcls)
+        return kalman_messages(pos.mean, pos.covariance, pos.existence, z, pair_index, table["meas_std"][cls] ** 2,
+                               table["ratio_const"][cls[pair_index[:, 0]]], table["detection"][cls])
+
+    def _batch_update(self, pos: GaussianPoSet, messages: GaussianMessages, p_legacy: torch.Tensor) -> None:
         moment_matched_update(pos, messages, p_legacy)
-        update_attributes(pos, meas, p_legacy)
 
-        keep = torch.nonzero(pos.existence.detach() >= self._prune[cls]).squeeze(1)
-        existence = p_new * (xi - 1.0) / xi
-        born = torch.nonzero(existence.detach() >= self._prune[zcls]).squeeze(1)
-        new = new_gaussian_pos(meas.select(born), existence[born], self._birth_gain[zcls[born]],
-                               self._birth_var[zcls[born]])
-        merged, merged_cls = pos.select_cat(keep, new), torch.cat([cls[keep], zcls[born]])
-        order = torch.argsort(merged_cls, stable=True)
-        merged = merged.select(order)
-        bounds = torch.cumsum(torch.bincount(merged_cls, minlength=num_classes), 0).tolist()
-        start, out = 0, {}
-        for (name, t), end in zip(self.trackers.items(), bounds):
-            t.pos = merged.select(slice(start, end))
-            t.name_new_pos(t.pos)
-            start = end
-            out[name] = t.tracks()
-        return out
+    def _batch_new(self, detections: ClassDetections, existence: torch.Tensor, zcls: torch.Tensor) -> GaussianPoSet:
+        return new_gaussian_pos(detections, existence, self._table["birth_gain"][zcls], self._table["birth_var"][zcls])

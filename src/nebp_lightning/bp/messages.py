@@ -63,7 +63,9 @@ def gate_distance2(predicted_mean: torch.Tensor, total_var: torch.Tensor, z: tor
 
 
 def pair_log_likelihood(centred: torch.Tensor, centre: torch.Tensor, z: torch.Tensor, pair_index: torch.Tensor,
-                        meas: PositionVelocityMeasurement, rows: torch.Tensor | None = None) -> torch.Tensor:
+                        meas: PositionVelocityMeasurement | None, rows: torch.Tensor | None = None,
+                        inv_std: torch.Tensor | None = None, log_normaliser: torch.Tensor | None = None
+                        ) -> torch.Tensor:
     """log f(z_j | x_i^(p)) [K, P] (eq. lik_legacy_PO) of the gated pairs only, as one batched matrix product.
 
     The predicted measurements come centred on their PO's mean c_i: y = H x - c_i (small, so float32
@@ -74,6 +76,7 @@ def pair_log_likelihood(centred: torch.Tensor, centre: torch.Tensor, z: torch.Te
     pairs, padded to the largest J_i (never POs x measurements x particles densely).
     centred: [I, P, 4] (any float dtype); centre: [I, 4] and z: [J, 4] in float64; pair_index sorted by PO.
     rows: when given, `centred` holds only the POs `rows` (the sorted distinct POs of pair_index), in order.
+    inv_std [I', 4] (1 / measurement std per row) and log_normaliser [K] replace `meas` (batched classes).
     """
     num_pairs, num_particles = pair_index.shape[0], centred.shape[1]
     dtype = centred.dtype
@@ -82,16 +85,19 @@ def pair_log_likelihood(centred: torch.Tensor, centre: torch.Tensor, z: torch.Te
     pi, pj = pair_index[:, 0], pair_index[:, 1]
     pos, inverse, counts = torch.unique_consecutive(pi, return_inverse=True, return_counts=True)
     slot = torch.arange(num_pairs, device=z.device) - (torch.cumsum(counts, 0) - counts)[inverse]
-    inv_std = 1.0 / meas.std(z.dtype).to(z.device)
-    y = (centred if rows is not None else centred[pos]) * inv_std.to(dtype)  # [I', P, 4]
+    if inv_std is None:
+        inv_std = (1.0 / meas.std(z.dtype).to(z.device)).expand(len(pos), 4)
+        log_normaliser = meas.log_normaliser()
+    y = (centred if rows is not None else centred[pos]) * inv_std.to(dtype)[:, None, :]  # [I', P, 4]
     width = int(counts.max())
     d = torch.zeros(len(pos), width, 4, dtype=z.dtype, device=z.device)
-    d[inverse, slot] = (z[pj] - centre[pi]) * inv_std
+    d[inverse, slot] = (z[pj] - centre[pi]) * inv_std[inverse]
     # [I', Jmax, P] by bmm with d on the left (measured 10x faster than baddbmm with y on the left), and
     # |y|^2 as a matrix-vector product (2x faster than a sum over the last dimension of size 4).
     cross = torch.bmm(d.to(dtype), y.transpose(1, 2)) - 0.5 * (y * y @ torch.ones(4, dtype=dtype))[:, None, :]
     log_l = torch.index_select(cross.reshape(-1, num_particles), 0, inverse * width + slot).to(z.dtype)  # [K, P]
-    return log_l - 0.5 * (d[inverse, slot] ** 2).sum(-1, keepdim=True) + meas.log_normaliser()
+    norm = log_normaliser[:, None] if torch.is_tensor(log_normaliser) else log_normaliser
+    return log_l - 0.5 * (d[inverse, slot] ** 2).sum(-1, keepdim=True) + norm
 
 
 def legacy_messages(
@@ -123,7 +129,7 @@ def legacy_messages(
     else:
         pair_index = torch.zeros(0, 2, dtype=torch.long, device=z.device)
         log_lik = torch.zeros(0, num_particles, dtype=z.dtype, device=z.device)
-    log_mean_l, log_shape = particle_pair_messages(log_lik, params, num_particles)
+    log_mean_l, log_shape = particle_pair_messages(log_lik, log_likelihood_ratio_constant(params), num_particles)
     beta, share = beta_from_likelihoods(existence, log_mean_l, pair_index, num_legacy, num_meas,
                                          params.detection_prob)
     return LegacyMessages(beta=beta, pair_index=pair_index, log_shape=log_shape, missed_detection_share=share)
@@ -134,10 +140,11 @@ def log_likelihood_ratio_constant(params: ClassParams) -> float:
     return math.log(params.detection_prob) - math.log(params.clutter_mean) - log_clutter_density(params)
 
 
-def particle_pair_messages(log_lik: torch.Tensor, params: ClassParams, num_particles: int
-                   ) -> tuple[torch.Tensor, torch.Tensor]:
-    """(log mean_p l_ij^(p) [K], log of l_ij^(p) / mean_p l_ij^(p) [K, P]) by log-sum-exp."""
-    log_l = log_lik + log_likelihood_ratio_constant(params)
+def particle_pair_messages(log_lik: torch.Tensor, ratio_const: float | torch.Tensor, num_particles: int
+                           ) -> tuple[torch.Tensor, torch.Tensor]:
+    """(log mean_p l_ij^(p) [K], log of l_ij^(p) / mean_p l_ij^(p) [K, P]) by log-sum-exp; ratio_const is
+    `log_likelihood_ratio_constant`, a number or one per pair [K]."""
+    log_l = log_lik + (ratio_const[:, None] if torch.is_tensor(ratio_const) else ratio_const)
     log_mean_l = torch.logsumexp(log_l, 1) - math.log(num_particles)
     return log_mean_l, log_l - log_mean_l[:, None]
 

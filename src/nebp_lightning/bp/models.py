@@ -44,16 +44,24 @@ class MotionModel:
         w = self.noise_gain(dt, dtype)
         return self.driving_noise_std**2 * w @ w.T
 
-    def predict_particles(self, particles: torch.Tensor, dt: float, generator: torch.Generator | None = None
-                          ) -> torch.Tensor:
-        """Propagate particles [..., P, state_dim] one step, with sampled driving noise.
+    def predict_particles(self, particles: torch.Tensor, dt: float, generator: torch.Generator | None = None,
+                          noise_std: torch.Tensor | None = None) -> torch.Tensor:
+        """Propagate particles [N, P, state_dim] one step, with sampled driving noise; noise_std [N] replaces
+        the model's driving_noise_std per PO (the batched multi-class tracker).
 
         Two plain matrix products with contiguous right-hand sides (measured: addmm, or a transposed view
         as right-hand side, takes 2-4x longer on [5e5, 6] float32 particles)."""
-        f_t = self.transition_matrix(dt, particles.dtype).T.contiguous().to(particles.device)
-        w_t = (self.driving_noise_std * self.noise_gain(dt, particles.dtype)).T.contiguous().to(particles.device)
+        key = (float(dt), particles.dtype, particles.device)
+        if getattr(self, "_particle_step", (None,))[0] != key:  # cached: frames share dt
+            self._particle_step = (key, self.transition_matrix(dt, particles.dtype).T.contiguous().to(particles.device),
+                                   self.noise_gain(dt, particles.dtype).T.contiguous().to(particles.device))
+        _, f_t, w_t = self._particle_step
         noise = torch.randn(*particles.shape[:-1], 2, dtype=particles.dtype, device=particles.device,
                             generator=generator)
+        if noise_std is None:
+            noise = noise.mul_(self.driving_noise_std)
+        else:
+            noise = noise.mul_(noise_std.to(particles.dtype)[:, None, None])
         return (particles @ f_t).add_(noise @ w_t)
 
 
@@ -108,7 +116,11 @@ class PositionVelocityMeasurement:
         self.std_vel = float(std_vel)
 
     def std(self, dtype=torch.float64) -> torch.Tensor:
-        return torch.tensor([self.std_pos, self.std_pos, self.std_vel, self.std_vel], dtype=dtype)
+        cached = getattr(self, "_std", {})
+        if dtype not in cached:  # built once per dtype (called every step)
+            cached[dtype] = torch.tensor([self.std_pos, self.std_pos, self.std_vel, self.std_vel], dtype=dtype)
+            self._std = cached
+        return cached[dtype]
 
     def covariance(self, dtype=torch.float64) -> torch.Tensor:
         return torch.diag(self.std(dtype) ** 2)

@@ -11,28 +11,36 @@ from nebp_lightning.bp.models import MotionModel
 from nebp_lightning.bp.params import ClassParams
 
 
+def birth_belief(params: ClassParams, state_dim: int, dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor]:
+    """(velocity gain, variances [d]) of the Gaussian f_u(x) f(z_j | x), normalised: mean (z_p, gain z_v, 0),
+    covariance diag(variances). Position ~ N(z_p, s_p^2 I) (f_u uniform in position); velocity ~ the Gaussian
+    posterior of the prior N(0, s_b^2 I) and the measured velocity; acceleration ~ N(0, s_a^2 I)."""
+    prior_var, meas_var = params.birth_vel_std**2, params.meas_std_vel**2
+    var = [params.meas_std_pos**2] * 2 + [prior_var * meas_var / (prior_var + meas_var)] * 2 \
+        + [params.birth_acc_std**2] * (state_dim - 4)
+    return torch.tensor(prior_var / (prior_var + meas_var), dtype=dtype), torch.tensor(var, dtype=dtype)
+
+
 def sample_birth_particles(z: torch.Tensor, params: ClassParams, motion: MotionModel, num_particles: int,
                            generator: torch.Generator | None = None, dtype: torch.dtype | None = None
                            ) -> torch.Tensor:
-    """Particles [J, P, d] of the new POs: samples of f_u(x) f(z_j | x), normalised.
+    """Particles [J, P, d] of the new POs: samples of f_u(x) f(z_j | x), normalised (`birth_belief`).
+    dtype: of the particles (default z's)."""
+    gain, var = birth_belief(params, motion.state_dim, torch.float64)
+    return sample_gaussian_births(z, gain, var, num_particles, generator, dtype)
 
-    Position ~ N(z_p, s_p^2 I) (f_u uniform in position); velocity ~ the Gaussian posterior of the prior
-    N(0, s_b^2 I) and the measured velocity; acceleration (if in the state) ~ N(0, s_a^2 I).
-    dtype: of the particles (default z's).
-    """
-    num_meas = z.shape[0]
+
+def sample_gaussian_births(z: torch.Tensor, gain: torch.Tensor, var: torch.Tensor, num_particles: int,
+                           generator: torch.Generator | None = None, dtype: torch.dtype | None = None
+                           ) -> torch.Tensor:
+    """[J, P, d] samples of N((z_p, gain z_v, 0), diag(var)); gain [] or [J], var [d] or [J, d]."""
+    num_meas, state_dim = z.shape[0], var.shape[-1]
     dtype = dtype or z.dtype
-    noise = torch.randn(num_meas, num_particles, motion.state_dim, dtype=dtype, device=z.device,
-                        generator=generator)
-    z = z.to(dtype)
-    prior_var, meas_var = params.birth_vel_std**2, params.meas_std_vel**2
-    gain = prior_var / (prior_var + meas_var)
-    vel_std = (prior_var * meas_var / (prior_var + meas_var)) ** 0.5
-    std = torch.tensor([params.meas_std_pos] * 2 + [vel_std] * 2 + [params.birth_acc_std] * (motion.state_dim - 4),
-                       dtype=dtype, device=z.device)
-    mean = torch.zeros(num_meas, 1, motion.state_dim, dtype=dtype, device=z.device)
+    noise = torch.randn(num_meas, num_particles, state_dim, dtype=dtype, device=z.device, generator=generator)
+    mean = torch.zeros(num_meas, 1, state_dim, dtype=dtype, device=z.device)
     mean[:, 0, 0:2] = z[:, 0:2]
-    mean[:, 0, 2:4] = gain * z[:, 2:4]
+    mean[:, 0, 2:4] = (gain[..., None] if gain.dim() else gain) * z[:, 2:4]
+    std = var.sqrt().to(dtype).expand(num_meas, state_dim)[:, None, :]
     return torch.addcmul(mean, noise, std, out=noise)
 
 

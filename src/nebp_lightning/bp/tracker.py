@@ -18,10 +18,14 @@ from typing import Callable, Iterable, Iterator, Mapping
 import torch
 
 from nebp_lightning.bp.association import association_marginals
-from nebp_lightning.bp.messages import LegacyMessages, legacy_messages, new_po_messages
+from nebp_lightning.bp.messages import (GATE_SAMPLES, LegacyMessages, beta_from_likelihoods, gate_distance2,
+                                        legacy_messages, log_likelihood_ratio_constant, new_po_log_evidence,
+                                        new_po_messages, pair_log_likelihood, particle_pair_messages,
+                                        xi_from_log_evidence)
 from nebp_lightning.bp.models import MotionModel, PositionVelocityMeasurement, make_motion_model
 from nebp_lightning.bp.params import ClassParams
-from nebp_lightning.bp.particles import mmse, posterior_weights, sample_birth_particles, systematic_resample
+from nebp_lightning.bp.particles import (birth_belief, mmse, posterior_weights, sample_birth_particles,
+                                         sample_gaussian_births, systematic_resample)
 from nebp_lightning.data.frames import ClassDetections
 
 
@@ -301,34 +305,53 @@ class ClassTracker(BpClassTracker):
         return messages, self._predicted_estimate
 
     def _update_legacy(self, legacy: PoSet, messages: LegacyMessages, p_legacy: torch.Tensor) -> None:
-        existence, weights = posterior_weights(messages.log_shape, messages.pair_index, p_legacy,
-                                               messages.missed_detection_share, self.params.num_particles)
-        legacy.existence = existence
-        # A PO without gated pairs keeps equal weights, and systematic resampling of equal weights is the
-        # identity: only the POs with gated pairs are resampled (and their MMSE estimates recomputed).
-        estimate = self._predicted_estimate
-        touched = torch.unique(messages.pair_index[:, 0])
-        if len(touched):
-            # In place: the predicted particles are this step's own tensor (predict_particles returns a new one).
-            resampled = systematic_resample(torch.index_select(legacy.particles, 0, touched),
-                                            torch.index_select(weights, 0, touched), self.generator)
-            legacy.particles[touched] = resampled
-            estimate = estimate.clone()
-            estimate[touched] = mmse(resampled, self.dtype)
-        legacy.estimate = estimate
+        particle_update(legacy, messages, p_legacy, self._predicted_estimate, self.generator)
 
     def _new_pos(self, detections: ClassDetections, existence: torch.Tensor) -> PoSet:
         born = sample_birth_particles(detections.z, self.params, self.motion, self.params.num_particles,
                                       self.generator, self.particle_dtype)
-        return PoSet(particles=born, existence=existence,
-                     ids=torch.full((len(detections),), -1, dtype=torch.long), birth_box=detections.size.clone(),
-                     size=detections.size.clone(), height=detections.height.clone(), yaw=detections.yaw.clone(),
-                     score=detections.score.clone(), estimate=mmse(born, self.dtype))
+        return new_particle_pos(detections, existence, born, self.dtype)
+
+
+def particle_update(legacy: PoSet, messages: LegacyMessages, p_legacy: torch.Tensor, predicted_estimate: torch.Tensor,
+                    generator: torch.Generator | None) -> None:
+    """Belief update of legacy POs in place: existence and weights (`posterior_weights`), resampling, MMSE."""
+    existence, weights = posterior_weights(messages.log_shape, messages.pair_index, p_legacy,
+                                           messages.missed_detection_share, legacy.particles.shape[1])
+    legacy.existence = existence
+    # A PO without gated pairs keeps equal weights, and systematic resampling of equal weights is the
+    # identity: only the POs with gated pairs are resampled (and their MMSE estimates recomputed).
+    estimate = predicted_estimate
+    touched = torch.unique(messages.pair_index[:, 0])
+    if len(touched):
+        # In place: the predicted particles are this step's own tensor (predict_particles returns a new one).
+        resampled = systematic_resample(torch.index_select(legacy.particles, 0, touched),
+                                        torch.index_select(weights, 0, touched), generator)
+        legacy.particles[touched] = resampled
+        estimate = estimate.clone()
+        estimate[touched] = mmse(resampled, estimate.dtype)
+    legacy.estimate = estimate
+
+
+def new_particle_pos(detections: ClassDetections, existence: torch.Tensor, particles: torch.Tensor,
+                     dtype: torch.dtype) -> PoSet:
+    """New POs (identity -1 until named) with the given birth particles [J, P, d]."""
+    return PoSet(particles=particles, existence=existence, ids=torch.full((len(detections),), -1, dtype=torch.long),
+                 birth_box=detections.size.clone(), size=detections.size.clone(), height=detections.height.clone(),
+                 yaw=detections.yaw.clone(), score=detections.score.clone(), estimate=mmse(particles, dtype))
 
 
 @dataclass
 class MultiClassTracker:
-    """One `ClassTracker` per class. `step` takes {class: detections} of one frame."""
+    """One `ClassTracker` per class. `step` takes {class: detections} of one frame.
+
+    Without enhancement hooks, `step` runs all classes as one batched tensor program: the POs and
+    measurements of every class are stacked, per-class parameters are gathered per PO / measurement, the
+    gate never pairs different classes, and one data association runs on the block-diagonal beta (BP on
+    disconnected factor graphs is BP on each: the same marginals). The per-class trackers keep the state, so
+    both paths can be mixed; with hooks (NEBP+) every class steps on its own. The batched particle path
+    draws from one random stream (seeded with `seed`), so its Monte Carlo noise differs from the per-class one.
+    """
 
     params: Mapping[str, ClassParams]
     motion_model: str = "constant_acceleration"
@@ -338,6 +361,35 @@ class MultiClassTracker:
 
     def __post_init__(self) -> None:
         self.trackers = {name: self._make(p, k) for k, (name, p) in enumerate(self.params.items())}
+        trackers = list(self.trackers.values())
+        per_class = lambda fn: torch.tensor([fn(t) for t in trackers], dtype=self.dtype)  # noqa: E731
+        self._table = {
+            "survival": per_class(lambda t: t.params.survival_prob),
+            "detection": per_class(lambda t: t.params.detection_prob),
+            "ratio_const": per_class(lambda t: log_likelihood_ratio_constant(t.params)),
+            "gate2": per_class(lambda t: t.params.gate_sigma**2),
+            "prune": per_class(lambda t: t.params.prune_threshold),
+            "xi_const": per_class(lambda t: new_po_log_evidence(t.params)[0]),
+            "xi_var": per_class(lambda t: new_po_log_evidence(t.params)[1]),
+            "driving_std": per_class(lambda t: t.motion.driving_noise_std),
+            "meas_std": torch.stack([t.measurement.std(self.dtype) for t in trackers]) if trackers else None,
+            "log_normaliser": per_class(lambda t: t.measurement.log_normaliser()),
+        }
+        births = [birth_belief(t.params, t.motion.state_dim, self.dtype) for t in trackers]
+        if trackers and len({t.motion.state_dim for t in trackers}) == 1:
+            self._table["birth_gain"] = torch.stack([b[0] for b in births])
+            self._table["birth_var"] = torch.stack([b[1] for b in births])
+        params = [t.params for t in trackers]
+        self._association = (max((p.num_iterations for p in params), default=1),
+                             min((p.tolerance for p in params), default=0.0))
+        self._batched = bool(trackers) and self._batchable(trackers)
+        self.generator = torch.Generator().manual_seed(self.seed)
+
+    def _batchable(self, trackers: list) -> bool:
+        """One batched program needs one belief layout: same motion model and particles for every class."""
+        return (len({(type(t.motion), t.motion.state_dim) for t in trackers}) == 1
+                and len({t.params.num_particles for t in trackers}) == 1
+                and len({t.particle_dtype for t in trackers}) == 1)
 
     def _make(self, params: ClassParams, index: int) -> BpClassTracker:
         return ClassTracker(params, self.motion_model, seed=self.seed + index, dtype=self.dtype)
@@ -358,6 +410,8 @@ class MultiClassTracker:
     def step(self, detections: Mapping[str, ClassDetections | torch.Tensor], timestamp: float,
              ego_xy=None, enhance: Mapping[str, Enhance] | None = None) -> dict[str, Tracks]:
         self.check_classes(detections)
+        if enhance is None and self._batched and len({t.last_timestamp for t in self.trackers.values()}) == 1:
+            return self._batched_step(detections, timestamp, ego_xy)
         out = {}
         for name, tracker in self.trackers.items():
             dets = detections.get(name)
@@ -365,6 +419,91 @@ class MultiClassTracker:
                 dets = ClassDetections.empty(self.dtype)
             out[name] = tracker.step(dets, timestamp, ego_xy, None if enhance is None else enhance.get(name))
         return out
+
+    def _batched_step(self, detections: Mapping[str, ClassDetections | torch.Tensor], timestamp: float,
+                      ego_xy) -> dict[str, Tracks]:
+        """`step` of all classes at once (see the class docstring); the same steps as `BpClassTracker.step`."""
+        table, trackers = self._table, list(self.trackers.values())
+        dets = [t._inside_roi(t._as_detections(detections[name] if detections.get(name) is not None
+                                                  else ClassDetections.empty(self.dtype)), ego_xy)
+                for name, t in self.trackers.items()]
+        dt = trackers[0].elapsed(timestamp)
+        num_classes = len(trackers)
+        classes = torch.arange(num_classes)
+        fields = type(trackers[0].pos).__dataclass_fields__
+        pos = type(trackers[0].pos)(*(torch.cat([getattr(t.pos, f) for t in trackers]) for f in fields))
+        cls = torch.repeat_interleave(classes, torch.tensor([len(t.pos) for t in trackers]))
+        if dt is not None and len(pos):
+            self._batch_predict(pos, cls, dt)
+            pos.existence = table["survival"][cls] * pos.existence
+        for t in trackers:
+            t.last_timestamp = float(timestamp)
+
+        meas = ClassDetections(*(torch.cat([getattr(d, f) for d in dets]) for f in ("z", "size", "height", "yaw", "score")))
+        zcls = torch.repeat_interleave(classes, torch.tensor([len(d) for d in dets]))
+        z = meas.z
+        messages = self._batch_messages(pos, cls, z, zcls)
+        xi = xi_from_log_evidence(z, table["xi_const"][zcls], table["xi_var"][zcls])
+        p_legacy, p_new = association_marginals(messages.beta, xi, *self._association)
+        self._batch_update(pos, messages, p_legacy)
+        update_attributes(pos, meas, p_legacy)
+
+        keep = torch.nonzero(pos.existence.detach() >= table["prune"][cls]).squeeze(1)
+        existence = p_new * (xi - 1.0) / xi
+        born = torch.nonzero(existence.detach() >= table["prune"][zcls]).squeeze(1)
+        new = self._batch_new(meas.select(born), existence[born], zcls[born])
+        merged, merged_cls = pos.select_cat(keep, new), torch.cat([cls[keep], zcls[born]])
+        merged = merged.select(torch.argsort(merged_cls, stable=True))
+        bounds = torch.cumsum(torch.bincount(merged_cls, minlength=num_classes), 0).tolist()
+        start, out = 0, {}
+        for (name, t), end in zip(self.trackers.items(), bounds):
+            t.pos = merged.select(slice(start, end))
+            t.name_new_pos(t.pos)
+            start = end
+            out[name] = t.tracks()
+        return out
+
+    def _batch_pairs(self, predicted_mean: torch.Tensor, predicted_var: torch.Tensor, cls: torch.Tensor,
+                     z: torch.Tensor, zcls: torch.Tensor) -> torch.Tensor:
+        """The gated pairs [K, 2] (sorted by PO) of POs and measurements of the same class."""
+        if not (len(cls) and len(z)):
+            return torch.zeros(0, 2, dtype=torch.long)
+        total_var = predicted_var + self._table["meas_std"][cls] ** 2
+        inside = gate_distance2(predicted_mean, total_var, z) < self._table["gate2"][cls][:, None]
+        return torch.nonzero(inside & (cls[:, None] == zcls[None, :]))
+
+    # The particle belief representation of the batched step (GaussianMultiClassTracker overrides these).
+    def _batch_predict(self, pos: PoSet, cls: torch.Tensor, dt: float) -> None:
+        motion = next(iter(self.trackers.values())).motion
+        pos.particles = motion.predict_particles(pos.particles, dt, self.generator,
+                                                 noise_std=self._table["driving_std"][cls])
+
+    def _batch_messages(self, pos: PoSet, cls: torch.Tensor, z: torch.Tensor, zcls: torch.Tensor) -> LegacyMessages:
+        particles, table = pos.particles, self._table
+        num_particles = particles.shape[1]
+        self._predicted_estimate = mmse(particles, self.dtype)
+        mean = self._predicted_estimate[:, :4]
+        predicted = particles[..., :4]
+        sub = predicted[:, :: max(1, num_particles // GATE_SAMPLES)] - mean.to(predicted.dtype)[:, None, :]
+        pair_index = self._batch_pairs(mean, (sub * sub).mean(1).to(self.dtype), cls, z, zcls)
+        pi = pair_index[:, 0]
+        rows = torch.unique_consecutive(pi)
+        centred = torch.index_select(particles, 0, rows)[..., :4] - mean[rows].to(predicted.dtype)[:, None, :]
+        log_lik = pair_log_likelihood(centred, mean, z, pair_index, None, rows, 1.0 / table["meas_std"][cls[rows]],
+                                      table["log_normaliser"][cls[pi]])
+        log_mean_l, log_shape = particle_pair_messages(log_lik, table["ratio_const"][cls[pi]], num_particles)
+        beta, share = beta_from_likelihoods(pos.existence, log_mean_l, pair_index, len(pos), len(z),
+                                            table["detection"][cls])
+        return LegacyMessages(beta=beta, pair_index=pair_index, log_shape=log_shape, missed_detection_share=share)
+
+    def _batch_update(self, pos: PoSet, messages: LegacyMessages, p_legacy: torch.Tensor) -> None:
+        particle_update(pos, messages, p_legacy, self._predicted_estimate, self.generator)
+
+    def _batch_new(self, detections: ClassDetections, existence: torch.Tensor, zcls: torch.Tensor) -> PoSet:
+        tracker = next(iter(self.trackers.values()))
+        born = sample_gaussian_births(detections.z, self._table["birth_gain"][zcls], self._table["birth_var"][zcls],
+                                      tracker.params.num_particles, self.generator, tracker.particle_dtype)
+        return new_particle_pos(detections, existence, born, self.dtype)
 
     def run(self, frames: Iterable) -> Iterator[tuple[object, dict[str, Tracks]]]:
         """Stone Soup-style loop over `nebp_lightning.data.frames.Frame`s: `for frame, tracks in tracker.run(frames)`."""

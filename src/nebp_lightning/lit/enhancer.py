@@ -4,6 +4,10 @@
 box stored at birth, BEV patch of the previous frame at the previous estimate, eq. D1), the measurement
 features (the measurement, its box, its BEV patch of the current frame, eq. D2), the networks' coefficients
 and the enhanced messages. With `record=True` it keeps what the losses need.
+
+The shape and heat features of every class of a frame are encoded in one batch before the tracker steps
+(`precompute`): the PO estimates of the previous frame and the measurements are known then, and one call
+on all patches is much cheaper than one per class.
 """
 
 from __future__ import annotations
@@ -15,6 +19,7 @@ import torch
 
 from nebp_lightning.bp.tracker import StepContext
 from nebp_lightning.data.bev import HEAT_CHANNELS, SHAPE_CHANNELS, BevSource, MapBev, NoBev, SyntheticBev
+from nebp_lightning.data.frames import ClassDetections
 from nebp_lightning.nn.nebp_plus import Enhanced, NebpPlusNetworks
 
 
@@ -39,6 +44,11 @@ class Record:
     out: Enhanced
 
 
+def _as_dtype(detections: ClassDetections, dtype: torch.dtype) -> ClassDetections:
+    return ClassDetections(**{k: (v.to(dtype) if isinstance(v, torch.Tensor) and v.is_floating_point() else v)
+                              for k, v in vars(detections).items()})
+
+
 class FrameEnhancer:
     """Per-class enhancement hooks for one frame (sample_token) following prev_sample_token."""
 
@@ -47,25 +57,56 @@ class FrameEnhancer:
         self.networks, self.bev = networks, bev
         self.sample_token, self.prev_sample_token = sample_token, prev_sample_token
         self.records: list[Record] | None = [] if record else None
-        self.dtype = next(networks.parameters()).dtype if any(True for _ in networks.parameters()) else torch.float32
+        self.dtype = next(iter(networks.parameters()), torch.empty(0)).dtype
+        self._encoded: dict[str, tuple] = {}
+
+    @property
+    def uses_bev(self) -> bool:
+        return self.networks.encoder is not None and self.bev.has_features
 
     def _patches(self, sample_token: str | None, xy: torch.Tensor):
-        if self.networks.encoder is None or not self.bev.has_features:
-            return None, None
         if sample_token is None or len(xy) == 0:  # no previous frame (scene start): no legacy PO needs one
             size = self.bev.patch_size
             return (torch.zeros(len(xy), SHAPE_CHANNELS, size, size), torch.zeros(len(xy), HEAT_CHANNELS, size, size))
         return self.bev.patches(sample_token, xy.detach().to(torch.float32))
 
+    def precompute(self, po_xy: dict[str, torch.Tensor], meas_xy: dict[str, torch.Tensor]) -> None:
+        """Encode the BEV patches of every class's POs (previous frame) and measurements (this frame) at once."""
+        if not self.uses_bev:
+            return
+        names = list(po_xy)
+        po_shape, po_heat = self._patches(self.prev_sample_token, torch.cat([po_xy[n] for n in names]))
+        meas_shape, meas_heat = self._patches(self.sample_token, torch.cat([meas_xy[n] for n in names]))
+        shape, heat = self.networks.encode(torch.cat([po_shape, meas_shape]), torch.cat([po_heat, meas_heat]))
+        counts = [len(po_xy[n]) for n in names] + [len(meas_xy[n]) for n in names]
+        split = lambda t: t.split(counts) if t is not None else [None] * len(counts)  # noqa: E731
+        shapes, heats = split(shape), split(heat)
+        k = len(names)
+        for i, name in enumerate(names):
+            self._encoded[name] = (shapes[i], heats[i], shapes[k + i], heats[k + i])
+
+    def _features(self, class_name: str, ctx: StepContext):
+        """(po shape, po heat, measurement shape, measurement heat) of a class, None where a feature is off."""
+        if not self.uses_bev:
+            return None, None, None, None
+        cached = self._encoded.get(class_name)
+        if cached is not None and len(cached[0] if cached[0] is not None else cached[1]) == len(ctx.legacy) \
+                and len(cached[2] if cached[2] is not None else cached[3]) == len(ctx.detections):
+            return cached
+        po = self.networks.encode(*self._patches(self.prev_sample_token, ctx.legacy.estimate[:, :2]))
+        meas = self.networks.encode(*self._patches(self.sample_token, ctx.detections.z[:, :2]))
+        return (*po, *meas)
+
     def hook(self, class_name: str):
         def enhance(ctx: StepContext) -> tuple[torch.Tensor, torch.Tensor]:
-            nets = self.networks
-            po = nets.po_features(ctx.predicted_estimate[:, :4].detach().to(self.dtype),
-                                  ctx.legacy.birth_box.to(self.dtype),
-                                  *self._patches(self.prev_sample_token, ctx.legacy.estimate[:, :2]))
-            meas = nets.measurement_features(_as_dtype(ctx.detections, self.dtype),
-                                             *self._patches(self.sample_token, ctx.detections.z[:, :2]))
-            out = nets(ctx.messages.beta, ctx.xi, po, meas, ctx.pair_mask)
+            from nebp_lightning.nn.features import MeasurementFeatures, PoFeatures
+
+            po_shape, po_heat, meas_shape, meas_heat = self._features(class_name, ctx)
+            po = PoFeatures(motion=ctx.predicted_estimate[:, :4].detach().to(self.dtype),
+                            box=ctx.legacy.birth_box.to(self.dtype), shape=po_shape, heat=po_heat)
+            meas = MeasurementFeatures.from_detections(_as_dtype(ctx.detections, self.dtype), shape=meas_shape,
+                                                       heat=meas_heat)
+            out = self.networks(ctx.messages.beta, ctx.xi, po, meas, ctx.pair_mask)
             if self.records is not None:
                 self.records.append(Record(class_name, ctx, out))
             return out.beta_enh, out.xi_enh
@@ -76,8 +117,13 @@ class FrameEnhancer:
         return {name: self.hook(name) for name in class_names}
 
 
-def _as_dtype(detections, dtype):
-    from nebp_lightning.data.frames import ClassDetections
-
-    return ClassDetections(**{k: (v.to(dtype) if isinstance(v, torch.Tensor) and v.is_floating_point() else v)
-                              for k, v in vars(detections).items()})
+def frame_hooks(networks: NebpPlusNetworks, bev: BevSource, tracker, frame, prev_sample_token: str | None,
+                record: bool = False) -> FrameEnhancer:
+    """A FrameEnhancer for `frame` with the BEV features of all classes encoded in one batch."""
+    enhancer = FrameEnhancer(networks, bev, frame.sample_token, prev_sample_token, record=record)
+    if enhancer.uses_bev:
+        names = list(tracker.trackers)
+        po_xy = {n: tracker.trackers[n].pos.estimate[:, :2] for n in names}
+        meas_xy = {n: (frame.detections[n].z[:, :2] if n in frame.detections else torch.zeros(0, 2)) for n in names}
+        enhancer.precompute(po_xy, meas_xy)
+    return enhancer

@@ -25,7 +25,7 @@ from nebp_lightning.data.datamodule import SceneWindow
 from nebp_lightning.data.labels import IdentityLabeler, association_targets, false_alarm_targets
 from nebp_lightning.eval.devkit import evaluate_tracking
 from nebp_lightning.eval.submission import TrackingSubmission
-from nebp_lightning.lit.enhancer import FrameEnhancer, make_bev_source
+from nebp_lightning.lit.enhancer import frame_hooks, make_bev_source
 from nebp_lightning.lit.plots import SceneTrace
 from nebp_lightning.nn.losses import affinity_loss, false_alarm_loss
 from nebp_lightning.nn.nebp_plus import NebpPlusNetworks
@@ -135,7 +135,7 @@ class NebpPlusModule(LightningModule):
             self.tracker.detach()
         sums: dict[str, list[torch.Tensor]] = {}
         for frame in window.frames:
-            enhancer = FrameEnhancer(self.networks, self.bev, frame.sample_token, self._prev_token, record=True)
+            enhancer = frame_hooks(self.networks, self.bev, self.tracker, frame, self._prev_token, record=True)
             tracks = self.tracker.step(frame.detections, frame.timestamp, frame.ego_xy,
                                        enhancer.hooks(self.class_params))
             for record in enhancer.records:
@@ -173,15 +173,16 @@ class NebpPlusModule(LightningModule):
         return {"optimizer": optimizer, "lr_scheduler": {"scheduler": self.scheduler_factory(optimizer=optimizer)}}
 
     # --- validation ---------------------------------------------------------------------------------
-    def enhancer_factory(self) -> "EnhancerFactory":
-        return EnhancerFactory(self.networks, self.bev, list(self.class_params))
+    def enhancer_factory(self, tracker: MultiClassTracker) -> "EnhancerFactory":
+        return EnhancerFactory(self.networks, self.bev, tracker)
 
     def on_validation_epoch_start(self) -> None:
         self._val_boxes, self._val_trace = [], None
         self._val_tracker = self.make_tracker()
 
     def validation_step(self, window: SceneWindow, batch_idx: int) -> None:
-        tracker, factory = self._val_tracker, self.enhancer_factory()
+        tracker = self._val_tracker
+        factory = self.enhancer_factory(tracker)
         tracker.reset()
         trace = SceneTrace() if self._val_trace is None and self.global_rank == 0 else None
         for frame in window.frames:
@@ -246,16 +247,16 @@ class EnhancerFactory:
     """`enhance_for(frame)` for `track_scenes`: the per-class hooks of each frame, remembering the previous
     sample of the same scene (a PO's BEV patch is taken in the previous frame)."""
 
-    def __init__(self, networks: NebpPlusNetworks, bev: BevSource, class_names) -> None:
-        self.networks, self.bev, self.class_names = networks, bev, list(class_names)
+    def __init__(self, networks: NebpPlusNetworks, bev: BevSource, tracker: MultiClassTracker) -> None:
+        self.networks, self.bev, self.tracker = networks, bev, tracker
         self._scene, self._prev = None, None
 
     def __call__(self, frame) -> dict:
         if frame.scene_token != self._scene:
             self._scene, self._prev = frame.scene_token, None
-        enhancer = FrameEnhancer(self.networks, self.bev, frame.sample_token, self._prev)
+        enhancer = frame_hooks(self.networks, self.bev, self.tracker, frame, self._prev)
         self._prev = frame.sample_token
-        return enhancer.hooks(self.class_names)
+        return enhancer.hooks(self.tracker.trackers)
 
 
 def load_module(ckpt_path: str | Path, bev: str | None, dataroot) -> NebpPlusModule:

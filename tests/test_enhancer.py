@@ -1,0 +1,38 @@
+"""The NEBP+ hook: features encoded for all classes in one batch equal the per-class computation."""
+
+import copy
+
+import torch
+
+from nebp_lightning.bp import ClassParams, MultiClassTracker
+from nebp_lightning.data.classes import TRACKING_CLASSES
+from nebp_lightning.data.nuscenes import NuScenesSource
+from nebp_lightning.data.synthetic import VAL_SPLIT, SyntheticConfig, detections_path, ensure_dataset
+from nebp_lightning.lit.enhancer import FrameEnhancer, frame_hooks, make_bev_source
+from nebp_lightning.nn.nebp_plus import NebpPlusNetworks
+
+
+def test_batched_precompute_matches_per_class_features(tmp_path):
+    config = SyntheticConfig(num_train_scenes=0, num_val_scenes=1, scene_seconds=3.0)
+    root = ensure_dataset(config, tmp_path / "data")
+    source = NuScenesSource(root, config.version, VAL_SPLIT, detections_path(root, VAL_SPLIT))
+    frames = source.frames(source.scene_tokens[0])
+    bev = make_bev_source("synthetic", root)
+    torch.manual_seed(0)
+    networks = NebpPlusNetworks(patch_size=bev.patch_size)
+    params = {name: ClassParams(num_particles=50) for name in TRACKING_CLASSES}
+    tracker = MultiClassTracker(params)
+    tracker.step(frames[0].detections, frames[0].timestamp, frames[0].ego_xy)
+    twin = copy.deepcopy(tracker)
+    frame = frames[1]
+
+    batched = frame_hooks(networks, bev, tracker, frame, frames[0].sample_token, record=True)
+    per_class = FrameEnhancer(networks, bev, frame.sample_token, frames[0].sample_token, record=True)
+    with torch.no_grad():
+        tracker.step(frame.detections, frame.timestamp, frame.ego_xy, batched.hooks(TRACKING_CLASSES))
+        twin.step(frame.detections, frame.timestamp, frame.ego_xy, per_class.hooks(TRACKING_CLASSES))
+    assert len(batched.records) == len(per_class.records) > 0
+    assert any(len(r.context.legacy) and len(r.context.detections) for r in batched.records)
+    for a, b in zip(batched.records, per_class.records):
+        torch.testing.assert_close(a.out.f_rho, b.out.f_rho, rtol=1e-5, atol=1e-6)
+        torch.testing.assert_close(a.out.f_omega, b.out.f_omega, rtol=1e-5, atol=1e-6)
