@@ -95,3 +95,33 @@ def test_counting_systematic_resampling_equals_searchsorted():
     torch.testing.assert_close(got, want, rtol=0, atol=0)
     torch.testing.assert_close(got[2], particles[2], rtol=0, atol=0)
     assert got.shape == particles.shape and not got.requires_grad
+
+
+def test_batched_multi_class_particle_step_agrees_with_per_class_stepping():
+    """MultiClassTracker without hooks runs all classes as one program (one random stream); with identity
+    hooks every class steps on its own. Same detections: the same objects declared, estimates equal up to
+    Monte Carlo noise, and every class's POs stay in its own class."""
+    from nebp_lightning.bp.tracker import MultiClassTracker
+    from test_tracker import DT, simulate_scene
+
+    base = dict(num_particles=500, clutter_mean=2.0, meas_std_pos=0.3, meas_std_vel=0.5, survival_prob=0.99,
+                clutter_vel_max=10.0, birth_mean=0.05)
+    params = {"car": ClassParams(**base, driving_noise_std=1.0),
+              "pedestrian": ClassParams(**{**base, "meas_std_pos": 0.2}, detection_prob=0.8, driving_noise_std=0.5),
+              "bus": ClassParams(**base)}
+    identity = {name: (lambda ctx: (ctx.messages.beta, ctx.xi)) for name in params}
+    batched, single = MultiClassTracker(params, seed=1), MultiClassTracker(params, seed=2)
+    errors = []
+    for k, ((z_car, _), (z_ped, _)) in enumerate(zip(simulate_scene(3, 20), simulate_scene(4, 20))):
+        dets = {"car": torch.tensor(z_car, dtype=D), "pedestrian": torch.tensor(z_ped, dtype=D)}
+        a = batched.step(dets, k * DT, (0.0, 0.0))
+        b = single.step(dets, k * DT, (0.0, 0.0), enhance=identity)
+        for name in ("car", "pedestrian"):
+            da, db = a[name].only_declared(), b[name].only_declared()
+            for i in range(len(da)):
+                dist = (db.state[:, :2] - da.state[i, :2]).norm(dim=1)
+                errors.append(float(dist.min()) if len(dist) else float("inf"))
+    assert len(a["bus"]) == 0 and len(errors) > 80
+    errors = torch.tensor(errors)
+    # Two independent 500-particle runs of the per-class path differ by a median 0.14 m here (measured).
+    assert float(errors.median()) < 0.25 and float((errors > 1.0).float().mean()) < 0.03, errors

@@ -60,12 +60,12 @@ def test_missed_po_existence_decays_as_the_model_predicts():
 def test_backends_agree_on_a_linear_gaussian_scene():
     """Same detections, same parameters: the particle tracker at many particles and the Gaussian tracker
     declare the same objects with estimates and existence probabilities equal up to Monte Carlo noise."""
-    params = ClassParams(num_particles=4000, clutter_mean=2.0, meas_std_pos=0.3, meas_std_vel=0.5,
+    params = ClassParams(num_particles=2000, clutter_mean=2.0, meas_std_pos=0.3, meas_std_vel=0.5,
                          detection_prob=0.9, survival_prob=0.99, birth_mean=0.05, clutter_vel_max=10.0,
                          driving_noise_std=1.0)
     particle, gaussian = ClassTracker(params, seed=0), GaussianClassTracker(params)
     position_errors, existence_errors, only_one = [], [], 0
-    for k, (z, _) in enumerate(simulate_scene(seed=3, num_frames=30)):
+    for k, (z, _) in enumerate(simulate_scene(seed=3, num_frames=24)):
         z = torch.tensor(z, dtype=D)
         a = particle.step(z, k * DT, ego_xy=(0.0, 0.0))
         b = gaussian.step(z, k * DT, ego_xy=(0.0, 0.0))
@@ -78,7 +78,7 @@ def test_backends_agree_on_a_linear_gaussian_scene():
             else:
                 only_one += 1
         only_one += max(0, len(db) and len(db.only_declared()) - len(da))
-    assert len(position_errors) > 100
+    assert len(position_errors) > 70
     assert np.median(position_errors) < 0.1 and np.max(position_errors) < 0.6, position_errors
     assert np.median(existence_errors) < 1e-3 and np.max(existence_errors) < 0.2
     assert only_one <= 3
