@@ -1,6 +1,7 @@
 """Model-based BP multiobject tracking in pure torch (no Lightning, no file I/O)."""
 
 from nebp_lightning.bp.association import association_marginals
+from nebp_lightning.bp.gaussian import GaussianClassTracker, GaussianMultiClassTracker
 from nebp_lightning.bp.models import ConstantAcceleration, ConstantVelocity, PositionVelocityMeasurement
 from nebp_lightning.bp.params import ClassParams, load_class_params
 from nebp_lightning.bp.tracker import ClassTracker, MultiClassTracker, PoSet, StepContext, Tracks
@@ -8,4 +9,5 @@ from nebp_lightning.bp.tracker import ClassTracker, MultiClassTracker, PoSet, St
 __all__ = [
     "association_marginals", "ClassParams", "load_class_params", "ClassTracker", "MultiClassTracker", "PoSet",
     "StepContext", "Tracks", "ConstantAcceleration", "ConstantVelocity", "PositionVelocityMeasurement",
+    "GaussianClassTracker", "GaussianMultiClassTracker",
 ]
