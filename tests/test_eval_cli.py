@@ -96,3 +96,12 @@ def test_optimizer_and_scheduler_come_from_the_config(scheduler, tmp_path):
     assert configured["optimizer"].param_groups[0]["lr"] == 0.005
     expected = {"cosine": "CosineAnnealingLR", "step": "StepLR"}[scheduler]
     assert type(configured["lr_scheduler"]["scheduler"]).__name__ == expected
+
+
+@pytest.mark.parametrize("config,experiment", [("eval", "bp"), ("train", "nebp_plus"),
+                                               ("train", "ablation_affinity_motion_bp")])
+def test_command_line_tracker_choice_wins_over_the_experiment(config, experiment, tmp_path):
+    with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
+        cfg = compose(config, overrides=[f"experiment={experiment}", "tracker=gaussian",
+                                         f"paths.output_dir={tmp_path}", f"paths.root_dir={ROOT}"])
+    assert cfg.tracker.backend == "gaussian"

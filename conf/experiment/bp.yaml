@@ -1,7 +1,5 @@
 # @package _global_
-# Model-based BP tracker, no networks (paper Table II, row "BP").
-defaults:
-  - override /tracker: particle
-
+# Model-based BP tracker, no networks (paper Table II, row "BP"). The tracker group stays selectable:
+# `python eval.py experiment=bp tracker=gaussian`.
 task_name: bp
 tags: [bp]

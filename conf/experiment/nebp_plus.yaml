@@ -2,7 +2,6 @@
 # NEBP+ as proposed (paper Table II, last row): affinity and false-alarm coefficients, every feature.
 defaults:
   - override /model: nebp_plus
-  - override /tracker: particle
 
 task_name: nebp_plus
 tags: [nebp_plus]
