@@ -68,13 +68,11 @@ def run_configuration(config: dict, scenes: list, params: dict, out_dir: str) ->
     submission = TrackingSubmission(sample_tokens)
     kind = config["tracker"]
     if kind == "ours":
-        from nebp_lightning.cli import make_tracker
-        from omegaconf import OmegaConf
+        from nebp_lightning.tracking import make_tracker
 
         per_class = {name: p.replace(num_particles=config["particles"]) for name, p in params.items()}
-        cfg = OmegaConf.create({"tracker": {"backend": config["backend"], "motion_model": "constant_acceleration"},
-                                "seed": 0})
-        stats = track_scenes(scenes, make_tracker(cfg, per_class), submission, SUBMIT_THRESHOLD, progress=False)
+        tracker = make_tracker({"backend": config["backend"], "motion_model": "constant_acceleration"}, per_class)
+        stats = track_scenes(scenes, tracker, submission, SUBMIT_THRESHOLD, progress=False)
     else:
         if kind == "greedy":
             from nebp_lightning.baselines.greedy import GreedyTracker

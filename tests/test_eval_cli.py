@@ -105,3 +105,17 @@ def test_command_line_tracker_choice_wins_over_the_experiment(config, experiment
         cfg = compose(config, overrides=[f"experiment={experiment}", "tracker=gaussian",
                                          f"paths.output_dir={tmp_path}", f"paths.root_dir={ROOT}"])
     assert cfg.tracker.backend == "gaussian"
+
+
+def test_the_training_module_tracks_with_the_configured_backend(tmp_path):
+    import hydra
+
+    from nebp_lightning.bp.gaussian import GaussianMultiClassTracker
+    from nebp_lightning.cli import to_plain
+
+    with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
+        cfg = compose("train", overrides=["experiment=nebp_plus", "tracker=gaussian", f"paths.output_dir={tmp_path}",
+                                          f"paths.root_dir={ROOT}"])
+    module = hydra.utils.instantiate(cfg.model, tracker=to_plain(cfg.tracker), class_params={}, bev_available=True)
+    assert isinstance(module.tracker, GaussianMultiClassTracker)
+    assert isinstance(module.make_tracker(), GaussianMultiClassTracker)

@@ -133,14 +133,14 @@ def test_bad_input_is_rejected_with_the_shape_named():
 
 
 def test_hydra_tracker_gaussian_selects_the_backend():
-    from nebp_lightning.cli import make_tracker
-    from nebp_lightning.tracking import build_class_params
+    from nebp_lightning.cli import to_plain
+    from nebp_lightning.tracking import build_class_params, make_tracker
 
     with initialize_config_dir(config_dir=CONF, version_base=None):
         cfg = compose(config_name="eval", overrides=["experiment=bp", "tracker=gaussian"])
     assert cfg.tracker.backend == "gaussian"
     params = build_class_params({**cfg.tracker.params, "roi_half_width": 54.0})
-    tracker = make_tracker(cfg, params)
+    tracker = make_tracker(to_plain(cfg.tracker), params)
     assert isinstance(tracker, GaussianMultiClassTracker)
     out = tracker.step({"car": torch.tensor([[1.0, 2.0, 0.0, 0.0]], dtype=D)}, 0.0, (0.0, 0.0))
     assert set(out) == set(params) and len(out["car"]) == 1 and len(out["bus"]) == 0

@@ -14,7 +14,7 @@ from nebp_lightning.bp.tracker import MultiClassTracker
 from nebp_lightning.data.resolve import DataPaths, resolve_data
 from nebp_lightning.eval.devkit import evaluate_tracking
 from nebp_lightning.eval.submission import TrackingSubmission
-from nebp_lightning.tracking import TrackingStats, build_class_params, track_scenes
+from nebp_lightning.tracking import TrackingStats, build_class_params, make_tracker, track_scenes
 
 log = logging.getLogger(__name__)
 
@@ -53,17 +53,6 @@ def class_params_from_config(cfg: DictConfig, paths: DataPaths, out_dir: Path) -
     tracker_cfg = to_plain(cfg.tracker)
     estimated = estimated_params(paths, tracker_cfg, out_dir)
     return build_class_params(tracker_cfg["params"], tracker_cfg.get("classes"), estimated)
-
-
-def make_tracker(cfg: DictConfig, params: Mapping[str, ClassParams]) -> MultiClassTracker:
-    backend = cfg.tracker.get("backend", "particle")
-    if backend == "particle":
-        return MultiClassTracker(params, motion_model=cfg.tracker.motion_model, seed=int(cfg.seed))
-    if backend == "gaussian":
-        from nebp_lightning.bp.gaussian import GaussianMultiClassTracker
-
-        return GaussianMultiClassTracker(params, motion_model=cfg.tracker.motion_model)
-    raise ValueError(f"tracker.backend must be 'particle' or 'gaussian', got {backend!r}")
 
 
 def open_split(paths: DataPaths):
@@ -111,7 +100,7 @@ def run_eval(cfg: DictConfig, out_dir: Path) -> dict[str, Any]:
         raise ValueError("eval.py with a trained model (experiment=nebp_plus or an ablation) needs "
                          "ckpt_path=CKPT, a checkpoint written by train.py")
     else:
-        tracker = make_tracker(cfg, class_params_from_config(cfg, paths, out_dir))
+        tracker = make_tracker(to_plain(cfg.tracker), class_params_from_config(cfg, paths, out_dir), int(cfg.seed))
     source = open_split(paths)
     metrics, stats = track_and_evaluate(cfg, out_dir, tracker, source, enhance_for, bool(cfg.get("progress", True)))
     print(format_metrics(metrics))

@@ -40,6 +40,19 @@ def build_class_params(defaults: Mapping, per_class: Mapping | None = None,
     return out
 
 
+def make_tracker(tracker_cfg: Mapping, params: Mapping[str, ClassParams], seed: int = 0) -> MultiClassTracker:
+    """The multi-class tracker of a tracker config: `backend` particle (the paper's) or gaussian."""
+    backend = tracker_cfg.get("backend", "particle")
+    motion_model = tracker_cfg.get("motion_model", "constant_acceleration")
+    if backend == "particle":
+        return MultiClassTracker(params, motion_model=motion_model, seed=int(seed))
+    if backend == "gaussian":
+        from nebp_lightning.bp.gaussian import GaussianMultiClassTracker
+
+        return GaussianMultiClassTracker(params, motion_model=motion_model, seed=int(seed))
+    raise ValueError(f"tracker.backend must be 'particle' or 'gaussian', got {backend!r}")
+
+
 def current_peak_rss_mb() -> float:
     """Peak resident memory of this process so far (Linux reports ru_maxrss in KiB)."""
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0

@@ -29,7 +29,7 @@ from nebp_lightning.lit.enhancer import frame_hooks, make_bev_source
 from nebp_lightning.lit.plots import SceneTrace
 from nebp_lightning.nn.losses import affinity_loss, false_alarm_loss
 from nebp_lightning.nn.nebp_plus import NebpPlusNetworks
-from nebp_lightning.tracking import build_class_params, tracks_to_boxes
+from nebp_lightning.tracking import build_class_params, make_tracker, tracks_to_boxes
 
 log = logging.getLogger(__name__)
 METRICS = ("amota", "amotp", "mota", "ids", "recall")
@@ -82,9 +82,7 @@ class NebpPlusModule(LightningModule):
 
     # --- tracker and labels -------------------------------------------------------------------------
     def make_tracker(self) -> MultiClassTracker:
-        return MultiClassTracker(self.class_params, motion_model=self.tracker_cfg.get("motion_model",
-                                                                                       "constant_acceleration"),
-                                 seed=int(self.hparams.seed))
+        return make_tracker(self.tracker_cfg, self.class_params, seed=int(self.hparams.seed))
 
     def _reset_scene(self, scene_token: str | None) -> None:
         self._scene = scene_token
