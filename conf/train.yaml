@@ -1,7 +1,7 @@
 defaults:
   - _self_
   - data: synthetic
-  - tracker: particle
+  - tracker: gaussian   # closed-form BP messages; tracker=particle is the paper's particle implementation
   - model: nebp_plus
   - trainer: cpu
   - logger: tensorboard

@@ -57,8 +57,9 @@ def event_tags(directory):
     return tags
 
 
-def test_fast_dev_run_trains_and_validates(cache, tmp_path):
-    cfg = compose_train(["experiment=nebp_plus", "debug=fdr"], tmp_path)
+@pytest.mark.parametrize("backend", ["gaussian", "particle"])
+def test_fast_dev_run_trains_and_validates(backend, cache, tmp_path):
+    cfg = compose_train(["experiment=nebp_plus", "debug=fdr", f"tracker={backend}"], tmp_path)
     metrics = run_train(cfg, tmp_path)
     assert 0.0 <= metrics["amota"] <= 1.0
 
@@ -70,10 +71,11 @@ def test_data_without_bev_features_trains_without_shape_and_heat(cache, tmp_path
     assert 0.0 <= metrics["amota"] <= 1.0
 
 
-def test_gradients_reach_every_network_parameter_through_the_unrolled_association(cache, tmp_path):
+@pytest.mark.parametrize("backend", ["gaussian", "particle"])
+def test_gradients_reach_every_network_parameter_through_the_unrolled_association(backend, cache, tmp_path):
     import hydra
 
-    cfg = compose_train(["experiment=nebp_plus"], tmp_path)
+    cfg = compose_train(["experiment=nebp_plus", f"tracker={backend}"], tmp_path)
     datamodule = make_datamodule(cfg)
     datamodule.setup("fit")
     module = hydra.utils.instantiate(cfg.model, tracker=to_plain(cfg.tracker), class_params={},
