@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 import logging
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Callable, Mapping
 
 from omegaconf import DictConfig, OmegaConf
 
@@ -32,21 +32,37 @@ def write_json(path: Path, content: Mapping) -> Path:
     return path
 
 
-def estimated_params(paths: DataPaths, tracker_cfg: Mapping, out_dir: Path) -> dict[str, dict[str, float]]:
-    """Per-class parameters from tracker.params_file, or estimated from data.train_split (saved to out_dir)."""
+def estimate_or_load_params(tracker_cfg: Mapping, train_source: Callable[[], Any], out_dir: Path
+                            ) -> dict[str, dict[str, float]]:
+    """Per-class parameters from tracker.params_file, or estimated from the training split (saved to
+    out_dir/class_params.yaml); {} when neither applies. `train_source()` gives the training split's
+    NuScenesSource or None, and is called only when an estimate is wanted."""
     if tracker_cfg.get("params_file"):
         return load_class_params(tracker_cfg["params_file"])
-    if not (tracker_cfg.get("estimate", True) and paths.train_split and paths.train_detections):
+    if not tracker_cfg.get("estimate", True):
+        return {}
+    source = train_source()
+    if source is None:
         return {}
     from nebp_lightning.data.estimate import estimate_class_params, save_class_params
-    from nebp_lightning.data.nuscenes import NuScenesSource
 
-    log.info("Estimating per-class BP parameters from split %r (%s)", paths.train_split, paths.train_detections)
-    source = NuScenesSource(paths.dataroot, paths.version, paths.train_split, paths.train_detections,
-                            paths.roi_half_width)
+    log.info("Estimating per-class BP parameters from split %r (%s)", source.split, source.detections_path)
     params = estimate_class_params(source)
     save_class_params(params, out_dir / "class_params.yaml")
     return params
+
+
+def estimated_params(paths: DataPaths, tracker_cfg: Mapping, out_dir: Path) -> dict[str, dict[str, float]]:
+    """`estimate_or_load_params` with the training split of resolved data paths (data.train_split)."""
+    def train_source():
+        if not (paths.train_split and paths.train_detections):
+            return None
+        from nebp_lightning.data.nuscenes import NuScenesSource
+
+        return NuScenesSource(paths.dataroot, paths.version, paths.train_split, paths.train_detections,
+                              paths.roi_half_width)
+
+    return estimate_or_load_params(tracker_cfg, train_source, out_dir)
 
 
 def class_params_from_config(cfg: DictConfig, paths: DataPaths, out_dir: Path) -> dict[str, ClassParams]:
@@ -163,14 +179,7 @@ def run_train(cfg: DictConfig, out_dir: Path) -> dict[str, Any]:
     datamodule.prepare_data()
     datamodule.setup("fit")
     tracker_cfg = to_plain(cfg.tracker)
-    estimated: dict = {}
-    if tracker_cfg.get("params_file"):
-        estimated = load_class_params(tracker_cfg["params_file"])
-    elif tracker_cfg.get("estimate", True) and datamodule.train_source is not None:
-        from nebp_lightning.data.estimate import estimate_class_params, save_class_params
-
-        estimated = estimate_class_params(datamodule.train_source)
-        save_class_params(estimated, out_dir / "class_params.yaml")
+    estimated = estimate_or_load_params(tracker_cfg, lambda: datamodule.train_source, out_dir)
     bev_available = datamodule.bev not in (None, "none", "None", "")
     model = hydra.utils.instantiate(cfg.model, tracker=tracker_cfg, class_params=estimated,
                                     bev_available=bev_available)
