@@ -31,13 +31,13 @@ def test_benchmark_runs_end_to_end_and_writes_json_and_markdown(tiny_root, tmp_p
     report = bench.main([
         "--dataroot", str(tiny_root), "--version", "v1.0-synthetic", "--split", VAL_SPLIT,
         "--detections", str(detections_path(tiny_root, VAL_SPLIT)), "--train-split", TRAIN_SPLIT,
-        "--train-detections", str(detections_path(tiny_root, TRAIN_SPLIT)), "--particles", "100",
+        "--train-detections", str(detections_path(tiny_root, TRAIN_SPLIT)), "--particles", "1000",
         "--scaling", "10", "--scaling-particles", "100", "--in-process", "--out", str(out),
     ])
     stored = json.loads((out / "bench.json").read_text())
     names = [row["name"] for row in stored["rows"]]
-    assert names == ["particle-100", "gaussian", "greedy"] + (["stonesoup"] if have_stonesoup else [])
-    assert stored["reference"] == "particle-100" and report["reference"] == "particle-100"
+    assert names == ["particle-1000", "gaussian", "greedy"] + (["stonesoup"] if have_stonesoup else [])
+    assert stored["reference"] == "particle-1000" and report["reference"] == "particle-1000"
     assert stored["data"]["frames"] == 10 and stored["machine"]["threads"] == 1
     for row in stored["rows"]:
         assert 0.0 <= row["amota"] <= 1.0 and row["ids"] >= 0, row
@@ -46,10 +46,10 @@ def test_benchmark_runs_end_to_end_and_writes_json_and_markdown(tiny_root, tmp_p
         assert Path(row["submission"]).is_file()
     # Our trackers beat the greedy baseline on these detections (it keeps no coasting belief).
     amota = {row["name"]: row["amota"] for row in stored["rows"]}
-    assert amota["particle-100"] > amota["greedy"] and amota["gaussian"] > amota["greedy"]
+    assert amota["particle-1000"] > amota["greedy"] and amota["gaussian"] > amota["greedy"]
     assert [(s["objects"], s["backend"]) for s in stored["scaling"]] == [(10, "particle"), (10, "gaussian")]
     table = (out / "bench.md").read_text()
-    assert "| BP particle 100 particles |" in table and "| greedy NN (baseline" in table
+    assert "| BP particle 1000 particles |" in table and "| greedy NN (baseline" in table
     assert ("Stone Soup KF + JPDA" in table) == have_stonesoup
     if not have_stonesoup:
         assert any("stonesoup not installed" in note for note in stored["notes"])

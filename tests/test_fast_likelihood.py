@@ -15,13 +15,13 @@ D = torch.float64
 
 
 def cloud(seed: int, num_pos: int = 6, num_particles: int = 500, offset: float = 1500.0):
-    """Particles [I, P, 6] of POs spread over a few hundred metres far from the origin, and measurements
+    """Particles [I, 6, P] of POs spread over a few hundred metres far from the origin, and measurements
     near some of them (plus far-away ones): every PO has 0, 1 or several measurements in its gate."""
     g = torch.Generator().manual_seed(seed)
     centres = offset + 30.0 * torch.randn(num_pos, 6, generator=g, dtype=D)
     centres[:, 2:] = 3.0 * torch.randn(num_pos, 4, generator=g, dtype=D)
-    particles = centres[:, None, :] + torch.randn(num_pos, num_particles, 6, generator=g, dtype=D) * \
-        torch.tensor([0.8, 0.8, 1.0, 1.0, 0.5, 0.5], dtype=D)
+    particles = centres[:, :, None] + torch.randn(num_pos, 6, num_particles, generator=g, dtype=D) * \
+        torch.tensor([0.8, 0.8, 1.0, 1.0, 0.5, 0.5], dtype=D)[:, None]
     picks = torch.tensor([0, 0, 0, 2, 3, 3], dtype=torch.long)
     z = centres[picks, :4] + 0.7 * torch.randn(len(picks), 4, generator=g, dtype=D)
     z = torch.cat([z, torch.tensor([[offset + 900.0, offset, 0.0, 0.0]], dtype=D)])
@@ -29,7 +29,7 @@ def cloud(seed: int, num_pos: int = 6, num_particles: int = 500, offset: float =
 
 
 def direct_log_likelihood(particles, z, pair_index, meas):
-    return meas.log_likelihood(z[pair_index[:, 1]][:, None, :], particles[pair_index[:, 0]][..., :4])
+    return meas.log_likelihood(z[pair_index[:, 1]][:, None, :], particles[pair_index[:, 0]][:, :4].mT)
 
 
 @pytest.mark.parametrize("particle_dtype", [torch.float64, torch.float32])
@@ -37,16 +37,18 @@ def test_batched_pair_likelihood_matches_direct_evaluation(particle_dtype):
     meas = PositionVelocityMeasurement(0.4, 0.9)
     particles, z = cloud(0)
     particles = particles.to(particle_dtype)
-    predicted = particles[..., :4]
-    mean = predicted.mean(1)
+    predicted = particles[:, :4]
+    mean = predicted.mean(2)
     # All pairs, gated or not (pair_index sorted by PO), including POs with several measurements.
     pair_index = torch.cartesian_prod(torch.arange(particles.shape[0]), torch.arange(z.shape[0]))
     near = (z[pair_index[:, 1], :2] - mean.double()[pair_index[:, 0], :2]).norm(dim=1) < 10.0
     pair_index = pair_index[near]
     assert pair_index[:, 0].unique(return_counts=True)[1].max() >= 3
-    fast = pair_log_likelihood(predicted - mean[:, None, :], mean.double(), z, pair_index, meas)
+    offset, term = pair_log_likelihood(predicted - mean[:, :, None], mean.double(), z, pair_index, meas)
+    assert offset.dtype == D and term.dtype == particle_dtype
+    fast = offset[:, None] + term.double()
     direct = direct_log_likelihood(particles.double(), z, pair_index, meas)
-    assert fast.dtype == D and fast.shape == direct.shape
+    assert fast.shape == direct.shape
     # log-space error below 1e-5 = likelihood ratios equal to 1e-5 relative.
     assert (fast - direct).abs().max() < (1e-9 if particle_dtype == D else 1e-5)
 
@@ -58,18 +60,23 @@ def test_beta_equals_the_dense_monte_carlo_average():
     r = torch.tensor([0.9, 0.5, 0.99, 0.2, 0.7, 0.05], dtype=D)
     messages = legacy_messages(particles.float(), r, z, params, meas)
     # Dense, independent: l_ij^(p) = p_d f(z_j | x^(p)) / (mu_FA f_FA) for every pair, in float64.
-    lik = torch.exp(meas.log_likelihood(z[None, :, None, :], particles.double()[:, None, :, :4]))  # [I, J, P]
+    lik = torch.exp(meas.log_likelihood(z[None, :, None, :], particles.double()[:, None, :4].mT))  # [I, J, P]
     ratio = params.detection_prob * lik.mean(2) / (params.clutter_mean * math.exp(log_clutter_density(params)))
     gated = torch.zeros_like(ratio, dtype=torch.bool)
     gated[messages.pair_index[:, 0], messages.pair_index[:, 1]] = True
     dense = torch.cat([(r * (1 - params.detection_prob) + 1 - r)[:, None], r[:, None] * ratio * gated], 1)
     dense = dense / dense.sum(1, keepdim=True)
-    torch.testing.assert_close(messages.beta, dense, rtol=1e-5, atol=1e-12)
+    # float32 particle terms: the log-likelihoods agree to 1e-5 (above), beta (a ratio of their sums) to 2e-5.
+    torch.testing.assert_close(messages.beta, dense, rtol=2e-5, atol=1e-12)
     # The gate drops only pairs whose likelihood is negligible, and keeps the near ones.
     assert float((ratio * ~gated).max()) < 1e-6 * float(ratio.max())
     assert int(gated.sum()) >= 6
-    # log_shape is the particle re-weighting of each pair: mean_p exp(log_shape) = 1.
-    torch.testing.assert_close(messages.log_shape.exp().mean(1), torch.ones(len(messages.pair_index), dtype=D))
+    # shape is the particle re-weighting of each pair: proportional to the direct likelihoods, mean 1.
+    pi, pj = messages.pair_index[:, 0], messages.pair_index[:, 1]
+    lik32 = torch.exp(meas.log_likelihood(z[None, :, None, :], particles.float().double()[:, None, :4].mT))
+    want = lik32[pi, pj] / lik32[pi, pj].mean(1, keepdim=True)
+    torch.testing.assert_close(messages.shape.double(), want, rtol=2e-5, atol=1e-30)
+    torch.testing.assert_close(messages.shape.double().mean(1), torch.ones(len(pi), dtype=D))
 
 
 def searchsorted_resample(particles, weights, generator):
@@ -80,12 +87,12 @@ def searchsorted_resample(particles, weights, generator):
     u = torch.rand(num, 1, dtype=D, generator=generator)
     positions = (torch.arange(num_particles, dtype=D)[None, :] + u) / num_particles
     index = torch.searchsorted(cdf, positions).clamp_max(num_particles - 1)
-    return torch.gather(particles, 1, index[..., None].expand(-1, -1, particles.shape[-1]))
+    return torch.gather(particles, 2, index[:, None, :].expand(-1, particles.shape[1], -1))
 
 
 def test_counting_systematic_resampling_equals_searchsorted():
     g = torch.Generator().manual_seed(5)
-    particles = torch.randn(4, 300, 3, generator=g, dtype=D)
+    particles = torch.randn(4, 3, 300, generator=g, dtype=D)
     weights = torch.rand(4, 300, generator=g, dtype=D) ** 6
     weights[1, 100:] = 0.0  # zero weights are never copied
     weights[2] = 1.0  # equal weights: the identity

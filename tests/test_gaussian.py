@@ -166,3 +166,24 @@ def test_batched_multi_class_step_equals_stepping_every_class_on_its_own():
             torch.testing.assert_close(a[name].state, b[name].state, rtol=1e-7, atol=1e-7)
             torch.testing.assert_close(a[name].existence, b[name].existence, rtol=1e-6, atol=1e-9)
     assert len(a["car"]) > 3 and len(a["pedestrian"]) > 3 and len(a["bus"]) == 0
+
+
+def test_switching_between_batched_and_per_class_steps_keeps_the_state():
+    """The batched step keeps all classes in one joint state; per-class steps (hooks) and reading a class's
+    `pos` in between must see and continue exactly that state."""
+    params = {"car": ClassParams(clutter_mean=2.0, meas_std_pos=0.3, meas_std_vel=0.5, birth_mean=0.05),
+              "pedestrian": ClassParams(clutter_mean=1.0, meas_std_pos=0.2, meas_std_vel=0.5, detection_prob=0.7)}
+    frames = list(zip(simulate_scene(seed=5, num_frames=16), simulate_scene(seed=6, num_frames=16)))
+    identity = {name: (lambda ctx: (ctx.messages.beta, ctx.xi)) for name in params}
+    mixed, single = GaussianMultiClassTracker(params), GaussianMultiClassTracker(params)
+    for k, ((z_car, _), (z_ped, _)) in enumerate(frames):
+        dets = {"car": torch.tensor(z_car, dtype=D), "pedestrian": torch.tensor(z_ped, dtype=D)}
+        a = mixed.step(dets, k * DT, (0.0, 0.0), enhance=identity if k % 5 == 2 else None)
+        if k % 4 == 1:  # reading a class's state copies it out of the joint state
+            assert len(mixed.trackers["car"].pos) == len(a["car"])
+        b = single.step(dets, k * DT, (0.0, 0.0), enhance=identity)
+        for name in params:
+            assert torch.equal(a[name].ids, b[name].ids), (k, name)
+            torch.testing.assert_close(a[name].state, b[name].state, rtol=1e-7, atol=1e-7)
+            torch.testing.assert_close(a[name].existence, b[name].existence, rtol=1e-6, atol=1e-9)
+    assert len(a["car"]) > 3 and mixed.trackers["pedestrian"].next_id == single.trackers["pedestrian"].next_id

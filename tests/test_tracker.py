@@ -56,7 +56,7 @@ def test_single_object_follows_kalman_filter():
         assert int(first.sum()) == 1, f"frame {k}: the object's first track is gone"
         sigma = np.sqrt(np.diag(kf_covs[k]))
         errors.append((tracks.state[first][0].numpy() - kf_means[k]) / sigma)
-        std_ratios.append(tracker.pos.particles[first][0].std(0).numpy() / sigma)
+        std_ratios.append(tracker.pos.particles[first][0].std(1).numpy() / sigma)
     errors, std_ratios = np.array(errors), np.array(std_ratios)
     # Monte Carlo tolerance, in units of the KF's posterior standard deviation: the bootstrap filter's
     # error is a small fraction of it on average, and its spread matches the KF covariance.
@@ -169,7 +169,7 @@ def test_ten_thousand_particles_zero_pos_and_zero_measurements():
     z = torch.tensor([[0.0, 0.0, 1.0, 1.0], [20.0, 5.0, 0.0, -3.0]], dtype=torch.float64)
     for k in range(1, 4):
         tracks = tracker.step(z + torch.tensor([1.0, 1.0, 0.0, 0.0]) * k * DT, k * DT)
-    assert tracker.pos.particles.shape[1:] == (10_000, 6)
+    assert tracker.pos.particles.shape[1:] == (6, 10_000)
     assert torch.isfinite(tracker.pos.particles).all() and len(tracks.only_declared()) == 2
 
 

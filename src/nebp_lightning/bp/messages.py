@@ -20,6 +20,9 @@ from nebp_lightning.bp.params import ClassParams
 
 LOG_MAX = 700.0  # exp(700) is still finite in float64
 GATE_SAMPLES = 256  # particles per PO from which the gate's spread is estimated
+# exp(x - max) is floored at exp(EXP_FLOOR) (relative to a PO's best particle, negligible): below float32's
+# normal range exp and the products after it take a slow path, 30x slower (measured).
+EXP_FLOOR = -80.0
 
 
 @dataclass
@@ -28,14 +31,14 @@ class LegacyMessages:
 
     beta: [I, J+1] row-normalised beta (the paper's beta_hat of Sec. III-C); gated-out pairs are exactly 0.
     pair_index: [K, 2] long (i, j) with 0-based measurement index j, the gated pairs.
-    log_shape: [K, P] log of l_ij^(p) / mean_p l_ij^(p): the particle re-weighting of each pair.
+    shape: [K, P] l_ij^(p) / mean_p l_ij^(p) (in the particles' dtype): the particle re-weighting of each pair.
     missed_detection_share: [I] beta_i(0) restricted to r = 1, divided by beta_i(0):
         r_i (1 - p_d) / (r_i (1 - p_d) + 1 - r_i).
     """
 
     beta: torch.Tensor
     pair_index: torch.Tensor
-    log_shape: torch.Tensor
+    shape: torch.Tensor
     missed_detection_share: torch.Tensor
 
 
@@ -65,39 +68,59 @@ def gate_distance2(predicted_mean: torch.Tensor, total_var: torch.Tensor, z: tor
 def pair_log_likelihood(centred: torch.Tensor, centre: torch.Tensor, z: torch.Tensor, pair_index: torch.Tensor,
                         meas: PositionVelocityMeasurement | None, rows: torch.Tensor | None = None,
                         inv_std: torch.Tensor | None = None, log_normaliser: torch.Tensor | None = None
-                        ) -> torch.Tensor:
-    """log f(z_j | x_i^(p)) [K, P] (eq. lik_legacy_PO) of the gated pairs only, as one batched matrix product.
+                        ) -> tuple[torch.Tensor, torch.Tensor]:
+    """log f(z_j | x_i^(p)) (eq. lik_legacy_PO) of the gated pairs only, as one batched matrix product:
+    returned as (offset [K] in z's dtype, particle term [K, P] in the particles' dtype) with
+    log f(z_j | x_i^(p)) = offset_k + term_kp (the particle term alone decides the re-weighting).
 
     The predicted measurements come centred on their PO's mean c_i: y = H x - c_i (small, so float32
     particles lose nothing). In noise-whitened coordinates (divided by the measurement std) the quadratic
     form expands into
-        -1/2 |y - d|^2 = -1/2 |y|^2 + y . d - 1/2 |d|^2,   d = z_j - c_i,
+        -1/2 |y - d|^2 = (y . d - 1/2 |y|^2) - 1/2 |d|^2,   d = z_j - c_i,
     so the pairs of PO i are one [J_i, 4] x [4, P] product: a batched `bmm` over the POs that have gated
     pairs, padded to the largest J_i (never POs x measurements x particles densely).
-    centred: [I, P, 4] (any float dtype); centre: [I, 4] and z: [J, 4] in float64; pair_index sorted by PO.
-    rows: when given, `centred` holds only the POs `rows` (the sorted distinct POs of pair_index), in order.
-    inv_std [I', 4] (1 / measurement std per row) and log_normaliser [K] replace `meas` (batched classes).
+    centred: [I, 4, P] (component-major, any float dtype); centre: [I, 4] and z: [J, 4] in float64;
+    pair_index sorted by PO. rows: when given, `centred` holds only the POs `rows` (the sorted distinct POs
+    of pair_index), in order. inv_std [I', 4] (1 / measurement std per row) and log_normaliser [K] replace
+    `meas` (batched classes).
     """
-    num_pairs, num_particles = pair_index.shape[0], centred.shape[1]
+    num_pairs, num_particles = pair_index.shape[0], centred.shape[2]
     dtype = centred.dtype
     if num_pairs == 0:
-        return torch.zeros(0, num_particles, dtype=z.dtype, device=z.device)
+        return z.new_zeros(0), centred.new_zeros(0, num_particles)
     pi, pj = pair_index[:, 0], pair_index[:, 1]
     pos, inverse, counts = torch.unique_consecutive(pi, return_inverse=True, return_counts=True)
     slot = torch.arange(num_pairs, device=z.device) - (torch.cumsum(counts, 0) - counts)[inverse]
     if inv_std is None:
         inv_std = (1.0 / meas.std(z.dtype).to(z.device)).expand(len(pos), 4)
         log_normaliser = meas.log_normaliser()
-    y = (centred if rows is not None else centred[pos]) * inv_std.to(dtype)[:, None, :]  # [I', P, 4]
+    y = (centred if rows is not None else centred[pos]) * inv_std.to(dtype)[:, :, None]  # [I', 4, P]
     width = int(counts.max())
     d = torch.zeros(len(pos), width, 4, dtype=z.dtype, device=z.device)
     d[inverse, slot] = (z[pj] - centre[pi]) * inv_std[inverse]
-    # [I', Jmax, P] by bmm with d on the left (measured 10x faster than baddbmm with y on the left), and
-    # |y|^2 as a matrix-vector product (2x faster than a sum over the last dimension of size 4).
-    cross = torch.bmm(d.to(dtype), y.transpose(1, 2)) - 0.5 * (y * y @ torch.ones(4, dtype=dtype))[:, None, :]
-    log_l = torch.index_select(cross.reshape(-1, num_particles), 0, inverse * width + slot).to(z.dtype)  # [K, P]
-    norm = log_normaliser[:, None] if torch.is_tensor(log_normaliser) else log_normaliser
-    return log_l - 0.5 * (d[inverse, slot] ** 2).sum(-1, keepdim=True) + norm
+    cross = torch.bmm(d.to(dtype), y).sub_(0.5 * (y * y).sum(1)[:, None, :])  # [I', Jmax, P]
+    term = torch.index_select(cross.reshape(-1, num_particles), 0, inverse * width + slot)  # [K, P]
+    norm = log_normaliser if torch.is_tensor(log_normaliser) else torch.tensor(log_normaliser, dtype=z.dtype)
+    return norm - 0.5 * (d[inverse, slot] ** 2).sum(-1), term
+
+
+def predicted_moments(particles: torch.Tensor, dtype: torch.dtype, mean: torch.Tensor | None = None
+                      ) -> tuple[torch.Tensor, torch.Tensor]:
+    """(mean [I, 4], per-component variance [I, 4]) of the predicted measurements H x^(p), in dtype; mean
+    is computed unless given.
+
+    The spread comes from an evenly strided subset of GATE_SAMPLES particles (exchangeable after the
+    prediction; striding spans every resampled ancestor): a 5-sigma gate moves by a few percent."""
+    predicted = particles[:, :4]
+    mean = predicted.mean(2).to(dtype) if mean is None else mean[:, :4].to(dtype)
+    sub = predicted[:, :, :: max(1, particles.shape[2] // GATE_SAMPLES)] - mean.to(particles.dtype)[:, :, None]
+    return mean, (sub * sub).mean(2).to(dtype)
+
+
+def centred_measurements(particles: torch.Tensor, mean: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
+    """H x^(p) - c_i [I', 4, P] of the POs `rows`, in the particles' dtype (the input of pair_log_likelihood)."""
+    centred = torch.index_select(particles[:, :4], 0, rows)
+    return centred.sub_(mean[rows].to(particles.dtype)[:, :, None])
 
 
 def legacy_messages(
@@ -108,31 +131,26 @@ def legacy_messages(
     meas: PositionVelocityMeasurement,
     predicted_mean: torch.Tensor | None = None,
 ) -> LegacyMessages:
-    """beta for legacy POs with particles [I, P, d] (equal weights) and predicted existence r [I].
+    """beta for legacy POs with particles [I, d, P] (equal weights) and predicted existence r [I].
 
     Particles may be float32; likelihood ratios, beta and the shares are in z's dtype (float64).
-    predicted_mean: [I, 4] mean of H x^(p), if the caller has it already.
+    predicted_mean: [I, 4] mean of H x^(p), if the caller has it already (it is recomputed otherwise).
     """
-    num_legacy, num_particles = particles.shape[0], particles.shape[1]
+    num_legacy, num_particles = particles.shape[0], particles.shape[2]
     num_meas = z.shape[0]
     if num_meas and num_legacy:
-        predicted = particles[..., :4]
-        mean = (predicted.mean(1) if predicted_mean is None else predicted_mean).to(z.dtype)
-        # The gate's spread from an evenly strided subset of GATE_SAMPLES particles (exchangeable after the
-        # prediction; striding spans every resampled ancestor): a 5-sigma gate moves by a few percent.
-        sub = predicted[:, :: max(1, num_particles // GATE_SAMPLES)] - mean.to(predicted.dtype)[:, None, :]
-        var = (sub * sub).mean(1).to(z.dtype)
+        mean, var = predicted_moments(particles, z.dtype, predicted_mean)
         pair_index = gate_pairs(mean, var, z, meas, params.gate_sigma)
-        pos = torch.unique_consecutive(pair_index[:, 0])
-        centred = torch.index_select(particles, 0, pos)[..., :4] - mean[pos].to(predicted.dtype)[:, None, :]
-        log_lik = pair_log_likelihood(centred, mean, z, pair_index, meas, pos)
+        rows = torch.unique_consecutive(pair_index[:, 0])
+        offset, term = pair_log_likelihood(centred_measurements(particles, mean, rows), mean, z, pair_index, meas,
+                                           rows)
     else:
         pair_index = torch.zeros(0, 2, dtype=torch.long, device=z.device)
-        log_lik = torch.zeros(0, num_particles, dtype=z.dtype, device=z.device)
-    log_mean_l, log_shape = particle_pair_messages(log_lik, log_likelihood_ratio_constant(params), num_particles)
+        offset, term = z.new_zeros(0), particles.new_zeros(0, num_particles)
+    log_mean_l, shape = particle_pair_messages(offset, term, log_likelihood_ratio_constant(params))
     beta, share = beta_from_likelihoods(existence, log_mean_l, pair_index, num_legacy, num_meas,
                                          params.detection_prob)
-    return LegacyMessages(beta=beta, pair_index=pair_index, log_shape=log_shape, missed_detection_share=share)
+    return LegacyMessages(beta=beta, pair_index=pair_index, shape=shape, missed_detection_share=share)
 
 
 def log_likelihood_ratio_constant(params: ClassParams) -> float:
@@ -140,13 +158,19 @@ def log_likelihood_ratio_constant(params: ClassParams) -> float:
     return math.log(params.detection_prob) - math.log(params.clutter_mean) - log_clutter_density(params)
 
 
-def particle_pair_messages(log_lik: torch.Tensor, ratio_const: float | torch.Tensor, num_particles: int
+def particle_pair_messages(offset: torch.Tensor, term: torch.Tensor, ratio_const: float | torch.Tensor
                            ) -> tuple[torch.Tensor, torch.Tensor]:
-    """(log mean_p l_ij^(p) [K], log of l_ij^(p) / mean_p l_ij^(p) [K, P]) by log-sum-exp; ratio_const is
-    `log_likelihood_ratio_constant`, a number or one per pair [K]."""
-    log_l = log_lik + (ratio_const[:, None] if torch.is_tensor(ratio_const) else ratio_const)
-    log_mean_l = torch.logsumexp(log_l, 1) - math.log(num_particles)
-    return log_mean_l, log_l - log_mean_l[:, None]
+    """(log mean_p l_ij^(p) [K] in offset's dtype, l_ij^(p) / mean_p l_ij^(p) [K, P] in term's dtype) from
+    log f = offset + term (`pair_log_likelihood`) by a max-shifted exp; ratio_const is
+    `log_likelihood_ratio_constant`, a number or one per pair [K]. The sum over particles is in float64."""
+    num_particles = term.shape[1]
+    if term.shape[0] == 0:
+        return offset.clone(), term.clone()
+    top = term.amax(1, keepdim=True)
+    shape = (term - top).clamp_min_(EXP_FLOOR).exp_()  # in (0, 1], 1 at the best particle
+    total = shape.sum(1, dtype=torch.float64)
+    log_mean_l = offset + ratio_const + top[:, 0].to(offset.dtype) + (total / num_particles).log().to(offset.dtype)
+    return log_mean_l, shape.mul_((num_particles / total).to(term.dtype)[:, None])
 
 
 def beta_from_likelihoods(existence: torch.Tensor, log_mean_l: torch.Tensor, pair_index: torch.Tensor,

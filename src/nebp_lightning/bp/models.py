@@ -46,23 +46,28 @@ class MotionModel:
 
     def predict_particles(self, particles: torch.Tensor, dt: float, generator: torch.Generator | None = None,
                           noise_std: torch.Tensor | None = None) -> torch.Tensor:
-        """Propagate particles [N, P, state_dim] one step, with sampled driving noise; noise_std [N] replaces
-        the model's driving_noise_std per PO (the batched multi-class tracker).
+        """Propagate particles [N, state_dim, P] (component-major) one step, with sampled driving noise;
+        noise_std [N] replaces the model's driving_noise_std per PO (the batched multi-class tracker).
 
-        Two plain matrix products with contiguous right-hand sides (measured: addmm, or a transposed view
-        as right-hand side, takes 2-4x longer on [5e5, 6] float32 particles)."""
+        F x as one broadcast matrix product over the POs; the noise W u enters each axis block (position,
+        velocity, acceleration) as an in-place scaled add of the same [N, 2, P] draws: contiguous passes
+        (measured 2x faster than [N, P, d] particles with two [N P, d] x [d, d] products)."""
         key = (float(dt), particles.dtype, particles.device)
         if getattr(self, "_particle_step", (None,))[0] != key:  # cached: frames share dt
-            self._particle_step = (key, self.transition_matrix(dt, particles.dtype).T.contiguous().to(particles.device),
-                                   self.noise_gain(dt, particles.dtype).T.contiguous().to(particles.device))
-        _, f_t, w_t = self._particle_step
-        noise = torch.randn(*particles.shape[:-1], 2, dtype=particles.dtype, device=particles.device,
+            self._particle_step = (key, self.transition_matrix(dt, particles.dtype).to(particles.device),
+                                   self._axis_noise_gain(dt))
+        _, f, gains = self._particle_step
+        num, _, num_particles = particles.shape
+        noise = torch.randn(num, 2, num_particles, dtype=particles.dtype, device=particles.device,
                             generator=generator)
-        if noise_std is None:
-            noise = noise.mul_(self.driving_noise_std)
-        else:
+        scale = self.driving_noise_std
+        if noise_std is not None:
             noise = noise.mul_(noise_std.to(particles.dtype)[:, None, None])
-        return (particles @ f_t).add_(noise @ w_t)
+            scale = 1.0
+        out = torch.matmul(f, particles)
+        for axis, gain in enumerate(gains):
+            out[:, 2 * axis:2 * axis + 2].add_(noise, alpha=scale * gain)
+        return out
 
 
 class ConstantAcceleration(MotionModel):

@@ -1,6 +1,8 @@
 """Particle operations on batches of POs: birth sampling, re-weighting, systematic resampling, MMSE.
 
-Particles are [N, P, d] with equal weights between time steps (after resampling).
+Particles are [N, d, P], component-major (each state component of a PO is one contiguous row of its P
+particles: the prediction, the likelihood and the means run as contiguous passes), with equal weights
+between time steps (after resampling).
 """
 
 from __future__ import annotations
@@ -24,7 +26,7 @@ def birth_belief(params: ClassParams, state_dim: int, dtype: torch.dtype) -> tup
 def sample_birth_particles(z: torch.Tensor, params: ClassParams, motion: MotionModel, num_particles: int,
                            generator: torch.Generator | None = None, dtype: torch.dtype | None = None
                            ) -> torch.Tensor:
-    """Particles [J, P, d] of the new POs: samples of f_u(x) f(z_j | x), normalised (`birth_belief`).
+    """Particles [J, d, P] of the new POs: samples of f_u(x) f(z_j | x), normalised (`birth_belief`).
     dtype: of the particles (default z's)."""
     gain, var = birth_belief(params, motion.state_dim, torch.float64)
     return sample_gaussian_births(z, gain, var, num_particles, generator, dtype)
@@ -33,45 +35,49 @@ def sample_birth_particles(z: torch.Tensor, params: ClassParams, motion: MotionM
 def sample_gaussian_births(z: torch.Tensor, gain: torch.Tensor, var: torch.Tensor, num_particles: int,
                            generator: torch.Generator | None = None, dtype: torch.dtype | None = None
                            ) -> torch.Tensor:
-    """[J, P, d] samples of N((z_p, gain z_v, 0), diag(var)); gain [] or [J], var [d] or [J, d]."""
+    """[J, d, P] samples of N((z_p, gain z_v, 0), diag(var)); gain [] or [J], var [d] or [J, d]."""
     num_meas, state_dim = z.shape[0], var.shape[-1]
     dtype = dtype or z.dtype
-    noise = torch.randn(num_meas, num_particles, state_dim, dtype=dtype, device=z.device, generator=generator)
-    mean = torch.zeros(num_meas, 1, state_dim, dtype=dtype, device=z.device)
-    mean[:, 0, 0:2] = z[:, 0:2]
-    mean[:, 0, 2:4] = (gain[..., None] if gain.dim() else gain) * z[:, 2:4]
-    std = var.sqrt().to(dtype).expand(num_meas, state_dim)[:, None, :]
+    noise = torch.randn(num_meas, state_dim, num_particles, dtype=dtype, device=z.device, generator=generator)
+    mean = torch.zeros(num_meas, state_dim, 1, dtype=dtype, device=z.device)
+    mean[:, 0:2, 0] = z[:, 0:2]
+    mean[:, 2:4, 0] = (gain[..., None] if gain.dim() else gain) * z[:, 2:4]
+    std = var.sqrt().to(dtype).expand(num_meas, state_dim)[:, :, None]
     return torch.addcmul(mean, noise, std, out=noise)
 
 
-def posterior_weights(log_shape: torch.Tensor, pair_index: torch.Tensor, p_legacy: torch.Tensor,
-                      missed_detection_share: torch.Tensor, num_particles: int) -> tuple[torch.Tensor, torch.Tensor]:
+def posterior_weights(shape: torch.Tensor, pair_index: torch.Tensor, p_legacy: torch.Tensor,
+                      missed_detection_share: torch.Tensor
+                      ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Belief update of legacy POs (paper Sec. III-A, belief f~(y_i, a_i) marginalised over a_i).
 
     The belief of PO i for r = 1 is the mixture over its association a_i of the particle densities
         p(a_i = 0) s_i  +  sum_j p(a_i = j) l_ij^(p) / mean_p l_ij^(p),   s_i = r (1 - p_d) / beta_i(0),
     so the existence probability is r_i' = p(a_i = 0) s_i + sum_{j >= 1} p(a_i = j) and the normalised
-    particle weights are the mixture divided by P r_i'. Returns (existence [I], weights [I, P]).
+    particle weights are the mixture divided by P r_i'. shape [K, P] holds l_ij^(p) / mean_p l_ij^(p) of
+    the gated pairs (sorted by PO). A PO without gated pairs keeps equal weights, so the weights are formed
+    only for the POs `rows` that have pairs. Returns (existence [I], rows [I'], weights [I', P]); the
+    weights are outside the gradient path (they only drive the resampling).
     """
-    num_legacy = p_legacy.shape[0]
     missed = p_legacy[:, 0] * missed_detection_share
     existence = missed + p_legacy[:, 1:].sum(1)
-    mixture = missed[:, None].expand(num_legacy, num_particles)
-    if pair_index.shape[0]:
-        pair_prob = p_legacy[pair_index[:, 0], pair_index[:, 1] + 1]
-        mixture = mixture.index_add(0, pair_index[:, 0], pair_prob[:, None] * log_shape.exp())
-    weights = mixture / mixture.sum(1, keepdim=True).clamp_min(torch.finfo(mixture.dtype).tiny)
-    return existence, weights
+    rows, slot = torch.unique_consecutive(pair_index[:, 0], return_inverse=True)
+    num_particles, dtype = shape.shape[1], shape.dtype
+    pair_prob = p_legacy[pair_index[:, 0], pair_index[:, 1] + 1].detach().to(dtype)
+    mixture = missed.detach()[rows].to(dtype)[:, None].expand(len(rows), num_particles)
+    mixture = mixture.index_add(0, slot, pair_prob[:, None] * shape)
+    weights = mixture / mixture.sum(1, keepdim=True).clamp_min(torch.finfo(dtype).tiny)
+    return existence, rows, weights
 
 
 def systematic_resample(particles: torch.Tensor, weights: torch.Tensor,
                         generator: torch.Generator | None = None) -> torch.Tensor:
-    """Systematic resampling of every PO at once: particles [N, P, d], weights [N, P] summing to 1.
+    """Systematic resampling of every PO at once: particles [N, d, P], weights [N, P] summing to 1.
 
     With one offset u_n ~ U[0, 1) per PO, particle k is copied floor(P c_k - u) - floor(P c_{k-1} - u) times
-    (c the cumulative weights), which is searchsorted((m + u) / P) for m = 0..P-1 computed as counts and
-    one `repeat_interleave` (O(N P), no search). Outside the gradient path (the indices are discrete): the
-    result is detached.
+    (c the cumulative weights, accumulated in float64), which is searchsorted((m + u) / P) for m = 0..P-1
+    computed as counts and one `repeat_interleave` (O(N P), no search). Outside the gradient path (the
+    indices are discrete): the result is detached.
     """
     num, num_particles = weights.shape
     if num == 0:
@@ -83,16 +89,16 @@ def systematic_resample(particles: torch.Tensor, weights: torch.Tensor,
     offsets = torch.rand(num, 1, dtype=w.dtype, device=w.device, generator=generator)
     taken = (torch.floor(num_particles * cdf - offsets) + 1.0).clamp(0.0, num_particles)  # positions <= c_k
     counts = torch.diff(taken, dim=1, prepend=torch.zeros(num, 1, dtype=w.dtype, device=w.device)).long()
-    flat = particles.detach().reshape(num * num_particles, -1)
-    index = torch.repeat_interleave(torch.arange(num * num_particles, device=w.device), counts.reshape(-1),
-                                    output_size=num * num_particles)
-    return torch.index_select(flat, 0, index).reshape(particles.shape)  # 3-4x faster than flat[index]
+    ancestors = torch.repeat_interleave(torch.arange(num_particles, device=w.device).repeat(num),
+                                        counts.reshape(-1), output_size=num * num_particles)
+    index = ancestors.view(num, 1, num_particles).expand(num, particles.shape[1], num_particles)
+    return torch.gather(particles.detach(), 2, index)
 
 
 def mmse(particles: torch.Tensor, dtype: torch.dtype = torch.float64) -> torch.Tensor:
-    """MMSE estimates [N, d] of equally weighted particles [N, P, d], returned in dtype.
+    """MMSE estimates [N, d] of equally weighted particles [N, d, P], returned in dtype.
 
     Summed in the particles' own dtype (torch's cascade summation keeps float32 means of 10^4 particles at
     2 km from the origin within 3e-4 m) and then converted: accumulating in float64 is 4x slower.
     """
-    return particles.mean(1).to(dtype)
+    return particles.mean(2).to(dtype)

@@ -18,10 +18,10 @@ from typing import Callable, Iterable, Iterator, Mapping
 import torch
 
 from nebp_lightning.bp.association import association_marginals
-from nebp_lightning.bp.messages import (GATE_SAMPLES, LegacyMessages, beta_from_likelihoods, gate_distance2,
-                                        legacy_messages, log_likelihood_ratio_constant, new_po_log_evidence,
-                                        new_po_messages, pair_log_likelihood, particle_pair_messages,
-                                        xi_from_log_evidence)
+from nebp_lightning.bp.messages import (LegacyMessages, beta_from_likelihoods, centred_measurements,
+                                        gate_distance2, legacy_messages, log_likelihood_ratio_constant,
+                                        new_po_log_evidence, new_po_messages, pair_log_likelihood,
+                                        particle_pair_messages, predicted_moments, xi_from_log_evidence)
 from nebp_lightning.bp.models import MotionModel, PositionVelocityMeasurement, make_motion_model
 from nebp_lightning.bp.params import ClassParams
 from nebp_lightning.bp.particles import (birth_belief, mmse, posterior_weights, sample_birth_particles,
@@ -59,7 +59,7 @@ class _PoFields:
 
 @dataclass
 class PoSet(_PoFields):
-    """The POs of one class. Particles [N, P, d] (equal weights), existence [N] (may carry gradients),
+    """The POs of one class. Particles [N, d, P] (component-major, equal weights), existence [N] (may carry gradients),
     identities [N], the box stored at birth [N, 3] (box feature of the affinity network), the attributes of
     the detection that last updated the PO (size, height, yaw, score: what a submitted box shows), and the
     MMSE estimate [N, d] of the last update (a PO's BEV patch is taken there, paper eq. (D1))."""
@@ -78,7 +78,7 @@ class PoSet(_PoFields):
     def empty(num_particles: int, state_dim: int, dtype: torch.dtype,
               particle_dtype: torch.dtype | None = None) -> "PoSet":
         z = lambda *s: torch.zeros(*s, dtype=dtype)  # noqa: E731
-        return PoSet(torch.zeros(0, num_particles, state_dim, dtype=particle_dtype or dtype), z(0),
+        return PoSet(torch.zeros(0, state_dim, num_particles, dtype=particle_dtype or dtype), z(0),
                      torch.zeros(0, dtype=torch.long), z(0, 3), z(0, 3), z(0), z(0), z(0), z(0, state_dim))
 
 
@@ -144,6 +144,19 @@ class BpClassTracker:
             make_motion_model(motion_model, params.driving_noise_std)
         self.measurement = PositionVelocityMeasurement(params.meas_std_pos, params.meas_std_vel)
         self.dtype = dtype
+
+    @property
+    def pos(self):
+        """The POs of this class. After a batched `MultiClassTracker` step they live in its joint state and
+        are copied out on first access."""
+        if self._pos is None:
+            self._pos = self._from_joint()
+            self._from_joint = None
+        return self._pos
+
+    @pos.setter
+    def pos(self, value) -> None:
+        self._pos, self._from_joint = value, None
 
     def reset(self) -> None:
         self.pos = self._empty()
@@ -316,18 +329,16 @@ class ClassTracker(BpClassTracker):
 def particle_update(legacy: PoSet, messages: LegacyMessages, p_legacy: torch.Tensor, predicted_estimate: torch.Tensor,
                     generator: torch.Generator | None) -> None:
     """Belief update of legacy POs in place: existence and weights (`posterior_weights`), resampling, MMSE."""
-    existence, weights = posterior_weights(messages.log_shape, messages.pair_index, p_legacy,
-                                           messages.missed_detection_share, legacy.particles.shape[1])
+    existence, touched, weights = posterior_weights(messages.shape, messages.pair_index, p_legacy,
+                                                    messages.missed_detection_share)
     legacy.existence = existence
     # A PO without gated pairs keeps equal weights, and systematic resampling of equal weights is the
     # identity: only the POs with gated pairs are resampled (and their MMSE estimates recomputed).
     estimate = predicted_estimate
-    touched = torch.unique(messages.pair_index[:, 0])
     if len(touched):
         # In place: the predicted particles are this step's own tensor (predict_particles returns a new one).
-        resampled = systematic_resample(torch.index_select(legacy.particles, 0, touched),
-                                        torch.index_select(weights, 0, touched), generator)
-        legacy.particles[touched] = resampled
+        resampled = systematic_resample(torch.index_select(legacy.particles, 0, touched), weights, generator)
+        legacy.particles.index_copy_(0, touched, resampled)
         estimate = estimate.clone()
         estimate[touched] = mmse(resampled, estimate.dtype)
     legacy.estimate = estimate
@@ -335,7 +346,7 @@ def particle_update(legacy: PoSet, messages: LegacyMessages, p_legacy: torch.Ten
 
 def new_particle_pos(detections: ClassDetections, existence: torch.Tensor, particles: torch.Tensor,
                      dtype: torch.dtype) -> PoSet:
-    """New POs (identity -1 until named) with the given birth particles [J, P, d]."""
+    """New POs (identity -1 until named) with the given birth particles [J, d, P]."""
     return PoSet(particles=particles, existence=existence, ids=torch.full((len(detections),), -1, dtype=torch.long),
                  birth_box=detections.size.clone(), size=detections.size.clone(), height=detections.height.clone(),
                  yaw=detections.yaw.clone(), score=detections.score.clone(), estimate=mmse(particles, dtype))
@@ -360,6 +371,7 @@ class MultiClassTracker:
     trackers: dict[str, BpClassTracker] = field(init=False)
 
     def __post_init__(self) -> None:
+        self._joint = None
         self.trackers = {name: self._make(p, k) for k, (name, p) in enumerate(self.params.items())}
         trackers = list(self.trackers.values())
         per_class = lambda fn: torch.tensor([fn(t) for t in trackers], dtype=self.dtype)  # noqa: E731
@@ -369,6 +381,8 @@ class MultiClassTracker:
             "ratio_const": per_class(lambda t: log_likelihood_ratio_constant(t.params)),
             "gate2": per_class(lambda t: t.params.gate_sigma**2),
             "prune": per_class(lambda t: t.params.prune_threshold),
+            "declare": per_class(lambda t: t.params.declare_threshold),
+            "roi": per_class(lambda t: t.params.roi_half_width),
             "xi_const": per_class(lambda t: new_po_log_evidence(t.params)[0]),
             "xi_var": per_class(lambda t: new_po_log_evidence(t.params)[1]),
             "driving_std": per_class(lambda t: t.motion.driving_noise_std),
@@ -395,12 +409,16 @@ class MultiClassTracker:
         return ClassTracker(params, self.motion_model, seed=self.seed + index, dtype=self.dtype)
 
     def reset(self) -> None:
+        self._joint = None
         for tracker in self.trackers.values():
             tracker.reset()
 
     def detach(self) -> None:
+        if self._joint_valid():
+            self._joint[0].existence = self._joint[0].existence.detach()
         for tracker in self.trackers.values():
-            tracker.detach()
+            if tracker._pos is not None:
+                tracker.detach()
 
     def check_classes(self, detections: Mapping) -> None:
         unknown = sorted(set(detections) - set(self.trackers))
@@ -420,27 +438,63 @@ class MultiClassTracker:
             out[name] = tracker.step(dets, timestamp, ego_xy, None if enhance is None else enhance.get(name))
         return out
 
+    # --- the batched step ------------------------------------------------------------------------------
+    # Between batched steps the POs of all classes stay stacked in one joint state (POs of a class in their
+    # order, classes interleaved; `cls` names each PO's class), so the particles are copied once per step
+    # (pruning and births), never split and re-stacked. A class tracker's `pos` is copied out of it only
+    # when read (per-class stepping with hooks, tests); once any class holds its own state again, the next
+    # batched step re-stacks them.
+
+    def _joint_valid(self) -> bool:
+        return getattr(self, "_joint", None) is not None and all(t._pos is None for t in self.trackers.values())
+
+    def _joint_state(self):
+        """(POs of all classes, class index of each PO [N])."""
+        trackers = list(self.trackers.values())
+        if self._joint_valid():
+            return self._joint
+        pos = [t.pos for t in trackers]
+        fields = type(pos[0]).__dataclass_fields__
+        stacked = type(pos[0])(*(torch.cat([getattr(p, f) for p in pos]) for f in fields))
+        return stacked, torch.repeat_interleave(torch.arange(len(trackers)), torch.tensor([len(p) for p in pos]))
+
+    def _set_joint(self, pos, cls: torch.Tensor) -> None:
+        self._joint = (pos, cls)
+        for k, tracker in enumerate(self.trackers.values()):
+            tracker._pos, tracker._from_joint = None, (lambda k=k: self._class_pos(k))
+
+    def _class_pos(self, k: int):
+        pos, cls = self._joint
+        return pos.select(torch.nonzero(cls == k).squeeze(1))
+
+    def _stacked_detections(self, detections: Mapping, ego_xy) -> tuple[ClassDetections, torch.Tensor]:
+        """The detections of all classes inside their ROIs, stacked (classes in order), and their class [J]."""
+        dets = []
+        for name, tracker in self.trackers.items():
+            d = detections.get(name)
+            dets.append(ClassDetections.empty(self.dtype) if d is None else tracker._as_detections(d))
+        meas = ClassDetections(*(torch.cat([getattr(d, f) for d in dets]) for f in ("z", "size", "height", "yaw", "score")))
+        zcls = torch.repeat_interleave(torch.arange(len(dets)), torch.tensor([len(d) for d in dets]))
+        if ego_xy is not None and len(meas):
+            ego = torch.as_tensor(ego_xy, dtype=self.dtype)
+            inside = ((meas.z[:, :2] - ego).abs() <= self._table["roi"][zcls][:, None]).all(1)
+            if not bool(inside.all()):
+                meas, zcls = meas.select(inside), zcls[inside]
+        return meas, zcls
+
     def _batched_step(self, detections: Mapping[str, ClassDetections | torch.Tensor], timestamp: float,
                       ego_xy) -> dict[str, Tracks]:
         """`step` of all classes at once (see the class docstring); the same steps as `BpClassTracker.step`."""
         table, trackers = self._table, list(self.trackers.values())
-        dets = [t._inside_roi(t._as_detections(detections[name] if detections.get(name) is not None
-                                                  else ClassDetections.empty(self.dtype)), ego_xy)
-                for name, t in self.trackers.items()]
+        meas, zcls = self._stacked_detections(detections, ego_xy)
         dt = trackers[0].elapsed(timestamp)
-        num_classes = len(trackers)
-        classes = torch.arange(num_classes)
-        fields = type(trackers[0].pos).__dataclass_fields__
-        pos = type(trackers[0].pos)(*(torch.cat([getattr(t.pos, f) for t in trackers]) for f in fields))
-        cls = torch.repeat_interleave(classes, torch.tensor([len(t.pos) for t in trackers]))
+        pos, cls = self._joint_state()
         if dt is not None and len(pos):
             self._batch_predict(pos, cls, dt)
             pos.existence = table["survival"][cls] * pos.existence
         for t in trackers:
             t.last_timestamp = float(timestamp)
 
-        meas = ClassDetections(*(torch.cat([getattr(d, f) for d in dets]) for f in ("z", "size", "height", "yaw", "score")))
-        zcls = torch.repeat_interleave(classes, torch.tensor([len(d) for d in dets]))
         z = meas.z
         messages = self._batch_messages(pos, cls, z, zcls)
         xi = xi_from_log_evidence(z, table["xi_const"][zcls], table["xi_var"][zcls])
@@ -451,17 +505,33 @@ class MultiClassTracker:
         keep = torch.nonzero(pos.existence.detach() >= table["prune"][cls]).squeeze(1)
         existence = p_new * (xi - 1.0) / xi
         born = torch.nonzero(existence.detach() >= table["prune"][zcls]).squeeze(1)
-        new = self._batch_new(meas.select(born), existence[born], zcls[born])
-        merged, merged_cls = pos.select_cat(keep, new), torch.cat([cls[keep], zcls[born]])
-        merged = merged.select(torch.argsort(merged_cls, stable=True))
-        bounds = torch.cumsum(torch.bincount(merged_cls, minlength=num_classes), 0).tolist()
-        start, out = 0, {}
-        for (name, t), end in zip(self.trackers.items(), bounds):
-            t.pos = merged.select(slice(start, end))
-            t.name_new_pos(t.pos)
-            start = end
-            out[name] = t.tracks()
-        return out
+        if len(born):
+            new = self._batch_new(meas.select(born), existence[born], zcls[born])
+            new.ids = self._name_new_pos(zcls[born])
+            pos, cls = pos.select_cat(keep, new), torch.cat([cls[keep], zcls[born]])
+        elif len(keep) < len(pos):
+            pos, cls = pos.select(keep), cls[keep]
+        self._set_joint(pos, cls)
+        return self._class_tracks(pos, cls)
+
+    def _name_new_pos(self, born_cls: torch.Tensor) -> torch.Tensor:
+        """Identities of POs born in this step (born_cls sorted by class): each class's next ones, in order."""
+        counts = torch.bincount(born_cls, minlength=len(self.trackers))
+        first = torch.cumsum(counts, 0) - counts
+        next_ids = torch.tensor([t.next_id for t in self.trackers.values()])
+        for tracker, count in zip(self.trackers.values(), counts.tolist()):
+            tracker.next_id += count
+        return next_ids[born_cls] + torch.arange(len(born_cls)) - first[born_cls]
+
+    def _class_tracks(self, pos, cls: torch.Tensor) -> dict[str, Tracks]:
+        """Tracks of every class from the joint state (each class's POs in their order)."""
+        order = torch.argsort(cls, stable=True)
+        counts = torch.bincount(cls, minlength=len(self.trackers)).tolist()
+        declared = pos.existence.detach() > self._table["declare"][cls]
+        columns = [getattr(pos, f)[order].split(counts) for f in ("ids", "estimate", "existence")]
+        columns.append(declared[order].split(counts))
+        columns += [getattr(pos, f)[order].split(counts) for f in ("size", "height", "yaw", "score")]
+        return {name: Tracks(*(c[k] for c in columns)) for k, name in enumerate(self.trackers)}
 
     def _batch_pairs(self, predicted_mean: torch.Tensor, predicted_var: torch.Tensor, cls: torch.Tensor,
                      z: torch.Tensor, zcls: torch.Tensor) -> torch.Tensor:
@@ -480,21 +550,17 @@ class MultiClassTracker:
 
     def _batch_messages(self, pos: PoSet, cls: torch.Tensor, z: torch.Tensor, zcls: torch.Tensor) -> LegacyMessages:
         particles, table = pos.particles, self._table
-        num_particles = particles.shape[1]
         self._predicted_estimate = mmse(particles, self.dtype)
-        mean = self._predicted_estimate[:, :4]
-        predicted = particles[..., :4]
-        sub = predicted[:, :: max(1, num_particles // GATE_SAMPLES)] - mean.to(predicted.dtype)[:, None, :]
-        pair_index = self._batch_pairs(mean, (sub * sub).mean(1).to(self.dtype), cls, z, zcls)
+        mean, var = predicted_moments(particles, self.dtype, self._predicted_estimate)
+        pair_index = self._batch_pairs(mean, var, cls, z, zcls)
         pi = pair_index[:, 0]
         rows = torch.unique_consecutive(pi)
-        centred = torch.index_select(particles, 0, rows)[..., :4] - mean[rows].to(predicted.dtype)[:, None, :]
-        log_lik = pair_log_likelihood(centred, mean, z, pair_index, None, rows, 1.0 / table["meas_std"][cls[rows]],
-                                      table["log_normaliser"][cls[pi]])
-        log_mean_l, log_shape = particle_pair_messages(log_lik, table["ratio_const"][cls[pi]], num_particles)
+        offset, term = pair_log_likelihood(centred_measurements(particles, mean, rows), mean, z, pair_index, None,
+                                           rows, 1.0 / table["meas_std"][cls[rows]], table["log_normaliser"][cls[pi]])
+        log_mean_l, shape = particle_pair_messages(offset, term, table["ratio_const"][cls[pi]])
         beta, share = beta_from_likelihoods(pos.existence, log_mean_l, pair_index, len(pos), len(z),
                                             table["detection"][cls])
-        return LegacyMessages(beta=beta, pair_index=pair_index, log_shape=log_shape, missed_detection_share=share)
+        return LegacyMessages(beta=beta, pair_index=pair_index, shape=shape, missed_detection_share=share)
 
     def _batch_update(self, pos: PoSet, messages: LegacyMessages, p_legacy: torch.Tensor) -> None:
         particle_update(pos, messages, p_legacy, self._predicted_estimate, self.generator)
