@@ -207,6 +207,14 @@ def test_unknown_parameter_and_bad_input_errors():
     multi = MultiClassTracker({"car": ClassParams(num_particles=10)})
     with pytest.raises(ValueError, match="unknown class"):
         multi.step({"boat": torch.zeros(0, 4, dtype=torch.float64)}, 0.0)
+    # The batched multi-class step names the class with bad measurements and keeps its state.
+    multi = MultiClassTracker({"car": ClassParams(num_particles=10), "bus": ClassParams(num_particles=10)})
+    good = torch.tensor([[0.0, 0.0, 1.0, 0.0]], dtype=torch.float64)
+    multi.step({"car": good, "bus": good}, 0.0)
+    with pytest.raises(ValueError, match=r"class\(es\) \['bus'\] contain NaN or inf"):
+        multi.step({"car": good, "bus": torch.full((1, 4), math.inf, dtype=torch.float64)}, 0.5)
+    out = multi.step({"car": good, "bus": good}, 0.5)
+    assert out["car"].ids.tolist() == [0] and out["bus"].ids.tolist() == [0]
 
 
 def test_gradients_flow_from_enhanced_messages_to_existence():

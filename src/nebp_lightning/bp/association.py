@@ -15,11 +15,6 @@ from __future__ import annotations
 import torch
 
 
-def _exclusive_sum(x: torch.Tensor, dim: int) -> torch.Tensor:
-    """sum over dim of all other entries: sum_{k != own} x_k (clamped against rounding below zero)."""
-    return (x.sum(dim, keepdim=True) - x).clamp_min(0.0)
-
-
 def association_marginals(
     beta: torch.Tensor,
     xi: torch.Tensor,
@@ -33,7 +28,7 @@ def association_marginals(
             ("not detected"). Non-negative; each row is used up to scale. Gated-out pairs are exactly 0.
         xi: [J] new-PO message ratio xi^j(b^j = 0) / xi^j(b^j = i >= 1) (paper eq. DA_xi), positive.
         num_iterations: L, the number of message-passing iterations (at least 1).
-        tolerance: stop before L iterations when max |log nu_new - log nu_old| < tolerance (0: run all L).
+        tolerance: stop before L iterations when max |nu_new / nu_old - 1| < tolerance (0: run all L).
 
     Returns:
         p_legacy: [I, J+1], p(a^i = j), each row summing to 1.
@@ -62,24 +57,25 @@ def association_marginals(
     b0, bj = b[:, :1], b[:, 1:]
     tiny = torch.finfo(torch.float64).tiny
 
+    # Written as few tensor operations as possible: at the sizes of a frame (~100 x 20) the per-operation
+    # overhead, not the arithmetic, is the cost. nu needs no clamp (xi >= 1 dominates rounding).
     def nu_from(mu: torch.Tensor) -> torch.Tensor:
-        return 1.0 / (x[None, :] + _exclusive_sum(mu, 0))
+        return torch.reciprocal((mu.sum(0) + x) - mu)
 
     def mu_from(nu: torch.Tensor) -> torch.Tensor:
-        return bj / (b0 + _exclusive_sum(bj * nu, 1)).clamp_min(tiny)
+        weighted = bj * nu
+        return bj / ((weighted.sum(1, keepdim=True) + b0) - weighted).clamp_min_(tiny)
 
     mu = torch.ones_like(bj)
     nu = None
     for _ in range(num_iterations):
         nu_next = nu_from(mu)
         mu = mu_from(nu_next)
-        if tolerance > 0.0 and nu is not None:
-            change = (nu_next.log() - nu.log()).abs().max()
-            nu = nu_next
-            if change.item() < tolerance:
-                break
-        else:
-            nu = nu_next
+        # |nu_new / nu_old - 1| < tolerance, i.e. |log nu_new - log nu_old| < tolerance to first order.
+        converged = tolerance > 0.0 and nu is not None and (nu_next / nu).sub_(1.0).abs_().max().item() < tolerance
+        nu = nu_next
+        if converged:
+            break
     nu = nu_from(mu)
 
     weighted = bj * nu

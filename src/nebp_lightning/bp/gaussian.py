@@ -60,13 +60,14 @@ class GaussianPoSet(_PoFields):
 @dataclass
 class GaussianMessages:
     """beta [I, J+1] (row-normalised) and pair_index [K, 2] as in `LegacyMessages`, plus what the Kalman
-    update needs: missed_detection_share [I], residual [K, 4] z_j - H m_i, gain [I, d, 4] and the posterior
-    covariance [I, d, d] (the same for every measurement of a PO)."""
+    update needs: missed_detection_share [I], residual [K, 4] z_j - H m_i, and for the POs with gated pairs
+    (pair_row [K] names each pair's one) the gain [I', d, 4] and the posterior covariance [I', d, d]."""
 
     beta: torch.Tensor
     pair_index: torch.Tensor
     missed_detection_share: torch.Tensor
     residual: torch.Tensor
+    pair_row: torch.Tensor
     gain: torch.Tensor
     posterior_covariance: torch.Tensor
 
@@ -76,27 +77,26 @@ def kalman_messages(mean: torch.Tensor, cov: torch.Tensor, existence: torch.Tens
                     detection_prob: float | torch.Tensor) -> GaussianMessages:
     """beta of the gated pairs from N(z_j; H m_i, S_i), S_i = H P_i H^T + R (R = diag(meas_var), [4] or
     per PO [I, 4]), and the Kalman gains. log_ratio_const: log p_d - log mu_FA - log f_FA, a number or one
-    per pair [K]; detection_prob: a number or one per PO [I]."""
+    per pair [K]; detection_prob: a number or one per PO [I]. Only the POs with gated pairs are factorised."""
     num_legacy, num_meas = mean.shape[0], z.shape[0]
     pi, pj = pair_index[:, 0], pair_index[:, 1]
-    innovation_cov = cov[:, :4, :4] + torch.diag_embed(meas_var.expand(num_legacy, 4))  # S_i [I, 4, 4]
+    rows, pair_row = torch.unique_consecutive(pi, return_inverse=True)
     residual = z[pj] - mean[pi, :4]  # [K, 4]
+    prior_cov = cov[rows]
+    row_var = meas_var if meas_var.dim() == 1 else meas_var[rows]
+    innovation_cov = prior_cov[:, :4, :4] + torch.diag_embed(row_var.expand(len(rows), 4))  # S_i [I', 4, 4]
+    chol = torch.linalg.cholesky_ex(innovation_cov)[0]
     if len(pair_index):
-        chol = torch.linalg.cholesky(innovation_cov[pi])
-        whitened = torch.linalg.solve_triangular(chol, residual[:, :, None], upper=False)[..., 0]
-        log_det_half = torch.log(torch.diagonal(chol, dim1=1, dim2=2)).sum(1)  # log |S_i|^(1/2)
+        whitened = torch.linalg.solve_triangular(chol[pair_row], residual[:, :, None], upper=False)[..., 0]
+        log_det_half = torch.log(torch.diagonal(chol, dim1=1, dim2=2)).sum(1)[pair_row]  # log |S_i|^(1/2)
         log_mean_l = -0.5 * (whitened**2).sum(1) - log_det_half - 2.0 * math.log(2.0 * math.pi) + log_ratio_const
     else:
         log_mean_l = residual.new_zeros(0)
     beta, share = beta_from_likelihoods(existence, log_mean_l, pair_index, num_legacy, num_meas, detection_prob)
-    if len(pair_index):
-        cross_cov = cov[:, :, :4]  # P_i H^T [I, d, 4]
-        gain = torch.linalg.solve(innovation_cov, cross_cov.transpose(1, 2)).transpose(1, 2)  # P H^T S^-1
-        posterior_cov = cov - gain @ cross_cov.transpose(1, 2)
-        posterior_cov = 0.5 * (posterior_cov + posterior_cov.mT)
-    else:
-        gain = posterior_cov = cov
-    return GaussianMessages(beta, pair_index, share, residual, gain, posterior_cov)
+    cross_cov = prior_cov[:, :, :4]  # P_i H^T [I', d, 4]
+    gain = torch.cholesky_solve(cross_cov.mT, chol).mT  # P H^T S^-1
+    posterior_cov = prior_cov - gain @ cross_cov.mT
+    return GaussianMessages(beta, pair_index, share, residual, pair_row, gain, 0.5 * (posterior_cov + posterior_cov.mT))
 
 
 def moment_matched_update(legacy: GaussianPoSet, messages: GaussianMessages, p_legacy: torch.Tensor) -> None:
@@ -113,15 +113,24 @@ def moment_matched_update(legacy: GaussianPoSet, messages: GaussianMessages, p_l
     total = w_missed.index_add(0, pi, w_pair).clamp_min(torch.finfo(w_missed.dtype).tiny)
     w_missed, w_pair = w_missed / total, w_pair / total[pi]
     prior_mean, prior_cov = legacy.mean, legacy.covariance
-    pair_mean = prior_mean[pi] + (messages.gain[pi] @ messages.residual[:, :, None])[..., 0]  # [K, d]
+    row = messages.pair_row
+    pair_mean = prior_mean[pi] + (messages.gain[row] @ messages.residual[:, :, None])[..., 0]  # [K, d]
     mean = (w_missed[:, None] * prior_mean).index_add(0, pi, w_pair[:, None] * pair_mean)
     dm0 = prior_mean - mean
     dm = pair_mean - mean[pi]
     cov = w_missed[:, None, None] * (prior_cov + dm0[:, :, None] * dm0[:, None, :])
-    cov = cov.index_add(0, pi, w_pair[:, None, None] * (messages.posterior_covariance[pi]
+    cov = cov.index_add(0, pi, w_pair[:, None, None] * (messages.posterior_covariance[row]
                                                         + dm[:, :, None] * dm[:, None, :]))
     legacy.mean, legacy.covariance = mean, 0.5 * (cov + cov.mT)
     legacy.estimate = mean
+
+
+def predict_covariance(cov: torch.Tensor, f: torch.Tensor) -> torch.Tensor:
+    """F P F^T for symmetric P [N, d, d] as two plain matrix products: Y = P F^T, F P F^T = Y^T F^T (P = P^T).
+    A broadcast F @ P is a batched product of N small matrices, 2x slower (measured at N ~ 100)."""
+    num, dim = cov.shape[0], cov.shape[1]
+    y = (cov.reshape(-1, dim) @ f.T).reshape(num, dim, dim)
+    return (y.mT.reshape(-1, dim) @ f.T).reshape(num, dim, dim)
 
 
 def new_gaussian_pos(detections: ClassDetections, existence: torch.Tensor, gain: torch.Tensor,
@@ -164,7 +173,7 @@ class GaussianClassTracker(BpClassTracker):
         f, q = self.transition(dt)
         pos = self.pos
         pos.mean = pos.mean @ f.T
-        pos.covariance = f @ pos.covariance @ f.T + q
+        pos.covariance = predict_covariance(pos.covariance, f) + q
 
     def _legacy_messages(self, z: torch.Tensor) -> tuple[GaussianMessages, torch.Tensor]:
         params, legacy = self.params, self.pos
@@ -197,14 +206,14 @@ class GaussianMultiClassTracker(MultiClassTracker):
         f, _ = trackers[0].transition(dt)
         q = torch.stack([t.transition(dt)[1] for t in trackers])
         pos.mean = pos.mean @ f.T
-        pos.covariance = f @ pos.covariance @ f.T + q[cls]
+        pos.covariance = predict_covariance(pos.covariance, f) + q[cls]
 
     def _batch_messages(self, pos: GaussianPoSet, cls: torch.Tensor, z: torch.Tensor, zcls: torch.Tensor
                         ) -> GaussianMessages:
         table = self._table
         pair_index = self._batch_pairs(pos.mean[:, :4], torch.diagonal(pos.covariance[:, :4, :4], dim1=1, dim2=2),
                                        cls, z, zcls)
-        return kalman_messages(pos.mean, pos.covariance, pos.existence, z, pair_index, table["meas_std"][cls] ** 2,
+        return kalman_messages(pos.mean, pos.covariance, pos.existence, z, pair_index, table["meas_var"][cls],
                                table["ratio_const"][cls[pair_index[:, 0]]], table["detection"][cls])
 
     def _batch_update(self, pos: GaussianPoSet, messages: GaussianMessages, p_legacy: torch.Tensor) -> None:

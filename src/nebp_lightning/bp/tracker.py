@@ -22,6 +22,7 @@ from nebp_lightning.bp.messages import (LegacyMessages, beta_from_likelihoods, c
                                         gate_distance2, legacy_messages, log_likelihood_ratio_constant,
                                         new_po_log_evidence, new_po_messages, pair_log_likelihood,
                                         particle_pair_messages, predicted_moments, xi_from_log_evidence)
+from nebp_lightning.bp.memory import reuse_freed_memory
 from nebp_lightning.bp.models import MotionModel, PositionVelocityMeasurement, make_motion_model
 from nebp_lightning.bp.params import ClassParams
 from nebp_lightning.bp.particles import (birth_belief, mmse, posterior_weights, sample_birth_particles,
@@ -35,8 +36,13 @@ class _PoFields:
     def __len__(self) -> int:
         return int(self.existence.shape[0])
 
-    def select(self, index: torch.Tensor):
-        return type(self)(*(getattr(self, f)[index] for f in self.__dataclass_fields__))
+    def select(self, index: torch.Tensor | slice):
+        """The POs picked by an index tensor, a boolean mask or a slice, every field copied (a slice: viewed)."""
+        if isinstance(index, slice):
+            return type(self)(*(getattr(self, f)[index] for f in self.__dataclass_fields__))
+        if index.dtype == torch.bool:
+            index = torch.nonzero(index).squeeze(1)
+        return type(self)(*(torch.index_select(getattr(self, f), 0, index) for f in self.__dataclass_fields__))
 
     @classmethod
     def cat(cls, a, b):
@@ -47,8 +53,8 @@ class _PoFields:
         out = []
         for f in self.__dataclass_fields__:
             a, b = getattr(self, f), getattr(new, f)
-            if a.requires_grad or b.requires_grad:
-                out.append(torch.cat([a[keep], b]))
+            if a.requires_grad or b.requires_grad or a.numel() < 2**16:  # small: fewer operations win
+                out.append(torch.cat([torch.index_select(a, 0, keep), b]))
                 continue
             value = a.new_empty((len(keep) + b.shape[0], *a.shape[1:]))
             torch.index_select(a, 0, keep, out=value[: len(keep)])
@@ -190,13 +196,13 @@ class BpClassTracker:
         inside = ((detections.z[:, :2] - ego).abs() <= self.params.roi_half_width).all(1)
         return detections if bool(inside.all()) else detections.select(inside)
 
-    def _as_detections(self, detections: ClassDetections | torch.Tensor) -> ClassDetections:
+    def _as_detections(self, detections: ClassDetections | torch.Tensor, check_finite: bool = True) -> ClassDetections:
         if isinstance(detections, torch.Tensor):
             detections = ClassDetections.from_z(detections)
         z = detections.z
         if z.dim() != 2 or z.shape[1] != 4:
             raise ValueError(f"measurements must be [J, 4] (x, y, vx, vy), got shape {tuple(z.shape)}")
-        if not torch.isfinite(z).all():
+        if check_finite and not torch.isfinite(z).all():
             raise ValueError("measurements contain NaN or inf")
         if z.dtype != self.dtype:
             detections = ClassDetections(**{k: (v.to(self.dtype) if v is not None and v.is_floating_point() else v)
@@ -300,6 +306,7 @@ class ClassTracker(BpClassTracker):
                  seed: int = 0, dtype: torch.dtype = torch.float64,
                  particle_dtype: torch.dtype = torch.float32) -> None:
         super().__init__(params, motion_model, dtype)
+        reuse_freed_memory()  # see bp/memory.py: large per-frame tensors without page faults
         self.particle_dtype = particle_dtype
         self.generator = torch.Generator().manual_seed(seed)
         self.reset()
@@ -387,6 +394,7 @@ class MultiClassTracker:
             "xi_var": per_class(lambda t: new_po_log_evidence(t.params)[1]),
             "driving_std": per_class(lambda t: t.motion.driving_noise_std),
             "meas_std": torch.stack([t.measurement.std(self.dtype) for t in trackers]) if trackers else None,
+            "meas_var": torch.stack([t.measurement.std(self.dtype) ** 2 for t in trackers]) if trackers else None,
             "log_normaliser": per_class(lambda t: t.measurement.log_normaliser()),
         }
         births = [birth_belief(t.params, t.motion.state_dim, self.dtype) for t in trackers]
@@ -472,8 +480,11 @@ class MultiClassTracker:
         dets = []
         for name, tracker in self.trackers.items():
             d = detections.get(name)
-            dets.append(ClassDetections.empty(self.dtype) if d is None else tracker._as_detections(d))
+            dets.append(ClassDetections.empty(self.dtype) if d is None else tracker._as_detections(d, False))
         meas = ClassDetections(*(torch.cat([getattr(d, f) for d in dets]) for f in ("z", "size", "height", "yaw", "score")))
+        if not bool(torch.isfinite(meas.z).all()):
+            bad = [name for name, d in zip(self.trackers, dets) if not bool(torch.isfinite(d.z).all())]
+            raise ValueError(f"measurements of class(es) {bad} contain NaN or inf")
         zcls = torch.repeat_interleave(torch.arange(len(dets)), torch.tensor([len(d) for d in dets]))
         if ego_xy is not None and len(meas):
             ego = torch.as_tensor(ego_xy, dtype=self.dtype)
@@ -528,9 +539,8 @@ class MultiClassTracker:
         order = torch.argsort(cls, stable=True)
         counts = torch.bincount(cls, minlength=len(self.trackers)).tolist()
         declared = pos.existence.detach() > self._table["declare"][cls]
-        columns = [getattr(pos, f)[order].split(counts) for f in ("ids", "estimate", "existence")]
-        columns.append(declared[order].split(counts))
-        columns += [getattr(pos, f)[order].split(counts) for f in ("size", "height", "yaw", "score")]
+        columns = [torch.index_select(value, 0, order).split(counts) for value in (
+            pos.ids, pos.estimate, pos.existence, declared, pos.size, pos.height, pos.yaw, pos.score)]
         return {name: Tracks(*(c[k] for c in columns)) for k, name in enumerate(self.trackers)}
 
     def _batch_pairs(self, predicted_mean: torch.Tensor, predicted_var: torch.Tensor, cls: torch.Tensor,
@@ -538,7 +548,7 @@ class MultiClassTracker:
         """The gated pairs [K, 2] (sorted by PO) of POs and measurements of the same class."""
         if not (len(cls) and len(z)):
             return torch.zeros(0, 2, dtype=torch.long)
-        total_var = predicted_var + self._table["meas_std"][cls] ** 2
+        total_var = predicted_var + self._table["meas_var"][cls]
         inside = gate_distance2(predicted_mean, total_var, z) < self._table["gate2"][cls][:, None]
         return torch.nonzero(inside & (cls[:, None] == zcls[None, :]))
 

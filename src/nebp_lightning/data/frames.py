@@ -33,10 +33,12 @@ class ClassDetections:
 
     def select(self, index: torch.Tensor) -> "ClassDetections":
         """The detections picked by a boolean mask or an index tensor, labels included."""
-        pick = lambda t: None if t is None else t[index]  # noqa: E731
-        return ClassDetections(z=self.z[index], size=self.size[index], height=self.height[index],
-                               yaw=self.yaw[index], score=self.score[index], is_true=pick(self.is_true),
-                               gt_instance=pick(self.gt_instance))
+        if index.dtype == torch.bool:
+            pick = lambda t: None if t is None else t[index]  # noqa: E731
+        else:  # index_select: a third of the overhead of advanced indexing on small tensors (measured)
+            pick = lambda t: None if t is None else torch.index_select(t, 0, index)  # noqa: E731
+        return ClassDetections(z=pick(self.z), size=pick(self.size), height=pick(self.height), yaw=pick(self.yaw),
+                               score=pick(self.score), is_true=pick(self.is_true), gt_instance=pick(self.gt_instance))
 
     @staticmethod
     def from_z(z: torch.Tensor) -> "ClassDetections":
