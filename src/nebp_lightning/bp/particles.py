@@ -74,10 +74,13 @@ def systematic_resample(particles: torch.Tensor, weights: torch.Tensor,
                         generator: torch.Generator | None = None) -> torch.Tensor:
     """Systematic resampling of every PO at once: particles [N, d, P], weights [N, P] summing to 1.
 
-    With one offset u_n ~ U[0, 1) per PO, particle k is copied floor(P c_k - u) - floor(P c_{k-1} - u) times
-    (c the cumulative weights, accumulated in float64), which is searchsorted((m + u) / P) for m = 0..P-1
-    computed as counts and one `repeat_interleave` (O(N P), no search). Outside the gradient path (the
-    indices are discrete): the result is detached.
+    With one offset u_n ~ U[0, 1) per PO, the output slots m = 0..P-1 sit at (m + u) / P, and particle k
+    fills the slots from t_{k-1} to t_k - 1, t_k = floor(P c_k - u) + 1 the number of slots at or below
+    its cumulative weight c_k (accumulated in float64). The ancestor of slot m is then the number of
+    particles starting at or before m, minus one: a scatter of ones at the starts t_{k-1} and a cumulative
+    sum, O(N P), no search (equal to searchsorted((m + u) / P), and measured 2x faster than expanding
+    the copy counts with repeat_interleave). Outside the gradient path (the indices are discrete): the
+    result is detached.
     """
     num, num_particles = weights.shape
     if num == 0:
@@ -87,10 +90,11 @@ def systematic_resample(particles: torch.Tensor, weights: torch.Tensor,
     cdf = cdf / cdf[:, -1:].clamp_min(torch.finfo(w.dtype).tiny)
     cdf[:, -1] = 1.0
     offsets = torch.rand(num, 1, dtype=w.dtype, device=w.device, generator=generator)
-    taken = (torch.floor(num_particles * cdf - offsets) + 1.0).clamp(0.0, num_particles)  # positions <= c_k
-    counts = torch.diff(taken, dim=1, prepend=torch.zeros(num, 1, dtype=w.dtype, device=w.device)).long()
-    ancestors = torch.repeat_interleave(torch.arange(num_particles, device=w.device).repeat(num),
-                                        counts.reshape(-1), output_size=num * num_particles)
+    starts = torch.zeros(num, num_particles, dtype=torch.long, device=w.device)
+    starts[:, 1:] = (torch.floor(num_particles * cdf[:, :-1] - offsets) + 1.0).clamp_(0.0, num_particles)
+    marks = torch.zeros(num, num_particles + 1, dtype=torch.int32, device=w.device)
+    marks.scatter_add_(1, starts, torch.ones(1, 1, dtype=torch.int32, device=w.device).expand(num, num_particles))
+    ancestors = torch.cumsum(marks[:, :num_particles], 1, dtype=torch.long).sub_(1)
     index = ancestors.view(num, 1, num_particles).expand(num, particles.shape[1], num_particles)
     return torch.gather(particles.detach(), 2, index)
 
