@@ -133,7 +133,7 @@ def scaling_run(num_objects: int, backend: str, particles: int, threads: int, fr
         clutter = np.concatenate([clutter, rng.uniform(-10, 10, (len(clutter), 2))], 1)
         z = torch.as_tensor(np.concatenate([z, clutter]), dtype=torch.float64)
         start = time.perf_counter()
-        with torch.no_grad():
+        with torch.inference_mode():
             tracker.step(ClassDetections.from_z(z), 0.5 * k)
         times.append(time.perf_counter() - start)
         pos_counts.append(len(tracker.pos))

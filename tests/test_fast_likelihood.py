@@ -132,3 +132,27 @@ def test_batched_multi_class_particle_step_agrees_with_per_class_stepping():
     errors = torch.tensor(errors)
     # Two independent 500-particle runs of the per-class path differ by a median 0.14 m here (measured).
     assert float(errors.median()) < 0.25 and float((errors > 1.0).float().mean()) < 0.03, errors
+
+
+def test_degenerate_pos_are_redrawn_from_their_weighted_moments():
+    from nebp_lightning.bp.particles import rejuvenate_degenerate
+
+    g = torch.Generator().manual_seed(3)
+    num_particles = 20000
+    particles = 100.0 + torch.randn(3, 6, num_particles, generator=g, dtype=D)
+    logits = torch.zeros(3, num_particles, dtype=D)
+    logits[0] = -0.5 * ((particles[0, 0] - 1.0 - 100.0) / 0.05) ** 2  # sharp likelihood: ESS ~ 4 % of P
+    logits[2] = -0.5 * ((particles[2, 2] - 100.0) / 3.0) ** 2  # broad: ESS ~ 95 % of P
+    weights = torch.softmax(logits, 1)
+    resampled = systematic_resample(particles, weights, g)
+    kept = resampled.clone()
+    rejuvenate_degenerate(resampled, particles, weights, 0.1, g)
+    assert torch.equal(resampled[1:], kept[1:])  # healthy clouds keep their resampled particles
+    w = weights[0]
+    mean = (particles[0] * w).sum(1)
+    cov = ((particles[0] - mean[:, None]) * w) @ (particles[0] - mean[:, None]).T
+    drawn = resampled[0]
+    assert drawn.unique(dim=1).shape[1] == num_particles  # all distinct, unlike the resampled ancestors
+    assert kept[0].unique(dim=1).shape[1] < 0.1 * num_particles
+    torch.testing.assert_close(drawn.mean(1), mean, atol=4 * cov.diagonal().sqrt().max() / num_particles**0.5, rtol=0)
+    torch.testing.assert_close(torch.cov(drawn), cov, atol=0.05 * cov.diagonal().max(), rtol=0)

@@ -24,4 +24,5 @@ params:
   declare_threshold: 0.5
   gate_sigma: 5.0
   roi_half_width: ${data.roi_half_width}
+  rejuvenation_ess: 0.1                # particle backend: redraw POs whose ESS after an update is below 0.1 P from their moment-matched Gaussian (0: off)
 classes: {}

@@ -216,7 +216,8 @@ class GaussianMultiClassTracker(MultiClassTracker):
         return kalman_messages(pos.mean, pos.covariance, pos.existence, z, pair_index, table["meas_var"][cls],
                                table["ratio_const"][cls[pair_index[:, 0]]], table["detection"][cls])
 
-    def _batch_update(self, pos: GaussianPoSet, messages: GaussianMessages, p_legacy: torch.Tensor) -> None:
+    def _batch_update(self, pos: GaussianPoSet, messages: GaussianMessages, p_legacy: torch.Tensor,
+                      cls: torch.Tensor) -> None:
         moment_matched_update(pos, messages, p_legacy)
 
     def _batch_new(self, detections: ClassDetections, existence: torch.Tensor, zcls: torch.Tensor) -> GaussianPoSet:

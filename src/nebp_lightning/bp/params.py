@@ -29,6 +29,9 @@ class ClassParams:
     gate_sigma: PO-measurement pairs farther than this many standard deviations (Mahalanobis distance of the
         predicted measurement) get beta = 0 and are never evaluated densely.
     roi_half_width: half side of the square region of interest around the ego position (m).
+    rejuvenation_ess: particle backend only. A PO whose effective sample size after a measurement update
+        falls below this fraction of its particles is redrawn from the Gaussian with its weighted particles'
+        mean and covariance (`particles.rejuvenate_degenerate`); 0 keeps the plain bootstrap update.
     """
 
     survival_prob: float = 0.999
@@ -48,6 +51,7 @@ class ClassParams:
     declare_threshold: float = 0.5
     gate_sigma: float = 5.0
     roi_half_width: float = 54.0
+    rejuvenation_ess: float = 0.1
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -65,6 +69,8 @@ class ClassParams:
             value = getattr(self, name)
             if int(value) != value or value < 1:
                 raise ValueError(f"ClassParams.{name} must be a positive integer, got {value!r}")
+        if not 0.0 <= self.rejuvenation_ess <= 1.0:
+            raise ValueError(f"ClassParams.rejuvenation_ess must lie in [0, 1], got {self.rejuvenation_ess!r}")
         if self.tolerance < 0.0:
             raise ValueError(f"ClassParams.tolerance must be non-negative, got {self.tolerance!r}")
         for name in ("prune_threshold", "declare_threshold"):

@@ -25,8 +25,8 @@ from nebp_lightning.bp.messages import (LegacyMessages, beta_from_likelihoods, c
 from nebp_lightning.bp.memory import reuse_freed_memory
 from nebp_lightning.bp.models import MotionModel, PositionVelocityMeasurement, make_motion_model
 from nebp_lightning.bp.params import ClassParams
-from nebp_lightning.bp.particles import (birth_belief, mmse, posterior_weights, sample_birth_particles,
-                                         sample_gaussian_births, systematic_resample)
+from nebp_lightning.bp.particles import (birth_belief, mmse, posterior_weights, rejuvenate_degenerate,
+                                         sample_birth_particles, sample_gaussian_births, systematic_resample)
 from nebp_lightning.data.frames import ClassDetections
 
 
@@ -325,7 +325,8 @@ class ClassTracker(BpClassTracker):
         return messages, self._predicted_estimate
 
     def _update_legacy(self, legacy: PoSet, messages: LegacyMessages, p_legacy: torch.Tensor) -> None:
-        particle_update(legacy, messages, p_legacy, self._predicted_estimate, self.generator)
+        particle_update(legacy, messages, p_legacy, self._predicted_estimate, self.generator,
+                        self.params.rejuvenation_ess)
 
     def _new_pos(self, detections: ClassDetections, existence: torch.Tensor) -> PoSet:
         born = sample_birth_particles(detections.z, self.params, self.motion, self.params.num_particles,
@@ -334,8 +335,9 @@ class ClassTracker(BpClassTracker):
 
 
 def particle_update(legacy: PoSet, messages: LegacyMessages, p_legacy: torch.Tensor, predicted_estimate: torch.Tensor,
-                    generator: torch.Generator | None) -> None:
-    """Belief update of legacy POs in place: existence and weights (`posterior_weights`), resampling, MMSE."""
+                    generator: torch.Generator | None, rejuvenation_ess: float | torch.Tensor = 0.0) -> None:
+    """Belief update of legacy POs in place: existence and weights (`posterior_weights`), resampling, the
+    redraw of degenerate POs (`rejuvenate_degenerate`, rejuvenation_ess a number or one per PO), MMSE."""
     existence, touched, weights = posterior_weights(messages.shape, messages.pair_index, p_legacy,
                                                     messages.missed_detection_share)
     legacy.existence = existence
@@ -343,8 +345,12 @@ def particle_update(legacy: PoSet, messages: LegacyMessages, p_legacy: torch.Ten
     # identity: only the POs with gated pairs are resampled (and their MMSE estimates recomputed).
     estimate = predicted_estimate
     if len(touched):
+        before = torch.index_select(legacy.particles, 0, touched)
+        resampled = systematic_resample(before, weights, generator)
+        if torch.is_tensor(rejuvenation_ess) or rejuvenation_ess > 0.0:
+            ess = rejuvenation_ess[touched] if torch.is_tensor(rejuvenation_ess) else rejuvenation_ess
+            rejuvenate_degenerate(resampled, before, weights, ess, generator)
         # In place: the predicted particles are this step's own tensor (predict_particles returns a new one).
-        resampled = systematic_resample(torch.index_select(legacy.particles, 0, touched), weights, generator)
         legacy.particles.index_copy_(0, touched, resampled)
         estimate = estimate.clone()
         estimate[touched] = mmse(resampled, estimate.dtype)
@@ -389,6 +395,7 @@ class MultiClassTracker:
             "gate2": per_class(lambda t: t.params.gate_sigma**2),
             "prune": per_class(lambda t: t.params.prune_threshold),
             "declare": per_class(lambda t: t.params.declare_threshold),
+            "rejuvenation_ess": per_class(lambda t: t.params.rejuvenation_ess),
             "roi": per_class(lambda t: t.params.roi_half_width),
             "xi_const": per_class(lambda t: new_po_log_evidence(t.params)[0]),
             "xi_var": per_class(lambda t: new_po_log_evidence(t.params)[1]),
@@ -510,7 +517,7 @@ class MultiClassTracker:
         messages = self._batch_messages(pos, cls, z, zcls)
         xi = xi_from_log_evidence(z, table["xi_const"][zcls], table["xi_var"][zcls])
         p_legacy, p_new = association_marginals(messages.beta, xi, *self._association)
-        self._batch_update(pos, messages, p_legacy)
+        self._batch_update(pos, messages, p_legacy, cls)
         update_attributes(pos, meas, p_legacy)
 
         keep = torch.nonzero(pos.existence.detach() >= table["prune"][cls]).squeeze(1)
@@ -572,8 +579,9 @@ class MultiClassTracker:
                                             table["detection"][cls])
         return LegacyMessages(beta=beta, pair_index=pair_index, shape=shape, missed_detection_share=share)
 
-    def _batch_update(self, pos: PoSet, messages: LegacyMessages, p_legacy: torch.Tensor) -> None:
-        particle_update(pos, messages, p_legacy, self._predicted_estimate, self.generator)
+    def _batch_update(self, pos: PoSet, messages: LegacyMessages, p_legacy: torch.Tensor, cls: torch.Tensor) -> None:
+        particle_update(pos, messages, p_legacy, self._predicted_estimate, self.generator,
+                        self._table["rejuvenation_ess"][cls])
 
     def _batch_new(self, detections: ClassDetections, existence: torch.Tensor, zcls: torch.Tensor) -> PoSet:
         tracker = next(iter(self.trackers.values()))
