@@ -115,22 +115,22 @@ def rejuvenate_degenerate(resampled: torch.Tensor, particles: torch.Tensor, weig
     """
     num_particles = weights.shape[1]
     w = weights.detach().to(torch.float64)
-    threshold = ess_fraction * num_particles
-    degenerate = torch.nonzero(1.0 / (w * w).sum(1) < threshold).squeeze(1)
+    degenerate = torch.nonzero(1.0 / (w * w).sum(1) < ess_fraction * num_particles).squeeze(1)
     if len(degenerate) == 0:
         return
-    w = w[degenerate]
-    x = particles.detach()[degenerate].to(torch.float64)  # [D, d, P]
+    # In the particles' dtype (float32: centred moments lose nothing), the 6 x 6 factorisation in float64.
+    dtype = resampled.dtype
+    w = w[degenerate].to(dtype)
+    x = particles.detach()[degenerate]  # [D, d, P]
     mean = torch.bmm(x, w[:, :, None])  # [D, d, 1]
     centred = x - mean
-    cov = torch.bmm(centred * w[:, None, :], centred.mT)
+    cov = torch.bmm(centred * w[:, None, :], centred.mT).to(torch.float64)
     scale = torch.diagonal(cov, dim1=1, dim2=2).mean(1).clamp_min(1e-12)
     eye = torch.eye(cov.shape[-1], dtype=cov.dtype, device=cov.device)
     chol, info = torch.linalg.cholesky_ex(cov + 1e-9 * scale[:, None, None] * eye)
     ok = info == 0
-    noise = torch.randn(x.shape, dtype=resampled.dtype, device=x.device, generator=generator)
-    drawn = (mean + torch.bmm(chol, noise.to(torch.float64))).to(resampled.dtype)
-    resampled[degenerate[ok]] = drawn[ok]
+    noise = torch.randn(x.shape, dtype=dtype, device=x.device, generator=generator)
+    resampled[degenerate[ok]] = torch.baddbmm(mean, chol.to(dtype), noise)[ok]
 
 
 def mmse(particles: torch.Tensor, dtype: torch.dtype = torch.float64) -> torch.Tensor:

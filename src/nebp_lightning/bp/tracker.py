@@ -372,8 +372,9 @@ class MultiClassTracker:
     Without enhancement hooks, `step` runs all classes as one batched tensor program: the POs and
     measurements of every class are stacked, per-class parameters are gathered per PO / measurement, the
     gate never pairs different classes, and one data association runs on the block-diagonal beta (BP on
-    disconnected factor graphs is BP on each: the same marginals). The per-class trackers keep the state, so
-    both paths can be mixed; with hooks (NEBP+) every class steps on its own. The batched particle path
+    disconnected factor graphs is BP on each: the same marginals). Between batched steps the stacked state
+    is kept (see "the batched step" below); a class tracker's `pos` is copied out of it when read, so both
+    paths can be mixed; with hooks (NEBP+) every class steps on its own. The batched particle path
     draws from one random stream (seeded with `seed`), so its Monte Carlo noise differs from the per-class one.
     """
 
