@@ -71,7 +71,8 @@ def run_configuration(config: dict, scenes: list, params: dict, out_dir: str) ->
         from nebp_lightning.tracking import make_tracker
 
         per_class = {name: p.replace(num_particles=config["particles"]) for name, p in params.items()}
-        tracker = make_tracker({"backend": config["backend"], "motion_model": "constant_acceleration"}, per_class)
+        tracker = make_tracker({"backend": config["backend"], "motion_model": "constant_acceleration"}, per_class,
+                               seed=config.get("seed", 0))
         stats = track_scenes(scenes, tracker, submission, SUBMIT_THRESHOLD, progress=False)
     else:
         if kind == "greedy":
@@ -143,6 +144,25 @@ def scaling_run(num_objects: int, backend: str, particles: int, threads: int, fr
             "peak_rss_mb": current_peak_rss_mb()}
 
 
+def seed_summaries(rows: list[dict]) -> list[dict]:
+    """One row per configuration: the runs of a particle configuration over several seeds are averaged
+    (AMOTA, AMOTP, IDS, frames/s, ms; peak memory is the largest) and keep their AMOTA range."""
+    out, groups = [], {}
+    for row in rows:
+        groups.setdefault(row.get("group", row["name"]), []).append(row)
+    for name, group in groups.items():
+        if len(group) == 1:
+            out.append(group[0])
+            continue
+        mean = lambda key: float(np.mean([r[key] for r in group]))  # noqa: E731
+        summary = {**group[0], "name": name, "seeds": [r["seed"] for r in group],
+                   "amota_runs": [r["amota"] for r in group], "peak_rss_mb": max(r["peak_rss_mb"] for r in group)}
+        for key in ("amota", "amotp", "mota", "ids", "recall", "frames_per_second", "ms_median", "ms_p95"):
+            summary[key] = mean(key)
+        out.append(summary)
+    return out
+
+
 # --- table -------------------------------------------------------------------------------------------------
 COLUMNS = ("tracker", "AMOTA", "AMOTP", "IDS", "frames/s", "ms median", "ms p95", "peak MB", "AMOTA / ours",
            "frames/s / ours")
@@ -152,7 +172,11 @@ def table_rows(rows: list[dict], reference: dict | None) -> list[list[str]]:
     out = []
     for r in rows:
         ratio = lambda key: (f"{r[key] / reference[key]:.2f}" if reference and reference[key] else "")  # noqa: E731
-        out.append([r["label"], f"{r['amota']:.3f}", f"{r['amotp']:.3f}", str(r["ids"]), f"{r['frames_per_second']:.1f}",
+        amota = f"{r['amota']:.3f}"
+        if r.get("amota_runs"):
+            amota += f" ({min(r['amota_runs']):.3f}-{max(r['amota_runs']):.3f}, {len(r['amota_runs'])} seeds)"
+        ids = f"{r['ids']:.1f}" if isinstance(r["ids"], float) else str(r["ids"])
+        out.append([r["label"], amota, f"{r['amotp']:.3f}", ids, f"{r['frames_per_second']:.1f}",
                     f"{r['ms_median']:.2f}", f"{r['ms_p95']:.2f}", f"{r['peak_rss_mb']:.0f}", ratio("amota"),
                     ratio("frames_per_second")])
     return out
@@ -194,6 +218,9 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--backends", nargs="*", default=["particle", "gaussian"], choices=["particle", "gaussian"])
     parser.add_argument("--peers", nargs="*", default=["greedy", "stonesoup"], choices=["greedy", "stonesoup"])
     parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
+    parser.add_argument("--seeds", type=int, default=1,
+                        help="Monte Carlo runs (seeds 0..N-1) per particle configuration; the table shows their mean "
+                             "AMOTA / AMOTP and the AMOTA range")
     parser.add_argument("--scaling", type=int, nargs="*", default=[10, 50, 100, 200, 500],
                         help="objects per frame of the scaling run (none: skip it)")
     parser.add_argument("--scaling-particles", type=int, default=1000)
@@ -221,8 +248,11 @@ def main(argv: list[str] | None = None) -> dict:
         for particles in (args.particles if backend == "particle" else [None]):
             name = f"{backend}-{particles}" if particles else backend
             label = f"BP {backend}" + (f" {particles} particles" if particles else "")
-            configs.append({"name": name, "label": label, "tracker": "ours", "backend": backend,
-                            "particles": particles or 1, "threads": args.threads})
+            seeds = range(args.seeds) if backend == "particle" and args.seeds > 1 else [0]
+            for seed in seeds:
+                configs.append({"name": f"{name}-seed{seed}" if len(seeds) > 1 else name, "group": name,
+                                "label": label, "tracker": "ours", "backend": backend, "particles": particles or 1,
+                                "seed": seed, "threads": args.threads})
     notes = []
     for peer in args.peers:
         if peer == "stonesoup":
@@ -251,6 +281,8 @@ def main(argv: list[str] | None = None) -> dict:
         for row in rows:
             row.update({"amota": float("nan"), "amotp": float("nan"), "mota": float("nan"), "ids": -1, "recall": float("nan")})
 
+    runs, rows = rows, seed_summaries(rows)
+
     scaling = []
     for num_objects in args.scaling:
         for backend in args.backends:
@@ -264,7 +296,8 @@ def main(argv: list[str] | None = None) -> dict:
                                            "split": paths.split, "scenes": len(scenes),
                                            "frames": sum(len(f) for _, f in scenes)},
               "class_params": {k: asdict(v) for k, v in params.items()}, "rows": rows,
-              "reference": reference["name"] if reference else None, "scaling": scaling, "notes": notes}
+              "reference": reference["name"] if reference else None, "scaling": scaling, "notes": notes,
+              "runs": runs if len(runs) > len(rows) else []}
     write_json(out / "bench.json", report)
     text = markdown(rows, reference, scaling, machine)
     (out / "bench.md").write_text(text)

@@ -32,12 +32,18 @@ def test_benchmark_runs_end_to_end_and_writes_json_and_markdown(tiny_root, tmp_p
         "--dataroot", str(tiny_root), "--version", "v1.0-synthetic", "--split", VAL_SPLIT,
         "--detections", str(detections_path(tiny_root, VAL_SPLIT)), "--train-split", TRAIN_SPLIT,
         "--train-detections", str(detections_path(tiny_root, TRAIN_SPLIT)), "--particles", "1000",
-        "--scaling", "10", "--scaling-particles", "100", "--in-process", "--out", str(out),
+        "--scaling", "10", "--scaling-particles", "100", "--seeds", "2", "--in-process", "--out", str(out),
     ])
     stored = json.loads((out / "bench.json").read_text())
     names = [row["name"] for row in stored["rows"]]
     assert names == ["particle-1000", "gaussian", "greedy"] + (["stonesoup"] if have_stonesoup else [])
     assert stored["reference"] == "particle-1000" and report["reference"] == "particle-1000"
+    # Two Monte Carlo runs of the particle configuration, summarised in its row by their mean and range.
+    runs = {row["name"]: row for row in stored["runs"]}
+    assert {"particle-1000-seed0", "particle-1000-seed1"} <= set(runs)
+    particle = stored["rows"][0]
+    assert particle["amota_runs"] == [runs["particle-1000-seed0"]["amota"], runs["particle-1000-seed1"]["amota"]]
+    assert abs(particle["amota"] - sum(particle["amota_runs"]) / 2) < 1e-12
     assert stored["data"]["frames"] == 10 and stored["machine"]["threads"] == 1
     for row in stored["rows"]:
         assert 0.0 <= row["amota"] <= 1.0 and row["ids"] >= 0, row
@@ -50,6 +56,7 @@ def test_benchmark_runs_end_to_end_and_writes_json_and_markdown(tiny_root, tmp_p
     assert [(s["objects"], s["backend"]) for s in stored["scaling"]] == [(10, "particle"), (10, "gaussian")]
     table = (out / "bench.md").read_text()
     assert "| BP particle 1000 particles |" in table and "| greedy NN (baseline" in table
+    assert ", 2 seeds) |" in table
     assert ("Stone Soup KF + JPDA" in table) == have_stonesoup
     if not have_stonesoup:
         assert any("stonesoup not installed" in note for note in stored["notes"])
