@@ -7,9 +7,10 @@
         [--train-split SPLIT --train-detections DET.json]
 
 Per configuration (each in a fresh process, so that peak memory is its own): frames per second of the
-tracking loop alone (all classes of a frame are one frame; loading, box building and evaluation excluded),
-milliseconds per frame (median, 95th percentile), peak resident memory, and AMOTA / AMOTP / IDS from the
-official devkit evaluation. Peers, run in the same invocation on the same frames: `greedy` (our
+tracking loop alone (all classes of a frame are one frame; loading, box building and evaluation excluded;
+the fastest of --repeats timed repetitions: this virtual machine's speed varies by up to 40 % between
+runs), milliseconds per frame (median, 95th percentile), peak resident memory, and AMOTA / AMOTP / IDS from
+the official devkit evaluation. Peers, run in the same invocation on the same frames: `greedy` (our
 CenterPoint-style BASELINE, `nebp_lightning.baselines.greedy`) and `stonesoup` (Kalman filter + JPDA from
 Stone Soup, the optional `bench` extra; skipped with a note when it is not installed). The scaling run
 tracks 10..500 objects per frame at constant density (synthetic, one class) and reports ms per frame.
@@ -62,10 +63,24 @@ def frame_summary(stats: TrackingStats) -> dict:
 
 
 def run_configuration(config: dict, scenes: list, params: dict, out_dir: str) -> dict:
-    """Track all scenes with one configuration (run in a child process); write its submission."""
+    """Track all scenes with one configuration (run in a child process) `config["repeats"]` times, each time
+    with a fresh tracker of the same seed; frames/s and ms per frame are those of the fastest repetition
+    (the least disturbed by the rest of the machine), the submission is the first one's."""
     torch.set_num_threads(config["threads"])
     sample_tokens = [f.sample_token for _, frames in scenes for f in frames]
-    submission = TrackingSubmission(sample_tokens)
+    submissions, all_stats = [], []
+    for _ in range(max(1, config.get("repeats", 1))):
+        submission = TrackingSubmission(sample_tokens)
+        all_stats.append(track_once(config, scenes, params, submission))
+        submissions.append(submission)
+    stats = min(all_stats, key=lambda st: st.tracking_seconds)
+    result = frame_summary(stats)
+    result["frames_per_second_runs"] = [st.as_dict()["frames_per_second"] for st in all_stats]
+    result["submission"] = str(submissions[0].write(Path(out_dir) / f"{config['name']}" / "tracking_results.json"))
+    return result
+
+
+def track_once(config: dict, scenes: list, params: dict, submission: TrackingSubmission) -> TrackingStats:
     kind = config["tracker"]
     if kind == "ours":
         from nebp_lightning.tracking import make_tracker
@@ -73,30 +88,27 @@ def run_configuration(config: dict, scenes: list, params: dict, out_dir: str) ->
         per_class = {name: p.replace(num_particles=config["particles"]) for name, p in params.items()}
         tracker = make_tracker({"backend": config["backend"], "motion_model": "constant_acceleration"}, per_class,
                                seed=config.get("seed", 0))
-        stats = track_scenes(scenes, tracker, submission, SUBMIT_THRESHOLD, progress=False)
+        return track_scenes(scenes, tracker, submission, SUBMIT_THRESHOLD, progress=False)
+    if kind == "greedy":
+        from nebp_lightning.baselines.greedy import GreedyTracker
+
+        tracker = GreedyTracker()
     else:
-        if kind == "greedy":
-            from nebp_lightning.baselines.greedy import GreedyTracker
+        from nebp_lightning.baselines.stonesoup_jpda import StoneSoupJpdaTracker
 
-            tracker = GreedyTracker()
-        else:
-            from nebp_lightning.baselines.stonesoup_jpda import StoneSoupJpdaTracker
-
-            tracker = StoneSoupJpdaTracker(params)
-        stats = TrackingStats()
-        for _, frames in scenes:
-            tracker.reset()
-            for frame in frames:
-                start = time.perf_counter()
-                boxes = tracker.step(frame)
-                elapsed = time.perf_counter() - start
-                stats.frames += 1
-                stats.tracking_seconds += elapsed
-                stats.frame_seconds.append(elapsed)
-                submission.add(boxes)
-    result = frame_summary(stats)
-    result["submission"] = str(submission.write(Path(out_dir) / f"{config['name']}" / "tracking_results.json"))
-    return result
+        tracker = StoneSoupJpdaTracker(params)
+    stats = TrackingStats()
+    for _, frames in scenes:
+        tracker.reset()
+        for frame in frames:
+            start = time.perf_counter()
+            boxes = tracker.step(frame)
+            elapsed = time.perf_counter() - start
+            stats.frames += 1
+            stats.tracking_seconds += elapsed
+            stats.frame_seconds.append(elapsed)
+            submission.add(boxes)
+    return stats
 
 
 def in_child(fn, *args):
@@ -184,7 +196,8 @@ def table_rows(rows: list[dict], reference: dict | None) -> list[list[str]]:
 
 def markdown(rows: list[dict], reference: dict | None, scaling: list[dict], machine: dict) -> str:
     lines = [f"Machine: {machine['cpus']} CPUs, torch {machine['torch']} with {machine['threads']} thread(s), "
-             f"load average before the run {machine['load_before']}, after {machine['load_after']}.", "",
+             f"load average before the run {machine['load_before']}, after {machine['load_after']}; frames/s and ms "
+             f"are the fastest of {machine['repeats']} timed repetition(s).", "",
              "| " + " | ".join(COLUMNS) + " |", "|" + "---|" * len(COLUMNS)]
     lines += ["| " + " | ".join(cells) + " |" for cells in table_rows(rows, reference)]
     if reference:
@@ -218,6 +231,8 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--backends", nargs="*", default=["particle", "gaussian"], choices=["particle", "gaussian"])
     parser.add_argument("--peers", nargs="*", default=["greedy", "stonesoup"], choices=["greedy", "stonesoup"])
     parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
+    parser.add_argument("--repeats", type=int, default=3,
+                        help="timed repetitions of each configuration; frames/s is the fastest one's")
     parser.add_argument("--seeds", type=int, default=1,
                         help="Monte Carlo runs (seeds 0..N-1) per particle configuration; the table shows their mean "
                              "AMOTA / AMOTP and the AMOTA range")
@@ -231,7 +246,7 @@ def main(argv: list[str] | None = None) -> dict:
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    machine = {"cpus": os.cpu_count(), "torch": torch.__version__, "threads": args.threads,
+    machine = {"cpus": os.cpu_count(), "torch": torch.__version__, "threads": args.threads, "repeats": args.repeats,
                "python": platform.python_version(), "load_before": [round(v, 2) for v in os.getloadavg()]}
     paths = load_data(args)
     run = (lambda fn, *a: fn(*a)) if args.in_process else in_child
@@ -252,7 +267,7 @@ def main(argv: list[str] | None = None) -> dict:
             for seed in seeds:
                 configs.append({"name": f"{name}-seed{seed}" if len(seeds) > 1 else name, "group": name,
                                 "label": label, "tracker": "ours", "backend": backend, "particles": particles or 1,
-                                "seed": seed, "threads": args.threads})
+                                "seed": seed, "threads": args.threads, "repeats": args.repeats})
     notes = []
     for peer in args.peers:
         if peer == "stonesoup":
@@ -264,11 +279,12 @@ def main(argv: list[str] | None = None) -> dict:
                 continue
         label = {"greedy": "greedy NN (baseline, CenterPoint style)", "stonesoup": "Stone Soup KF + JPDA"}[peer]
         configs.append({"name": peer, "label": label, "tracker": peer, "backend": None, "particles": None,
-                        "threads": args.threads})
+                        "threads": args.threads, "repeats": args.repeats})
 
     rows = []
     for config in configs:
-        print(f"tracking: {config['label']}", flush=True)
+        seeded = config.get("group", config["name"]) != config["name"]
+        print(f"tracking: {config['label']}" + (f", seed {config['seed']}" if seeded else ""), flush=True)
         result = run(run_configuration, config, scenes, params, str(out))
         rows.append({**config, **result})
     if scenes and source.has_annotations:
@@ -276,7 +292,7 @@ def main(argv: list[str] | None = None) -> dict:
             metrics = evaluate_tracking(row["submission"], paths.dataroot, paths.version, paths.split,
                                         Path(row["submission"]).parent)
             row.update({k: metrics[k] for k in ("amota", "amotp", "mota", "ids", "recall")})
-            print(f"evaluated: {row['label']}: AMOTA {row['amota']:.3f}", flush=True)
+            print(f"evaluated: {row['name']}: AMOTA {row['amota']:.3f}", flush=True)
     else:
         for row in rows:
             row.update({"amota": float("nan"), "amotp": float("nan"), "mota": float("nan"), "ids": -1, "recall": float("nan")})

@@ -32,7 +32,7 @@ def test_benchmark_runs_end_to_end_and_writes_json_and_markdown(tiny_root, tmp_p
         "--dataroot", str(tiny_root), "--version", "v1.0-synthetic", "--split", VAL_SPLIT,
         "--detections", str(detections_path(tiny_root, VAL_SPLIT)), "--train-split", TRAIN_SPLIT,
         "--train-detections", str(detections_path(tiny_root, TRAIN_SPLIT)), "--particles", "1000",
-        "--scaling", "10", "--scaling-particles", "100", "--seeds", "2", "--in-process", "--out", str(out),
+        "--scaling", "10", "--scaling-particles", "100", "--seeds", "2", "--repeats", "2", "--in-process", "--out", str(out),
     ])
     stored = json.loads((out / "bench.json").read_text())
     names = [row["name"] for row in stored["rows"]]
@@ -50,6 +50,9 @@ def test_benchmark_runs_end_to_end_and_writes_json_and_markdown(tiny_root, tmp_p
         assert row["frames"] == 10 and row["frames_per_second"] > 0 and row["peak_rss_mb"] > 0
         assert row["ms_p95"] >= row["ms_median"] > 0
         assert Path(row["submission"]).is_file()
+    for run in stored["runs"]:  # frames/s is that of the fastest of the two timed repetitions
+        assert len(run["frames_per_second_runs"]) == 2
+        assert abs(run["frames_per_second"] - max(run["frames_per_second_runs"])) < 1e-9 * run["frames_per_second"]
     # Our trackers beat the greedy baseline on these detections (it keeps no coasting belief).
     amota = {row["name"]: row["amota"] for row in stored["rows"]}
     assert amota["particle-1000"] > amota["greedy"] and amota["gaussian"] > amota["greedy"]
