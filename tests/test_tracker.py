@@ -231,3 +231,20 @@ def test_gradients_flow_from_enhanced_messages_to_existence():
     tracker.step(z + torch.tensor([1.0, 0.0, 0.0, 0.0]), 1.0, enhance=enhance)
     tracker.pos.existence.sum().backward()
     assert scale.grad is not None and torch.isfinite(scale.grad) and scale.grad != 0
+
+
+@pytest.mark.parametrize("model", ["constant_acceleration", "constant_velocity"])
+def test_in_place_particle_prediction_is_the_transition_matrix_plus_the_noise_gain(model):
+    from nebp_lightning.bp.models import make_motion_model
+
+    motion = make_motion_model(model, 2.0)
+    g = torch.Generator().manual_seed(0)
+    particles = torch.randn(3, motion.state_dim, 50, generator=g, dtype=torch.float64)
+    f = motion.transition_matrix(0.5)
+    # Without noise: exactly F x.
+    got = motion.predict_particles(particles.clone(), 0.5, noise_std=torch.zeros(3, dtype=torch.float64))
+    torch.testing.assert_close(got, f @ particles, rtol=1e-14, atol=1e-13)
+    # With noise: F x + W u for the same draws u ~ N(0, sigma^2 I_2).
+    got = motion.predict_particles(particles.clone(), 0.5, torch.Generator().manual_seed(1))
+    u = 2.0 * torch.randn(3, 2, 50, generator=torch.Generator().manual_seed(1), dtype=torch.float64)
+    torch.testing.assert_close(got, f @ particles + motion.noise_gain(0.5) @ u, rtol=1e-12, atol=1e-12)

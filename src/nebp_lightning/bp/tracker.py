@@ -350,7 +350,7 @@ def particle_update(legacy: PoSet, messages: LegacyMessages, p_legacy: torch.Ten
         if torch.is_tensor(rejuvenation_ess) or rejuvenation_ess > 0.0:
             ess = rejuvenation_ess[touched] if torch.is_tensor(rejuvenation_ess) else rejuvenation_ess
             rejuvenate_degenerate(resampled, before, weights, ess, generator)
-        # In place: the predicted particles are this step's own tensor (predict_particles returns a new one).
+        # In place: a PO set's particles are its own tensor (every select / cat / birth copies).
         legacy.particles.index_copy_(0, touched, resampled)
         estimate = estimate.clone()
         estimate[touched] = mmse(resampled, estimate.dtype)
