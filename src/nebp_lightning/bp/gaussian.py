@@ -36,25 +36,17 @@ from nebp_lightning.data.frames import ClassDetections
 
 @dataclass
 class GaussianPoSet(_PoFields):
-    """The POs of one class with Gaussian beliefs: mean [N, d], covariance [N, d, d]; the other fields as in
-    `PoSet` (existence, ids, birth_box, size, height, yaw, score, estimate = the mean after the update)."""
+    """The POs of one class with Gaussian beliefs: mean [N, d], covariance [N, d, d], the estimate being the
+    mean after the update; the other fields those of every PO set (`_PoFields`)."""
 
     mean: torch.Tensor
     covariance: torch.Tensor
-    existence: torch.Tensor
-    ids: torch.Tensor
-    birth_box: torch.Tensor
-    size: torch.Tensor
-    height: torch.Tensor
-    yaw: torch.Tensor
-    score: torch.Tensor
-    estimate: torch.Tensor
 
     @staticmethod
     def empty(state_dim: int, dtype: torch.dtype) -> "GaussianPoSet":
-        z = lambda *s: torch.zeros(*s, dtype=dtype)  # noqa: E731
-        return GaussianPoSet(z(0, state_dim), z(0, state_dim, state_dim), z(0), torch.zeros(0, dtype=torch.long),
-                             z(0, 3), z(0, 3), z(0), z(0), z(0), z(0, state_dim))
+        return GaussianPoSet(mean=torch.zeros(0, state_dim, dtype=dtype),
+                             covariance=torch.zeros(0, state_dim, state_dim, dtype=dtype),
+                             **_PoFields.empty_fields(state_dim, dtype))
 
 
 @dataclass
@@ -141,10 +133,7 @@ def new_gaussian_pos(detections: ClassDetections, existence: torch.Tensor, gain:
     mean[:, 0:2] = z[:, 0:2]
     mean[:, 2:4] = gain[..., None] * z[:, 2:4] if gain.dim() else gain * z[:, 2:4]
     cov = torch.diag_embed(var.expand(num, var.shape[-1]))
-    return GaussianPoSet(mean=mean, covariance=cov, existence=existence, ids=torch.full((num,), -1, dtype=torch.long),
-                         birth_box=detections.size.clone(), size=detections.size.clone(),
-                         height=detections.height.clone(), yaw=detections.yaw.clone(),
-                         score=detections.score.clone(), estimate=mean.clone())
+    return GaussianPoSet(mean=mean, covariance=cov, **GaussianPoSet.new_fields(detections, existence, mean.clone()))
 
 
 class GaussianClassTracker(BpClassTracker):

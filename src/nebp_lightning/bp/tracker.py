@@ -30,8 +30,37 @@ from nebp_lightning.bp.particles import (birth_belief, mmse, posterior_weights, 
 from nebp_lightning.data.frames import ClassDetections
 
 
+@dataclass
 class _PoFields:
-    """Generic length / select / concatenate over the tensor fields of a PO-set dataclass."""
+    """What every PO set has besides its belief representation: existence [N] (may carry gradients),
+    identities [N], the box stored at birth [N, 3] (box feature of the affinity network), the attributes of
+    the detection that last updated the PO (size, height, yaw, score: what a submitted box shows), and the
+    estimate [N, d] of the last update (a PO's BEV patch is taken there, paper eq. (D1)). Generic length /
+    select / concatenate over all the tensor fields of a PO-set dataclass."""
+
+    existence: torch.Tensor
+    ids: torch.Tensor
+    birth_box: torch.Tensor
+    size: torch.Tensor
+    height: torch.Tensor
+    yaw: torch.Tensor
+    score: torch.Tensor
+    estimate: torch.Tensor
+
+    @staticmethod
+    def empty_fields(state_dim: int, dtype: torch.dtype) -> dict[str, torch.Tensor]:
+        """These fields for zero POs."""
+        z = lambda *s: torch.zeros(*s, dtype=dtype)  # noqa: E731
+        return dict(existence=z(0), ids=torch.zeros(0, dtype=torch.long), birth_box=z(0, 3), size=z(0, 3),
+                    height=z(0), yaw=z(0), score=z(0), estimate=z(0, state_dim))
+
+    @staticmethod
+    def new_fields(detections: ClassDetections, existence: torch.Tensor, estimate: torch.Tensor
+                   ) -> dict[str, torch.Tensor]:
+        """These fields for POs born at `detections` (identity -1 until named)."""
+        return dict(existence=existence, ids=torch.full((len(detections),), -1, dtype=torch.long),
+                    birth_box=detections.size.clone(), size=detections.size.clone(), height=detections.height.clone(),
+                    yaw=detections.yaw.clone(), score=detections.score.clone(), estimate=estimate)
 
     def __len__(self) -> int:
         return int(self.existence.shape[0])
@@ -65,27 +94,16 @@ class _PoFields:
 
 @dataclass
 class PoSet(_PoFields):
-    """The POs of one class. Particles [N, d, P] (component-major, equal weights), existence [N] (may carry gradients),
-    identities [N], the box stored at birth [N, 3] (box feature of the affinity network), the attributes of
-    the detection that last updated the PO (size, height, yaw, score: what a submitted box shows), and the
-    MMSE estimate [N, d] of the last update (a PO's BEV patch is taken there, paper eq. (D1))."""
+    """The POs of one class with particle beliefs: particles [N, d, P] (component-major, equal weights), the
+    estimate being their MMSE estimate; the other fields those of every PO set (`_PoFields`)."""
 
     particles: torch.Tensor
-    existence: torch.Tensor
-    ids: torch.Tensor
-    birth_box: torch.Tensor
-    size: torch.Tensor
-    height: torch.Tensor
-    yaw: torch.Tensor
-    score: torch.Tensor
-    estimate: torch.Tensor
 
     @staticmethod
     def empty(num_particles: int, state_dim: int, dtype: torch.dtype,
               particle_dtype: torch.dtype | None = None) -> "PoSet":
-        z = lambda *s: torch.zeros(*s, dtype=dtype)  # noqa: E731
-        return PoSet(torch.zeros(0, state_dim, num_particles, dtype=particle_dtype or dtype), z(0),
-                     torch.zeros(0, dtype=torch.long), z(0, 3), z(0, 3), z(0), z(0), z(0), z(0, state_dim))
+        return PoSet(particles=torch.zeros(0, state_dim, num_particles, dtype=particle_dtype or dtype),
+                     **_PoFields.empty_fields(state_dim, dtype))
 
 
 @dataclass
@@ -192,8 +210,7 @@ class BpClassTracker:
     def _inside_roi(self, detections: ClassDetections, ego_xy) -> ClassDetections:
         if ego_xy is None or len(detections) == 0:
             return detections
-        ego = torch.as_tensor(ego_xy, dtype=self.dtype)
-        inside = ((detections.z[:, :2] - ego).abs() <= self.params.roi_half_width).all(1)
+        inside = detections.roi_mask(ego_xy, self.params.roi_half_width)
         return detections if bool(inside.all()) else detections.select(inside)
 
     def _as_detections(self, detections: ClassDetections | torch.Tensor, check_finite: bool = True) -> ClassDetections:
@@ -360,9 +377,7 @@ def particle_update(legacy: PoSet, messages: LegacyMessages, p_legacy: torch.Ten
 def new_particle_pos(detections: ClassDetections, existence: torch.Tensor, particles: torch.Tensor,
                      dtype: torch.dtype) -> PoSet:
     """New POs (identity -1 until named) with the given birth particles [J, d, P]."""
-    return PoSet(particles=particles, existence=existence, ids=torch.full((len(detections),), -1, dtype=torch.long),
-                 birth_box=detections.size.clone(), size=detections.size.clone(), height=detections.height.clone(),
-                 yaw=detections.yaw.clone(), score=detections.score.clone(), estimate=mmse(particles, dtype))
+    return PoSet(particles=particles, **PoSet.new_fields(detections, existence, mmse(particles, dtype)))
 
 
 @dataclass
@@ -481,7 +496,7 @@ class MultiClassTracker:
 
     def _class_pos(self, k: int):
         pos, cls = self._joint
-        return pos.select(torch.nonzero(cls == k).squeeze(1))
+        return pos.select(cls == k)
 
     def _stacked_detections(self, detections: Mapping, ego_xy) -> tuple[ClassDetections, torch.Tensor]:
         """The detections of all classes inside their ROIs, stacked (classes in order), and their class [J]."""
@@ -495,8 +510,7 @@ class MultiClassTracker:
             raise ValueError(f"measurements of class(es) {bad} contain NaN or inf")
         zcls = torch.repeat_interleave(torch.arange(len(dets)), torch.tensor([len(d) for d in dets]))
         if ego_xy is not None and len(meas):
-            ego = torch.as_tensor(ego_xy, dtype=self.dtype)
-            inside = ((meas.z[:, :2] - ego).abs() <= self._table["roi"][zcls][:, None]).all(1)
+            inside = meas.roi_mask(ego_xy, self._table["roi"][zcls])
             if not bool(inside.all()):
                 meas, zcls = meas.select(inside), zcls[inside]
         return meas, zcls

@@ -40,6 +40,13 @@ class ClassDetections:
         return ClassDetections(z=pick(self.z), size=pick(self.size), height=pick(self.height), yaw=pick(self.yaw),
                                score=pick(self.score), is_true=pick(self.is_true), gt_instance=pick(self.gt_instance))
 
+    def roi_mask(self, ego_xy, half_width: float | torch.Tensor) -> torch.Tensor:
+        """[J] bool: inside the square region of interest of half side half_width (a number or one per
+        detection [J]) around ego_xy."""
+        half = torch.as_tensor(half_width, dtype=self.z.dtype)
+        ego = torch.as_tensor(ego_xy, dtype=self.z.dtype)
+        return ((self.z[:, :2] - ego).abs() <= (half[:, None] if half.dim() else half)).all(1)
+
     @staticmethod
     def from_z(z: torch.Tensor) -> "ClassDetections":
         """Detections from measurements alone (unit boxes, zero height and yaw, score 1)."""

@@ -51,8 +51,7 @@ def available_splits(dataroot: str | Path, version: str) -> dict[str, list[str]]
 def _restrict_to_roi(dets: ClassDetections, ego_xy: tuple[float, float], half_width: float) -> ClassDetections:
     if len(dets) == 0:
         return dets
-    ego = torch.tensor(ego_xy, dtype=dets.z.dtype)
-    keep = ((dets.z[:, :2] - ego).abs() <= half_width).all(dim=1)
+    keep = dets.roi_mask(ego_xy, half_width)
     return dets if bool(keep.all()) else dets.select(keep)
 
 
