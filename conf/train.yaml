@@ -1,6 +1,7 @@
 defaults:
   - _self_
   - data: synthetic
+  - input_stage: default   # score threshold, NMS and cap between the detection file and BP
   - tracker: gaussian   # closed-form BP messages; tracker=particle is the paper's particle implementation
   - model: nebp_plus
   - trainer: cpu

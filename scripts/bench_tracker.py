@@ -54,6 +54,11 @@ def tracker_defaults(roi_half_width: float) -> dict:
     return params
 
 
+def input_stage_defaults() -> dict:
+    """conf/input_stage/default.yaml: the input stage every command applies, estimated from the train split."""
+    return yaml.safe_load((CONF / "input_stage" / "default.yaml").read_text())
+
+
 def frame_summary(stats: TrackingStats) -> dict:
     ms = np.asarray(stats.frame_seconds) * 1e3
     out = stats.as_dict()
@@ -251,9 +256,10 @@ def main(argv: list[str] | None = None) -> dict:
     paths = load_data(args)
     run = (lambda fn, *a: fn(*a)) if args.in_process else in_child
     machine["isolated_processes"] = not args.in_process
-    params = build_class_params(tracker_defaults(paths.roi_half_width),
-                                estimated=estimated_params(paths, {"estimate": True}, out))
-    source = NuScenesSource(paths.dataroot, paths.version, paths.split, paths.detections, paths.roi_half_width)
+    estimated, stage = estimated_params(paths, {"estimate": True}, out, input_stage_defaults())
+    params = build_class_params(tracker_defaults(paths.roi_half_width), estimated=estimated)
+    source = NuScenesSource(paths.dataroot, paths.version, paths.split, paths.detections, paths.roi_half_width,
+                            stage)
     scenes = [(token, source.frames(token)) for token in source.scene_tokens]
     print(f"{len(scenes)} scenes, {sum(len(f) for _, f in scenes)} frames of split {paths.split!r} "
           f"({paths.dataroot}); torch threads {args.threads}", flush=True)

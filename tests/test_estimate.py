@@ -17,6 +17,7 @@ TRUTH = dict(detection_prob=0.8, clutter_mean=2.0, meas_std_pos=0.3, meas_std_ve
              survival_prob=0.95, birth_vel_std=3.0, driving_noise_std=0.8)
 DT = 0.5
 HALF = 54.0
+SCORE_TRUE, SCORE_FALSE = (4.0, 2.0), (2.0, 4.0)  # Beta parameters of true and false detection scores
 
 
 def _simulate(seed=0, num_scenes=12, num_frames=40):
@@ -42,18 +43,21 @@ def _simulate(seed=0, num_scenes=12, num_frames=40):
                 state[1] = rng.normal(0, t["birth_vel_std"], 2)
                 objects[instance] = state
                 instance += 1
-            gt, z = [], []
+            gt, z, score = [], [], []
             for i, x in objects.items():
                 # velocity as the devkit would see it is the annotation's own; use the true velocity
                 gt.append(GroundTruthBox(i, "car", tuple(x[0]), tuple(x[1]), (1.9, 4.5, 1.6), 0.0))
                 if rng.random() < t["detection_prob"]:
                     z.append(np.concatenate([x[0] + rng.normal(0, t["meas_std_pos"], 2),
                                              x[1] + rng.normal(0, t["meas_std_vel"], 2)]))
+                    score.append(rng.beta(*SCORE_TRUE))
             for _ in range(rng.poisson(t["clutter_mean"])):
                 z.append(np.concatenate([rng.uniform(-HALF, HALF, 2), rng.normal(0, 2, 2)]))
+                score.append(rng.beta(*SCORE_FALSE))
             z = torch.tensor(np.array(z).reshape(-1, 4))
             detections = {name: ClassDetections.empty() for name in TRACKING_CLASSES}
             detections["car"] = ClassDetections.from_z(z)
+            detections["car"].score = torch.tensor(score, dtype=torch.float64)
             detections = {name: label_detections(d, gt, name) for name, d in detections.items()}
             frames.append(Frame(f"scene{s}", f"s{s}-{k}", k * DT, (0.0, 0.0), detections, gt))
         scenes.append(frames)
@@ -75,10 +79,23 @@ TOLERANCE = dict(detection_prob=0.03, clutter_mean=0.1, meas_std_pos=0.08, meas_
 def test_recovers_simulated_parameters(simulated):
     params = estimate_from_frames(simulated, roi_half_width=HALF)
     car = params["car"]
-    assert set(car) == set(TRUTH)
+    assert set(car) == set(TRUTH) | {"score_log_ratio"}
     for key, truth in TRUTH.items():
         assert car[key] == pytest.approx(truth, rel=TOLERANCE[key]), key
     ClassParams(**car)  # every estimate is a valid parameter value
+
+
+def test_score_log_ratio_recovers_the_score_densities(simulated):
+    """log f_D - log f_FA,s per bin against the Beta bin masses of the simulation (where both are > 3 %)."""
+    from scipy.stats import beta
+
+    table = np.asarray(estimate_from_frames(simulated, roi_half_width=HALF)["car"]["score_log_ratio"])
+    edges = np.linspace(0.0, 1.0, len(table) + 1)
+    true_mass, false_mass = (np.diff(beta(*p).cdf(edges)) for p in (SCORE_TRUE, SCORE_FALSE))
+    both = (true_mass > 0.03) & (false_mass > 0.03)
+    assert both.sum() >= 4
+    np.testing.assert_allclose(table[both], np.log(true_mass / false_mass)[both], atol=0.3)
+    assert table[-1] > 1.5 and table[0] < -1.5  # high scores speak for an object, low ones against
 
 
 def test_classes_without_samples_keep_defaults_with_a_warning(simulated, caplog):
@@ -96,7 +113,9 @@ def test_save_round_trip(tmp_path, simulated):
         path = save_class_params(params, tmp_path / f"sub/params{suffix}")
         loaded = load_class_params(path)
         assert loaded == params
-        assert all(isinstance(v, float) for values in loaded.values() for v in values.values())
+        assert all(isinstance(v, float) or (k == "score_log_ratio" and all(isinstance(x, float) for x in v))
+                   for values in loaded.values() for k, v in values.items())
+        assert isinstance(loaded["car"]["score_log_ratio"], list)
 
 
 def test_unlabelled_frames_are_rejected():

@@ -5,6 +5,7 @@ dataroot: null          # null: the cached embedded data set
 version: v1.0-synthetic
 split: synth_val        # tracked by eval.py, validated on by train.py
 detections: null        # null: <dataroot>/detections/<split>.json
+raw_detections: false   # true: the raw detector files <split>_raw.json (500 boxes per sample, low-score tail)
 train_split: synth_train # learning split; also the split the BP parameters are estimated from
 train_detections: null  # null: <dataroot>/detections/<train_split>.json
 bev: synthetic          # synthetic | none | DIR of exported BEV maps (one <sample_token>.npz each)

@@ -6,6 +6,7 @@ motion_model: constant_acceleration   # or constant_velocity
 submit_threshold: 0.01                # POs with existence >= this are submitted (scored by existence and detection)
 params_file: null                     # a per-class parameter file (YAML/JSON) written by the estimator
 estimate: true                        # estimate per-class parameters from data.train_split when it is given
+score_likelihood: false               # not in the paper: the detection score in the measurement model (bp/score.py)
 params:
   survival_prob: 0.999
   detection_prob: 0.9

@@ -9,11 +9,13 @@ from typing import Any, Callable, Mapping
 
 from omegaconf import DictConfig, OmegaConf
 
-from nebp_lightning.bp.params import ClassParams, load_class_params
+from nebp_lightning.bp.params import load_class_params
 from nebp_lightning.bp.tracker import MultiClassTracker
+from nebp_lightning.data.input_stage import INPUT_STAGE_KEY, InputStage, estimate_input_stage
 from nebp_lightning.data.resolve import DataPaths, resolve_data
 from nebp_lightning.eval.devkit import evaluate_tracking
 from nebp_lightning.eval.submission import TrackingSubmission
+from nebp_lightning.progress import stage as progress_stage
 from nebp_lightning.tracking import TrackingStats, build_class_params, make_tracker, track_scenes
 
 log = logging.getLogger(__name__)
@@ -32,27 +34,57 @@ def write_json(path: Path, content: Mapping) -> Path:
     return path
 
 
-def estimate_or_load_params(tracker_cfg: Mapping, train_source: Callable[[], Any], out_dir: Path
-                            ) -> dict[str, dict[str, float]]:
-    """Per-class parameters from tracker.params_file, or estimated from the training split (saved to
-    out_dir/class_params.yaml); {} when neither applies. `train_source()` gives the training split's
-    NuScenesSource or None, and is called only when an estimate is wanted."""
-    if tracker_cfg.get("params_file"):
-        return load_class_params(tracker_cfg["params_file"])
-    if not tracker_cfg.get("estimate", True):
-        return {}
-    source = train_source()
-    if source is None:
-        return {}
+STAGE_FIELDS = ("score_threshold", "nms_radius", "cross_nms_radius", "max_boxes")
+
+
+def input_stage_of(stage_cfg: Mapping | None, values: Mapping | None) -> InputStage | None:
+    """The input stage of an `input_stage` config over per-class `values` (estimated, from a params file or
+    a checkpoint); None when the config switches it off."""
+    if not stage_cfg or not stage_cfg.get("enabled", True):
+        return None
+    return InputStage.from_mapping(values, {k: stage_cfg.get(k) for k in STAGE_FIELDS}, stage_cfg.get("classes"))
+
+
+def estimate_or_load_params(tracker_cfg: Mapping, stage_cfg: Mapping | None, train_source: Callable[[], Any],
+                            out_dir: Path) -> tuple[dict[str, dict[str, Any]], InputStage | None]:
+    """(per-class BP parameter values, input stage): from tracker.params_file, or estimated from the training
+    split, the input stage first (on the raw detections) and the BP parameters on what the stage lets
+    through; both are saved to out_dir/class_params.yaml. ({}, stage of the config alone) when neither
+    applies. `train_source()` gives the training split's NuScenesSource or None, and is called only when an
+    estimate is wanted."""
     from nebp_lightning.data.estimate import estimate_class_params, save_class_params
 
-    log.info("Estimating per-class BP parameters from split %r (%s)", source.split, source.detections_path)
-    params = estimate_class_params(source)
-    save_class_params(params, out_dir / "class_params.yaml")
-    return params
+    stage_cfg = stage_cfg or {"enabled": False}
+    params = load_class_params(tracker_cfg["params_file"]) if tracker_cfg.get("params_file") else None
+    stage_values = params.pop(INPUT_STAGE_KEY, None) if params is not None else None
+    estimated = False
+    source = None
+    if stage_cfg.get("enabled", True) and stage_values is None and stage_cfg.get("estimate", True):
+        source = train_source()
+        if source is not None:
+            with progress_stage(f"estimating the input stage from split {source.split!r}"):
+                frames = [f for scene in source.scene_tokens for f in source.raw_frames(scene)]
+                stage_values = estimate_input_stage(frames, float(stage_cfg.get("true_detection_cost", 50.0)),
+                                                    bool(stage_cfg.get("cross_class", True))).as_dict()
+            estimated = True
+    stage = input_stage_of(stage_cfg, stage_values)
+    if params is None and tracker_cfg.get("estimate", True):
+        source = source or train_source()
+        if source is not None:
+            source.set_input_stage(stage)
+            with progress_stage(f"estimating per-class BP parameters from split {source.split!r} "
+                                f"({source.detections_path})"):
+                params = estimate_class_params(source)
+            estimated = True
+    params = params or {}
+    if estimated:
+        saved = {**params, **({INPUT_STAGE_KEY: stage.as_dict()} if stage is not None else {})}
+        save_class_params(saved, out_dir / "class_params.yaml")
+    return params, stage
 
 
-def estimated_params(paths: DataPaths, tracker_cfg: Mapping, out_dir: Path) -> dict[str, dict[str, float]]:
+def estimated_params(paths: DataPaths, tracker_cfg: Mapping, out_dir: Path, stage_cfg: Mapping | None = None
+                     ) -> tuple[dict[str, dict[str, Any]], InputStage | None]:
     """`estimate_or_load_params` with the training split of resolved data paths (data.train_split)."""
     def train_source():
         if not (paths.train_split and paths.train_detections):
@@ -62,19 +94,14 @@ def estimated_params(paths: DataPaths, tracker_cfg: Mapping, out_dir: Path) -> d
         return NuScenesSource(paths.dataroot, paths.version, paths.train_split, paths.train_detections,
                               paths.roi_half_width)
 
-    return estimate_or_load_params(tracker_cfg, train_source, out_dir)
+    return estimate_or_load_params(tracker_cfg, stage_cfg, train_source, out_dir)
 
 
-def class_params_from_config(cfg: DictConfig, paths: DataPaths, out_dir: Path) -> dict[str, ClassParams]:
-    tracker_cfg = to_plain(cfg.tracker)
-    estimated = estimated_params(paths, tracker_cfg, out_dir)
-    return build_class_params(tracker_cfg["params"], tracker_cfg.get("classes"), estimated)
-
-
-def open_split(paths: DataPaths):
+def open_split(paths: DataPaths, input_stage: InputStage | None = None):
     from nebp_lightning.data.nuscenes import NuScenesSource
 
-    return NuScenesSource(paths.dataroot, paths.version, paths.split, paths.detections, paths.roi_half_width)
+    return NuScenesSource(paths.dataroot, paths.version, paths.split, paths.detections, paths.roi_half_width,
+                          input_stage)
 
 
 def track_and_evaluate(cfg: DictConfig, out_dir: Path, tracker: MultiClassTracker, source, enhance_for=None,
@@ -106,18 +133,25 @@ def run_eval(cfg: DictConfig, out_dir: Path) -> dict[str, Any]:
     apply_threads(cfg)
     paths = resolve_data(to_plain(cfg.data))
     enhance_for = None
+    stage_cfg = to_plain(cfg.get("input_stage"))
     if cfg.get("ckpt_path"):
         from nebp_lightning.lit.module import load_module
 
         module = load_module(cfg.ckpt_path, paths.bev, paths.dataroot)
         tracker = module.make_tracker()
         enhance_for = module.enhancer_factory(tracker)
+        stage = input_stage_of(stage_cfg, module.hparams.get("input_stage"))
     elif cfg.get("model") is not None:
         raise ValueError("eval.py with a trained model (experiment=nebp_plus or an ablation) needs "
                          "ckpt_path=CKPT, a checkpoint written by train.py")
     else:
-        tracker = make_tracker(to_plain(cfg.tracker), class_params_from_config(cfg, paths, out_dir), int(cfg.seed))
-    source = open_split(paths)
+        tracker_cfg = to_plain(cfg.tracker)
+        estimated, stage = estimated_params(paths, tracker_cfg, out_dir, stage_cfg)
+        tracker = make_tracker(tracker_cfg, build_class_params(tracker_cfg["params"], tracker_cfg.get("classes"),
+                                                               estimated, score_likelihood=bool(
+                                                                   tracker_cfg.get("score_likelihood", False))),
+                               int(cfg.seed))
+    source = open_split(paths, stage)
     metrics, stats = track_and_evaluate(cfg, out_dir, tracker, source, enhance_for, bool(cfg.get("progress", True)))
     print(format_metrics(metrics))
     print(f"tracking: {stats['frames']} frames in {stats['tracking_seconds']:.1f} s "
@@ -163,7 +197,7 @@ def _flat_hparams(cfg: DictConfig) -> dict[str, Any]:
         else:
             flat[prefix] = str(node)
 
-    walk("", {k: to_plain(cfg[k]) for k in ("model", "tracker", "data") if k in cfg})
+    walk("", {k: to_plain(cfg[k]) for k in ("model", "tracker", "data", "input_stage") if k in cfg})
     flat["seed"] = int(cfg.seed)
     return flat
 
@@ -179,10 +213,13 @@ def run_train(cfg: DictConfig, out_dir: Path) -> dict[str, Any]:
     datamodule.prepare_data()
     datamodule.setup("fit")
     tracker_cfg = to_plain(cfg.tracker)
-    estimated = estimate_or_load_params(tracker_cfg, lambda: datamodule.train_source, out_dir)
+    estimated, stage = estimate_or_load_params(tracker_cfg, to_plain(cfg.get("input_stage")),
+                                               lambda: datamodule.train_source, out_dir)
+    datamodule.set_input_stage(stage)
     bev_available = datamodule.bev not in (None, "none", "None", "")
     model = hydra.utils.instantiate(cfg.model, tracker=tracker_cfg, class_params=estimated,
-                                    bev_available=bev_available)
+                                    bev_available=bev_available,
+                                    input_stage=stage.as_dict() if stage is not None else None)
     model.output_dir = out_dir
     callbacks = _instantiate_group(cfg.get("callbacks"))
     loggers = _instantiate_group(cfg.get("logger"))

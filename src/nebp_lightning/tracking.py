@@ -25,11 +25,15 @@ from nebp_lightning.eval.submission import TrackBox, TrackingSubmission, trackin
 
 def build_class_params(defaults: Mapping, per_class: Mapping | None = None,
                        estimated: Mapping[str, Mapping] | None = None,
-                       classes: Iterable[str] = TRACKING_CLASSES) -> dict[str, ClassParams]:
+                       classes: Iterable[str] = TRACKING_CLASSES, score_likelihood: bool = False
+                       ) -> dict[str, ClassParams]:
     """Per-class parameters: config defaults, overridden by estimated values, overridden by explicit per-class
-    config entries (what a user writes on the command line wins)."""
+    config entries (what a user writes on the command line wins). The estimated score densities
+    (`score_log_ratio`) enter only with score_likelihood (tracker.score_likelihood); without it BP uses the
+    paper's measurement model."""
     per_class = per_class or {}
-    estimated = estimated or {}
+    estimated = {name: {k: v for k, v in dict(values).items() if score_likelihood or k != "score_log_ratio"}
+                 for name, values in dict(estimated or {}).items() if isinstance(values, Mapping)}
     unknown = sorted(set(per_class) - set(classes))
     if unknown:
         raise ValueError(f"tracker.classes: unknown class(es) {unknown}; tracking classes: {list(classes)}")

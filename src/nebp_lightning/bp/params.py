@@ -32,6 +32,9 @@ class ClassParams:
     rejuvenation_ess: particle backend only. A PO whose effective sample size after a measurement update
         falls below this fraction of its particles is redrawn from the Gaussian with its weighted particles'
         mean and covariance (`particles.rejuvenate_degenerate`); 0 keeps the plain bootstrap update.
+    score_log_ratio: log f_D(s) - log f_FA,s(s) of the detection score s on K equal bins of [0, 1] (not in
+        the paper; `bp.score`): the score densities of object-originated detections and of false alarms.
+        Empty (the default): the score carries no information, the paper's measurement model.
     """
 
     survival_prob: float = 0.999
@@ -52,9 +55,19 @@ class ClassParams:
     gate_sigma: float = 5.0
     roi_half_width: float = 54.0
     rejuvenation_ess: float = 0.1
+    score_log_ratio: tuple[float, ...] = ()
 
     def __post_init__(self) -> None:
+        ratio = self.score_log_ratio
+        if isinstance(ratio, (str, bytes)) or not hasattr(ratio, "__iter__"):
+            raise ValueError(f"ClassParams.score_log_ratio must be a list of numbers, got {ratio!r}")
+        ratio = tuple(ratio)
+        if not all(not isinstance(v, bool) and isinstance(v, (int, float)) and math.isfinite(v) for v in ratio):
+            raise ValueError(f"ClassParams.score_log_ratio must hold finite numbers, got {list(ratio)!r}")
+        object.__setattr__(self, "score_log_ratio", tuple(float(v) for v in ratio))
         for f in fields(self):
+            if f.name == "score_log_ratio":
+                continue
             value = getattr(self, f.name)
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
                 raise ValueError(f"ClassParams.{f.name} must be a finite number, got {value!r}")

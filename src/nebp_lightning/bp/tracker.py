@@ -27,6 +27,8 @@ from nebp_lightning.bp.models import MotionModel, PositionVelocityMeasurement, m
 from nebp_lightning.bp.params import ClassParams
 from nebp_lightning.bp.particles import (birth_belief, mmse, posterior_weights, rejuvenate_degenerate,
                                          sample_birth_particles, sample_gaussian_births, systematic_resample)
+from nebp_lightning.bp.score import (apply_score_likelihood, batched_score_log_ratio, log_ratio_rows,
+                                     score_log_ratio, uses_score)
 from nebp_lightning.data.frames import ClassDetections
 
 
@@ -240,6 +242,9 @@ class BpClassTracker:
         legacy = self.pos
         messages, predicted_estimate = self._legacy_messages(z)
         xi = new_po_messages(z, params)
+        if params.score_log_ratio:
+            messages.beta, xi = apply_score_likelihood(messages.beta, xi,
+                                                       score_log_ratio(detections.score, params.score_log_ratio))
         beta = messages.beta
         if enhance is not None and len(legacy) and len(detections):
             pair_mask = torch.zeros(len(legacy), len(detections), dtype=torch.bool)
@@ -419,6 +424,8 @@ class MultiClassTracker:
             "meas_std": torch.stack([t.measurement.std(self.dtype) for t in trackers]) if trackers else None,
             "meas_var": torch.stack([t.measurement.std(self.dtype) ** 2 for t in trackers]) if trackers else None,
             "log_normaliser": per_class(lambda t: t.measurement.log_normaliser()),
+            "score_log_ratio": (log_ratio_rows([t.params.score_log_ratio for t in trackers], self.dtype)
+                                if uses_score([t.params.score_log_ratio for t in trackers]) else None),
         }
         births = [birth_belief(t.params, t.motion.state_dim, self.dtype) for t in trackers]
         if trackers and len({t.motion.state_dim for t in trackers}) == 1:
@@ -531,6 +538,9 @@ class MultiClassTracker:
         z = meas.z
         messages = self._batch_messages(pos, cls, z, zcls)
         xi = xi_from_log_evidence(z, table["xi_const"][zcls], table["xi_var"][zcls])
+        if table["score_log_ratio"] is not None:
+            messages.beta, xi = apply_score_likelihood(
+                messages.beta, xi, batched_score_log_ratio(meas.score, zcls, table["score_log_ratio"]))
         p_legacy, p_new = association_marginals(messages.beta, xi, *self._association)
         self._batch_update(pos, messages, p_legacy, cls)
         update_attributes(pos, meas, p_legacy)

@@ -18,6 +18,7 @@ from lightning.pytorch import LightningDataModule
 from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
 from nebp_lightning.data.frames import Frame
+from nebp_lightning.data.input_stage import InputStage
 from nebp_lightning.data.resolve import resolve_data
 from nebp_lightning.data.nuscenes import NuScenesSource
 
@@ -143,7 +144,7 @@ class SceneWindowDataModule(LightningDataModule):
                  train_detections: str | Path | None = None, window_length: int | None = 10, seed: int = 0,
                  roi_half_width: float = 54.0, num_workers: int = 0, synthetic: Any = None,
                  synthetic_root: str | Path | None = None, shard_val: bool = False, kind: str | None = None,
-                 bev: str | None = None) -> None:
+                 bev: str | None = None, raw_detections: bool = False) -> None:
         super().__init__()
         kind = kind or ("synthetic" if dataroot is None else "nuscenes")
         if kind not in ("synthetic", "nuscenes"):
@@ -157,9 +158,18 @@ class SceneWindowDataModule(LightningDataModule):
         self.window_length, self.seed = window_length, int(seed)
         self.roi_half_width, self.num_workers = float(roi_half_width), int(num_workers)
         self.synthetic, self.synthetic_root, self.shard_val = synthetic, synthetic_root, shard_val
+        self.raw_detections = bool(raw_detections)
         self._resolved = False
         self._train_source: NuScenesSource | None = None
         self._val_source: NuScenesSource | None = None
+        self.input_stage: InputStage | None = None
+
+    def set_input_stage(self, input_stage: InputStage | None) -> None:
+        """Filter the detections of every split through `input_stage` (data/input_stage.py) from now on."""
+        self.input_stage = input_stage
+        for source in (self._train_source, self._val_source):
+            if source is not None:
+                source.set_input_stage(input_stage)
 
     def _resolve(self) -> None:
         """Fill dataroot, version, splits and detection paths (generating the synthetic data if needed)."""
@@ -168,7 +178,8 @@ class SceneWindowDataModule(LightningDataModule):
         paths = resolve_data(dict(
             kind=self.kind, dataroot=self.dataroot or self.synthetic_root, version=self.version, split=self.split,
             detections=self.detections, train_split=self.train_split, train_detections=self.train_detections,
-            synthetic=self.synthetic, bev=self.bev, roi_half_width=self.roi_half_width))
+            synthetic=self.synthetic, bev=self.bev, roi_half_width=self.roi_half_width,
+            raw_detections=self.raw_detections))
         self.dataroot, self.version, self.split = paths.dataroot, paths.version, paths.split
         self.detections, self.train_split, self.train_detections = (paths.detections, paths.train_split,
                                                                     paths.train_detections)
@@ -186,7 +197,7 @@ class SceneWindowDataModule(LightningDataModule):
         if self._val_source is None:
             self._resolve()
             self._val_source = NuScenesSource(self.dataroot, self.version, self.split, self.detections,
-                                              self.roi_half_width)
+                                              self.roi_half_width, self.input_stage)
         return self._val_source
 
     @property
@@ -197,7 +208,7 @@ class SceneWindowDataModule(LightningDataModule):
             if self.train_split is None or self.train_detections is None:
                 return None
             self._train_source = NuScenesSource(self.dataroot, self.version, self.train_split,
-                                                self.train_detections, self.roi_half_width)
+                                                self.train_detections, self.roi_half_width, self.input_stage)
         return self._train_source
 
     @property

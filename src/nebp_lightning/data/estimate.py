@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
+from nebp_lightning.bp.score import score_log_ratio_table
 from nebp_lightning.data.classes import TRACKING_CLASSES
 from nebp_lightning.data.frames import Frame
 
@@ -38,6 +39,8 @@ class _ClassCounts:
     birth_velocities: list = field(default_factory=list)
     third_differences: list = field(default_factory=list)
     intervals: list = field(default_factory=list)
+    true_scores: list = field(default_factory=list)
+    false_scores: list = field(default_factory=list)
 
 
 def _count_scene(frames: list[Frame], roi_half_width: float, counts: dict[str, _ClassCounts]) -> None:
@@ -64,6 +67,9 @@ def _count_scene(frames: list[Frame], roi_half_width: float, counts: dict[str, _
             c.annotations_in_roi += len(in_roi)
             c.detected_annotations_in_roi += len(in_roi & detected)
             c.false_alarms += sum(1 for i in matched if i < 0)
+            score = dets.score.numpy()
+            c.true_scores.extend(score[dets.gt_instance.numpy() >= 0])
+            c.false_scores.extend(score[dets.gt_instance.numpy() < 0])
             z = dets.z.numpy()
             for j, i in enumerate(matched):
                 if i < 0:
@@ -116,10 +122,13 @@ def _params_of(name: str, c: _ClassCounts, min_samples: int) -> dict[str, float]
         "driving_noise_std": (len(c.third_differences) // 2,
                               lambda: max(math.sqrt(2.0) * _rms(c.third_differences, False) / dt**3, 1e-2)),
     }
+    candidates["score_log_ratio"] = (min(len(c.true_scores), len(c.false_scores)),
+                                     lambda: score_log_ratio_table(np.asarray(c.true_scores), np.asarray(c.false_scores)))
     params, skipped = {}, []
     for key, (count, estimate) in candidates.items():
         if count >= min_samples and (key != "detection_prob" or c.annotations_in_roi > 0):
-            params[key] = float(estimate())
+            value = estimate()
+            params[key] = list(value) if isinstance(value, tuple) else float(value)
         else:
             skipped.append(f"{key} ({count} samples)")
     if skipped:
@@ -138,7 +147,8 @@ def estimate_from_frames(scenes: list[list[Frame]], roi_half_width: float = 54.0
     frame of a scene excluded: everything is new there);
     survival_prob: the maximum-likelihood p_s of geometric annotation lifetimes (tracks still present at
     the end of a scene are censored); birth_vel_std: RMS velocity of annotations at their first appearance;
-    driving_noise_std: white-jerk std from third differences of annotation positions. A quantity with fewer
+    driving_noise_std: white-jerk std from third differences of annotation positions; score_log_ratio: the
+    log ratio of the score histograms of matched and unmatched detections (`bp.score`). A quantity with fewer
     than `min_samples` samples is left out (the tracker's default applies) with a logged warning.
     """
     counts = {name: _ClassCounts() for name in TRACKING_CLASSES}
@@ -147,7 +157,8 @@ def estimate_from_frames(scenes: list[list[Frame]], roi_half_width: float = 54.0
             _count_scene(frames, roi_half_width, counts)
     params = {name: _params_of(name, counts[name], min_samples) for name in TRACKING_CLASSES}
     for name, values in params.items():
-        log.info("estimated parameters of %s: %s", name, {k: round(v, 4) for k, v in values.items()})
+        log.info("estimated parameters of %s: %s", name,
+                 {k: (round(v, 4) if isinstance(v, float) else v) for k, v in values.items()})
     return params
 
 
@@ -164,15 +175,24 @@ def estimate_class_params(source, min_samples: int = MIN_SAMPLES) -> dict[str, d
                                 min_samples)
 
 
+def _plain_value(value):
+    if isinstance(value, dict):
+        return {str(k): _plain_value(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [float(v) for v in value]
+    return int(value) if isinstance(value, int) and not isinstance(value, bool) else float(value)
+
+
 def save_class_params(params: dict[str, dict[str, float]], path: str | Path) -> Path:
-    """Write {class: {field: value}} as YAML (or JSON for a .json path), readable by bp.params.load_class_params."""
+    """Write {class: {field: value}} as YAML (or JSON for a .json path), readable by bp.params.load_class_params;
+    values are numbers or lists of numbers, and a section such as `input_stage` nests one level deeper."""
     import json
 
     import yaml
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    plain = {str(name): {str(k): float(v) for k, v in values.items()} for name, values in params.items()}
+    plain = {str(name): {str(k): _plain_value(v) for k, v in values.items()} for name, values in params.items()}
     if path.suffix == ".json":
         path.write_text(json.dumps(plain, indent=2, sort_keys=True) + "\n")
     else:

@@ -17,7 +17,9 @@ import torch
 from nebp_lightning.data.classes import TRACKING_CLASSES, tracking_class_of_category
 from nebp_lightning.data.detections import load_detections, yaw_of_quaternion
 from nebp_lightning.data.frames import ClassDetections, Frame, GroundTruthBox
+from nebp_lightning.data.input_stage import InputStage
 from nebp_lightning.data.labels import match_detections
+from nebp_lightning.progress import stage
 
 log = logging.getLogger(__name__)
 
@@ -48,6 +50,29 @@ def available_splits(dataroot: str | Path, version: str) -> dict[str, list[str]]
     return splits
 
 
+_TABLES: dict[tuple[str, str], object] = {}
+
+
+def load_tables(dataroot: Path, version: str, progress: bool = True):
+    """The devkit's `NuScenes` of a data root, loaded once per process (every split and the evaluation share
+    it; on nuScenes trainval loading takes a minute and gigabytes). Reloaded when a table file changed."""
+    from nuscenes import NuScenes
+
+    table_root = Path(dataroot) / version
+    stamp = tuple((table_root / f"{t}.json").stat().st_mtime_ns for t in TABLE_NAMES)
+    key = (str(Path(dataroot).resolve()), version)
+    cached = _TABLES.get(key)
+    if cached is not None and cached[0] == stamp:
+        return cached[1]
+    try:
+        with stage(f"loading nuScenes tables {table_root}", enabled=progress):
+            nusc = NuScenes(version=version, dataroot=str(dataroot), verbose=False)
+    except (KeyError, TypeError, json.JSONDecodeError, AssertionError) as err:
+        raise NuScenesFormatError(f"{table_root}: the nuScenes devkit cannot read the tables: {err!r}") from err
+    _TABLES[key] = (stamp, nusc)
+    return nusc
+
+
 def _restrict_to_roi(dets: ClassDetections, ego_xy: tuple[float, float], half_width: float) -> ClassDetections:
     if len(dets) == 0:
         return dets
@@ -68,7 +93,7 @@ class NuScenesSource:
     """
 
     def __init__(self, dataroot: str | Path, version: str, split: str, detections: str | Path | None,
-                 roi_half_width: float = 54.0) -> None:
+                 roi_half_width: float = 54.0, input_stage: InputStage | None = None, progress: bool = True) -> None:
         self.dataroot = Path(dataroot)
         self.version = version
         self.split = split
@@ -84,12 +109,7 @@ class NuScenesSource:
             if not (table_root / f"{table}.json").is_file():
                 raise FileNotFoundError(f"nuScenes table file {table_root / (table + '.json')} is missing")
 
-        from nuscenes import NuScenes
-
-        try:
-            self.nusc = NuScenes(version=version, dataroot=str(self.dataroot), verbose=False)
-        except (KeyError, TypeError, json.JSONDecodeError, AssertionError) as err:
-            raise NuScenesFormatError(f"{table_root}: the nuScenes devkit cannot read the tables: {err!r}") from err
+        self.nusc = load_tables(self.dataroot, version, progress)
 
         splits = available_splits(self.dataroot, version)
         if split not in splits:
@@ -108,12 +128,20 @@ class NuScenesSource:
         self.scene_tokens: list[str] = [token_of_scene[name] for name in splits[split] if name in token_of_scene]
 
         self.detections_path = Path(detections) if detections is not None else None
-        self._detections = (
-            load_detections(self.detections_path, {s["token"] for s in self.nusc.sample})
-            if self.detections_path is not None else None
-        )
+        self._detections = None
+        if self.detections_path is not None:
+            with stage(f"parsing detections {self.detections_path}", enabled=progress):
+                self._detections = load_detections(self.detections_path, {s["token"] for s in self.nusc.sample},
+                                                   progress=progress)
+        self.input_stage = input_stage
+        self._raw: dict[str, list[Frame]] = {}
         self._frames: dict[str, list[Frame]] = {}
         self._has_annotations: bool | None = None
+
+    def set_input_stage(self, input_stage: InputStage | None) -> None:
+        """Filter every frame's detections through `input_stage` (None: none) from now on."""
+        self.input_stage = input_stage
+        self._frames = {}
 
     def __repr__(self) -> str:
         return (f"NuScenesSource({str(self.dataroot)!r}, {self.version!r}, {self.split!r}, "
@@ -142,12 +170,28 @@ class NuScenesSource:
         return self._has_annotations
 
     def frames(self, scene_token: str) -> list[Frame]:
-        """The frames of one scene in time order (cached after the first call)."""
+        """The frames of one scene in time order, detections through the input stage and labelled when the
+        split has annotations (cached after the first call)."""
         if scene_token not in self._frames:
+            label = self.has_annotations
+            frames = []
+            for raw in self.raw_frames(scene_token):
+                detections = raw.detections if self.input_stage is None else self.input_stage.apply(raw.detections)
+                if label:
+                    detections = {name: label_detections(d, raw.ground_truth, name) for name, d in detections.items()}
+                frames.append(Frame(raw.scene_token, raw.sample_token, raw.timestamp, raw.ego_xy, detections,
+                                    raw.ground_truth))
+            self._frames[scene_token] = frames
+        return self._frames[scene_token]
+
+    def raw_frames(self, scene_token: str) -> list[Frame]:
+        """The frames of one scene with the file's detections inside the ROI, unlabelled (before the input
+        stage; what the stage's estimation reads)."""
+        if scene_token not in self._raw:
             if scene_token not in self.scene_tokens:
                 raise KeyError(f"scene token {scene_token!r} is not in split {self.split!r}")
-            self._frames[scene_token] = self._load_scene(scene_token)
-        return self._frames[scene_token]
+            self._raw[scene_token] = self._load_scene(scene_token)
+        return self._raw[scene_token]
 
     def _ego_xy(self, sample: dict) -> tuple[float, float]:
         lidar = sample["data"].get("LIDAR_TOP")
@@ -181,7 +225,6 @@ class NuScenesSource:
 
     def _load_scene(self, scene_token: str) -> list[Frame]:
         instance_index: dict[str, int] = {}
-        label = self.has_annotations
         frames = []
         for token in self.scene_sample_tokens(scene_token):
             sample = self.nusc.get("sample", token)
@@ -195,11 +238,9 @@ class NuScenesSource:
             else:
                 detections = {name: _restrict_to_roi(d, ego_xy, self.roi_half_width)
                               for name, d in self._detections[token].items()}
-            ground_truth = self._ground_truth(sample, instance_index)
-            if label:
-                detections = {name: label_detections(d, ground_truth, name) for name, d in detections.items()}
             frames.append(Frame(scene_token=scene_token, sample_token=token, timestamp=sample["timestamp"] * 1e-6,
-                                ego_xy=ego_xy, detections=detections, ground_truth=ground_truth))
+                                ego_xy=ego_xy, detections=detections,
+                                ground_truth=self._ground_truth(sample, instance_index)))
         return frames
 
 

@@ -35,7 +35,8 @@ def resolve_data(cfg: Mapping[str, Any]) -> DataPaths:
     """Concrete paths for `cfg` (a plain mapping of the data config).
 
     kind=synthetic: the cached embedded data set (generated on first use) unless `dataroot` is given;
-    detections default to the generated ones of each split. kind=nuscenes: every path must be given.
+    detections default to the generated ones of each split (`raw_detections`: the raw detector files,
+    500 boxes per sample). kind=nuscenes: every path must be given.
     """
     kind = cfg.get("kind", "nuscenes")
     missing = [k for k in ("version", "split") if cfg.get(k) in (None, "???")]
@@ -46,11 +47,12 @@ def resolve_data(cfg: Mapping[str, Any]) -> DataPaths:
         root = ensure_dataset(config, cfg.get("dataroot"))
         version = cfg.get("version") or config.version
         split = cfg.get("split") or VAL_SPLIT
-        detections = Path(cfg["detections"]) if cfg.get("detections") else detections_path(root, split)
+        raw = bool(cfg.get("raw_detections", False))
+        detections = Path(cfg["detections"]) if cfg.get("detections") else detections_path(root, split, raw)
         train_split = cfg.get("train_split") or TRAIN_SPLIT
         train_detections = cfg.get("train_detections")
         if not train_detections:
-            train_detections = detections_path(root, train_split)
+            train_detections = detections_path(root, train_split, raw)
         return DataPaths(root, version, split, detections, train_split,
                          Path(train_detections) if train_detections else None, cfg.get("bev", "synthetic"),
                          float(cfg.get("roi_half_width", 54.0)))

@@ -52,13 +52,16 @@ class NebpPlusModule(LightningModule):
     config (`params` defaults, `classes` overrides, motion_model, submit_threshold). class_params: per-class
     values estimated from the training split (they sit between defaults and overrides). loss: `u` (the
     weight of L_F2), `affinity_weight`, `false_alarm_weight`. optimizer / scheduler: factories
-    (Hydra `_partial_` configs). bev_available: False for a data set without BEV maps.
+    (Hydra `_partial_` configs). bev_available: False for a data set without BEV maps. input_stage: the
+    per-class input-stage settings the detections were filtered with (kept in the checkpoint, so that
+    `eval.py ckpt_path=...` filters the same way).
     """
 
     def __init__(self, networks: Mapping[str, Any], tracker: Mapping[str, Any],
                  loss: Mapping[str, float] | None = None, class_params: Mapping[str, Mapping] | None = None,
                  optimizer: Callable | None = None, scheduler: Callable | None = None, bev_available: bool = True,
-                 init_bias: Mapping[str, float] | None = None, seed: int = 0, plot_every_n_epochs: int = 1) -> None:
+                 init_bias: Mapping[str, float] | None = None, seed: int = 0, plot_every_n_epochs: int = 1,
+                 input_stage: Mapping[str, Mapping] | None = None) -> None:
         super().__init__()
         self.save_hyperparameters(ignore=["optimizer", "scheduler"])
         self.optimizer_factory, self.scheduler_factory = optimizer, scheduler
@@ -70,7 +73,8 @@ class NebpPlusModule(LightningModule):
             raise ValueError(f"model.loss.u must lie in [0, 1] (paper Sec. III-D), got {self.loss_cfg['u']!r}")
         self.tracker_cfg = dict(tracker)
         self.class_params: dict[str, ClassParams] = build_class_params(
-            self.tracker_cfg["params"], self.tracker_cfg.get("classes"), class_params)
+            self.tracker_cfg["params"], self.tracker_cfg.get("classes"), class_params,
+            score_likelihood=bool(self.tracker_cfg.get("score_likelihood", False)))
         self.tracker = self.make_tracker()
         self.bev: BevSource = NoBev()
         self.output_dir: Path | None = None

@@ -8,6 +8,8 @@ cache folder (`default_data_root`) and reused afterwards. Layout of a data root:
     root/maps/synthetic-world.png  0-byte map file (the devkit needs it to exist)
     root/detections/train.json     detection results of the train scenes (official submission format)
     root/detections/val.json       the same for the val scenes
+    root/detections/*_raw.json     the same padded to 500 boxes per sample, as a real detector's file
+                                   (`synthetic.raw`; written on first use)
     root/bev/world.npz             per-sample emitters and appearance signatures for SyntheticBev
     root/synthetic_config.json     the SyntheticConfig that generated the root (written last)
 
@@ -40,12 +42,20 @@ CONFIG_FILE = "synthetic_config.json"
 _DETECTION_FILES = {TRAIN_SPLIT: "train.json", VAL_SPLIT: "val.json"}
 
 
-def detections_path(root: str | Path, split: str) -> Path:
-    """The detection results JSON of TRAIN_SPLIT or VAL_SPLIT in a generated data root."""
+def detections_path(root: str | Path, split: str, raw: bool = False) -> Path:
+    """The detection results JSON of a split of a generated data root. raw: the same detections padded to
+    500 boxes per sample with a low-score tail, as a real detector writes them (`synthetic.raw`, generated
+    on first use as `detections/<split>_raw.json`)."""
     if split not in _DETECTION_FILES:
         raise KeyError(f"synthetic data root {root}: no detections for split {split!r}; "
                        f"splits are {sorted(_DETECTION_FILES)}")
-    return Path(root) / "detections" / _DETECTION_FILES[split]
+    clean = Path(root) / "detections" / _DETECTION_FILES[split]
+    if not raw:
+        return clean
+    from nebp_lightning.data.synthetic.raw import ensure_raw_detections
+
+    config = SyntheticConfig.from_dict(_read_marker(Path(root)) or {}, where=str(Path(root) / CONFIG_FILE))
+    return ensure_raw_detections(Path(root), clean, config.version, config.seed, config.roi_half_width)
 
 
 def split_of(config: SyntheticConfig, scene_index: int) -> str:
