@@ -3,6 +3,7 @@
 import json
 import math
 
+import numpy as np
 import pytest
 import torch
 
@@ -116,3 +117,53 @@ def test_missing_results_and_missing_file(tmp_path):
         load_detections(path)
     with pytest.raises(FileNotFoundError, match="nope.json"):
         load_detections(tmp_path / "nope.json")
+
+
+@pytest.mark.parametrize("field,value,message", [
+    ("detection_score", True, r"detection_score: expected a number, got True"),
+    ("translation", [True, 1.0, 2.0], r"translation: expected a list of 3 numbers, got \[True, 1.0, 2.0\]"),
+    ("detection_score", 1.7, r"detection_score: 1.7 is outside \[0, 1\]"),
+    ("detection_score", -0.2, r"detection_score: -0.2 is outside \[0, 1\]"),
+])
+def test_booleans_and_out_of_range_scores_are_refused(tmp_path, field, value, message):
+    bad = _box("s1")
+    bad[field] = value
+    path = _write(tmp_path, {"s1": [_box("s1"), bad]})
+    with pytest.raises(DetectionsFormatError, match=rf"results\['s1'\]\[1\]\.{message}"):
+        load_detections(path)
+
+
+def test_percent_scores_are_named_as_such(tmp_path):
+    path = _write(tmp_path, {"s1": [_box("s1", score=57.0), _box("s1", score=12.0)]})
+    with pytest.raises(DetectionsFormatError, match=r"\[0\]\.detection_score: 57.0 is outside \[0, 1\].*percentages"):
+        load_detections(path)
+
+
+def test_huge_integers_and_deep_nesting_name_file_and_field(tmp_path):
+    path = tmp_path / "huge.json"
+    text = json.dumps({"results": {"s1": [_box("s1")]}}).replace('"translation": [1.0', '"translation": [1' + "0" * 400)
+    path.write_text(text)
+    with pytest.raises(DetectionsFormatError, match=r"huge\.json: results\['s1'\]\[0\]\.translation: not finite"):
+        load_detections(path)
+    deep = tmp_path / "deep.json"
+    deep.write_text('{"results": {"s1": ' + "[" * 100000 + "]" * 100000 + "}}")
+    with pytest.raises(DetectionsFormatError, match=r"deep\.json"):
+        load_detections(deep)
+    empty = tmp_path / "empty.json"
+    empty.write_text("")
+    with pytest.raises(DetectionsFormatError, match=r"empty\.json: not valid JSON: the file is empty"):
+        load_detections(empty)
+
+
+def test_large_file_round_trip(tmp_path):
+    """500 boxes per sample, as a real detector writes them: every box arrives with its values."""
+    rng = np.random.default_rng(0)
+    results = {f"s{k}": [_box(f"s{k}", name=str(rng.choice(["car", "pedestrian", "barrier"])), x=float(x),
+                              score=float(s)) for x, s in zip(rng.normal(0, 30, 500), rng.uniform(0, 1, 500))]
+               for k in range(20)}
+    dets = load_detections(_write(tmp_path, results))
+    for token, boxes in results.items():
+        for name in ("car", "pedestrian"):
+            want = sorted((b["translation"][0], b["detection_score"]) for b in boxes if b["detection_name"] == name)
+            got = sorted(zip(dets[token][name].z[:, 0].tolist(), dets[token][name].score.tolist()))
+            assert got == want

@@ -161,6 +161,8 @@ def _sample_arrays(raw: msgspec.Raw, where: str, sample_token: str) -> tuple[np.
         boxes = _BOXES.decode(raw)
     except (msgspec.ValidationError, msgspec.DecodeError) as err:
         raise _explain(raw, where, sample_token, str(err)) from None
+    except RecursionError:
+        raise DetectionsFormatError(f"{where}: nested too deeply to be a list of boxes") from None
     names = np.array([b.detection_name for b in boxes], dtype=object)
     arrays = {name: np.array([getattr(b, name) for b in boxes], dtype=np.float64).reshape(
         (len(boxes),) if length is None else (len(boxes), length)) for name, length in _NUMERIC_FIELDS.items()}
@@ -196,6 +198,8 @@ def _split_samples(path: Path, buffer) -> dict[str, msgspec.Raw]:
         return _FILE.decode(buffer).results
     except (msgspec.ValidationError, msgspec.DecodeError) as err:
         fast_error = err
+    except RecursionError:
+        raise DetectionsFormatError(f"{path}: nested too deeply to be a detection-results file") from None
     try:  # the slow path only to explain the error (and to accept NaN/Infinity literals, refused below)
         with path.open() as f:
             data = json.load(f)
