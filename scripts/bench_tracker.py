@@ -1,6 +1,7 @@
 """Benchmark the BP tracker (particle and Gaussian belief backends) against peers on the same detections.
 
     python scripts/bench_tracker.py                       # embedded default data set, validation scenes
+    python scripts/bench_tracker.py --raw                 # the same detections as a raw detector file
     python scripts/bench_tracker.py --particles 100 1000 10000 --backends particle gaussian \\
         --peers greedy stonesoup --scaling 10 50 100 200 500 --out outputs/bench
     python scripts/bench_tracker.py --dataroot DIR --version VERSION --split SPLIT --detections DET.json \\
@@ -14,7 +15,9 @@ the official devkit evaluation. Peers, run in the same invocation on the same fr
 CenterPoint-style BASELINE, `nebp_lightning.baselines.greedy`) and `stonesoup` (Kalman filter + JPDA from
 Stone Soup, the optional `bench` extra; skipped with a note when it is not installed). The scaling run
 tracks 10..500 objects per frame at constant density (synthetic, one class) and reports ms per frame.
-Writes `bench.json` and `bench.md` into --out and prints the Markdown table.
+Every tracker sees the detections after the input stage estimated from the train split (as `eval.py` does;
+`--no-input-stage`: every box of the file). Writes `bench.json` and `bench.md` into --out and prints the
+Markdown table.
 """
 
 from __future__ import annotations
@@ -217,7 +220,7 @@ def markdown(rows: list[dict], reference: dict | None, scaling: list[dict], mach
 
 def load_data(args) -> DataPaths:
     if args.dataroot is None:
-        return resolve_data({"kind": "synthetic", "train_split": "synth_train"})
+        return resolve_data({"kind": "synthetic", "train_split": "synth_train", "raw_detections": args.raw})
     return resolve_data({"kind": "nuscenes", "dataroot": args.dataroot, "version": args.version, "split": args.split,
                          "detections": args.detections, "train_split": args.train_split,
                          "train_detections": args.train_detections, "roi_half_width": args.roi_half_width})
@@ -232,6 +235,10 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--train-split", default=None, help="estimate the per-class parameters from this split")
     parser.add_argument("--train-detections", default=None)
     parser.add_argument("--roi-half-width", type=float, default=54.0)
+    parser.add_argument("--raw", action="store_true",
+                        help="embedded data: the raw detector files (500 boxes per sample, low-score tail)")
+    parser.add_argument("--no-input-stage", action="store_true",
+                        help="feed every box of the file to the trackers (no score threshold, NMS or cap)")
     parser.add_argument("--particles", type=int, nargs="*", default=[100, 1000, 10000])
     parser.add_argument("--backends", nargs="*", default=["particle", "gaussian"], choices=["particle", "gaussian"])
     parser.add_argument("--peers", nargs="*", default=["greedy", "stonesoup"], choices=["greedy", "stonesoup"])
@@ -256,7 +263,8 @@ def main(argv: list[str] | None = None) -> dict:
     paths = load_data(args)
     run = (lambda fn, *a: fn(*a)) if args.in_process else in_child
     machine["isolated_processes"] = not args.in_process
-    estimated, stage = estimated_params(paths, {"estimate": True}, out, input_stage_defaults())
+    stage_cfg = {"enabled": False} if args.no_input_stage else input_stage_defaults()
+    estimated, stage = estimated_params(paths, {"estimate": True}, out, stage_cfg)
     params = build_class_params(tracker_defaults(paths.roi_half_width), estimated=estimated)
     source = NuScenesSource(paths.dataroot, paths.version, paths.split, paths.detections, paths.roi_half_width,
                             stage)
@@ -315,7 +323,8 @@ def main(argv: list[str] | None = None) -> dict:
     reference = max(ours, key=lambda r: r["particles"]) if ours else (rows[0] if rows else None)
     machine["load_after"] = [round(v, 2) for v in os.getloadavg()]
     report = {"machine": machine, "data": {"dataroot": str(paths.dataroot), "version": paths.version,
-                                           "split": paths.split, "scenes": len(scenes),
+                                           "split": paths.split, "detections": str(paths.detections),
+                                           "input_stage": stage.as_dict() if stage else None, "scenes": len(scenes),
                                            "frames": sum(len(f) for _, f in scenes)},
               "class_params": {k: asdict(v) for k, v in params.items()}, "rows": rows,
               "reference": reference["name"] if reference else None, "scaling": scaling, "notes": notes,

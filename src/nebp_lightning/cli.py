@@ -15,6 +15,7 @@ from nebp_lightning.data.input_stage import INPUT_STAGE_KEY, InputStage, estimat
 from nebp_lightning.data.resolve import DataPaths, resolve_data
 from nebp_lightning.eval.devkit import evaluate_tracking
 from nebp_lightning.eval.submission import TrackingSubmission
+from nebp_lightning.progress import bar as progress_bar
 from nebp_lightning.progress import stage as progress_stage
 from nebp_lightning.tracking import TrackingStats, build_class_params, make_tracker, track_scenes
 
@@ -83,8 +84,8 @@ def estimate_or_load_params(tracker_cfg: Mapping, stage_cfg: Mapping | None, tra
     return params, stage
 
 
-def estimated_params(paths: DataPaths, tracker_cfg: Mapping, out_dir: Path, stage_cfg: Mapping | None = None
-                     ) -> tuple[dict[str, dict[str, Any]], InputStage | None]:
+def estimated_params(paths: DataPaths, tracker_cfg: Mapping, out_dir: Path, stage_cfg: Mapping | None = None,
+                     progress: bool = True) -> tuple[dict[str, dict[str, Any]], InputStage | None]:
     """`estimate_or_load_params` with the training split of resolved data paths (data.train_split)."""
     def train_source():
         if not (paths.train_split and paths.train_detections):
@@ -92,23 +93,25 @@ def estimated_params(paths: DataPaths, tracker_cfg: Mapping, out_dir: Path, stag
         from nebp_lightning.data.nuscenes import NuScenesSource
 
         return NuScenesSource(paths.dataroot, paths.version, paths.train_split, paths.train_detections,
-                              paths.roi_half_width)
+                              paths.roi_half_width, progress=progress)
 
     return estimate_or_load_params(tracker_cfg, stage_cfg, train_source, out_dir)
 
 
-def open_split(paths: DataPaths, input_stage: InputStage | None = None):
+def open_split(paths: DataPaths, input_stage: InputStage | None = None, progress: bool = True):
     from nebp_lightning.data.nuscenes import NuScenesSource
 
     return NuScenesSource(paths.dataroot, paths.version, paths.split, paths.detections, paths.roi_half_width,
-                          input_stage)
+                          input_stage, progress=progress)
 
 
 def track_and_evaluate(cfg: DictConfig, out_dir: Path, tracker: MultiClassTracker, source, enhance_for=None,
                        progress: bool = True) -> tuple[dict[str, Any], dict[str, float]]:
     """Track every scene of the split, write the submission and stats, run the devkit. Returns (metrics, stats)."""
     submission = TrackingSubmission(source.sample_tokens())
-    scenes = [(token, source.frames(token)) for token in source.scene_tokens]
+    scenes = [(token, source.frames(token)) for token in
+              progress_bar(source.scene_tokens, "building frames (ROI, input stage, labels)", unit="scene",
+                           enabled=progress)]
     stats: TrackingStats = track_scenes(scenes, tracker, submission, float(cfg.tracker.submit_threshold),
                                         enhance_for=enhance_for, progress=progress)
     result_path = submission.write(out_dir / "tracking_results.json")
@@ -146,12 +149,12 @@ def run_eval(cfg: DictConfig, out_dir: Path) -> dict[str, Any]:
                          "ckpt_path=CKPT, a checkpoint written by train.py")
     else:
         tracker_cfg = to_plain(cfg.tracker)
-        estimated, stage = estimated_params(paths, tracker_cfg, out_dir, stage_cfg)
+        estimated, stage = estimated_params(paths, tracker_cfg, out_dir, stage_cfg, bool(cfg.get("progress", True)))
         tracker = make_tracker(tracker_cfg, build_class_params(tracker_cfg["params"], tracker_cfg.get("classes"),
                                                                estimated, score_likelihood=bool(
                                                                    tracker_cfg.get("score_likelihood", False))),
                                int(cfg.seed))
-    source = open_split(paths, stage)
+    source = open_split(paths, stage, bool(cfg.get("progress", True)))
     metrics, stats = track_and_evaluate(cfg, out_dir, tracker, source, enhance_for, bool(cfg.get("progress", True)))
     print(format_metrics(metrics))
     print(f"tracking: {stats['frames']} frames in {stats['tracking_seconds']:.1f} s "

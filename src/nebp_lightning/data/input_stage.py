@@ -99,40 +99,30 @@ class InputStage:
 
     def apply(self, detections: Mapping[str, ClassDetections]) -> dict[str, ClassDetections]:
         """The detections of one sample after steps 1-4 (labels, when present, are dropped: relabel after)."""
-        survivors = {name: self.survivors(name, dets) for name, dets in detections.items()}
-        return {name: self.finish(name, detections, survivors) for name in detections}
-
-    def survivors(self, name: str, dets: ClassDetections) -> np.ndarray:
-        """Steps 1-2 for one class: indices of the boxes left, in decreasing score order."""
-        stage = self.classes.get(name, ClassInputStage())
-        score = dets.score.numpy()
-        index = np.flatnonzero(score >= stage.score_threshold)
-        return index[_nms_keep(dets.z[:, :2].numpy()[index], score[index], stage.nms_radius)]
-
-    def finish(self, name: str, detections: Mapping[str, ClassDetections],
-               survivors: Mapping[str, np.ndarray]) -> ClassDetections:
-        """Steps 3-4 for one class, given every class's `survivors`: its detections after the stage."""
-        stage = self.classes.get(name, ClassInputStage())
-        index = survivors[name]
-        if stage.cross_nms_radius > 0.0 and len(index):
-            index = self._cross_class_keep(name, index, detections, survivors, stage.cross_nms_radius)
-        index = index[: stage.max_boxes]  # survivors are in decreasing score order
-        selected = detections[name].select(torch.from_numpy(np.sort(index)))
-        selected.is_true, selected.gt_instance = None, None
-        return selected
-
-    @staticmethod
-    def _cross_class_keep(name: str, index: np.ndarray, detections, survivors, radius: float) -> np.ndarray:
-        xy, score = detections[name].z[index, :2].numpy(), detections[name].score[index].numpy()
-        others = [(detections[o].z[survivors[o], :2].numpy(), detections[o].score[survivors[o]].numpy())
-                  for o in detections if o != name and len(survivors[o])]
-        if not others:
-            return index
-        oxy = np.concatenate([o[0] for o in others])
-        oscore = np.concatenate([o[1] for o in others])
-        close = ((xy[:, None, :] - oxy[None, :, :]) ** 2).sum(-1) < radius * radius
-        beaten = (close & (oscore[None, :] > score[:, None])).any(1)
-        return index[~beaten]
+        default = ClassInputStage()
+        columns = {name: (d.z[:, :2].numpy(), d.score.numpy()) for name, d in detections.items()}
+        survivors = {}
+        for name, (xy, score) in columns.items():
+            stage = self.classes.get(name, default)
+            index = np.flatnonzero(score >= stage.score_threshold)
+            survivors[name] = index[_nms_keep(xy[index], score[index], stage.nms_radius)]
+        if any(self.classes.get(n, default).cross_nms_radius > 0.0 for n in detections):
+            every = [(columns[n][0][i], columns[n][1][i], np.full(len(i), k)) for k, (n, i) in enumerate(survivors.items())]
+            all_xy, all_score, all_class = (np.concatenate(c) for c in zip(*every))
+        out = {}
+        for k, (name, dets) in enumerate(detections.items()):
+            stage = self.classes.get(name, default)
+            index = survivors[name]
+            if stage.cross_nms_radius > 0.0 and len(index):
+                xy, score = columns[name][0][index], columns[name][1][index]
+                other = all_class != k
+                close = ((xy[:, None, :] - all_xy[None, other]) ** 2).sum(-1) < stage.cross_nms_radius ** 2
+                index = index[~(close & (all_score[None, other] > score[:, None])).any(1)]
+            index = index[: stage.max_boxes]  # survivors are in decreasing score order
+            selected = dets.select(torch.from_numpy(np.sort(index)))
+            selected.is_true, selected.gt_instance = None, None
+            out[name] = selected
+        return out
 
     def as_dict(self) -> dict[str, dict[str, float]]:
         return {name: asdict(s) for name, s in self.classes.items()}

@@ -53,7 +53,7 @@ def available_splits(dataroot: str | Path, version: str) -> dict[str, list[str]]
 _TABLES: dict[tuple[str, str], object] = {}
 
 
-def load_tables(dataroot: Path, version: str, progress: bool = True):
+def load_tables(dataroot: Path, version: str):
     """The devkit's `NuScenes` of a data root, loaded once per process (every split and the evaluation share
     it; on nuScenes trainval loading takes a minute and gigabytes). Reloaded when a table file changed."""
     from nuscenes import NuScenes
@@ -65,7 +65,7 @@ def load_tables(dataroot: Path, version: str, progress: bool = True):
     if cached is not None and cached[0] == stamp:
         return cached[1]
     try:
-        with stage(f"loading nuScenes tables {table_root}", enabled=progress):
+        with stage(f"loading nuScenes tables {table_root}"):
             nusc = NuScenes(version=version, dataroot=str(dataroot), verbose=False)
     except (KeyError, TypeError, json.JSONDecodeError, AssertionError) as err:
         raise NuScenesFormatError(f"{table_root}: the nuScenes devkit cannot read the tables: {err!r}") from err
@@ -109,7 +109,7 @@ class NuScenesSource:
             if not (table_root / f"{table}.json").is_file():
                 raise FileNotFoundError(f"nuScenes table file {table_root / (table + '.json')} is missing")
 
-        self.nusc = load_tables(self.dataroot, version, progress)
+        self.nusc = load_tables(self.dataroot, version)
 
         splits = available_splits(self.dataroot, version)
         if split not in splits:
@@ -130,7 +130,7 @@ class NuScenesSource:
         self.detections_path = Path(detections) if detections is not None else None
         self._detections = None
         if self.detections_path is not None:
-            with stage(f"parsing detections {self.detections_path}", enabled=progress):
+            with stage(f"parsing detections {self.detections_path}"):
                 self._detections = load_detections(self.detections_path, {s["token"] for s in self.nusc.sample},
                                                    progress=progress)
         self.input_stage = input_stage
@@ -247,10 +247,13 @@ class NuScenesSource:
 def label_detections(dets: ClassDetections, ground_truth: list[GroundTruthBox], name: str) -> ClassDetections:
     """A copy of `dets` with is_true and gt_instance from gated Hungarian matching to the class's annotations."""
     boxes = [b for b in ground_truth if b.tracking_name == name]
-    gt_xy = torch.tensor([b.xy for b in boxes], dtype=torch.float64).reshape(-1, 2)
-    gt_size = torch.tensor([b.size for b in boxes], dtype=torch.float64).reshape(-1, 3)
-    index = match_detections(dets.z[:, :2], gt_xy, gt_size)
-    instances = torch.tensor([b.instance for b in boxes], dtype=torch.long)
-    gt_instance = torch.where(index >= 0, instances[index.clamp(min=0)] if len(boxes) else index, index)
+    if len(dets) and boxes:
+        gt_xy = np.array([b.xy for b in boxes], dtype=np.float64)
+        gt_size = np.array([b.size for b in boxes], dtype=np.float64)
+        index = match_detections(dets.z[:, :2], gt_xy, gt_size)
+        instances = torch.tensor([b.instance for b in boxes], dtype=torch.long)
+        gt_instance = torch.where(index >= 0, instances[index.clamp(min=0)], index)
+    else:  # nothing to match: every detection is a false alarm
+        gt_instance = torch.full((len(dets),), -1, dtype=torch.long)
     return ClassDetections(z=dets.z, size=dets.size, height=dets.height, yaw=dets.yaw, score=dets.score,
-                           is_true=index >= 0, gt_instance=gt_instance)
+                           is_true=gt_instance >= 0, gt_instance=gt_instance)

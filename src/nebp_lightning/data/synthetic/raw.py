@@ -120,6 +120,7 @@ def write_results(path: Path, meta: dict, results) -> None:
             for k, (token, boxes) in enumerate(results):
                 f.write((b", " if k else b"") + encoder.encode(token) + b": " + encoder.encode(boxes))
             f.write(b"}}")
+        os.chmod(tmp, 0o644)  # mkstemp creates it private; a data file is readable like its neighbours
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
