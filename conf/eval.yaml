@@ -13,3 +13,5 @@ ckpt_path: null      # a trained NEBP+ checkpoint (experiment=nebp_plus)
 progress: true
 torch_threads: 1   # torch intra-op threads; small tensor programs run fastest single-threaded
 verbose_devkit: false
+eval:
+  fast: false        # true: the fast devkit-exact evaluator (eval/fast.py) instead of the devkit's TrackingEval

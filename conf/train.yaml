@@ -19,3 +19,5 @@ ckpt_path: null          # resume training from this checkpoint
 torch_threads: 1         # torch intra-op threads; small tensor programs run fastest single-threaded
 final_validation: true   # validate the best checkpoint after fit, writing OUT/tracking_results.json
 progress: true
+eval:
+  fast: true             # validation during training with the fast devkit-exact evaluator (eval/fast.py)

@@ -79,7 +79,8 @@ def open_split(paths: DataPaths):
 
 def track_and_evaluate(cfg: DictConfig, out_dir: Path, tracker: MultiClassTracker, source, enhance_for=None,
                        progress: bool = True) -> tuple[dict[str, Any], dict[str, float]]:
-    """Track every scene of the split, write the submission and stats, run the devkit. Returns (metrics, stats)."""
+    """Track every scene of the split, write the submission and stats, evaluate (the devkit, or the fast
+    evaluator with eval.fast=true). Returns (metrics, stats)."""
     submission = TrackingSubmission(source.sample_tokens())
     scenes = [(token, source.frames(token)) for token in source.scene_tokens]
     stats: TrackingStats = track_scenes(scenes, tracker, submission, float(cfg.tracker.submit_threshold),
@@ -87,8 +88,13 @@ def track_and_evaluate(cfg: DictConfig, out_dir: Path, tracker: MultiClassTracke
     result_path = submission.write(out_dir / "tracking_results.json")
     write_json(out_dir / "tracking_stats.json", stats.as_dict())
     metrics = evaluate_tracking(result_path, source.dataroot, source.version, source.split, out_dir,
-                                verbose=bool(cfg.get("verbose_devkit", False)))
+                                verbose=bool(cfg.get("verbose_devkit", False)), fast=eval_fast(cfg), nusc=source.nusc)
     return metrics, stats.as_dict()
+
+
+def eval_fast(cfg: DictConfig) -> bool:
+    """eval.fast: the fast devkit-exact evaluator instead of the devkit's TrackingEval (false when absent)."""
+    return bool(OmegaConf.select(cfg, "eval.fast", default=False))
 
 
 def format_metrics(metrics: Mapping[str, Any]) -> str:
@@ -182,7 +188,7 @@ def run_train(cfg: DictConfig, out_dir: Path) -> dict[str, Any]:
     estimated = estimate_or_load_params(tracker_cfg, lambda: datamodule.train_source, out_dir)
     bev_available = datamodule.bev not in (None, "none", "None", "")
     model = hydra.utils.instantiate(cfg.model, tracker=tracker_cfg, class_params=estimated,
-                                    bev_available=bev_available)
+                                    bev_available=bev_available, fast_eval=eval_fast(cfg))
     model.output_dir = out_dir
     callbacks = _instantiate_group(cfg.get("callbacks"))
     loggers = _instantiate_group(cfg.get("logger"))

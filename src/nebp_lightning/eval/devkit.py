@@ -1,5 +1,10 @@
 """The official nuScenes tracking evaluation (nuscenes-devkit ``TrackingEval``) behind one function.
 
+``evaluate_tracking(..., fast=True)`` computes the same metrics with ``eval.fast`` instead (same files, a
+fraction of the time); the summary's ``"evaluator"`` key says which one wrote it (``"devkit"`` or ``"fast"``).
+The devkit itself runs with ``devkit_speedups`` (bit-identical results, several times faster) unless
+``speedups=False``.
+
 Sharp edges of devkit 1.2.0 handled here (nuscenes-format.md):
 - a submission without any box crashes the devkit: we evaluate a stand-in with one box far outside every
   class range instead, which the devkit filters away, so it computes its own "no prediction" metrics
@@ -46,13 +51,20 @@ def evaluate_tracking(
     split: str,
     output_dir: str | os.PathLike,
     verbose: bool = False,
+    fast: bool = False,
+    nusc=None,
+    speedups: bool = True,
 ) -> dict[str, Any]:
     """Evaluate a tracking submission with the devkit's ``TrackingEval`` (config ``tracking_nips_2019``).
 
     Returns ``{"amota", "amotp", "mota", "ids", "recall", "per_class": {class: {same keys}}}``; overall
     values are the devkit's (mean over the classes present in the ground truth, IDS summed), ``per_class``
     holds the classes present in the ground truth. ``output_dir/metrics_summary.json`` is the devkit's
-    summary.
+    summary with ``"evaluator": "devkit"`` added (``"fast"`` when ``fast``).
+
+    fast: compute the metrics with ``eval.fast.evaluate_fast`` instead (same files and values; its module
+    docstring says where rounding may differ). nusc: an opened ``NuScenes`` of dataroot/version for the fast
+    evaluator to reuse (the devkit opens its own). speedups: run the devkit within ``devkit_speedups()``.
 
     Cost: the devkit sweeps up to 40 score thresholds per class over the track-mean scores. Rounding box
     scores before evaluation does not shrink that sweep (the means of rounded scores stay distinct): on
@@ -65,6 +77,10 @@ def evaluate_tracking(
     if not (dataroot / version).is_dir():
         raise FileNotFoundError(f"nuScenes tables {dataroot / version} (dataroot/version) do not exist")
     output_dir.mkdir(parents=True, exist_ok=True)
+    if fast:
+        from nebp_lightning.eval.fast import evaluate_fast
+
+        return summarize(evaluate_fast(result_path, dataroot, version, split, output_dir, nusc=nusc, verbose=verbose))
 
     with tempfile.TemporaryDirectory(prefix="nebp_eval_") as scratch:
         evaluated = result_path
@@ -78,7 +94,12 @@ def evaluate_tracking(
             evaluated = _write_stand_in(submission, Path(scratch) / "no_box_stand_in.json")
         devkit_root, devkit_split = _custom_split_root(dataroot, version, split, Path(scratch) / "dataroot")
         where = f"submission {result_path}, split {split!r} of {dataroot / version}"
-        summary = _run_devkit(evaluated, devkit_root, version, devkit_split, output_dir, verbose, where)
+        summary = _run_devkit(evaluated, devkit_root, version, devkit_split, output_dir, verbose, where, speedups)
+    summary["evaluator"] = "devkit"
+    summary_path = output_dir / "metrics_summary.json"
+    written = json.loads(summary_path.read_text())
+    written["evaluator"] = "devkit"
+    summary_path.write_text(json.dumps(written, indent=2))
     return summarize(summary)
 
 
@@ -146,15 +167,19 @@ def _custom_split_root(dataroot: Path, version: str, split: str, scratch: Path) 
 
 
 def _run_devkit(
-    result_path: Path, dataroot: Path, version: str, split: str, output_dir: Path, verbose: bool, where: str
+    result_path: Path, dataroot: Path, version: str, split: str, output_dir: Path, verbose: bool, where: str,
+    speedups: bool = True,
 ) -> dict[str, Any]:
     os.environ.setdefault("MPLBACKEND", "Agg")
     from nuscenes.eval.common.config import config_factory
     from nuscenes.eval.tracking.evaluate import TrackingEval
 
+    from nebp_lightning.eval.devkit_speedups import devkit_speedups
+
     quiet = contextlib.nullcontext() if verbose else _silenced()
+    faster = devkit_speedups() if speedups else contextlib.nullcontext()
     try:
-        with quiet:
+        with quiet, faster:
             evaluation = TrackingEval(
                 config=config_factory(CONFIG_NAME),
                 result_path=str(result_path),

@@ -60,12 +60,9 @@ from typing import Any
 
 import numpy as np
 
-CONFIG_NAME = "tracking_nips_2019"
+from nebp_lightning.eval.devkit import CONFIG_NAME, DevkitEvaluationError
+
 BIKE_RACK = "static_object.bicycle_rack"
-
-
-class FastEvaluationError(ValueError):
-    """The submission or the data set cannot be evaluated (the devkit would refuse it as well)."""
 
 
 # --- numeric primitives (shared with the devkit speed-ups) ---------------------------------------------------
@@ -169,27 +166,27 @@ def _split_sample_tokens(nusc, dataroot: Path, version: str, split: str) -> tupl
     if isinstance(custom, dict) and split in custom:
         names, is_custom = custom[split], True
         if not isinstance(names, list):
-            raise FastEvaluationError(f"{custom_file}: split {split!r} must be a list of scene names")
+            raise DevkitEvaluationError(f"{custom_file}: split {split!r} must be a list of scene names")
     elif is_predefined_split(split):
         needs = {"train": "trainval", "val": "trainval", "train_detect": "trainval", "train_track": "trainval",
                  "mini_train": "mini", "mini_val": "mini", "test": "test"}[split]
         if not version.endswith(needs):
-            raise FastEvaluationError(f"split {split!r} needs a nuScenes version ending in {needs!r}, got {version!r}")
+            raise DevkitEvaluationError(f"split {split!r} needs a nuScenes version ending in {needs!r}, got {version!r}")
         names, is_custom = create_splits_scenes()[split], False
     else:
-        raise FastEvaluationError(f"split {split!r} is neither an official nuScenes split nor in {custom_file}")
+        raise DevkitEvaluationError(f"split {split!r} is neither an official nuScenes split nor in {custom_file}")
     names = set(names)
     scene_name = {scene["token"]: scene["name"] for scene in nusc.scene}
     tokens = [sample["token"] for sample in nusc.sample if scene_name[sample["scene_token"]] in names]
     if not tokens:
-        raise FastEvaluationError(f"split {split!r} of {dataroot / version} has no sample")
+        raise DevkitEvaluationError(f"split {split!r} of {dataroot / version} has no sample")
     return tokens, is_custom
 
 
 def _ego_xyz(nusc, sample: dict, where: Path) -> list[float]:
     lidar = sample["data"].get("LIDAR_TOP")
     if lidar is None:
-        raise FastEvaluationError(f"{where / 'sample_data.json'}: sample {sample['token']!r} has no LIDAR_TOP "
+        raise DevkitEvaluationError(f"{where / 'sample_data.json'}: sample {sample['token']!r} has no LIDAR_TOP "
                                   "key frame (needed for the ego pose)")
     return nusc.get("ego_pose", nusc.get("sample_data", lidar)["ego_pose_token"])["translation"]
 
@@ -233,17 +230,17 @@ def _load_results(result_path: Path, tokens: list[str], is_custom: bool, max_box
     if is_custom:
         missing = [t for t in tokens if t not in results]
         if missing:
-            raise FastEvaluationError(f"{result_path}: results lack sample token {missing[0]!r} of the split "
+            raise DevkitEvaluationError(f"{result_path}: results lack sample token {missing[0]!r} of the split "
                                       f"({len(missing)} missing)")
         results = {t: results[t] for t in tokens}
     elif set(results) != set(tokens):
         extra = sorted(set(results) - set(tokens))[:1]
         lacking = sorted(set(tokens) - set(results))[:1]
-        raise FastEvaluationError(f"{result_path}: the samples of the submission do not match the split's "
+        raise DevkitEvaluationError(f"{result_path}: the samples of the submission do not match the split's "
                                   f"(extra: {extra}, missing: {lacking})")
     for token, boxes in results.items():
         if len(boxes) > max_boxes:
-            raise FastEvaluationError(f"{result_path}: results[{token!r}] has {len(boxes)} boxes, at most "
+            raise DevkitEvaluationError(f"{result_path}: results[{token!r}] has {len(boxes)} boxes, at most "
                                       f"{max_boxes} are allowed")
     return results, submission.meta
 
@@ -282,7 +279,7 @@ def load_scenes(nusc, dataroot: Path, version: str, split: str, result_path: Pat
                             [x for x, k in zip(pred_xyz, keep) if k])
         by_sample[token] = (gt, pred)
     if not any_gt:
-        raise FastEvaluationError(f"split {split!r} of {where}: no ground-truth box of a tracking class; "
+        raise DevkitEvaluationError(f"split {split!r} of {where}: no ground-truth box of a tracking class; "
                                   "metrics are undefined")
 
     scenes = []

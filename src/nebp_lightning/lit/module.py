@@ -52,13 +52,15 @@ class NebpPlusModule(LightningModule):
     config (`params` defaults, `classes` overrides, motion_model, submit_threshold). class_params: per-class
     values estimated from the training split (they sit between defaults and overrides). loss: `u` (the
     weight of L_F2), `affinity_weight`, `false_alarm_weight`. optimizer / scheduler: factories
-    (Hydra `_partial_` configs). bev_available: False for a data set without BEV maps.
+    (Hydra `_partial_` configs). bev_available: False for a data set without BEV maps. fast_eval: validate
+    with the fast devkit-exact evaluator (config eval.fast) instead of the devkit's TrackingEval.
     """
 
     def __init__(self, networks: Mapping[str, Any], tracker: Mapping[str, Any],
                  loss: Mapping[str, float] | None = None, class_params: Mapping[str, Mapping] | None = None,
                  optimizer: Callable | None = None, scheduler: Callable | None = None, bev_available: bool = True,
-                 init_bias: Mapping[str, float] | None = None, seed: int = 0, plot_every_n_epochs: int = 1) -> None:
+                 init_bias: Mapping[str, float] | None = None, seed: int = 0, plot_every_n_epochs: int = 1,
+                 fast_eval: bool = False) -> None:
         super().__init__()
         self.save_hyperparameters(ignore=["optimizer", "scheduler"])
         self.optimizer_factory, self.scheduler_factory = optimizer, scheduler
@@ -216,7 +218,9 @@ class NebpPlusModule(LightningModule):
             submission.add(boxes)
             out_dir = self._validation_dir()
             result = submission.write(out_dir / "tracking_results.json")
-            metrics = evaluate_tracking(result, source.dataroot, source.version, source.split, out_dir)
+            metrics = evaluate_tracking(result, source.dataroot, source.version, source.split, out_dir,
+                                        fast=bool(self.hparams.get("fast_eval", False)),
+                                        nusc=getattr(source, "nusc", None))
             self._log_figure()
         if self.trainer.world_size > 1:
             metrics = self.trainer.strategy.broadcast(metrics, src=0)
