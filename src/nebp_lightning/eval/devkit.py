@@ -54,6 +54,7 @@ def evaluate_tracking(
     fast: bool = False,
     nusc=None,
     speedups: bool = True,
+    workers: int = 1,
 ) -> dict[str, Any]:
     """Evaluate a tracking submission with the devkit's ``TrackingEval`` (config ``tracking_nips_2019``).
 
@@ -65,6 +66,7 @@ def evaluate_tracking(
     fast: compute the metrics with ``eval.fast.evaluate_fast`` instead (same files and values; its module
     docstring says where rounding may differ). nusc: an opened ``NuScenes`` of dataroot/version for the fast
     evaluator to reuse (the devkit opens its own). speedups: run the devkit within ``devkit_speedups()``.
+    workers: the fast evaluator spreads the classes over this many forked processes.
 
     Cost: the devkit sweeps up to 40 score thresholds per class over the track-mean scores. Rounding box
     scores before evaluation does not shrink that sweep (the means of rounded scores stay distinct): on
@@ -80,7 +82,8 @@ def evaluate_tracking(
     if fast:
         from nebp_lightning.eval.fast import evaluate_fast
 
-        return summarize(evaluate_fast(result_path, dataroot, version, split, output_dir, nusc=nusc, verbose=verbose))
+        return summarize(evaluate_fast(result_path, dataroot, version, split, output_dir, nusc=nusc, verbose=verbose,
+                                       workers=workers))
 
     with tempfile.TemporaryDirectory(prefix="nebp_eval_") as scratch:
         evaluated = result_path

@@ -51,6 +51,7 @@ from __future__ import annotations
 
 import json
 import math
+import multiprocessing
 import os
 import time
 from bisect import bisect
@@ -221,28 +222,63 @@ def _rack_filter(nusc, sample: dict, boxes: list[Box], translations: list) -> li
     return kept
 
 
-def _load_results(result_path: Path, tokens: list[str], is_custom: bool, max_boxes: int) -> tuple[dict, dict]:
-    """(results restricted to the split's tokens, meta), checked as the devkit and our reader check them."""
+_VECTORS = (("translation", 3), ("size", 3), ("rotation", 4), ("velocity", 2))
+
+
+def _read_results(result_path: Path) -> tuple[dict[str, list[dict]], dict]:
+    """(results, meta) of a submission file, every box checked as ``submission.load_submission`` checks it.
+
+    A lean pass over the JSON (the per-box dataclasses of load_submission cost seconds on large splits); on
+    any failure load_submission itself reads the file, so the error names the file and field the same way."""
+    from nebp_lightning.data.classes import TRACKING_CLASSES
     from nebp_lightning.eval.submission import load_submission
 
-    submission = load_submission(result_path)  # field-level validation with file and field in the message
-    results = submission.results
+    names = set(TRACKING_CLASSES)
+    try:
+        with result_path.open() as file:
+            content = json.load(file)
+        results, meta = content["results"], content["meta"]
+        ok = isinstance(results, dict) and isinstance(meta, dict)
+        boxes = [box for token, token_boxes in results.items() for box in token_boxes] if ok else []
+        for token, token_boxes in results.items() if ok else ():
+            for box in token_boxes:
+                score = float(box["tracking_score"])
+                ok = (box["sample_token"] == token and box["tracking_name"] in names and 0.0 <= score <= 1.0
+                      and isinstance(box["tracking_id"], str) and box["tracking_id"] != "")
+                if not ok:
+                    break
+            if not ok:
+                break
+        for key, n in _VECTORS if ok and boxes else ():
+            values = np.array([box[key] for box in boxes], dtype=float)  # ragged lists raise ValueError
+            ok = ok and values.shape == (len(boxes), n) and bool(np.isfinite(values).all())
+    except (ValueError, KeyError, TypeError, AttributeError):
+        ok = False
+    if not ok:
+        load_submission(result_path)  # raises the precise SubmissionError
+        raise DevkitEvaluationError(f"{result_path}: not a valid tracking submission")
+    return results, meta
+
+
+def _load_results(result_path: Path, tokens: list[str], is_custom: bool, max_boxes: int) -> tuple[dict, dict]:
+    """(results restricted to the split's tokens, meta), checked as the devkit and our reader check them."""
+    results, meta = _read_results(result_path)
     if is_custom:
         missing = [t for t in tokens if t not in results]
         if missing:
             raise DevkitEvaluationError(f"{result_path}: results lack sample token {missing[0]!r} of the split "
-                                      f"({len(missing)} missing)")
+                                        f"({len(missing)} missing)")
         results = {t: results[t] for t in tokens}
     elif set(results) != set(tokens):
         extra = sorted(set(results) - set(tokens))[:1]
         lacking = sorted(set(tokens) - set(results))[:1]
         raise DevkitEvaluationError(f"{result_path}: the samples of the submission do not match the split's "
-                                  f"(extra: {extra}, missing: {lacking})")
+                                    f"(extra: {extra}, missing: {lacking})")
     for token, boxes in results.items():
         if len(boxes) > max_boxes:
             raise DevkitEvaluationError(f"{result_path}: results[{token!r}] has {len(boxes)} boxes, at most "
-                                      f"{max_boxes} are allowed")
-    return results, submission.meta
+                                        f"{max_boxes} are allowed")
+    return results, meta
 
 
 def load_scenes(nusc, dataroot: Path, version: str, split: str, result_path: Path, cfg) -> tuple[list[Scene], dict]:
@@ -271,9 +307,9 @@ def load_scenes(nusc, dataroot: Path, version: str, split: str, result_path: Pat
             gt_xyz.append(ann["translation"])
         keep = _in_range(np.array(gt_xyz, dtype=float).reshape(-1, 3), [b[1] for b in gt], ego, class_range)
         gt = _rack_filter(nusc, sample, [b for b, k in zip(gt, keep) if k], [x for x, k in zip(gt_xyz, keep) if k])
-        pred = [(b.tracking_id, b.tracking_name, b.translation[0], b.translation[1], b.tracking_score)
-                for b in results[token]]
-        pred_xyz = [b.translation for b in results[token]]
+        pred = [(b["tracking_id"], b["tracking_name"], float(b["translation"][0]), float(b["translation"][1]),
+                 float(b["tracking_score"])) for b in results[token]]
+        pred_xyz = [b["translation"] for b in results[token]]
         keep = _in_range(np.array(pred_xyz, dtype=float).reshape(-1, 3), [b[1] for b in pred], ego, class_range)
         pred = _rack_filter(nusc, sample, [b for b, k in zip(pred, keep) if k],
                             [x for x, k in zip(pred_xyz, keep) if k])
@@ -342,13 +378,43 @@ def _interpolate(timestamps: list[int], frames: list[list[Box]]) -> list[list[Bo
 
 # --- per-class accumulation ------------------------------------------------------------------------------------
 @dataclass
+class FrameView:
+    """A class frame's boxes with score >= a threshold, as the matching needs them."""
+
+    hyp: list[int]
+    score: list[float]
+    pairs: dict[tuple[int, int], float]  # allowed (object, hypothesis) index pairs and their distance
+    dist: np.ndarray  # [objects, hypotheses], NaN where a pair may not match
+
+
+@dataclass
 class ClassFrame:
-    gt: list[int]  # object codes (unique within the class)
-    hyp: np.ndarray  # hypothesis codes (unique per scene and track id)
+    """The ground truth and predictions of one class in one frame of a scene."""
+
+    gt: list[int]  # object codes
+    hyp: np.ndarray  # hypothesis codes
     score: np.ndarray
-    dist: np.ndarray  # [len(gt), len(hyp)], NaN at and beyond the match distance
     gt_xy: np.ndarray
     pred_xy: np.ndarray
+    match_distance: float
+    views: dict[int, FrameView] = field(default_factory=dict)  # by number of boxes kept
+
+    def view(self, threshold: float | None, kept: int) -> FrameView:
+        """The boxes with score >= threshold (all for None), ``kept`` of them. Kept per number of boxes kept:
+        the same number means the same boxes, so a frame's distances are computed once per distinct subset.
+        They are computed on the subset, not sliced from the full matrix, as the devkit does: the BLAS product
+        behind the formula may round differently for another matrix shape."""
+        view = self.views.get(kept)
+        if view is None:
+            hyp, score, pred_xy = self.hyp, self.score, self.pred_xy
+            if kept < len(self.score):
+                keep = self.score >= threshold
+                hyp, score, pred_xy = hyp[keep], score[keep], pred_xy[keep]
+            dist = _allowed_distances(self.gt_xy, pred_xy, self.match_distance)
+            rows, cols = np.nonzero(~np.isnan(dist))
+            pairs = dict(zip(zip(rows.tolist(), cols.tolist()), dist[rows, cols].tolist()))
+            view = self.views[kept] = FrameView(hyp.tolist(), score.tolist(), pairs, dist)
+        return view
 
 
 @dataclass
@@ -368,21 +434,21 @@ class SceneEvents:
 
 
 def class_frames(scene: Scene, class_name: str, match_distance: float) -> list[ClassFrame]:
-    """The frames of one class of one scene with their distance matrices (computed once for all thresholds).
-    Ids are coded per scene, as motmetrics' merge of the scenes' accumulators keeps them apart."""
+    """The frames of one class of one scene. Ids are coded per scene, as motmetrics' merge of the scenes'
+    accumulators keeps them apart."""
     frames = []
     codes: dict[str, int] = {}
     hyp_codes: dict[str, int] = {}
     for gt_boxes, pred_boxes in zip(scene.gt, scene.pred):
         gt = [b for b in gt_boxes if b[1] == class_name]
         pred = [b for b in pred_boxes if b[1] == class_name]
-        gt_codes = [codes.setdefault(b[0], len(codes)) for b in gt]
-        hyp = np.array([hyp_codes.setdefault(b[0], len(hyp_codes)) for b in pred], dtype=np.int64)
-        score = np.array([b[4] for b in pred], dtype=float)
-        gt_xy = np.array([b[2:4] for b in gt], dtype=float).reshape(-1, 2)
-        pred_xy = np.array([b[2:4] for b in pred], dtype=float).reshape(-1, 2)
-        dist = _allowed_distances(gt_xy, pred_xy, match_distance)
-        frames.append(ClassFrame(gt_codes, hyp, score, dist, gt_xy, pred_xy))
+        frames.append(ClassFrame(
+            gt=[codes.setdefault(b[0], len(codes)) for b in gt],
+            hyp=np.array([hyp_codes.setdefault(b[0], len(hyp_codes)) for b in pred], dtype=np.int64),
+            score=np.array([b[4] for b in pred], dtype=float),
+            gt_xy=np.array([b[2:4] for b in gt], dtype=float).reshape(-1, 2),
+            pred_xy=np.array([b[2:4] for b in pred], dtype=float).reshape(-1, 2),
+            match_distance=match_distance))
     return frames
 
 
@@ -395,87 +461,135 @@ def _allowed_distances(gt_xy: np.ndarray, pred_xy: np.ndarray, match_distance: f
     return dist
 
 
-def _assign(dist: np.ndarray, gt_free: list[bool], hyp_free: list[bool]) -> list[tuple[int, int]]:
+def _assign(view: FrameView, gt_free: list[bool], hyp_free: list[bool]) -> list[tuple[int, int]]:
     """motmetrics' second step: the remaining objects and hypotheses, maximum cardinality, then minimum distance."""
-    rows = [i for i, free in enumerate(gt_free) if free]
-    cols = [j for j, free in enumerate(hyp_free) if free]
-    if not rows or not cols:
-        return []
-    allowed = ~np.isnan(dist[np.ix_(rows, cols)])
-    if not allowed.any():
-        return []
-    if allowed.sum(0).max() <= 1 and allowed.sum(1).max() <= 1:
-        # Disjoint pairs: every maximum-cardinality assignment takes all of them, no solver needed.
-        r, c = np.nonzero(allowed)
-        return [(rows[a], cols[b]) for a, b in zip(r.tolist(), c.tolist())]
+    free = [(i, j) for (i, j) in view.pairs if gt_free[i] and hyp_free[j]]
+    if len({i for i, _ in free}) == len(free) == len({j for _, j in free}):
+        return free  # disjoint pairs: every maximum-cardinality assignment takes all of them, no solver needed
     from motmetrics.lap import linear_sum_assignment
 
-    masked = dist.copy()
+    masked = view.dist.copy()
     masked[~np.array(gt_free), :] = np.nan
     masked[:, ~np.array(hyp_free)] = np.nan
-    r, c = linear_sum_assignment(masked)  # the solver motmetrics picks, on the matrix it would see
-    return [(a, b) for a, b in zip(r.tolist(), c.tolist()) if not math.isnan(masked[a, b])]
+    rows, cols = linear_sum_assignment(masked)  # the solver motmetrics picks, on the matrix it would see
+    return [(i, j) for i, j in zip(rows.tolist(), cols.tolist()) if not math.isnan(masked[i, j])]
 
 
-def scene_events(frames: list[ClassFrame], threshold: float | None, match_distance: float) -> SceneEvents:
-    """motmetrics' MOTAccumulator over one scene, keeping the boxes with score >= threshold (all for None)."""
+@dataclass
+class FrameEvents:
+    """The MOT events of one frame (counted: the frame had ground truth or predictions)."""
+
+    counted: bool = False
+    matches: int = 0
+    switches: int = 0
+    false_positives: int = 0
+    misses: int = 0
+    distances: list[float] = field(default_factory=list)
+    obj: list[int] = field(default_factory=list)
+    miss: list[bool] = field(default_factory=list)
+    assigned: list[tuple[int, int]] = field(default_factory=list)  # (object, hypothesis) matched in this frame
+    match_scores: list[float] = field(default_factory=list)
+
+
+def frame_events(fr: ClassFrame, view: FrameView, last: dict[int, int], scores: bool) -> FrameEvents:
+    """motmetrics' MOTAccumulator.update for one frame; last (object -> hypothesis it was last matched to in
+    this scene) is updated. scores: collect the scores of the boxes of MATCHed hypotheses."""
+    gt, hyp = fr.gt, view.hyp
+    n, k = len(gt), len(hyp)
+    out = FrameEvents()
+    if n == 0 and k == 0:
+        return out
+    out.counted = True
+    gt_free, hyp_free = [True] * n, [True] * k
+    pairs: list[tuple[int, int, bool]] = []  # (object index, hypothesis index, switch)
+    if view.pairs:
+        positions: dict[int, list[int]] = {}
+        for j, h in enumerate(hyp):
+            positions.setdefault(h, []).append(j)
+        # 1. An object keeps the hypothesis it was last matched to, if present (first free box of that id)
+        # and within the match distance.
+        for i, o in enumerate(gt):
+            if o not in last:
+                continue
+            j = next((j for j in positions.get(last[o], ()) if hyp_free[j]), None)
+            if j is None or (i, j) not in view.pairs:
+                continue
+            gt_free[i] = hyp_free[j] = False
+            pairs.append((i, j, False))
+        # 2. The rest by assignment; a match to another hypothesis than the last one is a switch.
+        for i, j in _assign(view, gt_free, hyp_free):
+            o, h = gt[i], hyp[j]
+            pairs.append((i, j, o in last and last[o] != h))
+            gt_free[i] = hyp_free[j] = False
+    matched_hyps = set()
+    for i, j, switch in pairs:
+        o, h = gt[i], hyp[j]
+        last[o] = h
+        out.assigned.append((o, h))
+        out.distances.append(view.pairs[i, j])
+        out.obj.append(o)
+        out.miss.append(False)
+        if switch:
+            out.switches += 1
+        else:
+            out.matches += 1
+            matched_hyps.add(h)
+    for i in range(n):
+        if gt_free[i]:
+            out.misses += 1
+            out.obj.append(gt[i])
+            out.miss.append(True)
+    out.false_positives = hyp_free.count(True)
+    if scores and matched_hyps:
+        out.match_scores = [score for h, score in zip(hyp, view.score) if h in matched_hyps]
+    return out
+
+
+class SceneRuns:
+    """The accumulations of one class in one scene at every threshold evaluated so far.
+
+    The accumulator starts afresh in each scene and its state after a frame depends only on the boxes kept
+    so far; a threshold that keeps the same boxes in the first frames as an earlier run (same number kept
+    per frame = same boxes) takes that run's events of those frames and its state after them, and matches
+    only the frames from the first one that differs.
+    """
+
+    def __init__(self, frames: list[ClassFrame]):
+        self.frames = frames
+        self.runs: list[tuple[list[int], list[FrameEvents]]] = []
+
+    def events(self, threshold: float | None, kept: list[int]) -> SceneEvents:
+        prefix, source = 0, None
+        for run_kept, records in self.runs:
+            common = next((f for f, (a, b) in enumerate(zip(run_kept, kept)) if a != b), len(kept))
+            if common > prefix:
+                prefix, source = common, records
+        records = list(source[:prefix]) if source else []
+        last: dict[int, int] = {}
+        for record in records:
+            last.update(record.assigned)
+        for f in range(prefix, len(self.frames)):
+            fr = self.frames[f]
+            records.append(frame_events(fr, fr.view(threshold, kept[f]), last, scores=threshold is None))
+        self.runs.append((kept, records))
+        return _scene_total(records)
+
+
+def _scene_total(records: list[FrameEvents]) -> SceneEvents:
     out = SceneEvents()
-    last: dict[int, int] = {}  # object -> hypothesis it was last matched to
-    for fr in frames:
-        hyp, score, dist = fr.hyp, fr.score, fr.dist
-        if threshold is not None and len(score):
-            keep = score >= threshold
-            if not keep.all():
-                hyp, score = hyp[keep], score[keep]
-                # Recomputed rather than sliced: the BLAS product behind the formula can round differently
-                # for another matrix shape, and the devkit computes it on the kept boxes.
-                dist = _allowed_distances(fr.gt_xy, fr.pred_xy[keep], match_distance)
-        gt, hyp_list = fr.gt, hyp.tolist()
-        n, k = len(gt), len(hyp_list)
-        if n == 0 and k == 0:
+    for record in records:
+        if not record.counted:
             continue
-        frame_no = out.frames
+        out.matches += record.matches
+        out.switches += record.switches
+        out.false_positives += record.false_positives
+        out.misses += record.misses
+        out.distances.extend(record.distances)
+        out.obj.extend(record.obj)
+        out.frame.extend([out.frames] * len(record.obj))
+        out.miss.extend(record.miss)
+        out.match_scores.extend(record.match_scores)
         out.frames += 1
-        gt_free, hyp_free = [True] * n, [True] * k
-        pairs: list[tuple[int, int, bool]] = []
-        if n and k:
-            positions: dict[int, list[int]] = {}
-            for j, h in enumerate(hyp_list):
-                positions.setdefault(h, []).append(j)
-            for i, o in enumerate(gt):
-                if o not in last:
-                    continue
-                j = next((j for j in positions.get(last[o], ()) if hyp_free[j]), None)
-                if j is None or math.isnan(dist[i, j]):
-                    continue
-                gt_free[i] = hyp_free[j] = False
-                pairs.append((i, j, False))
-            for i, j in _assign(dist, gt_free, hyp_free):
-                o, h = gt[i], hyp_list[j]
-                pairs.append((i, j, o in last and last[o] != h))
-                gt_free[i] = hyp_free[j] = False
-        matched_hyps = set()
-        for i, j, switch in pairs:
-            o, h = gt[i], hyp_list[j]
-            last[o] = h
-            out.distances.append(float(dist[i, j]))
-            out.obj.append(o)
-            out.frame.append(frame_no)
-            out.miss.append(False)
-            if switch:
-                out.switches += 1
-            else:
-                out.matches += 1
-                matched_hyps.add(h)
-        for i in range(n):
-            if gt_free[i]:
-                out.misses += 1
-                out.obj.append(gt[i])
-                out.frame.append(frame_no)
-                out.miss.append(True)
-        out.false_positives += hyp_free.count(True)
-        if threshold is None and matched_hyps:
-            out.match_scores.extend(s for h, s in zip(hyp_list, score.tolist()) if h in matched_hyps)
     return out
 
 
@@ -529,15 +643,19 @@ def evaluate_class(scenes: list[list[ClassFrame]], gt_tracks: int, cfg) -> dict[
     if gt_box_count == 0:
         return None
     n = int(cfg.num_thresholds)
-    scene_scores = [np.concatenate([fr.score for fr in frames]) if frames else np.zeros(0) for frames in scenes]
+    scores = [np.concatenate([fr.score for fr in frames] + [np.zeros(0)]) for frames in scenes]
+    ends = [np.cumsum([len(fr.score) for fr in frames], dtype=np.int64) for frames in scenes]  # frame bounds
     cache: list[dict[int, SceneEvents]] = [{} for _ in scenes]
+    runs = [SceneRuns(frames) for frames in scenes]
 
     def events_at(threshold: float | None) -> list[SceneEvents]:
         parts = []
         for s, frames in enumerate(scenes):
-            kept = len(scene_scores[s]) if threshold is None else int(np.count_nonzero(scene_scores[s] >= threshold))
+            above = np.ones(len(scores[s]), dtype=bool) if threshold is None else scores[s] >= threshold
+            kept = int(np.count_nonzero(above))
             if kept not in cache[s]:  # same number kept = same boxes kept (all boxes above a threshold)
-                cache[s][kept] = scene_events(frames, threshold, float(cfg.dist_th_tp))
+                counts = np.r_[0, np.cumsum(above)][np.r_[0, ends[s]]]
+                cache[s][kept] = runs[s].events(threshold, np.diff(counts).tolist())
             parts.append(cache[s][kept])
         return parts
 
@@ -567,6 +685,42 @@ def evaluate_class(scenes: list[list[ClassFrame]], gt_tracks: int, cfg) -> dict[
 
 _ROW_METRICS = ("gt", "tp", "fp", "fn", "ids", "motar", "mota", "motp", "faf", "mt", "ml", "frag", "recall", "tid",
                 "lgd")
+
+
+def _class_metric_data(scenes: list[Scene], class_name: str, cfg) -> dict[str, np.ndarray] | None:
+    frames = [class_frames(scene, class_name, float(cfg.dist_th_tp)) for scene in scenes]
+    gt_tracks = len({b[0] for scene in scenes for boxes in scene.gt for b in boxes if b[1] == class_name})
+    return evaluate_class(frames, gt_tracks, cfg)
+
+
+_FORKED: tuple | None = None  # (scenes, cfg) inherited by forked workers
+
+
+def _forked_class(class_name: str) -> dict[str, np.ndarray] | None:
+    scenes, cfg = _FORKED
+    return _class_metric_data(scenes, class_name, cfg)
+
+
+def _evaluate_classes(scenes: list[Scene], cfg, workers: int) -> dict[str, dict[str, np.ndarray] | None]:
+    """Every class's metric data; with workers > 1 the classes are spread over forked processes (largest
+    first), which inherit the loaded scenes instead of receiving them."""
+    global _FORKED
+    names = list(cfg.class_names)
+    if workers <= 1 or "fork" not in multiprocessing.get_all_start_methods():
+        return {name: _class_metric_data(scenes, name, cfg) for name in names}
+    size = {name: 0 for name in names}
+    for scene in scenes:
+        for boxes in scene.pred:
+            for box in boxes:
+                size[box[1]] += 1
+    order = sorted(names, key=lambda name: -size[name])
+    _FORKED = (scenes, cfg)
+    try:
+        with multiprocessing.get_context("fork").Pool(min(workers, len(names))) as pool:
+            results = pool.map(_forked_class, order, chunksize=1)
+    finally:
+        _FORKED = None
+    return dict(zip(order, results))
 
 
 # --- summary ----------------------------------------------------------------------------------------------------
@@ -607,11 +761,13 @@ def summarize_classes(per_class: dict[str, dict[str, np.ndarray] | None], cfg, e
 
 
 def evaluate_fast(result_path: str | os.PathLike, dataroot: str | os.PathLike, version: str, split: str,
-                  output_dir: str | os.PathLike, nusc=None, verbose: bool = False) -> dict[str, Any]:
+                  output_dir: str | os.PathLike, nusc=None, verbose: bool = False, workers: int = 1
+                  ) -> dict[str, Any]:
     """The devkit's tracking evaluation of a submission, fast; writes ``output_dir/metrics_summary.json``
     (with ``"evaluator": "fast"``) and ``metrics_details.json`` and returns the summary.
 
     nusc: an already opened ``NuScenes(version, dataroot)`` to reuse (its tables are not loaded again).
+    workers: processes to spread the classes over (forked; 1: all in this process).
     """
     result_path, dataroot, output_dir = Path(result_path), Path(dataroot), Path(output_dir)
     if not result_path.is_file():
@@ -625,11 +781,7 @@ def evaluate_fast(result_path: str | os.PathLike, dataroot: str | os.PathLike, v
     start = time.time()
     cfg = _config()
     scenes, meta = load_scenes(nusc, dataroot, version, split, result_path, cfg)
-    per_class = {}
-    for class_name in cfg.class_names:
-        frames = [class_frames(scene, class_name, float(cfg.dist_th_tp)) for scene in scenes]
-        gt_tracks = len({b[0] for scene in scenes for boxes in scene.gt for b in boxes if b[1] == class_name})
-        per_class[class_name] = evaluate_class(frames, gt_tracks, cfg)
+    per_class = _evaluate_classes(scenes, cfg, workers)
     summary, details = summarize_classes(per_class, cfg, time.time() - start, meta)
     summary["evaluator"] = "fast"
     output_dir.mkdir(parents=True, exist_ok=True)
