@@ -74,6 +74,7 @@ def test_perfect_submission_scores_amota_one(nusc, data_root, tmp_path, perfect_
     assert all(values["amota"] == pytest.approx(1.0, abs=1e-6) for values in metrics["per_class"].values())
     summary = json.loads((tmp_path / "results" / "metrics_summary.json").read_text())
     assert summary["amota"] == pytest.approx(metrics["amota"])
+    assert summary["evaluator"] == "devkit"
 
 
 def test_an_official_split_name_redefined_by_splits_json_is_evaluated_on_its_scenes(

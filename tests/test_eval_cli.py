@@ -34,6 +34,7 @@ def test_eval_bp_writes_the_three_files_and_a_plausible_amota(tmp_path):
     assert len(submission["results"]) == 16  # every sample token of the 8 s validation scene at 2 Hz
     summary = json.loads((out / "metrics_summary.json").read_text())
     assert 0.5 < summary["amota"] <= 1.0, summary["amota"]  # BP on a near-model detector tracks well
+    assert summary["evaluator"] == "devkit"  # eval.py defaults to the official devkit (eval.fast=false)
     stats = json.loads((out / "tracking_stats.json").read_text())
     assert set(stats) == {"frames", "tracking_seconds", "frames_per_second", "peak_rss_mb"}
     assert stats["frames"] == 16 and stats["frames_per_second"] > 0 and stats["peak_rss_mb"] > 0

@@ -107,14 +107,16 @@ def test_train_checkpoint_eval_and_resume(cache, tmp_path):
         assert tag in tags, f"{tag} not logged to TensorBoard"
     summary = json.loads((out / "metrics_summary.json").read_text())
     assert 0.0 <= summary["amota"] <= 1.0
+    assert summary["evaluator"] == "fast"  # train.yaml validates with eval.fast=true
     last = out / "checkpoints" / "last.ckpt"
     assert last.is_file()
 
     evaluated = tmp_path / "eval"
-    run_cli("eval.py", ["experiment=nebp_plus", f"ckpt_path={last}", *TINY[:4], "progress=false",
+    run_cli("eval.py", ["experiment=nebp_plus", f"ckpt_path={last}", *TINY[:4], "progress=false", "eval.fast=true",
                         f"hydra.run.dir={evaluated}"], cache)
     for name in ("tracking_results.json", "metrics_summary.json", "tracking_stats.json"):
         assert (evaluated / name).is_file(), name
+    assert json.loads((evaluated / "metrics_summary.json").read_text())["evaluator"] == "fast"
     stats = json.loads((evaluated / "tracking_stats.json").read_text())
     assert stats["frames"] == 12 and stats["frames_per_second"] > 0
 

@@ -570,7 +570,11 @@ class SceneRuns:
             last.update(record.assigned)
         for f in range(prefix, len(self.frames)):
             fr = self.frames[f]
-            records.append(frame_events(fr, fr.view(threshold, kept[f]), last, scores=threshold is None))
+            if fr.gt and kept[f]:
+                records.append(frame_events(fr, fr.view(threshold, kept[f]), last, scores=threshold is None))
+            else:  # nothing to match: misses or false positives only, the accumulator's memory unchanged
+                records.append(FrameEvents(counted=bool(fr.gt) or kept[f] > 0, false_positives=kept[f],
+                                           misses=len(fr.gt), obj=list(fr.gt), miss=[True] * len(fr.gt)))
         self.runs.append((kept, records))
         return _scene_total(records)
 
