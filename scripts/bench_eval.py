@@ -66,8 +66,12 @@ def write_submission(scenes: int, tracker: str, path: Path) -> dict:
             "samples": len(source.sample_tokens()), "boxes": submission.num_boxes()}
 
 
-def run_evaluator(evaluator: str, result: str, dataroot: str, version: str, split: str, out_dir: str) -> float:
-    """Seconds of one evaluate_tracking call (in a fresh process; imports done before the clock starts)."""
+def run_evaluator(evaluator: str, result: str, dataroot: str, version: str, split: str, out_dir: str
+                  ) -> tuple[float, float]:
+    """(wall seconds, CPU seconds of this process and its workers) of one evaluate_tracking call, in a fresh
+    process, imports done before the clocks start. CPU time is the figure to compare on a busy machine."""
+    import resource
+
     import warnings
 
     import nuscenes.eval.tracking.evaluate  # noqa: F401  (import cost is not evaluation cost)
@@ -78,9 +82,13 @@ def run_evaluator(evaluator: str, result: str, dataroot: str, version: str, spli
     warnings.simplefilter("ignore")
     kwargs = {"devkit": {"speedups": False}, "devkit_fixed": {}, "fast": {"fast": True},
               "fast_2proc": {"fast": True, "workers": 2}}[evaluator]
-    start = time.perf_counter()
+    def cpu() -> float:
+        own, children = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+        return own.ru_utime + own.ru_stime + children.ru_utime + children.ru_stime
+
+    start, start_cpu = time.perf_counter(), cpu()
     evaluate_tracking(result, dataroot, version, split, out_dir, **kwargs)
-    return time.perf_counter() - start
+    return time.perf_counter() - start, cpu() - start_cpu
 
 
 def in_child(fn, *args):
@@ -161,19 +169,22 @@ def main() -> None:
                 continue
             seconds[evaluator] = in_child(run_evaluator, evaluator, str(result), info["dataroot"], info["version"],
                                           info["split"], str(result.parent / evaluator))
-            print(f"{scenes} scenes, {evaluator}: {seconds[evaluator]:.1f} s", flush=True)
+            print(f"{scenes} scenes, {evaluator}: {seconds[evaluator][0]:.1f} s ({seconds[evaluator][1]:.1f} s CPU), "
+                  f"load average {os.getloadavg()[0]:.1f}", flush=True)
         rows = [row for row in rows if not (row["scenes"] == scenes and row["evaluator"] in seconds)]
         rows += [{"scenes": scenes, "samples": info["samples"], "boxes": info["boxes"], "evaluator": evaluator,
-                  "seconds": wall} for evaluator, wall in seconds.items()]
+                  "seconds": wall, "cpu_seconds": cpu, "load_average": os.getloadavg()[0]}
+                 for evaluator, (wall, cpu) in seconds.items()]
         rows = _compared(rows, scenes, result.parent)
     (out / "bench_eval.json").write_text(json.dumps({"tracker": args.tracker, "rows": rows}, indent=2))
-    lines = ["| scenes | samples | boxes | evaluator | seconds | speed-up vs stock | max metric difference (vs) |",
-             "|---|---|---|---|---|---|---|"]
+    lines = ["| scenes | samples | boxes | evaluator | wall s | CPU s | speed-up vs stock (wall) "
+             "| max metric difference (vs) |", "|---|---|---|---|---|---|---|---|"]
     for row in rows:
         speedup = f"{row['speedup_vs_stock']:.1f}x" if row["speedup_vs_stock"] else "-"
+        cpu = f"{row['cpu_seconds']:.1f}" if row.get("cpu_seconds") is not None else "-"
         diff = "reference" if row["evaluator"] == row["reference"] else f"{row['max_difference']:.1e} ({row['reference']})"
         lines.append(f"| {row['scenes']} | {row['samples']} | {row['boxes']} | {row['evaluator']} | "
-                     f"{row['seconds']:.1f} | {speedup} | {diff} |")
+                     f"{row['seconds']:.1f} | {cpu} | {speedup} | {diff} |")
     (out / "bench_eval.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
 

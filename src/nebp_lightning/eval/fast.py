@@ -29,22 +29,27 @@ It follows nuscenes-devkit 1.2.0 with motmetrics 1.4 rule by rule; what it does 
   the devkit define them, AMOTA/AMOTP as the means over the 40 recalls with NaN replaced by the worst value,
   the MOT metrics at the threshold of the best MOTA (first one), classes absent from the ground truth NaN.
 
-Speed: ground truth and predictions are read once (from an already opened ``NuScenes`` when given), the
-distances of a class's frame are computed once for all thresholds, the events of a scene are computed
-once per distinct set of kept boxes (a threshold that keeps the same boxes of a scene as an earlier one
-reuses that scene's result: the accumulator starts afresh in every scene), a frame whose remaining pairs
-are disjoint needs no assignment solver, and the per-object metrics are vectorised.
+Speed: ground truth and predictions are read once (from an already opened ``NuScenes`` when given; the
+submission with a lean check, ``load_submission`` reporting the field when it fails); a class frame's
+distances are computed once per distinct set of kept boxes (a threshold keeps every box with a score above
+it, so the number kept identifies the set); a scene whose kept boxes equal those of an earlier threshold
+reuses its events, and one that keeps the same boxes in its first frames resumes from that run's state (the
+accumulator starts afresh in each scene and depends only on the frames so far); frames without ground
+truth or without kept boxes need no matching, a frame whose remaining allowed pairs are disjoint needs no
+assignment solver; the per-object metrics are vectorised; ``workers`` spreads the classes over forked
+processes (on a machine whose cores are busy it gains nothing).
 
-Exactness: every decision (filters, score means, interpolation, thresholds, which pairs match) uses the
-same floating-point operations on the same values as the devkit, including scikit-learn's distance formula
-``sqrt(|x|^2 - 2 x.y + |y|^2)``, so counts (TP, FP, FN, IDS, FRAG, MT, ML, GT) and every metric derived from
-counts are identical. The one sum whose order differs is the total matched distance behind MOTP (and
-AMOTP): the devkit adds it over its scenes in set-iteration order (random per process), we add per scene;
-the difference is rounding, below 1e-15 relative, far inside the 1e-6 of the tests. A frame's distances
-for a threshold are the columns of the class frame's distance matrix, which equal scikit-learn's on the
-kept boxes bit for bit on this machine's BLAS (tested); a BLAS whose dot product of 2-vectors depends on
-the matrix shape could change a distance by one ulp, which matters only for a distance exactly at 2 m or
-an exact tie in the assignment.
+Exactness: every decision (filters, score means, interpolation, thresholds, which pairs match, switches)
+uses the same floating-point operations on the same values as the devkit, including scikit-learn's distance
+formula ``sqrt(|x|^2 - 2 x.y + |y|^2)`` evaluated on the same matrices (the kept boxes of a frame: the BLAS
+product behind it can round differently for another matrix shape, so distances are not sliced from a
+larger matrix) and motmetrics' own LAP routine for the assignments that need one (ties resolve alike). So
+every count (TP, FP, FN, IDS, FRAG, MT, ML, GT, frames) and every metric computed from counts is
+identical, and so are TID / LGD (sums of multiples of 0.5). Not bit-identical: the total matched distance
+behind MOTP (and AMOTP), which the devkit adds over its scenes in the iteration order of a set of scene
+tokens (string hashing, so it changes from process to process: two devkit runs differ as well) and we add
+scene by scene: rounding only, at most 2e-16 absolute on the test and benchmark sets, against the 1e-6 the
+tests demand. ``eval_time`` is each evaluator's own run time.
 """
 
 from __future__ import annotations
@@ -509,9 +514,10 @@ def frame_events(fr: ClassFrame, view: FrameView, last: dict[int, int], scores: 
         # 1. An object keeps the hypothesis it was last matched to, if present (first free box of that id)
         # and within the match distance.
         for i, o in enumerate(gt):
-            if o not in last:
+            same = positions.get(last.get(o, -1))
+            if same is None:
                 continue
-            j = next((j for j in positions.get(last[o], ()) if hyp_free[j]), None)
+            j = same[0] if hyp_free[same[0]] else next((j for j in same if hyp_free[j]), None)
             if j is None or (i, j) not in view.pairs:
                 continue
             gt_free[i] = hyp_free[j] = False
