@@ -107,7 +107,8 @@ def open_split(paths: DataPaths, input_stage: InputStage | None = None, progress
 
 def track_and_evaluate(cfg: DictConfig, out_dir: Path, tracker: MultiClassTracker, source, enhance_for=None,
                        progress: bool = True) -> tuple[dict[str, Any], dict[str, float]]:
-    """Track every scene of the split, write the submission and stats, run the devkit. Returns (metrics, stats)."""
+    """Track every scene of the split, write the submission and stats, evaluate (the devkit, or the fast
+    evaluator with eval.fast=true). Returns (metrics, stats)."""
     submission = TrackingSubmission(source.sample_tokens())
     scenes = [(token, source.frames(token)) for token in
               progress_bar(source.scene_tokens, "building frames (ROI, input stage, labels)", unit="scene",
@@ -117,8 +118,13 @@ def track_and_evaluate(cfg: DictConfig, out_dir: Path, tracker: MultiClassTracke
     result_path = submission.write(out_dir / "tracking_results.json")
     write_json(out_dir / "tracking_stats.json", stats.as_dict())
     metrics = evaluate_tracking(result_path, source.dataroot, source.version, source.split, out_dir,
-                                verbose=bool(cfg.get("verbose_devkit", False)))
+                                verbose=bool(cfg.get("verbose_devkit", False)), fast=eval_fast(cfg), nusc=source.nusc)
     return metrics, stats.as_dict()
+
+
+def eval_fast(cfg: DictConfig) -> bool:
+    """eval.fast: the fast devkit-exact evaluator instead of the devkit's TrackingEval (false when absent)."""
+    return bool(OmegaConf.select(cfg, "eval.fast", default=False))
 
 
 def format_metrics(metrics: Mapping[str, Any]) -> str:
@@ -221,7 +227,7 @@ def run_train(cfg: DictConfig, out_dir: Path) -> dict[str, Any]:
     datamodule.set_input_stage(stage)
     bev_available = datamodule.bev not in (None, "none", "None", "")
     model = hydra.utils.instantiate(cfg.model, tracker=tracker_cfg, class_params=estimated,
-                                    bev_available=bev_available,
+                                    bev_available=bev_available, fast_eval=eval_fast(cfg),
                                     input_stage=stage.as_dict() if stage is not None else None)
     model.output_dir = out_dir
     callbacks = _instantiate_group(cfg.get("callbacks"))
