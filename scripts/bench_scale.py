@@ -8,7 +8,7 @@ the raw files, as a real detector writes them; cached like every synthetic data 
 process, the pipeline runs stage by stage with its wall time and the process's peak resident memory after
 it: nuScenes table load, detection parse, estimation (input stage, then BP parameters, on the train split),
 frame building (ROI, input stage, labels), tracking (Gaussian backend), and the evaluation of the written
-submission (`--evaluator devkit` or `fast` when available, `none` to skip it). Writes `scale.json` and
+submission (`--evaluator devkit`, `fast`: the devkit-exact fast evaluator, `none` to skip it). Writes `scale.json` and
 `scale.md` into --out.
 """
 
@@ -75,9 +75,8 @@ def run_size(num_scenes: int, raw: bool, evaluator: str, out_dir: str) -> dict:
     if evaluator != "none":
         from nebp_lightning.eval.devkit import evaluate_tracking
 
-        kwargs = {"fast": True} if evaluator == "fast" else {}
         metrics = timed(f"evaluation ({evaluator})", lambda: evaluate_tracking(
-            result, paths.dataroot, paths.version, paths.split, out, **kwargs))
+            result, paths.dataroot, paths.version, paths.split, out, fast=evaluator == "fast", nusc=source.nusc))
     frames = sum(len(f) for _, f in scenes)
     boxes = sum(len(d) for _, fs in scenes for f in fs for d in f.detections.values())
     return {"scenes": num_scenes, "raw": raw, "frames": frames, "boxes_after_stage_per_frame": boxes / max(frames, 1),
