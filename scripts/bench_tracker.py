@@ -237,6 +237,8 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--roi-half-width", type=float, default=54.0)
     parser.add_argument("--raw", action="store_true",
                         help="embedded data: the raw detector files (500 boxes per sample, low-score tail)")
+    parser.add_argument("--fast-eval", action="store_true",
+                        help="the devkit-exact fast evaluator (nebp_lightning.eval.fast) instead of the devkit")
     parser.add_argument("--no-input-stage", action="store_true",
                         help="feed every box of the file to the trackers (no score threshold, NMS or cap)")
     parser.add_argument("--particles", type=int, nargs="*", default=[100, 1000, 10000])
@@ -304,7 +306,7 @@ def main(argv: list[str] | None = None) -> dict:
     if scenes and source.has_annotations:
         for row in rows:
             metrics = evaluate_tracking(row["submission"], paths.dataroot, paths.version, paths.split,
-                                        Path(row["submission"]).parent)
+                                        Path(row["submission"]).parent, fast=args.fast_eval, nusc=source.nusc)
             row.update({k: metrics[k] for k in ("amota", "amotp", "mota", "ids", "recall")})
             print(f"evaluated: {row['name']}: AMOTA {row['amota']:.3f}", flush=True)
     else:
