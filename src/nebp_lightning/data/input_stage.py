@@ -70,21 +70,32 @@ class ClassInputStage:
         object.__setattr__(self, "max_boxes", int(self.max_boxes))
 
 
+def greedy_nms(close: np.ndarray) -> np.ndarray:
+    """[J] bool kept by greedy NMS of boxes in decreasing score order; close [J, J]: pairs within the radius."""
+    kept = np.ones(close.shape[0], dtype=bool)
+    for k in range(len(kept)):
+        if kept[k]:
+            kept[k + 1:] &= ~close[k, k + 1:]
+    return kept
+
+
+def beaten_across_classes(xy: np.ndarray, score: np.ndarray, other_xy: np.ndarray, other_score: np.ndarray,
+                          radius: float) -> np.ndarray:
+    """[J] bool: a box of another class (other_xy [M, 2], other_score [M]) with a higher score lies within
+    radius of box j (step 3)."""
+    if radius <= 0.0 or not len(other_score) or not len(score):
+        return np.zeros(len(score), dtype=bool)
+    close = ((xy[:, None, :] - other_xy[None, :, :]) ** 2).sum(-1) < radius * radius
+    return (close & (other_score[None, :] > score[:, None])).any(1)
+
+
 def _nms_keep(xy: np.ndarray, score: np.ndarray, radius: float) -> np.ndarray:
     """Indices kept by greedy centre-distance NMS (decreasing score, ties by index), in score order."""
     order = np.argsort(-score, kind="stable")
     if radius <= 0.0 or len(order) < 2:
         return order
     xy = xy[order]
-    close = ((xy[:, None, :] - xy[None, :, :]) ** 2).sum(-1) < radius * radius
-    suppressed = np.zeros(len(order), dtype=bool)
-    keep = []
-    for k in range(len(order)):
-        if suppressed[k]:
-            continue
-        keep.append(k)
-        suppressed |= close[k]
-    return order[np.asarray(keep, dtype=np.int64)]
+    return order[greedy_nms(((xy[:, None, :] - xy[None, :, :]) ** 2).sum(-1) < radius * radius)]
 
 
 @dataclass
@@ -114,10 +125,9 @@ class InputStage:
             stage = self.classes.get(name, default)
             index = survivors[name]
             if stage.cross_nms_radius > 0.0 and len(index):
-                xy, score = columns[name][0][index], columns[name][1][index]
                 other = all_class != k
-                close = ((xy[:, None, :] - all_xy[None, other]) ** 2).sum(-1) < stage.cross_nms_radius ** 2
-                index = index[~(close & (all_score[None, other] > score[:, None])).any(1)]
+                index = index[~beaten_across_classes(columns[name][0][index], columns[name][1][index],
+                                                     all_xy[other], all_score[other], stage.cross_nms_radius)]
             index = index[: stage.max_boxes]  # survivors are in decreasing score order
             selected = dets.select(torch.from_numpy(np.sort(index)))
             selected.is_true, selected.gt_instance = None, None
@@ -175,14 +185,7 @@ class _ClassFrame:
 
     def nms(self, radius: float) -> np.ndarray:
         """[J] bool kept by greedy NMS (the boxes are in decreasing score order)."""
-        kept = np.ones(len(self.score), dtype=bool)
-        if radius <= 0.0:
-            return kept
-        close = self.dist < radius
-        for k in range(len(kept)):
-            if kept[k]:
-                kept[k + 1:] &= ~close[k, k + 1:]
-        return kept
+        return greedy_nms(self.dist < radius) if radius > 0.0 else np.ones(len(self.score), dtype=bool)
 
     def counts(self, kept: np.ndarray) -> tuple[int, int]:
         """(true, false) among the kept boxes: true = annotations with a kept box inside their gate (the
@@ -248,11 +251,7 @@ def _total(pairs) -> tuple[int, int]:
 
 
 def _cross_kept(cf: _ClassFrame, kept: np.ndarray, others: tuple[np.ndarray, np.ndarray], radius: float) -> np.ndarray:
-    oxy, oscore = others
-    if radius <= 0.0 or not len(oscore) or not kept.any():
-        return kept
-    close = np.linalg.norm(cf.xy[:, None, :] - oxy[None, :, :], axis=-1) < radius
-    return kept & ~(close & (oscore[None, :] > cf.score[:, None])).any(1)
+    return kept & ~beaten_across_classes(cf.xy, cf.score, others[0], others[1], radius)
 
 
 def estimate_input_stage(frames: Iterable[Frame], true_detection_cost: float = 50.0, cross_class: bool = True,
