@@ -10,6 +10,7 @@ defaults:
 task_name: eval
 seed: 0
 ckpt_path: null      # a trained NEBP+ checkpoint (experiment=nebp_plus)
+oracle: null         # experiment=oracle: f_omega / f_rho from the ground truth instead of networks
 progress: true
 torch_threads: 1   # torch intra-op threads; small tensor programs run fastest single-threaded
 verbose_devkit: false

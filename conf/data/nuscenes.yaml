@@ -6,6 +6,8 @@ split: ???              # official (val, mini_val, ...) or custom from <dataroot
 detections: ???         # detection-results JSON covering the split
 train_split: null       # with train_detections: estimate the BP parameters / train on this split
 train_detections: null
+test_split: null        # with test_detections: train.py reports the checkpoint selected on `split` on this split
+test_detections: null
 bev: none               # none | DIR of exported BEV maps (one <sample_token>.npz each)
 roi_half_width: 54.0
 window_length: 8

@@ -7,6 +7,8 @@ split: synth_val        # tracked by eval.py, validated on by train.py
 detections: null        # null: <dataroot>/detections/<split>.json
 train_split: synth_train # learning split; also the split the BP parameters are estimated from
 train_detections: null  # null: <dataroot>/detections/<train_split>.json
+test_split: synth_test  # held-out: train.py reports the checkpoint selected on `split` here (null: none)
+test_detections: null   # null: <dataroot>/detections/<test_split>.json
 bev: synthetic          # synthetic | none | DIR of exported BEV maps (one <sample_token>.npz each)
 roi_half_width: 54.0
 window_length: 8        # frames per training window
@@ -15,5 +17,6 @@ synthetic:               # SyntheticConfig fields (any of them may be set here);
   seed: 0
   num_train_scenes: 16
   num_val_scenes: 4
+  num_test_scenes: 8     # scenes after train and val: adding them leaves those unchanged
   scene_seconds: 20.0
   objects_per_scene: 32.0

@@ -91,8 +91,11 @@ def track_and_evaluate(cfg: DictConfig, out_dir: Path, tracker: MultiClassTracke
     return metrics, stats.as_dict()
 
 
+METRIC_KEYS = ("amota", "amotp", "mota", "ids", "recall")
+
+
 def format_metrics(metrics: Mapping[str, Any]) -> str:
-    keys = ("amota", "amotp", "mota", "ids", "recall")
+    keys = METRIC_KEYS
     lines = [f"{'class':<12}" + "".join(f"{k:>9}" for k in keys)]
     rows = [("overall", metrics)] + sorted(metrics.get("per_class", {}).items())
     for name, values in rows:
@@ -102,11 +105,21 @@ def format_metrics(metrics: Mapping[str, Any]) -> str:
 
 
 def run_eval(cfg: DictConfig, out_dir: Path) -> dict[str, Any]:
-    """eval.py: track the split with BP (or NEBP+ from ckpt_path), write the three files, print the metrics."""
+    """eval.py: track the split with BP (NEBP+ from ckpt_path, or the ground-truth oracle of `oracle`), write
+    the three files, print the metrics."""
     apply_threads(cfg)
     paths = resolve_data(to_plain(cfg.data))
     enhance_for = None
-    if cfg.get("ckpt_path"):
+    oracle = to_plain(cfg.get("oracle"))
+    if oracle and (cfg.get("ckpt_path") or cfg.get("model") is not None):
+        raise ValueError("experiment=oracle replaces the networks by the ground truth: it takes no ckpt_path "
+                         "and no model")
+    if oracle:
+        from nebp_lightning.oracle import OracleEnhancer
+
+        tracker = make_tracker(to_plain(cfg.tracker), class_params_from_config(cfg, paths, out_dir), int(cfg.seed))
+        enhance_for = OracleEnhancer(tracker, **oracle)
+    elif cfg.get("ckpt_path"):
         from nebp_lightning.lit.module import load_module
 
         module = load_module(cfg.ckpt_path, paths.bev, paths.dataroot)
@@ -118,6 +131,8 @@ def run_eval(cfg: DictConfig, out_dir: Path) -> dict[str, Any]:
     else:
         tracker = make_tracker(to_plain(cfg.tracker), class_params_from_config(cfg, paths, out_dir), int(cfg.seed))
     source = open_split(paths)
+    if oracle and not source.has_annotations:
+        raise ValueError(f"experiment=oracle needs the annotations of data.split={paths.split!r}: it has none")
     metrics, stats = track_and_evaluate(cfg, out_dir, tracker, source, enhance_for, bool(cfg.get("progress", True)))
     print(format_metrics(metrics))
     print(f"tracking: {stats['frames']} frames in {stats['tracking_seconds']:.1f} s "
@@ -168,16 +183,56 @@ def _flat_hparams(cfg: DictConfig) -> dict[str, Any]:
     return flat
 
 
+def held_out_source(datamodule):
+    """The test split of a training run (data.test_split), checked before any training; None without one."""
+    if not datamodule.test_split:
+        return None
+    if datamodule.test_split in (datamodule.split, datamodule.train_split):
+        raise ValueError(f"data.test_split={datamodule.test_split!r} is also data.split or data.train_split: a "
+                         f"held-out report needs a split that neither training nor checkpoint selection sees "
+                         f"(or data.test_split=null for none)")
+    source = datamodule.test_source
+    if not source.scene_tokens:
+        raise ValueError(f"data.test_split={datamodule.test_split!r} has no scenes (on the embedded data: "
+                         f"data.synthetic.num_test_scenes); give a split with scenes or data.test_split=null")
+    if not source.has_annotations:
+        raise ValueError(f"data.test_split={datamodule.test_split!r} has no annotations: no metrics to report")
+    return source
+
+
+def report_held_out(cfg: DictConfig, module, source, out_dir: Path, loggers, step: int) -> dict[str, Any]:
+    """Track and evaluate the test split with `module` exactly as `eval.py ckpt_path=... data.split=TEST`
+    does, into out_dir (tracking_results.json, metrics_summary.json, tracking_stats.json), and log the
+    metrics as TensorBoard `test/*` scalars."""
+    import math
+
+    module.eval()
+    tracker = module.make_tracker()
+    metrics, _ = track_and_evaluate(cfg, out_dir, tracker, source, module.enhancer_factory(tracker),
+                                    bool(cfg.get("progress", True)))
+    values = {f"test/{key}": float(metrics[key]) for key in METRIC_KEYS}
+    values.update({f"test_{key}/{name}": float(per[key]) for name, per in metrics.get("per_class", {}).items()
+                   for key in ("amota", "amotp", "ids", "recall") if math.isfinite(float(per[key]))})
+    for logger in loggers:
+        logger.log_metrics(values, step=step)
+        logger.finalize("success")
+    return metrics
+
+
 def run_train(cfg: DictConfig, out_dir: Path) -> dict[str, Any]:
-    """train.py: estimate BP parameters on the train split, fit NEBP+, validate the best checkpoint."""
+    """train.py: estimate BP parameters on the train split, fit NEBP+, validate the best checkpoint (selected on
+    data.split) and report it on the held-out data.test_split (OUT/test/). Returns the validation metrics."""
     import hydra
     import lightning
 
+    if cfg.get("oracle"):
+        raise ValueError("experiment=oracle (oracle=...) has nothing to train: run eval.py experiment=oracle")
     apply_threads(cfg)
     lightning.seed_everything(int(cfg.seed), workers=True)
     datamodule = make_datamodule(cfg)
     datamodule.prepare_data()
     datamodule.setup("fit")
+    test_source = held_out_source(datamodule)
     tracker_cfg = to_plain(cfg.tracker)
     estimated = estimate_or_load_params(tracker_cfg, lambda: datamodule.train_source, out_dir)
     bev_available = datamodule.bev not in (None, "none", "None", "")
@@ -190,9 +245,9 @@ def run_train(cfg: DictConfig, out_dir: Path) -> dict[str, Any]:
     trainer.fit(model, datamodule=datamodule, ckpt_path=cfg.get("ckpt_path"))
 
     metrics = getattr(model, "last_val_metrics", None)
+    checkpoint = trainer.checkpoint_callback
+    best = checkpoint.best_model_path if checkpoint is not None and checkpoint.best_model_path else None
     if cfg.get("final_validation", True) and not trainer.fast_dev_run:
-        checkpoint = trainer.checkpoint_callback
-        best = checkpoint.best_model_path if checkpoint is not None and checkpoint.best_model_path else None
         model.final_validation = True
         model.run_hparams = _flat_hparams(cfg)
         trainer.validate(model, datamodule=datamodule, ckpt_path=best, verbose=False)
@@ -201,7 +256,19 @@ def run_train(cfg: DictConfig, out_dir: Path) -> dict[str, Any]:
             log.info("final validation of %s written to %s", best or "the last weights", out_dir)
     if metrics is None:
         raise RuntimeError("training ran no validation: no metrics to report")
+    test_metrics = None
+    if test_source is not None and not trainer.fast_dev_run and trainer.is_global_zero:
+        from nebp_lightning.lit.module import load_module
+
+        selected = load_module(best, datamodule.bev, datamodule.dataroot) if best else model
+        log.info("held-out report of %s on split %r", best or "the last weights", test_source.split)
+        test_metrics = report_held_out(cfg, selected, test_source, out_dir / "test", trainer.loggers,
+                                       trainer.global_step)
     if trainer.is_global_zero:
+        print(f"validation split {datamodule.split!r} (checkpoint selection):")
         print(format_metrics(metrics))
+        if test_metrics is not None:
+            print(f"held-out test split {test_source.split!r}:")
+            print(format_metrics(test_metrics))
         print(f"results in {out_dir}")
     return metrics

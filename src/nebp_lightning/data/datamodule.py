@@ -131,7 +131,8 @@ class SceneWindowDataModule(LightningDataModule):
     SyntheticConfig, a mapping of its fields, or None for the default) is generated on first use
     (`ensure_dataset`, at dataroot or synthetic_root or the cache) and split/detections default to its
     validation split, train_split/train_detections to its training split. Otherwise split (+ detections) name the evaluated split and train_split +
-    train_detections the training split (needed for training and for parameter estimation).
+    train_detections the training split (needed for training and for parameter estimation); test_split +
+    test_detections the held-out split (`test_source`) on which train.py reports the selected checkpoint.
     window_length: frames per training window (0/None: whole scenes). shard_val: split the validation
     scenes across DDP ranks (default: every rank gets every scene). bev is kept as given (the BEV source
     of the data config, for the code that builds the BEV features), so a Hydra `data` node can be passed
@@ -143,7 +144,8 @@ class SceneWindowDataModule(LightningDataModule):
                  train_detections: str | Path | None = None, window_length: int | None = 10, seed: int = 0,
                  roi_half_width: float = 54.0, num_workers: int = 0, synthetic: Any = None,
                  synthetic_root: str | Path | None = None, shard_val: bool = False, kind: str | None = None,
-                 bev: str | None = None) -> None:
+                 bev: str | None = None, test_split: str | None = None,
+                 test_detections: str | Path | None = None) -> None:
         super().__init__()
         kind = kind or ("synthetic" if dataroot is None else "nuscenes")
         if kind not in ("synthetic", "nuscenes"):
@@ -154,6 +156,7 @@ class SceneWindowDataModule(LightningDataModule):
         self.dataroot, self.version = dataroot, version
         self.split, self.detections = split, detections
         self.train_split, self.train_detections = train_split, train_detections
+        self.test_split, self.test_detections = test_split, test_detections
         self.window_length, self.seed = window_length, int(seed)
         self.roi_half_width, self.num_workers = float(roi_half_width), int(num_workers)
         self.synthetic, self.synthetic_root, self.shard_val = synthetic, synthetic_root, shard_val
@@ -168,10 +171,12 @@ class SceneWindowDataModule(LightningDataModule):
         paths = resolve_data(dict(
             kind=self.kind, dataroot=self.dataroot or self.synthetic_root, version=self.version, split=self.split,
             detections=self.detections, train_split=self.train_split, train_detections=self.train_detections,
-            synthetic=self.synthetic, bev=self.bev, roi_half_width=self.roi_half_width))
+            synthetic=self.synthetic, bev=self.bev, roi_half_width=self.roi_half_width, test_split=self.test_split,
+            test_detections=self.test_detections))
         self.dataroot, self.version, self.split = paths.dataroot, paths.version, paths.split
         self.detections, self.train_split, self.train_detections = (paths.detections, paths.train_split,
                                                                     paths.train_detections)
+        self.test_split, self.test_detections = paths.test_split, paths.test_detections
         self._resolved = True
 
     def prepare_data(self) -> None:
@@ -199,6 +204,14 @@ class SceneWindowDataModule(LightningDataModule):
             self._train_source = NuScenesSource(self.dataroot, self.version, self.train_split,
                                                 self.train_detections, self.roi_half_width)
         return self._train_source
+
+    @property
+    def test_source(self) -> NuScenesSource | None:
+        """The held-out test split (data.test_split with data.test_detections), or None when not given."""
+        self._resolve()
+        if self.test_split is None:
+            return None
+        return NuScenesSource(self.dataroot, self.version, self.test_split, self.test_detections, self.roi_half_width)
 
     @property
     def has_annotations(self) -> bool:

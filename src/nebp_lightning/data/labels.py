@@ -118,6 +118,32 @@ class IdentityLabeler:
         return torch.from_numpy(result)
 
 
+class SceneLabels:
+    """The ground-truth identities of the legacy POs of every class in one scene (one IdentityLabeler per
+    class). `update(frame, tracks_by_class)` after a frame's tracker update; `po_instance(name, ids)` then
+    labels the next frame's legacy POs (-1: none)."""
+
+    def __init__(self, class_names) -> None:
+        self._labelers = {name: IdentityLabeler() for name in class_names}
+        self._po_instance: dict[str, dict[int, int]] = {name: {} for name in class_names}
+
+    def update(self, frame, tracks_by_class) -> None:
+        """frame: the Frame just tracked (its ground_truth); tracks_by_class: class -> Tracks after its update."""
+        for name, tracks in tracks_by_class.items():
+            boxes = [b for b in frame.ground_truth if b.tracking_name == name]
+            instances = torch.tensor([b.instance for b in boxes], dtype=torch.long)
+            gt_xy = torch.tensor([b.xy for b in boxes], dtype=torch.float64).reshape(-1, 2)
+            gt_size = torch.tensor([b.size for b in boxes], dtype=torch.float64).reshape(-1, 3)
+            po_instance = self._labelers[name].update(tracks.ids, tracks.state[:, :2].detach(), instances, gt_xy,
+                                                      gt_size)
+            self._po_instance[name] = dict(zip(tracks.ids.tolist(), po_instance.tolist()))
+
+    def po_instance(self, class_name: str, po_ids) -> torch.Tensor:
+        """[I] long: the instance each PO carried after the last update (-1 for a PO without one)."""
+        known = self._po_instance[class_name]
+        return torch.tensor([known.get(int(i), -1) for i in po_ids], dtype=torch.long)
+
+
 def association_targets(po_instance, meas_instance, dtype: torch.dtype | None = None) -> torch.Tensor:
     """[I, J] target: 1 where PO i and measurement j carry the same identity (both >= 0), else 0."""
     po = torch.as_tensor(po_instance, dtype=torch.long).reshape(-1)

@@ -9,7 +9,8 @@ from typing import Any, Mapping
 
 @dataclass(frozen=True)
 class DataPaths:
-    """Where one data set lives: the split to track/validate and, optionally, a split to learn from."""
+    """Where one data set lives: the split to track/validate and, optionally, a split to learn from and a
+    held-out test split (reported for the checkpoint selected on `split`)."""
 
     dataroot: Path
     version: str
@@ -19,6 +20,8 @@ class DataPaths:
     train_detections: Path | None
     bev: str | None
     roi_half_width: float
+    test_split: str | None = None
+    test_detections: Path | None = None
 
 
 def _synthetic_config(values):
@@ -36,6 +39,7 @@ def resolve_data(cfg: Mapping[str, Any]) -> DataPaths:
 
     kind=synthetic: the cached embedded data set (generated on first use) unless `dataroot` is given;
     detections default to the generated ones of each split. kind=nuscenes: every path must be given.
+    `test_split` (null: none) is the held-out split train.py reports the selected checkpoint on.
     """
     kind = cfg.get("kind", "nuscenes")
     missing = [k for k in ("version", "split") if cfg.get(k) in (None, "???")]
@@ -51,9 +55,12 @@ def resolve_data(cfg: Mapping[str, Any]) -> DataPaths:
         train_detections = cfg.get("train_detections")
         if not train_detections:
             train_detections = detections_path(root, train_split)
+        test_split = cfg.get("test_split") or None
+        test_detections = cfg.get("test_detections") or (detections_path(root, test_split) if test_split else None)
         return DataPaths(root, version, split, detections, train_split,
                          Path(train_detections) if train_detections else None, cfg.get("bev", "synthetic"),
-                         float(cfg.get("roi_half_width", 54.0)))
+                         float(cfg.get("roi_half_width", 54.0)), test_split,
+                         Path(test_detections) if test_detections else None)
     if kind != "nuscenes":
         raise ValueError(f"data.kind must be 'synthetic' or 'nuscenes', got {kind!r}")
     missing += [k for k in ("dataroot", "detections") if cfg.get(k) in (None, "???")]
@@ -64,6 +71,10 @@ def resolve_data(cfg: Mapping[str, Any]) -> DataPaths:
     train_split, train_detections = cfg.get("train_split"), cfg.get("train_detections")
     if bool(train_split) != bool(train_detections):
         raise ValueError("data.train_split and data.train_detections go together: give both or neither")
+    test_split, test_detections = cfg.get("test_split"), cfg.get("test_detections")
+    if bool(test_split) != bool(test_detections):
+        raise ValueError("data.test_split and data.test_detections go together: give both or neither")
     return DataPaths(Path(cfg["dataroot"]), cfg["version"], cfg["split"], Path(cfg["detections"]), train_split,
                      Path(train_detections) if train_detections else None, cfg.get("bev"),
-                     float(cfg.get("roi_half_width", 54.0)))
+                     float(cfg.get("roi_half_width", 54.0)), test_split or None,
+                     Path(test_detections) if test_detections else None)

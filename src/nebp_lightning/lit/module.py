@@ -22,7 +22,7 @@ from nebp_lightning.bp.tracker import MultiClassTracker
 from nebp_lightning.data.bev import BevSource, NoBev
 from nebp_lightning.data.classes import TRACKING_CLASSES
 from nebp_lightning.data.datamodule import SceneWindow
-from nebp_lightning.data.labels import IdentityLabeler, association_targets, false_alarm_targets
+from nebp_lightning.data.labels import SceneLabels, association_targets, false_alarm_targets
 from nebp_lightning.eval.devkit import evaluate_tracking
 from nebp_lightning.eval.submission import TrackingSubmission
 from nebp_lightning.lit.enhancer import frame_hooks, make_bev_source
@@ -87,20 +87,8 @@ class NebpPlusModule(LightningModule):
     def _reset_scene(self, scene_token: str | None) -> None:
         self._scene = scene_token
         self._prev_token: str | None = None
-        self._labelers = {name: IdentityLabeler() for name in self.class_params}
-        self._po_instance: dict[str, dict[int, int]] = {name: {} for name in self.class_params}
+        self._labels = SceneLabels(self.class_params)  # PO identities (bp-mot.md, labels)
         self.tracker.reset()
-
-    def _label_pos(self, frame, tracks_by_class) -> None:
-        """PO identities after this frame's update (bp-mot.md, labels): they label the next frame's pairs."""
-        for name, tracks in tracks_by_class.items():
-            boxes = [b for b in frame.ground_truth if b.tracking_name == name]
-            instances = torch.tensor([b.instance for b in boxes], dtype=torch.long)
-            gt_xy = torch.tensor([b.xy for b in boxes], dtype=torch.float64).reshape(-1, 2)
-            gt_size = torch.tensor([b.size for b in boxes], dtype=torch.float64).reshape(-1, 3)
-            po_instance = self._labelers[name].update(tracks.ids, tracks.state[:, :2].detach(), instances, gt_xy,
-                                                      gt_size)
-            self._po_instance[name] = dict(zip(tracks.ids.tolist(), po_instance.tolist()))
 
     def setup(self, stage: str) -> None:
         datamodule = getattr(self.trainer, "datamodule", None)
@@ -137,12 +125,10 @@ class NebpPlusModule(LightningModule):
             tracks = self.tracker.step(frame.detections, frame.timestamp, frame.ego_xy,
                                        enhancer.hooks(self.class_params))
             for record in enhancer.records:
-                ids = record.context.legacy.ids.tolist()
-                known = self._po_instance[record.class_name]
-                po_instance = torch.tensor([known.get(i, -1) for i in ids], dtype=torch.long)
+                po_instance = self._labels.po_instance(record.class_name, record.context.legacy.ids.tolist())
                 for key, value in self._losses(record, po_instance).items():
                     sums.setdefault(key, []).append(value)
-            self._label_pos(frame, tracks)
+            self._labels.update(frame, tracks)
             self._prev_token = frame.sample_token
         means = {key: torch.stack(values).mean() for key, values in sums.items()}
         # A zero-valued term on every parameter keeps the graph (and DDP's reducer) whole on empty windows.

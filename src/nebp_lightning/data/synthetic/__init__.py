@@ -4,15 +4,19 @@
 cache folder (`default_data_root`) and reused afterwards. Layout of a data root:
 
     root/<version>/*.json          the 13 nuScenes tables
-    root/<version>/splits.json     {TRAIN_SPLIT: [scene names], VAL_SPLIT: [...]} (names "synth-0000", ...)
+    root/<version>/splits.json     {TRAIN_SPLIT: [scene names], VAL_SPLIT: [...], TEST_SPLIT: [...]}
+                                   (names "synth-0000", ...)
     root/maps/synthetic-world.png  0-byte map file (the devkit needs it to exist)
     root/detections/train.json     detection results of the train scenes (official submission format)
     root/detections/val.json       the same for the val scenes
+    root/detections/test.json      the same for the held-out test scenes
     root/bev/world.npz             per-sample emitters and appearance signatures for SyntheticBev
     root/synthetic_config.json     the SyntheticConfig that generated the root (written last)
 
-The split names are TRAIN_SPLIT = "synth_train" and VAL_SPLIT = "synth_val", not "train" / "val": the
-devkit maps those two names to the official scene lists and demands a version ending in "trainval".
+The split names are TRAIN_SPLIT = "synth_train", VAL_SPLIT = "synth_val" and TEST_SPLIT = "synth_test", not
+"train" / "val" / "test": the devkit maps those names to the official scene lists and demands a version ending
+in "trainval". Scene indices run train, then val, then test, and scene i is simulated from the random stream
+(seed, i): adding test scenes leaves the train and val scenes (and their BEV signatures) unchanged.
 """
 
 from __future__ import annotations
@@ -30,18 +34,19 @@ from nebp_lightning.data.synthetic.detector import simulate_detections
 from nebp_lightning.data.synthetic.world import point_counts, simulate_scene
 from nebp_lightning.data.synthetic.writer import DataRootWriter
 
-__all__ = ["GENERATOR_VERSION", "TRAIN_SPLIT", "VAL_SPLIT", "SyntheticConfig", "generate", "default_data_root",
+__all__ = ["GENERATOR_VERSION", "TRAIN_SPLIT", "VAL_SPLIT", "TEST_SPLIT", "SyntheticConfig", "generate", "default_data_root",
            "ensure_dataset", "detections_path", "split_of"]
 
 GENERATOR_VERSION = 1
 TRAIN_SPLIT = "synth_train"
 VAL_SPLIT = "synth_val"
+TEST_SPLIT = "synth_test"
 CONFIG_FILE = "synthetic_config.json"
-_DETECTION_FILES = {TRAIN_SPLIT: "train.json", VAL_SPLIT: "val.json"}
+_DETECTION_FILES = {TRAIN_SPLIT: "train.json", VAL_SPLIT: "val.json", TEST_SPLIT: "test.json"}
 
 
 def detections_path(root: str | Path, split: str) -> Path:
-    """The detection results JSON of TRAIN_SPLIT or VAL_SPLIT in a generated data root."""
+    """The detection results JSON of TRAIN_SPLIT, VAL_SPLIT or TEST_SPLIT in a generated data root."""
     if split not in _DETECTION_FILES:
         raise KeyError(f"synthetic data root {root}: no detections for split {split!r}; "
                        f"splits are {sorted(_DETECTION_FILES)}")
@@ -49,19 +54,28 @@ def detections_path(root: str | Path, split: str) -> Path:
 
 
 def split_of(config: SyntheticConfig, scene_index: int) -> str:
-    return TRAIN_SPLIT if scene_index < config.num_train_scenes else VAL_SPLIT
+    """Scene indices: train first, then val, then test."""
+    if scene_index < config.num_train_scenes:
+        return TRAIN_SPLIT
+    return VAL_SPLIT if scene_index < config.num_train_scenes + config.num_val_scenes else TEST_SPLIT
 
 
 def generate(root: str | Path, config: SyntheticConfig) -> Path:
     """Write a complete data root for `config` into root (created if missing) and return it.
 
-    Scene i is simulated from the random stream (seed, i), so scenes do not depend on each other.
+    Scene i is simulated from the random stream (seed, i), so scenes do not depend on each other. The BEV
+    signatures of the train and val instances come from the stream (seed, 1_000_003), those of the test
+    instances from (seed, 1_000_004), so the test scenes change nothing in the train and val scenes.
     """
     root = Path(root)
     root.mkdir(parents=True, exist_ok=True)
     writer = DataRootWriter(config)
     next_instance = 0
-    for index in range(config.num_train_scenes + config.num_val_scenes):
+    num_held_in = config.num_train_scenes + config.num_val_scenes
+    held_in_instances = None  # instances of the train and val scenes
+    for index in range(num_held_in + config.num_test_scenes):
+        if index == num_held_in:
+            held_in_instances = next_instance
         rng = np.random.default_rng([config.seed, index])
         world = simulate_scene(config, rng)
         lidar, radar = point_counts(world, rng)
@@ -69,10 +83,14 @@ def generate(root: str | Path, config: SyntheticConfig) -> Path:
         next_instance += len(world.classes)
         detections, emitters = simulate_detections(world, lidar, ids, config, rng)
         writer.add_scene(index, split_of(config, index), world, lidar, radar, detections, emitters, rng)
-    for split in (TRAIN_SPLIT, VAL_SPLIT):  # an empty split still gets its entry and an empty results file
+    if held_in_instances is None:
+        held_in_instances = next_instance
+    for split in _DETECTION_FILES:  # an empty split still gets its entry and an empty results file
         writer.splits.setdefault(split, [])
         writer.results.setdefault(split, {})
-    writer.write(root, _DETECTION_FILES, next_instance, np.random.default_rng([config.seed, 1_000_003]))
+    signatures = [(held_in_instances, np.random.default_rng([config.seed, 1_000_003])),
+                  (next_instance - held_in_instances, np.random.default_rng([config.seed, 1_000_004]))]
+    writer.write(root, _DETECTION_FILES, signatures)
     # The marker is written last: a root without it is incomplete.
     (root / CONFIG_FILE).write_text(json.dumps(config.to_dict(), indent=1, sort_keys=True))
     return root
@@ -117,7 +135,8 @@ def ensure_dataset(config: SyntheticConfig | None = None, root: str | Path | Non
     if stored is None:
         root.parent.mkdir(parents=True, exist_ok=True)
         print(f"Generating the synthetic nuScenes data set "
-              f"({config.num_train_scenes}+{config.num_val_scenes} scenes) into {root}", flush=True)
+              f"({config.num_train_scenes}+{config.num_val_scenes}+{config.num_test_scenes} scenes) into {root}",
+              flush=True)
         tmp = Path(tempfile.mkdtemp(prefix=f".{root.name}.tmp-", dir=root.parent))
         try:
             generate(tmp, config)

@@ -23,7 +23,8 @@ def _per_class(**values: float) -> Any:
 class SyntheticConfig:
     """The synthetic nuScenes-format data set (plain fields, so a Hydra config can fill it).
 
-    World: num_train_scenes + num_val_scenes scenes of scene_seconds at keyframe_hz; objects_per_scene is
+    World: num_train_scenes + num_val_scenes + num_test_scenes scenes of scene_seconds at keyframe_hz (the
+    test scenes are the held-out split that no checkpoint selection sees); objects_per_scene is
     the Poisson mean of the number of annotated instances of a scene, split over the classes by class_mix
     (normalised). parked_fraction: share of vehicles and bicycles that never move; stop_go_fraction: share of
     the moving objects that stop and start again; annotation_range: objects farther than this from the ego
@@ -49,6 +50,7 @@ class SyntheticConfig:
     version: str = "v1.0-synthetic"
     num_train_scenes: int = 16
     num_val_scenes: int = 4
+    num_test_scenes: int = 8
     scene_seconds: float = 20.0
     keyframe_hz: float = 2.0
     objects_per_scene: float = 32.0
@@ -113,7 +115,7 @@ class SyntheticConfig:
             object.__setattr__(self, name, dict(sorted(values.items())))
         if sum(self.class_mix.values()) <= 0:
             raise ValueError("SyntheticConfig.class_mix must have a positive entry")
-        for name in ("num_train_scenes", "num_val_scenes", "bev_patch_size", "seed", "phantom_frames_min",
+        for name in ("num_train_scenes", "num_val_scenes", "num_test_scenes", "bev_patch_size", "seed", "phantom_frames_min",
                      "phantom_frames_max"):
             value = getattr(self, name)
             if isinstance(value, bool) or int(value) != value or value < 0:

@@ -152,9 +152,10 @@ class DataRootWriter:
                     "num_lidar_pts": lidar, "num_radar_pts": radar,
                 })
 
-    def write(self, root: Path, detection_files: dict[str, str], num_instances: int,
-              rng: np.random.Generator) -> None:
-        """Write every file below root (which must exist); detection_files: split -> file name."""
+    def write(self, root: Path, detection_files: dict[str, str],
+              signatures: list[tuple[int, np.random.Generator]]) -> None:
+        """Write every file below root (which must exist); detection_files: split -> file name; signatures:
+        (number of instances, random stream) blocks, in instance order, for the BEV appearance signatures."""
         c = self.config
         self.tables["map"].append({"token": self.token("map"), "category": "semantic_prior", "filename": MAP_FILE,
                                    "log_tokens": [log["token"] for log in self.tables["log"]]})
@@ -170,13 +171,15 @@ class DataRootWriter:
                 "use_external": False, "detector": "nebp_lightning.data.synthetic"}
         for split, results in self.results.items():
             (root / "detections" / detection_files[split]).write_text(json.dumps({"meta": meta, "results": results}))
-        self._write_bev(root / "bev" / "world.npz", num_instances, rng)
+        self._write_bev(root / "bev" / "world.npz", signatures)
 
-    def _write_bev(self, path: Path, num_instances: int, rng: np.random.Generator) -> None:
+    def _write_bev(self, path: Path, signatures: list[tuple[int, np.random.Generator]]) -> None:
         """The compact world file SyntheticBev renders from (format in nebp_lightning.data.bev)."""
         c = self.config
-        base = rng.normal(size=(num_instances, SHAPE_CHANNELS))
-        drift = rng.normal(size=(num_instances, SHAPE_CHANNELS))
+        blocks = [(rng.normal(size=(n, SHAPE_CHANNELS)), rng.normal(size=(n, SHAPE_CHANNELS)))
+                  for n, rng in signatures]
+        base = np.concatenate([b for b, _ in blocks])
+        drift = np.concatenate([d for _, d in blocks])
         # Unit-variance channels: base and drift orthogonal, both of norm sqrt(64).
         base *= np.sqrt(SHAPE_CHANNELS) / np.linalg.norm(base, axis=1, keepdims=True)
         drift -= base * (drift * base).sum(1, keepdims=True) / SHAPE_CHANNELS
