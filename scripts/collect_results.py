@@ -1,48 +1,196 @@
-"""Collect the final metrics of run directories into one Markdown table (e.g. the Table II rows).
+"""Collect run directories into one Markdown table: one row per experiment and setting, the mean and standard
+deviation over its seeds, and the paired difference to BP.
 
-    python scripts/collect_results.py outputs/bp/runs/* outputs/nebp_plus/runs/* outputs/*/multiruns/*/*
+    python scripts/collect_results.py outputs/*/runs/* outputs/*/multiruns/*/*              # held-out test split
+    python scripts/collect_results.py --split val outputs/*/runs/* outputs/*/multiruns/*/*  # validation split
 
-Each directory needs `metrics_summary.json` (written by eval.py, and by train.py's final validation) and
-`.hydra/config.yaml` (for the experiment name); `train.log` wall time is not read: pass --times to add the
-modification-time span of the run directory.
+A run directory holds `.hydra/config.yaml`, `.hydra/overrides.yaml` and its metrics. A training run: the
+validation split's `metrics_summary.json` (data.split, where its checkpoint was selected) and the held-out
+split's `test/metrics_summary.json` (data.test_split). An eval.py run: `metrics_summary.json` of data.split,
+which is the test split when data.split is data.test_split (`eval.py experiment=bp data.split=synth_test`)
+and the validation split otherwise. Runs without metrics of the chosen split are listed on stderr.
+
+Rows: runs grouped by task (the experiment's task_name) and command-line overrides other than the seed and
+the ones that do not change what is measured (ckpt_path, data.split, hydra.*, progress). Per row: n seeds,
+AMOTA mean +- standard deviation (n - 1 in the denominator), mean AMOTP, IDS and recall, and dAMOTA: the
+per-seed differences to the BP run (task `--baseline`, default bp) of the same split, seed and tracker
+configuration, their mean +- standard deviation and the 95 % t interval of the mean. When the baseline has
+one run only for that split and tracker (the Gaussian BP tracker does not depend on the seed), it pairs with
+every seed.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
+import sys
+from dataclasses import dataclass
 from pathlib import Path
 
 import yaml
 
+IGNORED_OVERRIDES = {"seed", "ckpt_path", "data.split", "progress", "trainer.enable_progress_bar"}
 
-def describe(run: Path) -> dict | None:
-    summary_path = run / "metrics_summary.json"
-    if not summary_path.is_file():
+
+@dataclass(frozen=True)
+class Run:
+    """One run directory's metrics on one split."""
+
+    path: str
+    task: str
+    setting: tuple[str, ...]  # the overrides that define the row (sorted), seed and the ignored ones left out
+    seed: int
+    split: str
+    tracker: str  # the tracker config, as canonical JSON (pairs a row with its BP run)
+    amota: float
+    amotp: float
+    ids: float
+    recall: float
+    minutes: float
+
+
+def _override_key(override: str) -> str:
+    return override.split("=", 1)[0].lstrip("+~")
+
+
+def row_setting(overrides: list[str]) -> tuple[str, ...]:
+    """The overrides that tell rows apart: all but the seed, the ignored keys and hydra.*."""
+    return tuple(sorted(o for o in overrides if _override_key(o) not in IGNORED_OVERRIDES
+                        and not _override_key(o).startswith("hydra.")))
+
+
+def load_run(run: Path, split: str) -> Run | None:
+    """The run's metrics on its `split` ("test": the held-out split, "val": the validation split), or None."""
+    hydra_dir = run / ".hydra"
+    config = yaml.safe_load((hydra_dir / "config.yaml").read_text()) if (hydra_dir / "config.yaml").is_file() else {}
+    overrides = (yaml.safe_load((hydra_dir / "overrides.yaml").read_text()) or []) \
+        if (hydra_dir / "overrides.yaml").is_file() else []
+    data = config.get("data") or {}
+    evaluated, test_split = data.get("split"), data.get("test_split")
+    if (run / "test" / "metrics_summary.json").is_file():  # a training run: val at OUT, test at OUT/test
+        summary_path = run / ("test" if split == "test" else "") / "metrics_summary.json"
+        split_name = test_split if split == "test" else evaluated
+    else:  # an eval.py run (or a training run without a test split): data.split at OUT
+        is_test = test_split is not None and evaluated == test_split
+        summary_path = run / "metrics_summary.json" if is_test == (split == "test") else None
+        split_name = evaluated
+    if summary_path is None or not summary_path.is_file():
         return None
     summary = json.loads(summary_path.read_text())
-    config_path = run / ".hydra" / "config.yaml"
-    config = yaml.safe_load(config_path.read_text()) if config_path.is_file() else {}
     files = [p.stat().st_mtime for p in run.rglob("*") if p.is_file()]
-    return {"run": str(run), "task": config.get("task_name", run.name), "amota": summary["amota"],
-            "amotp": summary["amotp"], "ids": summary["ids"], "recall": summary["recall"],
-            "minutes": (max(files) - min(files)) / 60.0 if files else 0.0}
+    return Run(path=str(run), task=config.get("task_name", run.name), setting=row_setting(overrides),
+               seed=int(config.get("seed", 0)), split=str(split_name),
+               tracker=json.dumps(config.get("tracker"), sort_keys=True), amota=float(summary["amota"]),
+               amotp=float(summary["amotp"]), ids=float(summary["ids"]), recall=float(summary["recall"]),
+               minutes=(max(files) - min(files)) / 60.0 if files else 0.0)
 
 
-def main() -> None:
+def mean_std(values: list[float]) -> tuple[float, float]:
+    """Mean and sample standard deviation (n - 1 in the denominator; NaN for one value)."""
+    n = len(values)
+    mean = sum(values) / n
+    if n < 2:
+        return mean, math.nan
+    return mean, math.sqrt(sum((v - mean) ** 2 for v in values) / (n - 1))
+
+
+def t_half_width(std: float, n: int, level: float = 0.95) -> float:
+    """Half width of the two-sided t interval of a mean of n values with sample standard deviation std."""
+    if n < 2:
+        return math.nan
+    from scipy.stats import t
+
+    return float(t.ppf(0.5 + level / 2.0, n - 1)) * std / math.sqrt(n)
+
+
+def paired_differences(runs: list[Run], baseline: list[Run]) -> list[float]:
+    """AMOTA of each run minus that of its baseline run (same split and tracker; same seed, or the single
+    baseline run of that split and tracker). Runs without a baseline are left out."""
+    out = []
+    for run in runs:
+        candidates = [b for b in baseline if (b.split, b.tracker) == (run.split, run.tracker)]
+        same_seed = [b for b in candidates if b.seed == run.seed]
+        match = same_seed or (candidates if len(candidates) == 1 else [])
+        if match:
+            out.append(run.amota - match[0].amota)
+    return out
+
+
+@dataclass
+class Row:
+    label: str
+    split: str
+    seeds: list[int]
+    amota: tuple[float, float]
+    amotp: float
+    ids: float
+    recall: float
+    minutes: float
+    delta: list[float]  # paired AMOTA differences to the baseline
+
+
+def table_rows(runs: list[Run], baseline_task: str = "bp") -> list[Row]:
+    groups: dict[tuple, list[Run]] = {}
+    for run in runs:
+        groups.setdefault((run.task, run.setting, run.split), []).append(run)
+    baseline = [r for r in runs if r.task == baseline_task]
+    rows = []
+    for (task, setting, split), members in groups.items():
+        members = sorted(members, key=lambda r: r.seed)
+        extra = [o for o in setting if _override_key(o) != "experiment"]
+        delta = [] if task == baseline_task else paired_differences(members, baseline)
+        rows.append(Row(label=" ".join([task, *extra]), split=split, seeds=[r.seed for r in members],
+                        amota=mean_std([r.amota for r in members]),
+                        amotp=mean_std([r.amotp for r in members])[0], ids=mean_std([r.ids for r in members])[0],
+                        recall=mean_std([r.recall for r in members])[0],
+                        minutes=mean_std([r.minutes for r in members])[0], delta=delta))
+    return sorted(rows, key=lambda r: (r.label != baseline_task, r.label, r.split))
+
+
+def _pm(mean: float, std: float, sign: bool = False) -> str:
+    value = f"{mean:+.4f}" if sign else f"{mean:.4f}"
+    return value if math.isnan(std) else f"{value} +- {std:.4f}"
+
+
+def format_delta(delta: list[float]) -> str:
+    if not delta:
+        return "-"
+    mean, std = mean_std(delta)
+    half = t_half_width(std, len(delta))
+    interval = "" if math.isnan(half) else f" [{mean - half:+.4f}, {mean + half:+.4f}]"
+    return f"{_pm(mean, std, sign=True)}{interval} (n={len(delta)})"
+
+
+def format_table(rows: list[Row], times: bool = False) -> str:
+    head = "| row | split | seeds | AMOTA | dAMOTA to BP [95 % CI] | AMOTP | IDS | recall |" + (" minutes |" if times else "")
+    lines = [head, "|" + "---|" * (head.count("|") - 1)]
+    for row in rows:
+        line = (f"| {row.label} | {row.split} | {','.join(map(str, row.seeds))} | {_pm(*row.amota)} | "
+                f"{format_delta(row.delta)} | {row.amotp:.3f} | {row.ids:.1f} | {row.recall:.3f} |")
+        lines.append(line + (f" {row.minutes:.1f} |" if times else ""))
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> str:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("runs", nargs="+", type=Path)
-    parser.add_argument("--times", action="store_true", help="add the wall time of each run (file times)")
-    args = parser.parse_args()
-    rows = [row for row in map(describe, args.runs) if row is not None]
-    if not rows:
-        raise SystemExit("no run directory with a metrics_summary.json among the arguments")
-    head = "| run | AMOTA | AMOTP | IDS | recall |" + (" minutes |" if args.times else "")
-    print(head)
-    print("|" + "---|" * (head.count("|") - 1))
-    for row in rows:
-        line = f"| {row['task']} | {row['amota']:.3f} | {row['amotp']:.3f} | {int(row['ids'])} | {row['recall']:.3f} |"
-        print(line + (f" {row['minutes']:.1f} |" if args.times else ""))
+    parser.add_argument("--split", choices=("test", "val"), default="test",
+                        help="the held-out test split (default) or the validation split (checkpoint selection)")
+    parser.add_argument("--baseline", default="bp", help="task name of the baseline runs (default: bp)")
+    parser.add_argument("--times", action="store_true", help="add the mean wall time of a row's runs (file times)")
+    args = parser.parse_args(argv)
+    runs, skipped = [], []
+    for path in args.runs:
+        run = load_run(path, args.split)
+        (runs.append(run) if run is not None else skipped.append(str(path)))
+    if skipped:
+        print(f"no {args.split} metrics in: {' '.join(skipped)}", file=sys.stderr)
+    if not runs:
+        raise SystemExit(f"no run directory with metrics of the {args.split} split among the arguments")
+    table = format_table(table_rows(runs, args.baseline), args.times)
+    print(table)
+    return table
 
 
 if __name__ == "__main__":

@@ -20,7 +20,8 @@ def load_script():
 
 @pytest.fixture(scope="session")
 def tiny_root(tmp_path_factory):
-    config = SyntheticConfig(num_train_scenes=1, num_val_scenes=1, scene_seconds=5, objects_per_scene=10)
+    config = SyntheticConfig(num_train_scenes=1, num_val_scenes=1, num_test_scenes=0, scene_seconds=5,
+                             objects_per_scene=10)
     return ensure_dataset(config, tmp_path_factory.mktemp("bench") / "root")
 
 

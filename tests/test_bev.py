@@ -11,7 +11,7 @@ from nebp_lightning.data.bev import BevMapError, MapBev, NoBev, SyntheticBev, wr
 from nebp_lightning.data.classes import TRACKING_CLASSES, tracking_class_of_category
 from nebp_lightning.data.synthetic import VAL_SPLIT, SyntheticConfig, detections_path, generate
 
-CONFIG = SyntheticConfig(seed=11, num_train_scenes=1, num_val_scenes=1, scene_seconds=5.0)
+CONFIG = SyntheticConfig(seed=11, num_train_scenes=1, num_val_scenes=1, num_test_scenes=0, scene_seconds=5.0)
 
 
 @pytest.fixture(scope="session")

@@ -105,10 +105,14 @@ def test_hydra_data_node_as_keywords(synthetic_root):
     # the shape of conf/data/synthetic.yaml with an explicit root
     dm = SceneWindowDataModule(kind="synthetic", dataroot=synthetic_root, version=SMALL.version, split="synth_val",
                                detections=None, train_split="synth_train", train_detections=None, bev="synthetic",
-                               roi_half_width=54.0, window_length=8, seed=0, synthetic=SMALL.to_dict())
+                               roi_half_width=54.0, window_length=8, seed=0, synthetic=SMALL.to_dict(),
+                               test_split="synth_test", test_detections=None)
     dm.setup("fit")
     assert dm.detections == synthetic_root / "detections" / "val.json"
     assert dm.train_detections == synthetic_root / "detections" / "train.json"
+    assert dm.test_detections == synthetic_root / "detections" / "test.json"
+    assert len(dm.test_source.scene_tokens) == SMALL.num_test_scenes and dm.test_source.has_annotations
+    assert not set(dm.test_source.scene_tokens) & set(dm.val_source.scene_tokens + dm.train_source.scene_tokens)
     with pytest.raises(ValueError, match="data.kind must be 'synthetic' or 'nuscenes'"):
         SceneWindowDataModule(kind="kitti")
     with pytest.raises(ValueError, match="data.kind=nuscenes needs data.dataroot"):
@@ -120,7 +124,10 @@ def test_nuscenes_root_needs_version_and_split(synthetic_root):
         SceneWindowDataModule(dataroot=synthetic_root).setup("fit")
     dm = SceneWindowDataModule(dataroot=synthetic_root, version=SMALL.version, split="synth_val",
                                detections=synthetic_root / "detections" / "val.json")
-    assert dm.train_source is None
+    assert dm.train_source is None and dm.test_source is None
+    with pytest.raises(ValueError, match="data.test_split and data.test_detections go together"):
+        SceneWindowDataModule(dataroot=synthetic_root, version=SMALL.version, split="synth_val",
+                              detections=synthetic_root / "detections" / "val.json", test_split="synth_test").setup()
     with pytest.raises(ValueError, match="training needs data.train_split and data.train_detections"):
         dm.train_dataloader()
 

@@ -10,7 +10,8 @@ from nebp_lightning.data.classes import tracking_class_of_category
 from nebp_lightning.data.synthetic import VAL_SPLIT, SyntheticConfig, generate
 from nebp_lightning.eval import DevkitEvaluationError, TrackBox, TrackingSubmission, evaluate_tracking
 
-CONFIG = SyntheticConfig(num_train_scenes=0, num_val_scenes=1, scene_seconds=8.0, objects_per_scene=15)
+CONFIG = SyntheticConfig(num_train_scenes=0, num_val_scenes=1, num_test_scenes=0, scene_seconds=8.0,
+                         objects_per_scene=15)
 VERSION = CONFIG.version
 
 

@@ -13,7 +13,7 @@ from nebp_lightning.nn.nebp_plus import NebpPlusNetworks
 
 
 def test_batched_precompute_matches_per_class_features(tmp_path):
-    config = SyntheticConfig(num_train_scenes=0, num_val_scenes=1, scene_seconds=3.0)
+    config = SyntheticConfig(num_train_scenes=0, num_val_scenes=1, num_test_scenes=0, scene_seconds=3.0)
     root = ensure_dataset(config, tmp_path / "data")
     source = NuScenesSource(root, config.version, VAL_SPLIT, detections_path(root, VAL_SPLIT))
     frames = source.frames(source.scene_tokens[0])

@@ -14,7 +14,8 @@ from nebp_lightning.nn.nebp_plus import TABLE_II_ROWS
 
 ROOT = Path(__file__).resolve().parents[1]
 SMALL_DATA = ["data.synthetic.num_train_scenes=2", "data.synthetic.num_val_scenes=1",
-              "data.synthetic.scene_seconds=8", "data.synthetic.objects_per_scene=16"]
+              "data.synthetic.num_test_scenes=1", "data.synthetic.scene_seconds=8",
+              "data.synthetic.objects_per_scene=16"]
 
 
 def compose_eval(overrides, out_dir):
@@ -119,3 +120,55 @@ def test_the_training_module_tracks_with_the_configured_backend(tmp_path):
     module = hydra.utils.instantiate(cfg.model, tracker=to_plain(cfg.tracker), class_params={}, bev_available=True)
     assert isinstance(module.tracker, GaussianMultiClassTracker)
     assert isinstance(module.make_tracker(), GaussianMultiClassTracker)
+
+
+@pytest.fixture()
+def small_cache(tmp_path):
+    os.environ["NEBP_DATA_CACHE"] = str(tmp_path / "cache")
+    yield
+    os.environ.pop("NEBP_DATA_CACHE")
+
+
+def test_oracle_rows_on_the_test_split_need_no_checkpoint(small_cache, tmp_path):
+    """experiment=oracle and its two one-coefficient variants track the held-out split with f_omega / f_rho
+    from the annotations; the full oracle is the ceiling of BP there."""
+    amota = {}
+    for experiment in ("bp", "oracle", "oracle_false_alarm", "oracle_affinity"):
+        out = tmp_path / experiment
+        cfg = compose_eval([f"experiment={experiment}", *SMALL_DATA, "data.split=synth_test", "progress=false"], out)
+        assert cfg.task_name == experiment
+        amota[experiment] = run_eval(cfg, out)["amota"]
+        assert (out / "metrics_summary.json").is_file() and (out / "tracking_results.json").is_file()
+    assert amota["oracle"] >= amota["bp"], amota
+    assert all(amota[e] != amota["bp"] for e in ("oracle", "oracle_false_alarm", "oracle_affinity")), amota
+
+
+@pytest.mark.parametrize("overrides,message", [
+    (["experiment=oracle", "ckpt_path=x.ckpt"], "takes no ckpt_path"),
+    (["experiment=oracle", "oracle.false_alarm=false", "oracle.affinity=false"], "both false: that is plain BP"),
+    (["experiment=oracle", "oracle.affinity_value=0"], "oracle.affinity_value must be positive"),
+])
+def test_bad_oracle_configs_name_the_field(overrides, message, small_cache, tmp_path):
+    cfg = compose_eval([*overrides, *SMALL_DATA, "progress=false"], tmp_path)
+    with pytest.raises(ValueError, match=message):
+        run_eval(cfg, tmp_path)
+
+
+def test_oracle_coefficients_from_the_identities():
+    import torch
+
+    from nebp_lightning.oracle import oracle_coefficients
+
+    po = torch.tensor([5, -1, 7])           # PO 0 carries instance 5, PO 1 none, PO 2 instance 7
+    meas = torch.tensor([7, -1, 5, 9])      # measurement 1 is a false alarm, 3 an object without a PO
+    gate = torch.ones(3, 4, dtype=torch.bool)
+    gate[0, 2] = False                      # PO 0 and its measurement outside the gate: no boost
+    f_rho, f_omega = oracle_coefficients(po, meas, gate, affinity_value=50.0)
+    assert f_omega.tolist() == [1.0, 0.0, 1.0, 1.0]
+    expected = torch.zeros(3, 4)
+    expected[2, 0] = 50.0
+    assert torch.equal(f_rho, expected.double())
+    f_rho, f_omega = oracle_coefficients(po, meas, gate, false_alarm=False)
+    assert f_omega.tolist() == [1.0] * 4 and f_rho[2, 0] == 100.0
+    f_rho, f_omega = oracle_coefficients(po, meas, gate, affinity=False)
+    assert not f_rho.any() and f_omega.tolist() == [1.0, 0.0, 1.0, 1.0]

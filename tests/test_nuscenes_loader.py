@@ -15,8 +15,8 @@ from nebp_lightning.data.synthetic import TRAIN_SPLIT, VAL_SPLIT, SyntheticConfi
 
 # Shared by test_estimate.py and test_datamodule.py (same config and path: generated once per session).
 # Outliers and phantoms off: the estimator test compares with the base detector model's formulas.
-SMALL = SyntheticConfig(num_train_scenes=6, num_val_scenes=2, scene_seconds=20.0, outlier_prob=0.0,
-                        phantoms_per_scene=0.0)
+SMALL = SyntheticConfig(num_train_scenes=6, num_val_scenes=2, num_test_scenes=1, scene_seconds=20.0,
+                        outlier_prob=0.0, phantoms_per_scene=0.0)
 
 
 @pytest.fixture(scope="session")

@@ -12,15 +12,15 @@ from scipy.optimize import linear_sum_assignment
 
 import nebp_lightning.data.synthetic as synthetic
 from nebp_lightning.data.classes import NON_TRACKING_DETECTION_CLASSES, TRACKING_CLASSES, tracking_class_of_category
-from nebp_lightning.data.synthetic import (TRAIN_SPLIT, VAL_SPLIT, SyntheticConfig, default_data_root,
+from nebp_lightning.data.synthetic import (TEST_SPLIT, TRAIN_SPLIT, VAL_SPLIT, SyntheticConfig, default_data_root,
                                            detections_path, ensure_dataset, generate)
 from nebp_lightning.data.synthetic.detector import correct_class_detection_prob, pos_noise_std, vel_noise_std
 
 # The base detector model (no outliers, no phantoms) is what the statistical checks below compare with;
 # outliers and phantoms have tests of their own.
-SMALL = SyntheticConfig(seed=7, num_train_scenes=3, num_val_scenes=1, scene_seconds=10.0, outlier_prob=0.0,
-                        phantoms_per_scene=0.0)
-TINY = SyntheticConfig(seed=1, num_train_scenes=1, num_val_scenes=1, scene_seconds=3.0)
+SMALL = SyntheticConfig(seed=7, num_train_scenes=3, num_val_scenes=1, num_test_scenes=1, scene_seconds=10.0,
+                        outlier_prob=0.0, phantoms_per_scene=0.0)
+TINY = SyntheticConfig(seed=1, num_train_scenes=1, num_val_scenes=1, num_test_scenes=1, scene_seconds=3.0)
 
 
 @pytest.fixture(scope="session")
@@ -74,17 +74,17 @@ def matches(root, nusc):
 
 
 def test_root_loads_with_devkit_and_splits_name_existing_scenes(root, nusc):
-    assert len(nusc.scene) == 4
+    assert len(nusc.scene) == 5
     splits = json.loads((root / SMALL.version / "splits.json").read_text())
-    assert set(splits) == {TRAIN_SPLIT, VAL_SPLIT}
+    assert set(splits) == {TRAIN_SPLIT, VAL_SPLIT, TEST_SPLIT}
     names = {s["name"] for s in nusc.scene}
-    assert set(splits[TRAIN_SPLIT]) | set(splits[VAL_SPLIT]) == names
-    assert len(splits[TRAIN_SPLIT]) == 3 and len(splits[VAL_SPLIT]) == 1
+    assert set(splits[TRAIN_SPLIT]) | set(splits[VAL_SPLIT]) | set(splits[TEST_SPLIT]) == names
+    assert len(splits[TRAIN_SPLIT]) == 3 and len(splits[VAL_SPLIT]) == 1 and len(splits[TEST_SPLIT]) == 1
     from nuscenes.utils.splits import create_splits_scenes
 
     official = {n for scenes in create_splits_scenes().values() for n in scenes}
     assert not names & official
-    assert not {TRAIN_SPLIT, VAL_SPLIT} & set(create_splits_scenes())
+    assert not {TRAIN_SPLIT, VAL_SPLIT, TEST_SPLIT} & set(create_splits_scenes())
     for scene in nusc.scene:
         tokens, token = [], scene["first_sample_token"]
         while token:
@@ -145,7 +145,7 @@ def test_devkit_velocities_agree_with_detection_velocities(nusc, matches):
 def test_detection_files_have_every_sample_and_valid_boxes(root, nusc):
     splits = json.loads((root / SMALL.version / "splits.json").read_text())
     seen = set()
-    for split in (TRAIN_SPLIT, VAL_SPLIT):
+    for split in (TRAIN_SPLIT, VAL_SPLIT, TEST_SPLIT):
         submission = json.loads(detections_path(root, split).read_text())
         assert submission["meta"]["use_lidar"] is True and submission["meta"]["use_camera"] is False
         scenes = {s["token"] for s in nusc.scene if s["name"] in splits[split]}
@@ -228,6 +228,29 @@ def test_same_seed_gives_identical_files_and_another_seed_different(tmp_path):
         assert other[name] != first[name]
 
 
+def test_test_scenes_come_after_train_and_val_and_leave_them_unchanged(tmp_path):
+    """Scene i is simulated from the stream (seed, i): a held-out test split must not move the train and val
+    scenes of a data set (annotations, detections, BEV world) by a single bit."""
+    without = generate(tmp_path / "without", SyntheticConfig(**{**TINY.to_dict(), "num_test_scenes": 0}))
+    with_test = generate(tmp_path / "with", SyntheticConfig(**{**TINY.to_dict(), "num_test_scenes": 2}))
+    splits = json.loads((with_test / TINY.version / "splits.json").read_text())
+    assert splits == {TRAIN_SPLIT: ["synth-0000"], VAL_SPLIT: ["synth-0001"], TEST_SPLIT: ["synth-0002", "synth-0003"]}
+    assert json.loads((without / TINY.version / "splits.json").read_text())[TEST_SPLIT] == []
+    for split in (TRAIN_SPLIT, VAL_SPLIT):
+        assert detections_path(without, split).read_bytes() == detections_path(with_test, split).read_bytes()
+    assert json.loads(detections_path(with_test, TEST_SPLIT).read_text())["results"]
+    for table in ("scene", "sample", "sample_annotation", "instance", "ego_pose", "sample_data"):
+        old = json.loads((without / TINY.version / f"{table}.json").read_text())
+        new = json.loads((with_test / TINY.version / f"{table}.json").read_text())
+        assert new[:len(old)] == old and len(new) > len(old), table
+    old, new = np.load(without / "bev" / "world.npz"), np.load(with_test / "bev" / "world.npz")
+    for key in old.files:
+        if old[key].ndim:
+            assert np.array_equal(new[key][:len(old[key])], old[key]), key
+        else:
+            assert new[key] == old[key], key
+
+
 def test_ensure_dataset_generates_once_then_reuses(tmp_path, monkeypatch, capsys):
     monkeypatch.setenv("NEBP_DATA_CACHE", str(tmp_path / "cache"))
     root = default_data_root(TINY)
@@ -274,7 +297,7 @@ def test_bad_config_is_rejected_with_the_field_name():
 
 def test_default_config_has_the_documented_size():
     c = SyntheticConfig()
-    assert (c.num_train_scenes, c.num_val_scenes, c.num_frames) == (16, 4, 40)
+    assert (c.num_train_scenes, c.num_val_scenes, c.num_test_scenes, c.num_frames) == (16, 4, 8, 40)
     assert c.class_mix["car"] == max(c.class_mix.values())
 
 

@@ -15,8 +15,8 @@ from nebp_lightning.cli import make_datamodule, run_train, to_plain
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = [
-    "data.synthetic.num_train_scenes=2", "data.synthetic.num_val_scenes=1", "data.synthetic.scene_seconds=6",
-    "data.synthetic.objects_per_scene=12", "data.window_length=4", "tracker.params.num_particles=100",
+    "data.synthetic.num_train_scenes=2", "data.synthetic.num_val_scenes=1", "data.synthetic.num_test_scenes=1",
+    "data.synthetic.scene_seconds=6", "data.synthetic.objects_per_scene=12", "data.window_length=4", "tracker.params.num_particles=100",
     "trainer.max_epochs=1", "progress=false", "trainer.enable_progress_bar=false",
 ]
 
@@ -103,18 +103,29 @@ def test_train_checkpoint_eval_and_resume(cache, tmp_path):
         assert (out / name).is_file(), name
     tags = event_tags(out / "tensorboard")
     for tag in ("train/L_A1_epoch", "train/L_A2_epoch", "train/L_F1_epoch", "train/L_F2_epoch", "val/amota",
-                "val_amota/car", "fusion_weight/bp", "val/bev_tracks", "_hparams_/experiment", "hp/amota"):
+                "val_amota/car", "fusion_weight/bp", "val/bev_tracks", "_hparams_/experiment", "hp/amota",
+                "test/amota", "test/ids"):
         assert tag in tags, f"{tag} not logged to TensorBoard"
     summary = json.loads((out / "metrics_summary.json").read_text())
     assert 0.0 <= summary["amota"] <= 1.0
     last = out / "checkpoints" / "last.ckpt"
     assert last.is_file()
+    # The held-out report: the checkpoint selected on synth_val, tracked on synth_test.
+    for name in ("tracking_results.json", "metrics_summary.json", "tracking_stats.json"):
+        assert (out / "test" / name).is_file(), name
+    held_out = json.loads((out / "test" / "metrics_summary.json").read_text())
+    test_tokens = set(json.loads((out / "test" / "tracking_results.json").read_text())["results"])
+    assert not test_tokens & set(json.loads((out / "tracking_results.json").read_text())["results"])
+    (best,) = (out / "checkpoints").glob("epoch_*.ckpt")
 
+    # eval.py reports any split; on synth_test with the selected checkpoint it is train.py's held-out report.
     evaluated = tmp_path / "eval"
-    run_cli("eval.py", ["experiment=nebp_plus", f"ckpt_path={last}", *TINY[:4], "progress=false",
-                        f"hydra.run.dir={evaluated}"], cache)
+    run_cli("eval.py", ["experiment=nebp_plus", f"ckpt_path={best}", *TINY[:5], "data.split=synth_test",
+                        "progress=false", f"hydra.run.dir={evaluated}"], cache)
     for name in ("tracking_results.json", "metrics_summary.json", "tracking_stats.json"):
         assert (evaluated / name).is_file(), name
+    assert json.loads((evaluated / "metrics_summary.json").read_text())["amota"] == held_out["amota"]
+    assert set(json.loads((evaluated / "tracking_results.json").read_text())["results"]) == test_tokens
     stats = json.loads((evaluated / "tracking_stats.json").read_text())
     assert stats["frames"] == 12 and stats["frames_per_second"] > 0
 
@@ -124,6 +135,18 @@ def test_train_checkpoint_eval_and_resume(cache, tmp_path):
     state = torch.load(resumed / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=False)
     first = torch.load(last, map_location="cpu", weights_only=False)
     assert state["epoch"] == 1 and state["global_step"] == 2 * first["global_step"]
+
+
+@pytest.mark.parametrize("override,message", [
+    ("data.test_split=synth_val", "data.test_split='synth_val' is also data.split or data.train_split"),
+    ("data.synthetic.num_test_scenes=0", "data.test_split='synth_test' has no scenes"),
+    ("+oracle.affinity=true", "experiment=oracle .* has nothing to train"),
+])
+def test_a_held_out_split_that_is_not_held_out_fails_before_training(override, message, cache, tmp_path):
+    cfg = compose_train(["experiment=nebp_plus", override], tmp_path)
+    with pytest.raises(ValueError, match=message):
+        run_train(cfg, tmp_path)
+    assert not (tmp_path / "checkpoints").exists()
 
 
 def test_multirun_over_two_loss_weights(cache, tmp_path):

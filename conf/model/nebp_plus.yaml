@@ -26,6 +26,7 @@ loss:
   u: 0.5                    # weight of L_F2 (false alarms), u in [0, 1]
   affinity_weight: 1.0
   false_alarm_weight: 1.0
+detach_between_frames: false  # true: no gradient from a frame's losses into the earlier frames of its window
 init_bias:                  # start near plain BP: relu(f_rho) ~ 0, f_omega ~ 1
   affinity: -3.0
   false_alarm: 3.0

@@ -53,12 +53,15 @@ class NebpPlusModule(LightningModule):
     values estimated from the training split (they sit between defaults and overrides). loss: `u` (the
     weight of L_F2), `affinity_weight`, `false_alarm_weight`. optimizer / scheduler: factories
     (Hydra `_partial_` configs). bev_available: False for a data set without BEV maps.
+    detach_between_frames: cut the gradient path from one frame's losses into the earlier frames of the
+    window (through the existence probabilities carried by the tracker); default False, the paper's unroll.
     """
 
     def __init__(self, networks: Mapping[str, Any], tracker: Mapping[str, Any],
                  loss: Mapping[str, float] | None = None, class_params: Mapping[str, Mapping] | None = None,
                  optimizer: Callable | None = None, scheduler: Callable | None = None, bev_available: bool = True,
-                 init_bias: Mapping[str, float] | None = None, seed: int = 0, plot_every_n_epochs: int = 1) -> None:
+                 init_bias: Mapping[str, float] | None = None, seed: int = 0, plot_every_n_epochs: int = 1,
+                 detach_between_frames: bool = False) -> None:
         super().__init__()
         self.save_hyperparameters(ignore=["optimizer", "scheduler"])
         self.optimizer_factory, self.scheduler_factory = optimizer, scheduler
@@ -120,7 +123,9 @@ class NebpPlusModule(LightningModule):
         else:
             self.tracker.detach()
         sums: dict[str, list[torch.Tensor]] = {}
-        for frame in window.frames:
+        for k, frame in enumerate(window.frames):
+            if k and self.hparams.detach_between_frames:
+                self.tracker.detach()
             enhancer = frame_hooks(self.networks, self.bev, self.tracker, frame, self._prev_token, record=True)
             tracks = self.tracker.step(frame.detections, frame.timestamp, frame.ego_xy,
                                        enhancer.hooks(self.class_params))

@@ -1,0 +1,116 @@
+"""scripts/collect_results.py: rows grouped over seeds, mean and spread, the paired difference to BP, the split
+chosen by --split (numbers checked against values computed by hand)."""
+
+import importlib.util
+import json
+import math
+import sys
+from pathlib import Path
+
+import pytest
+import yaml
+
+SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "collect_results.py"
+TRACKER = {"backend": "gaussian", "params": {"detection_prob": 0.9}}
+
+
+def load_script():
+    spec = importlib.util.spec_from_file_location("collect_results", SCRIPT)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # dataclasses look their module up
+    spec.loader.exec_module(module)
+    return module
+
+
+def summary(amota, amotp=0.5, ids=1, recall=0.9):
+    return {"amota": amota, "amotp": amotp, "ids": ids, "recall": recall, "per_class": {}}
+
+
+def make_run(path, task, seed, overrides, val=None, test=None, split="synth_val", tracker=TRACKER):
+    """A run directory as train.py (val and test) or eval.py (val only: the metrics of data.split) writes it."""
+    (path / ".hydra").mkdir(parents=True)
+    config = {"task_name": task, "seed": seed, "tracker": tracker,
+              "data": {"split": split, "test_split": "synth_test"}}
+    (path / ".hydra" / "config.yaml").write_text(yaml.safe_dump(config))
+    (path / ".hydra" / "overrides.yaml").write_text(yaml.safe_dump(overrides))
+    if val is not None:
+        (path / "metrics_summary.json").write_text(json.dumps(summary(*val)))
+    if test is not None:
+        (path / "test").mkdir()
+        (path / "test" / "metrics_summary.json").write_text(json.dumps(summary(*test)))
+    return path
+
+
+@pytest.fixture()
+def runs(tmp_path):
+    made = []
+    for seed, (val, test) in enumerate([(0.905, 0.90), (0.904, 0.91), (0.897, 0.93)]):
+        made.append(make_run(tmp_path / f"nebp/{seed}", "nebp_plus", seed,
+                             ["experiment=nebp_plus", f"seed={seed}", f"hydra.run.dir=x{seed}"],
+                             val=(val, 0.48 + 0.01 * seed, seed, 0.9), test=(test, 0.47, 2 * seed, 0.92)))
+    for seed, test in enumerate([0.91, 0.92]):  # another setting: its own row
+        made.append(make_run(tmp_path / f"u/{seed}", "nebp_plus", seed,
+                             ["experiment=nebp_plus", "model.loss.u=0.1", f"seed={seed}"], val=(0.9,), test=(test,)))
+    # BP: one eval.py run on the test split (data.split=synth_test), one on the validation split
+    made.append(make_run(tmp_path / "bp_test", "bp", 0, ["experiment=bp", "data.split=synth_test"],
+                         val=(0.88,), split="synth_test"))
+    made.append(make_run(tmp_path / "bp_val", "bp", 0, ["experiment=bp"], val=(0.886,)))
+    return made
+
+
+def test_mean_standard_deviation_and_t_interval_by_hand():
+    collect = load_script()
+    mean, std = collect.mean_std([0.90, 0.91, 0.93])
+    assert mean == pytest.approx(0.9133333333)
+    # deviations -0.013333, -0.003333, 0.016667: sum of squares 0.00046667 / (3 - 1) -> sqrt = 0.0152753
+    assert std == pytest.approx(0.0152753, abs=1e-7)
+    # t(0.975, 2) = 4.302653: 4.302653 * 0.0152753 / sqrt(3) = 0.0379460
+    assert collect.t_half_width(std, 3) == pytest.approx(0.0379460, abs=1e-6)
+    single_mean, single_std = collect.mean_std([0.5])
+    assert single_mean == 0.5 and math.isnan(single_std) and math.isnan(collect.t_half_width(single_std, 1))
+
+
+def test_rows_group_seeds_and_pair_with_bp_on_the_test_split(runs):
+    collect = load_script()
+    loaded = [collect.load_run(r, "test") for r in runs]
+    assert loaded[-1] is None  # the BP run on the validation split has no test metrics
+    rows = {row.label: row for row in collect.table_rows([r for r in loaded if r is not None])}
+    assert set(rows) == {"bp", "nebp_plus", "nebp_plus model.loss.u=0.1"}
+    nebp = rows["nebp_plus"]
+    assert nebp.split == "synth_test" and nebp.seeds == [0, 1, 2]
+    assert nebp.amota[0] == pytest.approx(0.9133333333) and nebp.amota[1] == pytest.approx(0.0152753, abs=1e-7)
+    assert nebp.ids == pytest.approx(2.0)  # mean of 0, 2, 4
+    # the single BP run of the split pairs with every seed: differences 0.02, 0.03, 0.05
+    assert nebp.delta == pytest.approx([0.02, 0.03, 0.05])
+    mean, std = collect.mean_std(nebp.delta)
+    assert mean == pytest.approx(0.0333333333) and std == pytest.approx(0.0152753, abs=1e-7)
+    assert rows["nebp_plus model.loss.u=0.1"].delta == pytest.approx([0.03, 0.04])
+    assert rows["bp"].delta == []
+    table = collect.format_table(list(rows.values()))
+    assert "| nebp_plus | synth_test | 0,1,2 | 0.9133 +- 0.0153 | +0.0333 +- 0.0153 [-0.0046, +0.0713] (n=3) |" \
+        in table
+
+
+def test_validation_split_and_pairing_by_seed(tmp_path):
+    collect = load_script()
+    runs = [make_run(tmp_path / f"n{s}", "nebp_plus", s, ["experiment=nebp_plus", f"seed={s}"],
+                     val=(v,), test=(0.5,)) for s, v in enumerate([0.90, 0.92])]
+    # particle BP depends on the seed: one BP run per seed, each pairs with the same seed only
+    runs += [make_run(tmp_path / f"b{s}", "bp", s, ["experiment=bp", f"seed={s}"], val=(v,))
+             for s, v in enumerate([0.89, 0.88])]
+    # a BP run with another tracker configuration is no baseline for these rows
+    runs.append(make_run(tmp_path / "other", "bp", 0, ["experiment=bp", "tracker=particle"], val=(0.1,),
+                         tracker={"backend": "particle"}))
+    rows = {row.label: row for row in collect.table_rows([collect.load_run(r, "val") for r in runs])}
+    assert rows["nebp_plus"].split == "synth_val"
+    assert rows["nebp_plus"].delta == pytest.approx([0.01, 0.04])
+    assert rows["bp"].seeds == [0, 1] and rows["bp tracker=particle"].seeds == [0]
+
+
+def test_command_line_prints_the_table_and_names_runs_without_metrics(runs, capsys):
+    collect = load_script()
+    table = collect.main([str(r) for r in runs])
+    assert table.splitlines()[0].startswith("| row | split | seeds | AMOTA |")
+    assert "bp_val" in capsys.readouterr().err
+    with pytest.raises(SystemExit, match="no run directory"):
+        collect.main([str(runs[-1])])
