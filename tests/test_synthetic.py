@@ -345,7 +345,8 @@ def _unmatched_per_frame(root, config):
 
 def test_phantoms_are_persistent_false_detections(tmp_path):
     """Phantoms recur at the same place frame after frame; uniform clutter does not."""
-    base = dict(seed=3, num_train_scenes=2, num_val_scenes=0, scene_seconds=10.0, outlier_prob=0.0,
+    base = dict(seed=3, num_train_scenes=2, num_val_scenes=0, num_test_scenes=0,
+                scene_seconds=10.0, outlier_prob=0.0,
                 class_mix={c: (1.0 if c == "car" else 0.0) for c in SyntheticConfig().class_mix},
                 clutter_mean={c: 0.0 for c in SyntheticConfig().clutter_mean}, duplicate_prob=0.0,
                 class_confusion_prob=0.0)
@@ -372,7 +373,8 @@ def test_phantoms_are_persistent_false_detections(tmp_path):
 
 
 def test_outliers_give_the_position_error_a_heavy_tail(tmp_path):
-    cfg = SyntheticConfig(seed=5, num_train_scenes=2, num_val_scenes=0, scene_seconds=10.0, outlier_prob=0.3,
+    cfg = SyntheticConfig(seed=5, num_train_scenes=2, num_val_scenes=0, num_test_scenes=0,
+                          scene_seconds=10.0, outlier_prob=0.3,
                           outlier_std=2.0, phantoms_per_scene=0.0, duplicate_prob=0.0,
                           clutter_mean={c: 0.0 for c in SyntheticConfig().clutter_mean})
     root = generate(tmp_path / "outliers", cfg)
