@@ -139,7 +139,7 @@ def test_train_checkpoint_eval_and_resume(cache, tmp_path):
 
 @pytest.mark.parametrize("override,message", [
     ("data.test_split=synth_val", "data.test_split='synth_val' is also data.split or data.train_split"),
-    ("data.synthetic.num_test_scenes=0", "data.test_split='synth_test' has no scenes"),
+    ("data.synthetic.num_test_scenes=0", "data.test_split='synth_test': split 'synth_test': none of its 0 scenes"),
     ("+oracle.affinity=true", "experiment=oracle .* has nothing to train"),
 ])
 def test_a_held_out_split_that_is_not_held_out_fails_before_training(override, message, cache, tmp_path):

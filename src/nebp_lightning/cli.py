@@ -191,10 +191,11 @@ def held_out_source(datamodule):
         raise ValueError(f"data.test_split={datamodule.test_split!r} is also data.split or data.train_split: a "
                          f"held-out report needs a split that neither training nor checkpoint selection sees "
                          f"(or data.test_split=null for none)")
-    source = datamodule.test_source
-    if not source.scene_tokens:
-        raise ValueError(f"data.test_split={datamodule.test_split!r} has no scenes (on the embedded data: "
-                         f"data.synthetic.num_test_scenes); give a split with scenes or data.test_split=null")
+    try:
+        source = datamodule.test_source
+    except ValueError as err:  # e.g. a split without scenes (on the embedded data: num_test_scenes=0)
+        raise ValueError(f"data.test_split={datamodule.test_split!r}: {err} (or data.test_split=null for no "
+                         f"held-out report)") from err
     if not source.has_annotations:
         raise ValueError(f"data.test_split={datamodule.test_split!r} has no annotations: no metrics to report")
     return source
