@@ -134,7 +134,9 @@ def test_train_checkpoint_eval_and_resume(cache, tmp_path):
                          f"hydra.run.dir={resumed}"], cache)
     state = torch.load(resumed / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=False)
     first = torch.load(last, map_location="cpu", weights_only=False)
+    # last.ckpt holds the last epoch whether or not it improved on the best
     assert state["epoch"] == 1 and state["global_step"] == 2 * first["global_step"]
+    assert len(list((resumed / "checkpoints").glob("*.ckpt"))) == 2  # the best and the last
 
 
 @pytest.mark.parametrize("override,message", [

@@ -4,9 +4,16 @@ model_checkpoint:
   filename: "epoch_{epoch:03d}"
   monitor: val/amota        # the best checkpoint is kept on validation AMOTA
   mode: max
-  save_last: true
+  save_last: false          # last.ckpt comes from last_checkpoint below
   save_top_k: 1
   auto_insert_metric_name: false
+last_checkpoint:            # the weights after every epoch (resume, held-out checks of later epochs): lightning
+  _target_: lightning.pytorch.callbacks.ModelCheckpoint   # 2.6's save_last writes only when a new best is kept
+  dirpath: ${paths.output_dir}/checkpoints
+  filename: last
+  monitor: null
+  save_top_k: 1
+  enable_version_counter: false
 learning_rate_monitor:
   _target_: lightning.pytorch.callbacks.LearningRateMonitor
   logging_interval: epoch
