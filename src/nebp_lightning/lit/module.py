@@ -22,7 +22,7 @@ from nebp_lightning.bp.tracker import MultiClassTracker
 from nebp_lightning.data.bev import BevSource, NoBev
 from nebp_lightning.data.classes import TRACKING_CLASSES
 from nebp_lightning.data.datamodule import SceneWindow
-from nebp_lightning.data.labels import IdentityLabeler, association_targets, false_alarm_targets
+from nebp_lightning.data.labels import SceneLabels, association_targets, false_alarm_targets
 from nebp_lightning.eval.devkit import evaluate_tracking
 from nebp_lightning.eval.submission import TrackingSubmission
 from nebp_lightning.lit.enhancer import frame_hooks, make_bev_source
@@ -56,13 +56,16 @@ class NebpPlusModule(LightningModule):
     with the fast devkit-exact evaluator (config eval.fast) instead of the devkit's TrackingEval.
     input_stage: the per-class input-stage settings the detections were filtered with (kept in the
     checkpoint, so that `eval.py ckpt_path=...` filters the same way).
+    detach_between_frames: cut the gradient path from one frame's losses into the earlier frames of the
+    window (through the existence probabilities carried by the tracker); default False, the paper's unroll.
     """
 
     def __init__(self, networks: Mapping[str, Any], tracker: Mapping[str, Any],
                  loss: Mapping[str, float] | None = None, class_params: Mapping[str, Mapping] | None = None,
                  optimizer: Callable | None = None, scheduler: Callable | None = None, bev_available: bool = True,
                  init_bias: Mapping[str, float] | None = None, seed: int = 0, plot_every_n_epochs: int = 1,
-                 fast_eval: bool = False, input_stage: Mapping[str, Mapping] | None = None) -> None:
+                 fast_eval: bool = False, input_stage: Mapping[str, Mapping] | None = None,
+                 detach_between_frames: bool = False) -> None:
         super().__init__()
         self.save_hyperparameters(ignore=["optimizer", "scheduler"])
         self.optimizer_factory, self.scheduler_factory = optimizer, scheduler
@@ -92,20 +95,8 @@ class NebpPlusModule(LightningModule):
     def _reset_scene(self, scene_token: str | None) -> None:
         self._scene = scene_token
         self._prev_token: str | None = None
-        self._labelers = {name: IdentityLabeler() for name in self.class_params}
-        self._po_instance: dict[str, dict[int, int]] = {name: {} for name in self.class_params}
+        self._labels = SceneLabels(self.class_params)  # PO identities (bp-mot.md, labels)
         self.tracker.reset()
-
-    def _label_pos(self, frame, tracks_by_class) -> None:
-        """PO identities after this frame's update (bp-mot.md, labels): they label the next frame's pairs."""
-        for name, tracks in tracks_by_class.items():
-            boxes = [b for b in frame.ground_truth if b.tracking_name == name]
-            instances = torch.tensor([b.instance for b in boxes], dtype=torch.long)
-            gt_xy = torch.tensor([b.xy for b in boxes], dtype=torch.float64).reshape(-1, 2)
-            gt_size = torch.tensor([b.size for b in boxes], dtype=torch.float64).reshape(-1, 3)
-            po_instance = self._labelers[name].update(tracks.ids, tracks.state[:, :2].detach(), instances, gt_xy,
-                                                      gt_size)
-            self._po_instance[name] = dict(zip(tracks.ids.tolist(), po_instance.tolist()))
 
     def setup(self, stage: str) -> None:
         datamodule = getattr(self.trainer, "datamodule", None)
@@ -137,17 +128,17 @@ class NebpPlusModule(LightningModule):
         else:
             self.tracker.detach()
         sums: dict[str, list[torch.Tensor]] = {}
-        for frame in window.frames:
+        for k, frame in enumerate(window.frames):
+            if k and self.hparams.detach_between_frames:
+                self.tracker.detach()
             enhancer = frame_hooks(self.networks, self.bev, self.tracker, frame, self._prev_token, record=True)
             tracks = self.tracker.step(frame.detections, frame.timestamp, frame.ego_xy,
                                        enhancer.hooks(self.class_params))
             for record in enhancer.records:
-                ids = record.context.legacy.ids.tolist()
-                known = self._po_instance[record.class_name]
-                po_instance = torch.tensor([known.get(i, -1) for i in ids], dtype=torch.long)
+                po_instance = self._labels.po_instance(record.class_name, record.context.legacy.ids.tolist())
                 for key, value in self._losses(record, po_instance).items():
                     sums.setdefault(key, []).append(value)
-            self._label_pos(frame, tracks)
+            self._labels.update(frame, tracks)
             self._prev_token = frame.sample_token
         means = {key: torch.stack(values).mean() for key, values in sums.items()}
         # A zero-valued term on every parameter keeps the graph (and DDP's reducer) whole on empty windows.
