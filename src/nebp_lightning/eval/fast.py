@@ -788,6 +788,8 @@ def evaluate_fast(result_path: str | os.PathLike, dataroot: str | os.PathLike, v
         from nuscenes import NuScenes
 
         nusc = NuScenes(version=version, dataroot=str(dataroot), verbose=verbose)
+    elif nusc.version != version or Path(nusc.dataroot).resolve() != dataroot.resolve():
+        raise ValueError(f"evaluate_fast: nusc holds {Path(nusc.dataroot) / nusc.version}, not {dataroot / version}")
     start = time.time()
     cfg = _config()
     scenes, meta = load_scenes(nusc, dataroot, version, split, result_path, cfg)
