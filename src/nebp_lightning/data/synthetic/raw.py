@@ -15,9 +15,9 @@ sample, until it holds `boxes_per_sample` boxes:
 so that the tail's scores are mostly below 0.15 (Beta(1.2, 10) exceeds 0.15 with probability 0.17, Beta(1, 14)
 with 0.10). When the candidates exceed the budget, the highest-scored ones are kept (a detector's top-k).
 
-`ensure_raw_detections(root, split)` writes `<root>/detections/<split file stem>_raw.json` next to the clean
-file on first use (atomically) from the clean file and the ego poses; it is a pure function of both and of
-the seed.
+`ensure_raw_detections(root, clean, version, seed, roi_half_width)` writes `<clean stem>_raw.json` next to the
+clean file on first use (atomically) from the clean file and the ego poses; it is a pure function of both and
+of the seed.
 """
 
 from __future__ import annotations
