@@ -35,17 +35,6 @@ def write_json(path: Path, content: Mapping) -> Path:
     return path
 
 
-STAGE_FIELDS = ("score_threshold", "nms_radius", "cross_nms_radius", "max_boxes")
-
-
-def input_stage_of(stage_cfg: Mapping | None, values: Mapping | None) -> InputStage | None:
-    """The input stage of an `input_stage` config over per-class `values` (estimated, from a params file or
-    a checkpoint); None when the config switches it off."""
-    if not stage_cfg or not stage_cfg.get("enabled", True):
-        return None
-    return InputStage.from_mapping(values, {k: stage_cfg.get(k) for k in STAGE_FIELDS}, stage_cfg.get("classes"))
-
-
 def estimate_or_load_params(tracker_cfg: Mapping, stage_cfg: Mapping | None, train_source: Callable[[], Any],
                             out_dir: Path) -> tuple[dict[str, dict[str, Any]], InputStage | None]:
     """(per-class BP parameter values, input stage): from tracker.params_file, or estimated from the training
@@ -68,7 +57,7 @@ def estimate_or_load_params(tracker_cfg: Mapping, stage_cfg: Mapping | None, tra
                 stage_values = estimate_input_stage(frames, float(stage_cfg.get("true_detection_cost", 50.0)),
                                                     bool(stage_cfg.get("cross_class", True))).as_dict()
             estimated = True
-    stage = input_stage_of(stage_cfg, stage_values)
+    stage = InputStage.from_config(stage_cfg, stage_values)
     if params is None and tracker_cfg.get("estimate", True):
         source = source or train_source()
         if source is not None:
@@ -157,7 +146,7 @@ def run_eval(cfg: DictConfig, out_dir: Path) -> dict[str, Any]:
         module = load_module(cfg.ckpt_path, paths.bev, paths.dataroot)
         tracker = module.make_tracker()
         enhance_for = module.enhancer_factory(tracker)
-        stage = input_stage_of(stage_cfg, module.hparams.get("input_stage"))
+        stage = InputStage.from_config(stage_cfg, module.hparams.get("input_stage"))
     elif cfg.get("model") is not None:
         raise ValueError("eval.py with a trained model (experiment=nebp_plus or an ablation) needs "
                          "ckpt_path=CKPT, a checkpoint written by train.py")

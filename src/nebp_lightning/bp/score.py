@@ -47,8 +47,12 @@ def score_log_ratio(score: torch.Tensor, table: Sequence[float] | torch.Tensor) 
     if len(table) == 0:
         return torch.zeros_like(score)
     table = torch.as_tensor(table, dtype=score.dtype, device=score.device)
-    index = (score * len(table)).floor().long().clamp_(0, len(table) - 1)
-    return table[index]
+    return table[_bin_index(score, len(table))]
+
+
+def _bin_index(score: torch.Tensor, bins: int) -> torch.Tensor:
+    """The bin of each score among `bins` equal bins of [0, 1] (1.0 in the last one)."""
+    return (score * bins).floor().long().clamp_(0, bins - 1)
 
 
 def apply_score_likelihood(beta: torch.Tensor, xi: torch.Tensor, log_g: torch.Tensor
@@ -78,7 +82,5 @@ def log_ratio_rows(tables: Sequence[Sequence[float]], dtype: torch.dtype) -> tor
 
 def batched_score_log_ratio(score: torch.Tensor, zcls: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
     """log g_j [J] of stacked measurements of several classes (class index zcls [J], rows [C, K])."""
-    bins = rows.shape[1]
-    index = (score * bins).floor().long().clamp_(0, bins - 1)
-    return rows.to(score.device)[zcls, index]
+    return rows.to(score.device)[zcls, _bin_index(score, rows.shape[1])]
 

@@ -36,7 +36,7 @@ import torch
 
 from nebp_lightning.data.classes import TRACKING_CLASSES
 from nebp_lightning.data.frames import ClassDetections, Frame
-from nebp_lightning.data.labels import annotation_gate, match_detections
+from nebp_lightning.data.labels import annotation_gate, label_detections
 
 log = logging.getLogger(__name__)
 
@@ -134,6 +134,15 @@ class InputStage:
             out[name] = selected
         return out
 
+    @classmethod
+    def from_config(cls, stage_cfg: Mapping | None, values: Mapping | None) -> "InputStage | None":
+        """The stage of an `input_stage` config over per-class `values` (estimated, from a params file or a
+        checkpoint): its non-null fields for every class, then `classes`; None when the config switches it off."""
+        if not stage_cfg or not stage_cfg.get("enabled", True):
+            return None
+        overrides = {f.name: stage_cfg.get(f.name) for f in fields(ClassInputStage)}
+        return cls.from_mapping(values, overrides, stage_cfg.get("classes"))
+
     def as_dict(self) -> dict[str, dict[str, float]]:
         return {name: asdict(s) for name, s in self.classes.items()}
 
@@ -196,10 +205,7 @@ class _ClassFrame:
 
 def _labelled(dets: ClassDetections, frame: Frame, name: str) -> np.ndarray:
     """[J] bool: matched to an annotation of the class by the loader's gated Hungarian matching."""
-    boxes = [b for b in frame.ground_truth if b.tracking_name == name]
-    gt_xy = torch.tensor([b.xy for b in boxes], dtype=torch.float64).reshape(-1, 2)
-    gt_size = torch.tensor([b.size for b in boxes], dtype=torch.float64).reshape(-1, 3)
-    return (match_detections(dets.z[:, :2], gt_xy, gt_size) >= 0).numpy()
+    return label_detections(dets, frame.ground_truth, name).is_true.numpy()
 
 
 def _best_threshold(scores: np.ndarray, is_true: np.ndarray, cost: float) -> float:

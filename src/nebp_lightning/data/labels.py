@@ -14,6 +14,8 @@ import numpy as np
 import torch
 from scipy.optimize import linear_sum_assignment
 
+from nebp_lightning.data.frames import ClassDetections
+
 GATE_MIN = 0.6
 GATE_MAX = 2.0
 _INFEASIBLE = 1e9
@@ -156,3 +158,18 @@ def false_alarm_targets(meas_instance, dtype: torch.dtype | None = None) -> torc
     """[J] target f_gt_omega: 1 for a true detection (matched to an annotation), 0 for a false alarm."""
     meas = torch.as_tensor(meas_instance, dtype=torch.long).reshape(-1)
     return (meas >= 0).to(dtype or torch.get_default_dtype())
+
+
+def label_detections(dets: ClassDetections, ground_truth: list, name: str) -> ClassDetections:
+    """A copy of `dets` (ClassDetections) with is_true and gt_instance from gated Hungarian matching to the class's annotations."""
+    boxes = [b for b in ground_truth if b.tracking_name == name]
+    if len(dets) and boxes:
+        gt_xy = np.array([b.xy for b in boxes], dtype=np.float64)
+        gt_size = np.array([b.size for b in boxes], dtype=np.float64)
+        index = match_detections(dets.z[:, :2], gt_xy, gt_size)
+        instances = torch.tensor([b.instance for b in boxes], dtype=torch.long)
+        gt_instance = torch.where(index >= 0, instances[index.clamp(min=0)], index)
+    else:  # nothing to match: every detection is a false alarm
+        gt_instance = torch.full((len(dets),), -1, dtype=torch.long)
+    return ClassDetections(z=dets.z, size=dets.size, height=dets.height, yaw=dets.yaw, score=dets.score,
+                           is_true=gt_instance >= 0, gt_instance=gt_instance)

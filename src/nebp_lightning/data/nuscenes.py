@@ -12,13 +12,12 @@ import logging
 from pathlib import Path
 
 import numpy as np
-import torch
 
 from nebp_lightning.data.classes import TRACKING_CLASSES, tracking_class_of_category
 from nebp_lightning.data.detections import load_detections, yaw_of_quaternion
 from nebp_lightning.data.frames import ClassDetections, Frame, GroundTruthBox
 from nebp_lightning.data.input_stage import InputStage
-from nebp_lightning.data.labels import match_detections
+from nebp_lightning.data.labels import label_detections  # noqa: F401 (the loader's labels; tests import it here)
 from nebp_lightning.progress import stage
 
 log = logging.getLogger(__name__)
@@ -242,18 +241,3 @@ class NuScenesSource:
                                 ego_xy=ego_xy, detections=detections,
                                 ground_truth=self._ground_truth(sample, instance_index)))
         return frames
-
-
-def label_detections(dets: ClassDetections, ground_truth: list[GroundTruthBox], name: str) -> ClassDetections:
-    """A copy of `dets` with is_true and gt_instance from gated Hungarian matching to the class's annotations."""
-    boxes = [b for b in ground_truth if b.tracking_name == name]
-    if len(dets) and boxes:
-        gt_xy = np.array([b.xy for b in boxes], dtype=np.float64)
-        gt_size = np.array([b.size for b in boxes], dtype=np.float64)
-        index = match_detections(dets.z[:, :2], gt_xy, gt_size)
-        instances = torch.tensor([b.instance for b in boxes], dtype=torch.long)
-        gt_instance = torch.where(index >= 0, instances[index.clamp(min=0)], index)
-    else:  # nothing to match: every detection is a false alarm
-        gt_instance = torch.full((len(dets),), -1, dtype=torch.long)
-    return ClassDetections(z=dets.z, size=dets.size, height=dets.height, yaw=dets.yaw, score=dets.score,
-                           is_true=gt_instance >= 0, gt_instance=gt_instance)
