@@ -7,6 +7,7 @@ defaults:
   - paths: default
   - hydra: default
   - experiment: null
+  - hparams_search: null   # bp_optuna: tune BP's parameters and output policy (eval.py -m ...)
 
 task_name: eval
 seed: 0
@@ -17,3 +18,4 @@ torch_threads: 1   # torch intra-op threads; small tensor programs run fastest s
 verbose_devkit: false
 eval:
   fast: false        # true: the fast devkit-exact evaluator (eval/fast.py) instead of the devkit's TrackingEval
+  reuse_inputs: false  # true: runs in one process with the same data and input stage share the estimate and frames

@@ -69,7 +69,7 @@ def run_size(num_scenes: int, raw: bool, evaluator: str, out_dir: str) -> dict:
     scenes = timed("frame building", lambda: [(t, source.frames(t)) for t in source.scene_tokens])
     tracker = make_tracker(tracker_cfg, build_class_params(tracker_cfg["params"], None, estimated), 0)
     submission = TrackingSubmission(source.sample_tokens())
-    stats = timed("tracking", lambda: track_scenes(scenes, tracker, submission, 0.01, progress=False))
+    stats = timed("tracking", lambda: track_scenes(scenes, tracker, submission, progress=False))
     result = timed("write submission", lambda: submission.write(out / "tracking_results.json"))
     metrics = {}
     if evaluator != "none":

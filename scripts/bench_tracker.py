@@ -47,7 +47,6 @@ from nebp_lightning.eval.submission import TrackingSubmission
 from nebp_lightning.tracking import TrackingStats, build_class_params, current_peak_rss_mb, track_scenes
 
 CONF = Path(__file__).resolve().parents[1] / "conf"
-SUBMIT_THRESHOLD = 0.01
 
 
 def tracker_defaults(roi_half_width: float) -> dict:
@@ -96,7 +95,7 @@ def track_once(config: dict, scenes: list, params: dict, submission: TrackingSub
         per_class = {name: p.replace(num_particles=config["particles"]) for name, p in params.items()}
         tracker = make_tracker({"backend": config["backend"], "motion_model": "constant_acceleration"}, per_class,
                                seed=config.get("seed", 0))
-        return track_scenes(scenes, tracker, submission, SUBMIT_THRESHOLD, progress=False)
+        return track_scenes(scenes, tracker, submission, progress=False)
     if kind == "greedy":
         from nebp_lightning.baselines.greedy import GreedyTracker
 

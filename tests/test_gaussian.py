@@ -163,6 +163,7 @@ def test_batched_multi_class_step_equals_stepping_every_class_on_its_own():
         b = single.step(dets, k * DT, (0.0, 0.0), enhance=identity)
         for name in params:
             assert torch.equal(a[name].ids, b[name].ids), (k, name)
+            assert torch.equal(a[name].misses, b[name].misses), (k, name)
             torch.testing.assert_close(a[name].state, b[name].state, rtol=1e-7, atol=1e-7)
             torch.testing.assert_close(a[name].existence, b[name].existence, rtol=1e-6, atol=1e-9)
     assert len(a["car"]) > 3 and len(a["pedestrian"]) > 3 and len(a["bus"]) == 0
@@ -184,6 +185,7 @@ def test_switching_between_batched_and_per_class_steps_keeps_the_state():
         b = single.step(dets, k * DT, (0.0, 0.0), enhance=identity)
         for name in params:
             assert torch.equal(a[name].ids, b[name].ids), (k, name)
+            assert torch.equal(a[name].misses, b[name].misses), (k, name)
             torch.testing.assert_close(a[name].state, b[name].state, rtol=1e-7, atol=1e-7)
             torch.testing.assert_close(a[name].existence, b[name].existence, rtol=1e-6, atol=1e-9)
     assert len(a["car"]) > 3 and mixed.trackers["pedestrian"].next_id == single.trackers["pedestrian"].next_id

@@ -1,4 +1,4 @@
-"""The tracking submission: score combination, box validation, 500-box cap, atomic write, round trip."""
+"""The tracking submission: box validation, 500-box cap, atomic write, round trip."""
 
 import json
 import math
@@ -13,7 +13,6 @@ from nebp_lightning.eval import (
     TrackBox,
     TrackingSubmission,
     load_submission,
-    tracking_score,
     yaw_to_quaternion,
 )
 
@@ -38,18 +37,6 @@ def test_yaw_to_quaternion_rotates_about_z():
     assert 2 * (x * y + w * z) == pytest.approx(math.sin(1.2))
     assert 1 - 2 * (y * y + z * z) == pytest.approx(math.cos(1.2))
     assert w * w + x * x + y * y + z * z == pytest.approx(1.0)
-
-
-def test_tracking_score_ranks_tracks_as_score_plus_existence_and_stays_a_probability():
-    pairs = [(0.9, 0.2), (0.3, 0.95), (0.6, 0.6), (0.0, 1.0), (1.0, 1.0)]
-    scores = [tracking_score(r, s) for r, s in pairs]
-    assert all(0.0 <= value <= 1.0 for value in scores)
-    assert sorted(range(5), key=lambda k: scores[k]) == sorted(range(5), key=lambda k: sum(pairs[k]))
-    assert tracking_score(1.0, 1.0) == 1.0
-    with pytest.raises(ValueError, match="existence"):
-        tracking_score(1.2, 0.5)
-    with pytest.raises(ValueError, match="detection_score"):
-        tracking_score(0.5, float("nan"))
 
 
 def test_round_trip_keeps_every_sample_and_box(tmp_path):

@@ -1,10 +1,13 @@
 # The Gaussian-belief BP tracker (bp/gaussian.py): closed-form messages for the linear-Gaussian models, one
 # mean and covariance per PO (num_particles is ignored). `params` holds ClassParams defaults for every class;
 # `classes.<name>` overrides them per class; parameters estimated from data.train_split sit in between.
+defaults:
+  - output_policy: default   # which POs are submitted, with which tracking score
+  - _self_
+
 backend: gaussian
 motion_model: constant_acceleration   # or constant_velocity
-submit_threshold: 0.01                # POs with existence >= this are submitted (scored by existence and detection)
-params_file: null                     # a per-class parameter file (YAML/JSON) written by the estimator
+params_file: null                     # a parameter file (YAML/JSON): OUT/class_params.yaml (estimator), SWEEP/best_params.yaml (sweep)
 estimate: true                        # estimate per-class parameters from data.train_split when it is given
 score_likelihood: false               # not in the paper: the detection score in the measurement model (bp/score.py)
 params:
@@ -27,3 +30,5 @@ params:
   roi_half_width: ${data.roi_half_width}
   rejuvenation_ess: 0.1                # particle backend: redraw POs whose ESS after an update is below 0.1 P from their moment-matched Gaussian (0: off)
 classes: {}
+scale: {}                             # field -> factor on every class's value (after estimates and `classes`);
+                                      # for survival_prob and detection_prob the factor scales 1 - p

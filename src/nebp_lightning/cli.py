@@ -14,12 +14,14 @@ from nebp_lightning.bp.tracker import MultiClassTracker
 from nebp_lightning.data.input_stage import INPUT_STAGE_KEY, InputStage, estimate_input_stage
 from nebp_lightning.data.resolve import DataPaths, resolve_data
 from nebp_lightning.eval.devkit import evaluate_tracking
+from nebp_lightning.eval.output_policy import OUTPUT_POLICY_KEY, OutputPolicy
 from nebp_lightning.eval.submission import TrackingSubmission
 from nebp_lightning.progress import bar as progress_bar
 from nebp_lightning.progress import stage as progress_stage
 from nebp_lightning.tracking import TrackingStats, build_class_params, make_tracker, track_scenes
 
 log = logging.getLogger(__name__)
+TUNING_KEY = "tuning"  # the section of a sweep's best_params.yaml naming the split it was tuned on
 
 
 def to_plain(node: Any) -> Any:
@@ -47,6 +49,8 @@ def estimate_or_load_params(tracker_cfg: Mapping, stage_cfg: Mapping | None, tra
     stage_cfg = stage_cfg or {"enabled": False}
     params = load_class_params(tracker_cfg["params_file"]) if tracker_cfg.get("params_file") else None
     stage_values = params.pop(INPUT_STAGE_KEY, None) if params is not None else None
+    for section in (OUTPUT_POLICY_KEY, TUNING_KEY):  # read by `output_policy` and `warn_if_tuned_on`
+        (params or {}).pop(section, None)
     estimated = False
     source = None
     if stage_cfg.get("enabled", True) and stage_values is None and stage_cfg.get("estimate", True):
@@ -87,6 +91,58 @@ def estimated_params(paths: DataPaths, tracker_cfg: Mapping, out_dir: Path, stag
     return estimate_or_load_params(tracker_cfg, stage_cfg, train_source, out_dir)
 
 
+def output_policy(tracker_cfg: Mapping) -> OutputPolicy:
+    """The output policy of a tracker config: the non-null fields of tracker.output_policy over the
+    `output_policy` section of tracker.params_file (when it has one) over the defaults."""
+    path = tracker_cfg.get("params_file")
+    values = load_class_params(path).get(OUTPUT_POLICY_KEY) if path else None
+    return OutputPolicy.from_config(tracker_cfg.get("output_policy"), values)
+
+
+def warn_if_tuned_on(tracker_cfg: Mapping, paths: DataPaths) -> None:
+    """Warn when the split being evaluated is the one tracker.params_file was tuned on (its AMOTA is then a
+    tuning figure, not a result to report)."""
+    path = tracker_cfg.get("params_file")
+    tuning = load_class_params(path).get(TUNING_KEY) if path else None
+    if tuning and tuning.get("split") == paths.split and tuning.get("dataroot") == str(paths.dataroot):
+        message = (f"data.split={paths.split!r} is the split {path} was tuned on: its AMOTA is optimistic; "
+                   f"report a held-out split")
+        log.warning(message)
+        print(f"warning: {message}")
+
+
+def save_tracker_params(path: Path, params: Mapping, estimated: Mapping, stage: InputStage | None,
+                        policy: OutputPolicy, tuning: Mapping | None = None) -> Path:
+    """Write what `tracker.params_file=path` needs to track exactly as this run did (with the same backend):
+    every class's effective parameters (the estimated score densities kept), the input stage, the output
+    policy and, for a sweep's best trial, the `tuning` section."""
+    from dataclasses import asdict
+
+    from nebp_lightning.data.estimate import save_class_params
+
+    content = {name: {**dict(estimated.get(name) or {}),
+                      **{k: v for k, v in asdict(p).items() if k not in ("score_log_ratio", "roi_half_width")}}
+               for name, p in params.items()}
+    if stage is not None:
+        content[INPUT_STAGE_KEY] = stage.as_dict()
+    content[OUTPUT_POLICY_KEY] = policy.as_dict()
+    if tuning:
+        content[TUNING_KEY] = dict(tuning)
+    return save_class_params(content, path, header="BP tracker parameters, input stage and output policy of a run "
+                                                   "(tracker.params_file reads them)")
+
+
+_REUSED: dict[str, tuple] = {}  # eval.reuse_inputs: (estimated, stage, source) per data and input-stage config
+
+
+def reused_inputs(key: Any, make: Callable[[], tuple]) -> tuple:
+    """make() once per process for each key (JSON of the configs it depends on)."""
+    text = json.dumps(key, sort_keys=True, default=str)
+    if text not in _REUSED:
+        _REUSED[text] = make()
+    return _REUSED[text]
+
+
 def open_split(paths: DataPaths, input_stage: InputStage | None = None, progress: bool = True):
     from nebp_lightning.data.nuscenes import NuScenesSource
 
@@ -95,15 +151,17 @@ def open_split(paths: DataPaths, input_stage: InputStage | None = None, progress
 
 
 def track_and_evaluate(cfg: DictConfig, out_dir: Path, tracker: MultiClassTracker, source, enhance_for=None,
-                       progress: bool = True) -> tuple[dict[str, Any], dict[str, float]]:
-    """Track every scene of the split, write the submission and stats, evaluate (the devkit, or the fast
-    evaluator with eval.fast=true). Returns (metrics, stats)."""
+                       progress: bool = True, policy: OutputPolicy | None = None
+                       ) -> tuple[dict[str, Any], dict[str, float]]:
+    """Track every scene of the split, write the submission of `policy` (default: tracker.output_policy)
+    and stats, evaluate (the devkit, or the fast evaluator with eval.fast=true). Returns (metrics, stats)."""
     submission = TrackingSubmission(source.sample_tokens())
     scenes = [(token, source.frames(token)) for token in
               progress_bar(source.scene_tokens, "building frames (ROI, input stage, labels)", unit="scene",
                            enabled=progress)]
-    stats: TrackingStats = track_scenes(scenes, tracker, submission, float(cfg.tracker.submit_threshold),
-                                        enhance_for=enhance_for, progress=progress)
+    policy = policy or OutputPolicy.from_config(to_plain(cfg.tracker).get("output_policy"))
+    stats: TrackingStats = track_scenes(scenes, tracker, submission, policy, enhance_for=enhance_for,
+                                        progress=progress)
     result_path = submission.write(out_dir / "tracking_results.json")
     write_json(out_dir / "tracking_stats.json", stats.as_dict())
     metrics = evaluate_tracking(result_path, source.dataroot, source.version, source.split, out_dir,
@@ -134,7 +192,8 @@ def run_eval(cfg: DictConfig, out_dir: Path) -> dict[str, Any]:
     the three files, print the metrics."""
     apply_threads(cfg)
     paths = resolve_data(to_plain(cfg.data))
-    enhance_for = None
+    enhance_for, policy, source = None, None, None
+    progress = bool(cfg.get("progress", True))
     stage_cfg = to_plain(cfg.get("input_stage"))
     oracle = to_plain(cfg.get("oracle"))
     if oracle and (cfg.get("ckpt_path") or cfg.get("model") is not None):
@@ -145,26 +204,38 @@ def run_eval(cfg: DictConfig, out_dir: Path) -> dict[str, Any]:
 
         module = load_module(cfg.ckpt_path, paths.bev, paths.dataroot)
         tracker = module.make_tracker()
-        enhance_for = module.enhancer_factory(tracker)
+        enhance_for, policy = module.enhancer_factory(tracker), module.output_policy
         stage = InputStage.from_config(stage_cfg, module.hparams.get("input_stage"))
     elif cfg.get("model") is not None:
         raise ValueError("eval.py with a trained model (experiment=nebp_plus or an ablation) needs "
                          "ckpt_path=CKPT, a checkpoint written by train.py")
     else:
         tracker_cfg = to_plain(cfg.tracker)
-        estimated, stage = estimated_params(paths, tracker_cfg, out_dir, stage_cfg, bool(cfg.get("progress", True)))
-        tracker = make_tracker(tracker_cfg, build_class_params(tracker_cfg["params"], tracker_cfg.get("classes"),
-                                                               estimated, score_likelihood=bool(
-                                                                   tracker_cfg.get("score_likelihood", False))),
-                               int(cfg.seed))
+
+        def inputs():
+            estimated, stage = estimated_params(paths, tracker_cfg, out_dir, stage_cfg, progress)
+            return estimated, stage, open_split(paths, stage, progress)
+
+        if OmegaConf.select(cfg, "eval.reuse_inputs", default=False):
+            key = [to_plain(cfg.data), stage_cfg, tracker_cfg.get("params_file"), tracker_cfg.get("estimate", True)]
+            estimated, stage, source = reused_inputs(key, inputs)
+        else:
+            estimated, stage, source = inputs()
+        params = build_class_params(tracker_cfg["params"], tracker_cfg.get("classes"), estimated,
+                                    score_likelihood=bool(tracker_cfg.get("score_likelihood", False)),
+                                    scale=tracker_cfg.get("scale"))
+        policy = output_policy(tracker_cfg)
+        save_tracker_params(out_dir / "tracker_params.yaml", params, estimated, stage, policy)
+        warn_if_tuned_on(tracker_cfg, paths)
+        tracker = make_tracker(tracker_cfg, params, int(cfg.seed))
         if oracle:
             from nebp_lightning.oracle import OracleEnhancer
 
             enhance_for = OracleEnhancer(tracker, **oracle)
-    source = open_split(paths, stage, bool(cfg.get("progress", True)))
+    source = source or open_split(paths, stage, progress)
     if oracle and not source.has_annotations:
         raise ValueError(f"experiment=oracle needs the annotations of data.split={paths.split!r}: it has none")
-    metrics, stats = track_and_evaluate(cfg, out_dir, tracker, source, enhance_for, bool(cfg.get("progress", True)))
+    metrics, stats = track_and_evaluate(cfg, out_dir, tracker, source, enhance_for, progress, policy)
     print(format_metrics(metrics))
     print(f"tracking: {stats['frames']} frames in {stats['tracking_seconds']:.1f} s "
           f"({stats['frames_per_second']:.1f} frames/s), peak RSS {stats['peak_rss_mb']:.0f} MB")
@@ -241,7 +312,7 @@ def report_held_out(cfg: DictConfig, module, source, out_dir: Path, loggers, ste
     module.eval()
     tracker = module.make_tracker()
     metrics, _ = track_and_evaluate(cfg, out_dir, tracker, source, module.enhancer_factory(tracker),
-                                    bool(cfg.get("progress", True)))
+                                    bool(cfg.get("progress", True)), module.output_policy)
     values = {f"test/{key}": float(metrics[key]) for key in METRIC_KEYS}
     values.update({f"test_{key}/{name}": float(per[key]) for name, per in metrics.get("per_class", {}).items()
                    for key in ("amota", "amotp", "ids", "recall") if math.isfinite(float(per[key]))})
@@ -268,6 +339,7 @@ def run_train(cfg: DictConfig, out_dir: Path) -> dict[str, Any]:
     tracker_cfg = to_plain(cfg.tracker)
     estimated, stage = estimate_or_load_params(tracker_cfg, to_plain(cfg.get("input_stage")),
                                                lambda: datamodule.train_source, out_dir)
+    tracker_cfg["output_policy"] = output_policy(tracker_cfg).as_dict()  # a params file's policy included
     datamodule.set_input_stage(stage)
     if test_source is not None:
         test_source.set_input_stage(stage)

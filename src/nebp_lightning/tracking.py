@@ -1,9 +1,9 @@
 """Running a tracker over the scenes of a split: Tracks -> submission boxes, stats of the tracking loop.
 
-Shared by `eval.py`, validation during training and the benchmarks. The output policy follows
-nuscenes-format.md: every kept PO with existence at least `submit_threshold` is submitted (not only the
-declared ones), scored by `tracking_score(existence, detection score)`, so that the devkit's threshold sweep
-sees the whole recall range.
+Shared by `eval.py`, validation during training and the benchmarks. Which POs become boxes, with which
+tracking score, is the output policy's (`eval.output_policy.OutputPolicy`): by default every kept PO with
+existence at least 1 % (not only the declared ones), so that the devkit's threshold sweep sees the whole
+recall range.
 """
 
 from __future__ import annotations
@@ -16,19 +16,21 @@ from typing import Callable, Iterable, Mapping
 import torch
 from tqdm.auto import tqdm
 
-from nebp_lightning.bp.params import ClassParams
-from nebp_lightning.bp.tracker import MultiClassTracker, Tracks
+from nebp_lightning.bp.params import ClassParams, scale_params
+from nebp_lightning.bp.tracker import MultiClassTracker
 from nebp_lightning.data.classes import TRACKING_CLASSES
 from nebp_lightning.data.frames import Frame
-from nebp_lightning.eval.submission import TrackBox, TrackingSubmission, tracking_score, yaw_to_quaternion
+from nebp_lightning.eval.output_policy import OutputPolicy
+from nebp_lightning.eval.submission import TrackingSubmission
 
 
 def build_class_params(defaults: Mapping, per_class: Mapping | None = None,
                        estimated: Mapping[str, Mapping] | None = None,
-                       classes: Iterable[str] = TRACKING_CLASSES, score_likelihood: bool = False
-                       ) -> dict[str, ClassParams]:
+                       classes: Iterable[str] = TRACKING_CLASSES, score_likelihood: bool = False,
+                       scale: Mapping[str, float] | None = None) -> dict[str, ClassParams]:
     """Per-class parameters: config defaults, overridden by estimated values, overridden by explicit per-class
-    config entries (what a user writes on the command line wins). The estimated score densities
+    config entries (what a user writes on the command line wins), then multiplied by the factors of `scale`
+    (`tracker.scale`, `bp.params.scale_params`). The estimated score densities
     (`score_log_ratio`) enter only with score_likelihood (tracker.score_likelihood); without it BP uses the
     paper's measurement model."""
     per_class = per_class or {}
@@ -40,7 +42,8 @@ def build_class_params(defaults: Mapping, per_class: Mapping | None = None,
     out = {}
     for name in classes:
         values = {**dict(defaults), **dict(estimated.get(name, {})), **dict(per_class.get(name) or {})}
-        out[name] = ClassParams.from_mapping(values, where=f"tracker parameters of class {name!r}")
+        out[name] = scale_params(ClassParams.from_mapping(values, where=f"tracker parameters of class {name!r}"),
+                                 scale)
     return out
 
 
@@ -62,25 +65,6 @@ def current_peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
-def tracks_to_boxes(tracks: Tracks, class_name: str, sample_token: str, submit_threshold: float,
-                    id_prefix: str = "") -> list[TrackBox]:
-    """Submission boxes of the kept POs with existence >= submit_threshold."""
-    keep = tracks.existence.detach() >= submit_threshold
-    if not bool(keep.any()):
-        return []
-    state = tracks.state[keep].detach().double().tolist()
-    existence = tracks.existence[keep].detach().clamp(0.0, 1.0).tolist()
-    ids, size = tracks.ids[keep].tolist(), tracks.size[keep].detach().tolist()
-    height, yaw = tracks.height[keep].detach().tolist(), tracks.yaw[keep].detach().tolist()
-    score = tracks.score[keep].detach().clamp(0.0, 1.0).tolist()
-    return [
-        TrackBox(sample_token=sample_token, translation=(s[0], s[1], h), size=tuple(sz),
-                 rotation=yaw_to_quaternion(y), velocity=(s[2], s[3]), tracking_id=f"{id_prefix}{class_name}-{i}",
-                 tracking_name=class_name, tracking_score=tracking_score(r, sc))
-        for s, r, i, sz, h, y, sc in zip(state, existence, ids, size, height, yaw, score)
-    ]
-
-
 @dataclass
 class TrackingStats:
     """Frames per second of the tracking loop alone (all classes of a frame count as one frame)."""
@@ -96,16 +80,18 @@ class TrackingStats:
 
 
 def track_scenes(scenes: Iterable[tuple[str, list[Frame]]], tracker: MultiClassTracker,
-                 submission: TrackingSubmission, submit_threshold: float = 0.01,
+                 submission: TrackingSubmission, policy: OutputPolicy | None = None,
                  enhance_for: Callable[[Frame], Mapping] | None = None, progress: bool = True,
                  stats: TrackingStats | None = None) -> TrackingStats:
-    """Track every scene from scratch (tracker reset per scene) and add the boxes to `submission`.
+    """Track every scene from scratch (tracker reset per scene) and add the boxes of `policy` (default:
+    `OutputPolicy()`) to `submission`.
 
     `enhance_for(frame)` returns the per-class enhancement hooks of a frame (NEBP+), or None for plain BP.
     Only the tracker steps (with the networks' feature encoding for NEBP+) are timed, not loading and not
     building boxes.
     """
     stats = stats or TrackingStats()
+    policy = policy or OutputPolicy()
     scenes = list(scenes)
     bar = tqdm(scenes, desc="tracking scenes", unit="scene", disable=not progress)
     for scene_index, (scene_token, frames) in enumerate(bar):
@@ -122,8 +108,7 @@ def track_scenes(scenes: Iterable[tuple[str, list[Frame]]], tracker: MultiClassT
             stats.tracking_seconds += elapsed
             stats.frame_seconds.append(elapsed)
             for class_name, tracks in out.items():
-                submission.add(tracks_to_boxes(tracks, class_name, frame.sample_token, submit_threshold,
-                                               id_prefix=f"{scene_index}-"))
+                submission.add(policy.submit(tracks, class_name, frame.sample_token, id_prefix=f"{scene_index}-"))
         if progress:
             bar.set_postfix(fps=f"{stats.frames / max(stats.tracking_seconds, 1e-9):.1f}")
     return stats

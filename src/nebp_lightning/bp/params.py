@@ -110,6 +110,26 @@ class ClassParams:
         return cls(**dict(values))
 
 
+SCALED_COMPLEMENT = ("survival_prob", "detection_prob")  # `scale_params` scales 1 - p of these
+
+
+def scale_params(params: ClassParams, scale: Mapping[str, float] | None) -> ClassParams:
+    """`params` with every field named in `scale` multiplied by its factor (config `tracker.scale`, what a
+    sweep tunes across classes while keeping each class's estimate). For survival_prob and detection_prob the
+    factor multiplies the complement 1 - p (the death and the miss probability), p kept >= 1e-3."""
+    if not scale:
+        return params
+    known = {f.name for f in fields(ClassParams)} - {"score_log_ratio"}
+    unknown = sorted(set(scale) - known)
+    if unknown:
+        raise ValueError(f"tracker.scale: unknown tracker parameter(s) {unknown}; known: {sorted(known)}")
+    changes = {}
+    for name, factor in scale.items():
+        value = getattr(params, name)
+        changes[name] = max(1.0 - (1.0 - value) * factor, 1e-3) if name in SCALED_COMPLEMENT else value * factor
+    return params.replace(**changes)
+
+
 def load_class_params(path: str | Path) -> dict[str, dict[str, float]]:
     """Read a per-class parameter file (YAML or JSON: {class_name: {field: value}}) as plain dicts.
 

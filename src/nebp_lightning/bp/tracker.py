@@ -36,9 +36,11 @@ from nebp_lightning.data.frames import ClassDetections
 class _PoFields:
     """What every PO set has besides its belief representation: existence [N] (may carry gradients),
     identities [N], the box stored at birth [N, 3] (box feature of the affinity network), the attributes of
-    the detection that last updated the PO (size, height, yaw, score: what a submitted box shows), and the
-    estimate [N, d] of the last update (a PO's BEV patch is taken there, paper eq. (D1)). Generic length /
-    select / concatenate over all the tensor fields of a PO-set dataclass."""
+    the detection that last updated the PO (size, height, yaw, score: what a submitted box shows), the
+    estimate [N, d] of the last update (a PO's BEV patch is taken there, paper eq. (D1)) and misses [N], the
+    number of consecutive steps since a detection last updated the PO (0 in a step that updates it; what
+    the output policy decays a coasted PO's score by). Generic length / select / concatenate over all the
+    tensor fields of a PO-set dataclass."""
 
     existence: torch.Tensor
     ids: torch.Tensor
@@ -48,13 +50,15 @@ class _PoFields:
     yaw: torch.Tensor
     score: torch.Tensor
     estimate: torch.Tensor
+    misses: torch.Tensor
 
     @staticmethod
     def empty_fields(state_dim: int, dtype: torch.dtype) -> dict[str, torch.Tensor]:
         """These fields for zero POs."""
         z = lambda *s: torch.zeros(*s, dtype=dtype)  # noqa: E731
         return dict(existence=z(0), ids=torch.zeros(0, dtype=torch.long), birth_box=z(0, 3), size=z(0, 3),
-                    height=z(0), yaw=z(0), score=z(0), estimate=z(0, state_dim))
+                    height=z(0), yaw=z(0), score=z(0), estimate=z(0, state_dim),
+                    misses=torch.zeros(0, dtype=torch.long))
 
     @staticmethod
     def new_fields(detections: ClassDetections, existence: torch.Tensor, estimate: torch.Tensor
@@ -62,7 +66,8 @@ class _PoFields:
         """These fields for POs born at `detections` (identity -1 until named)."""
         return dict(existence=existence, ids=torch.full((len(detections),), -1, dtype=torch.long),
                     birth_box=detections.size.clone(), size=detections.size.clone(), height=detections.height.clone(),
-                    yaw=detections.yaw.clone(), score=detections.score.clone(), estimate=estimate)
+                    yaw=detections.yaw.clone(), score=detections.score.clone(), estimate=estimate,
+                    misses=torch.zeros(len(detections), dtype=torch.long))
 
     def __len__(self) -> int:
         return int(self.existence.shape[0])
@@ -110,7 +115,8 @@ class PoSet(_PoFields):
 
 @dataclass
 class Tracks:
-    """What the tracker reports after a step: every kept PO, with `declared` = existence > T_dec."""
+    """What the tracker reports after a step: every kept PO, with `declared` = existence > T_dec and `misses`
+    the consecutive steps since a detection last updated it."""
 
     ids: torch.Tensor
     state: torch.Tensor
@@ -120,6 +126,7 @@ class Tracks:
     height: torch.Tensor
     yaw: torch.Tensor
     score: torch.Tensor
+    misses: torch.Tensor
 
     def __len__(self) -> int:
         return int(self.ids.shape[0])
@@ -145,11 +152,16 @@ Enhance = Callable[[StepContext], "tuple[torch.Tensor, torch.Tensor]"]
 
 
 def update_attributes(legacy, detections: ClassDetections, p_legacy: torch.Tensor) -> None:
-    """A PO whose most probable association is a measurement takes that detection's size, height, yaw, score."""
-    if not (len(legacy) and len(detections)):
+    """A PO whose most probable association is a measurement takes that detection's size, height, yaw, score
+    and its misses restart at 0; every other PO counts one more miss."""
+    if not len(legacy):
+        return
+    if not len(detections):
+        legacy.misses = legacy.misses + 1
         return
     best_prob, best = p_legacy[:, 1:].detach().max(1)
     updated = best_prob > p_legacy[:, 0].detach()
+    legacy.misses = torch.where(updated, 0, legacy.misses + 1)
     if bool(updated.any()):
         for name in ("size", "height", "yaw", "score"):
             value = getattr(detections, name)[best]
@@ -291,7 +303,7 @@ class BpClassTracker:
         pos = self.pos
         return Tracks(ids=pos.ids, state=pos.estimate, existence=pos.existence,
                       declared=pos.existence.detach() > self.params.declare_threshold, size=pos.size,
-                      height=pos.height, yaw=pos.yaw, score=pos.score)
+                      height=pos.height, yaw=pos.yaw, score=pos.score, misses=pos.misses)
 
     # The belief representation (one backend each).
     def _empty(self):
@@ -572,7 +584,7 @@ class MultiClassTracker:
         counts = torch.bincount(cls, minlength=len(self.trackers)).tolist()
         declared = pos.existence.detach() > self._table["declare"][cls]
         columns = [torch.index_select(value, 0, order).split(counts) for value in (
-            pos.ids, pos.estimate, pos.existence, declared, pos.size, pos.height, pos.yaw, pos.score)]
+            pos.ids, pos.estimate, pos.existence, declared, pos.size, pos.height, pos.yaw, pos.score, pos.misses)]
         return {name: Tracks(*(c[k] for c in columns)) for k, name in enumerate(self.trackers)}
 
     def _batch_pairs(self, predicted_mean: torch.Tensor, predicted_var: torch.Tensor, cls: torch.Tensor,

@@ -176,6 +176,8 @@ def estimate_class_params(source, min_samples: int = MIN_SAMPLES) -> dict[str, d
 
 
 def _plain_value(value):
+    if value is None or isinstance(value, str):
+        return value
     if isinstance(value, dict):
         return {str(k): _plain_value(v) for k, v in value.items()}
     if isinstance(value, (list, tuple)):
@@ -183,9 +185,11 @@ def _plain_value(value):
     return int(value) if isinstance(value, int) and not isinstance(value, bool) else float(value)
 
 
-def save_class_params(params: dict[str, dict[str, float]], path: str | Path) -> Path:
+def save_class_params(params: dict[str, dict[str, float]], path: str | Path,
+                      header: str = "Per-class BP tracker parameters estimated by nebp_lightning.data.estimate") -> Path:
     """Write {class: {field: value}} as YAML (or JSON for a .json path), readable by bp.params.load_class_params;
-    values are numbers or lists of numbers, and a section such as `input_stage` nests one level deeper."""
+    values are numbers, lists of numbers, strings or null, and a section such as `input_stage` nests one level
+    deeper. `header` is the YAML file's first comment line."""
     import json
 
     import yaml
@@ -196,6 +200,5 @@ def save_class_params(params: dict[str, dict[str, float]], path: str | Path) -> 
     if path.suffix == ".json":
         path.write_text(json.dumps(plain, indent=2, sort_keys=True) + "\n")
     else:
-        header = "# Per-class BP tracker parameters estimated by nebp_lightning.data.estimate\n"
-        path.write_text(header + yaml.safe_dump(plain, sort_keys=True))
+        path.write_text(f"# {header}\n" + yaml.safe_dump(plain, sort_keys=True))
     return path

@@ -1,6 +1,7 @@
 """Official nuScenes tracking submission and evaluation through the nuscenes-devkit."""
 
 from nebp_lightning.eval.devkit import DevkitEvaluationError, evaluate_tracking, summarize
+from nebp_lightning.eval.output_policy import OutputPolicy
 from nebp_lightning.eval.submission import (
     DEFAULT_META,
     MAX_BOXES_PER_SAMPLE,
@@ -8,7 +9,6 @@ from nebp_lightning.eval.submission import (
     TrackBox,
     TrackingSubmission,
     load_submission,
-    tracking_score,
     yaw_to_quaternion,
 )
 
@@ -17,11 +17,11 @@ __all__ = [
     "MAX_BOXES_PER_SAMPLE",
     "DevkitEvaluationError",
     "SubmissionError",
+    "OutputPolicy",
     "TrackBox",
     "TrackingSubmission",
     "evaluate_tracking",
     "load_submission",
     "summarize",
-    "tracking_score",
     "yaw_to_quaternion",
 ]

@@ -55,20 +55,6 @@ def yaw_to_quaternion(yaw: float) -> tuple[float, float, float, float]:
     return (math.cos(half), 0.0, 0.0, math.sin(half))
 
 
-def tracking_score(existence: float, detection_score: float) -> float:
-    """The score submitted for a PO: (r + s) / 2 of its existence probability r and detection score s.
-
-    NEBP submitted s + r (bp-mot.md). The devkit replaces each box's score by its track's mean score and
-    only ranks those means against thresholds, and the mean of (r + s) / 2 is half the mean of r + s, so
-    this ranks tracks exactly as NEBP did while staying in [0, 1], which the submission format requires.
-    To try another combination (e.g. r * s), change this one function.
-    """
-    for name, value in (("existence", existence), ("detection_score", detection_score)):
-        if not (math.isfinite(value) and 0.0 <= value <= 1.0):
-            raise ValueError(f"tracking_score: {name} must be a probability in [0, 1], got {value!r}")
-    return 0.5 * (float(existence) + float(detection_score))
-
-
 @dataclass(frozen=True)
 class TrackBox:
     """One tracked box of one sample, as the nuScenes tracking submission holds it (global frame).

@@ -29,7 +29,8 @@ from nebp_lightning.lit.enhancer import frame_hooks, make_bev_source
 from nebp_lightning.lit.plots import SceneTrace
 from nebp_lightning.nn.losses import affinity_loss, false_alarm_loss
 from nebp_lightning.nn.nebp_plus import NebpPlusNetworks
-from nebp_lightning.tracking import build_class_params, make_tracker, tracks_to_boxes
+from nebp_lightning.eval.output_policy import OutputPolicy
+from nebp_lightning.tracking import build_class_params, make_tracker
 
 log = logging.getLogger(__name__)
 METRICS = ("amota", "amotp", "mota", "ids", "recall")
@@ -49,7 +50,7 @@ class NebpPlusModule(LightningModule):
     """NEBP+ (paper Sec. III): networks, tracker and losses.
 
     networks: keyword arguments of `NebpPlusNetworks` (feature switches and sizes). tracker: the tracker
-    config (`params` defaults, `classes` overrides, motion_model, submit_threshold). class_params: per-class
+    config (`params` defaults, `classes` overrides, `scale`, motion_model, `output_policy`). class_params: per-class
     values estimated from the training split (they sit between defaults and overrides). loss: `u` (the
     weight of L_F2), `affinity_weight`, `false_alarm_weight`. optimizer / scheduler: factories
     (Hydra `_partial_` configs). bev_available: False for a data set without BEV maps. fast_eval: validate
@@ -78,7 +79,8 @@ class NebpPlusModule(LightningModule):
         self.tracker_cfg = dict(tracker)
         self.class_params: dict[str, ClassParams] = build_class_params(
             self.tracker_cfg["params"], self.tracker_cfg.get("classes"), class_params,
-            score_likelihood=bool(self.tracker_cfg.get("score_likelihood", False)))
+            score_likelihood=bool(self.tracker_cfg.get("score_likelihood", False)), scale=self.tracker_cfg.get("scale"))
+        self.output_policy = OutputPolicy.from_config(self.tracker_cfg.get("output_policy"))
         self.tracker = self.make_tracker()
         self.bev: BevSource = NoBev()
         self.output_dir: Path | None = None
@@ -183,9 +185,8 @@ class NebpPlusModule(LightningModule):
             with torch.no_grad():
                 out = tracker.step(frame.detections, frame.timestamp, frame.ego_xy, factory(frame))
             for name, tracks in out.items():
-                self._val_boxes.extend(tracks_to_boxes(tracks, name, frame.sample_token,
-                                                       float(self.tracker_cfg.get("submit_threshold", 0.01)),
-                                                       id_prefix=f"{window.scene_token[:8]}-"))
+                self._val_boxes.extend(self.output_policy.submit(tracks, name, frame.sample_token,
+                                                                 id_prefix=f"{window.scene_token[:8]}-"))
             if trace is not None:
                 trace.add(frame, out)
         if trace is not None:

@@ -1,0 +1,51 @@
+# @package _global_
+# Tune BP's parameters and output policy on a train split (README, "Tuning for your detector"):
+#   python eval.py -m experiment=bp hparams_search=bp_optuna data.split=synth_train [hydra.sweeper.n_trials=N]
+# TPE (Optuna) over the factors of tracker.scale (on each class's estimate), thresholds and the output
+# policy; the objective is the AMOTA of data.split (the fast devkit-exact evaluator). Two trials run at a
+# time (joblib, one process each), sharing the estimate and the frames within a process. The best trial is
+# written as SWEEP/best_params.yaml (nebp_lightning.tuning.BestParams), which tracker.params_file reads.
+# data.split is the tuning split: report another one.
+defaults:
+  - override /hydra/sweeper: optuna
+  - override /hydra/launcher: joblib
+
+progress: false
+eval:
+  fast: true
+  reuse_inputs: true
+tracker:
+  scale:              # the searched factors (1: the estimate); add any ClassParams field
+    survival_prob: 1.0        # scales 1 - p_s, the death probability per step
+    birth_mean: 1.0
+    birth_vel_std: 1.0
+    driving_noise_std: 1.0
+
+hydra:
+  callbacks:
+    best_params:
+      _target_: nebp_lightning.tuning.BestParams
+  launcher:
+    n_jobs: 2
+  sweeper:
+    direction: maximize
+    study_name: bp
+    storage: null
+    n_trials: 40
+    n_jobs: 2           # trials asked per batch: one per launcher process
+    sampler:
+      _target_: optuna.samplers.TPESampler
+      seed: ${seed}
+      n_startup_trials: 10
+    params:
+      tracker.scale.survival_prob: tag(log, interval(0.2, 5.0))
+      tracker.scale.birth_mean: tag(log, interval(0.1, 10.0))
+      tracker.scale.birth_vel_std: tag(log, interval(0.5, 2.0))
+      tracker.scale.driving_noise_std: tag(log, interval(0.5, 4.0))
+      tracker.params.gate_sigma: interval(3.0, 8.0)
+      tracker.params.prune_threshold: tag(log, interval(1.0e-5, 1.0e-2))
+      tracker.output_policy.submit_threshold: tag(log, interval(1.0e-3, 0.3))
+      tracker.output_policy.combine: choice(arithmetic, geometric)
+      tracker.output_policy.existence_weight: interval(0.0, 1.0)
+      tracker.output_policy.missed_decay: interval(0.5, 1.0)
+      tracker.output_policy.max_missed: int(interval(0, 8))

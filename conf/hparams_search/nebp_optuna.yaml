@@ -1,0 +1,30 @@
+# @package _global_
+# Tune NEBP+ training on the validation split (README, "Tuning for your detector"):
+#   python train.py -m hparams_search=nebp_optuna [experiment=nebp_plus] [hydra.sweeper.n_trials=N]
+# TPE (Optuna) over the L_F2 weight u, the learning rate and the training window length; the objective is
+# the validation AMOTA of data.split that train.py returns (the checkpoint selected on it). Each trial still
+# reports its selected checkpoint on data.test_split (OUT/test/): compare trials on validation only, and
+# report the test figure of the best one. Two trials run at a time (joblib, one process each).
+defaults:
+  - override /hydra/sweeper: optuna
+  - override /hydra/launcher: joblib
+
+progress: false
+
+hydra:
+  launcher:
+    n_jobs: 2
+  sweeper:
+    direction: maximize
+    study_name: nebp
+    storage: null
+    n_trials: 20
+    n_jobs: 2
+    sampler:
+      _target_: optuna.samplers.TPESampler
+      seed: ${seed}
+      n_startup_trials: 8
+    params:
+      model.loss.u: interval(0.0, 1.0)
+      model.optimizer.lr: tag(log, interval(1.0e-4, 3.0e-3))
+      data.window_length: int(interval(4, 16))

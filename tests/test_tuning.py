@@ -1,0 +1,41 @@
+"""hparams_search=bp_optuna: a 3-trial Optuna sweep of eval.py on a tiny split writes SWEEP/best_params.yaml,
+and tracker.params_file=best_params.yaml reproduces the best trial's AMOTA exactly."""
+
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+import yaml
+from test_eval_cli import ROOT, SMALL_DATA, compose_eval
+
+from nebp_lightning.cli import run_eval
+
+
+@pytest.mark.slow  # a multirun: two launcher processes import torch and the devkit (~40 s on 2 busy cores)
+def test_a_three_trial_sweep_writes_a_parameter_file_that_reproduces_its_best_trial(tmp_path, monkeypatch):
+    sweep = tmp_path / "sweep"
+    monkeypatch.setenv("NEBP_DATA_CACHE", str(tmp_path / "cache"))
+    env = {**os.environ, "MPLBACKEND": "Agg"}
+    proc = subprocess.run([sys.executable, str(ROOT / "eval.py"), "-m", "experiment=bp", "hparams_search=bp_optuna",
+                           *SMALL_DATA, "data.split=synth_train", "hydra.sweeper.n_trials=3",
+                           f"hydra.sweep.dir={sweep}"], cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    trials = [json.loads(line) for line in (sweep / "trials.jsonl").read_text().splitlines()]
+    assert sorted(t["num"] for t in trials) == [0, 1, 2]
+    assert len({t["value"] for t in trials}) > 1  # the trials differ: the overrides reached the tracker
+    best = yaml.safe_load((sweep / "best_params.yaml").read_text())
+    optuna_best = yaml.safe_load((sweep / "optimization_results.yaml").read_text())["best_value"]
+    assert best["tuning"]["amota"] == max(t["value"] for t in trials) == optuna_best
+    assert best["tuning"]["split"] == "synth_train" and best["tuning"]["trials"] == 3
+    assert set(best["output_policy"]) == {"submit_threshold", "combine", "existence_weight", "missed_decay",
+                                          "max_missed"}
+
+    out = tmp_path / "reproduce"
+    cfg = compose_eval(["experiment=bp", *SMALL_DATA, "data.split=synth_train", "eval.fast=true", "progress=false",
+                        f"tracker.params_file={sweep / 'best_params.yaml'}"], out)
+    metrics = run_eval(cfg, out)
+    assert metrics["amota"] == best["tuning"]["amota"]  # exactly: the same boxes, the same scores
+    trial_dir = next(t["dir"] for t in trials if t["value"] == best["tuning"]["amota"])
+    assert (out / "tracking_results.json").read_bytes() == (tmp_path / trial_dir / "tracking_results.json").read_bytes()
