@@ -39,3 +39,20 @@ def test_a_three_trial_sweep_writes_a_parameter_file_that_reproduces_its_best_tr
     assert metrics["amota"] == best["tuning"]["amota"]  # exactly: the same boxes, the same scores
     trial_dir = next(t["dir"] for t in trials if t["value"] == best["tuning"]["amota"])
     assert (out / "tracking_results.json").read_bytes() == (tmp_path / trial_dir / "tracking_results.json").read_bytes()
+
+
+@pytest.mark.parametrize("config, search", [("eval", "bp_optuna"), ("train", "nebp_optuna")])
+def test_every_searched_key_is_a_key_of_the_composed_config(config, search, tmp_path):
+    """A sweeper override of a key the config lacks fails every trial: each searched key must exist."""
+    from hydra import compose, initialize_config_dir
+    from omegaconf import OmegaConf
+
+    overrides = [f"hparams_search={search}", f"paths.output_dir={tmp_path}", f"paths.root_dir={ROOT}"]
+    with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
+        cfg = compose(config, overrides=[*(["experiment=bp"] if config == "eval" else []), *overrides],
+                      return_hydra_config=True)
+    searched = list(cfg.hydra.sweeper.params)
+    assert len(searched) >= 3
+    missing = object()
+    assert [key for key in searched if OmegaConf.select(cfg, key, default=missing) is missing] == []
+    assert cfg.hydra.sweeper.direction == "maximize" and cfg.hydra.launcher.n_jobs == 2

@@ -112,10 +112,10 @@ def warn_if_tuned_on(tracker_cfg: Mapping, paths: DataPaths) -> None:
 
 
 def save_tracker_params(path: Path, params: Mapping, estimated: Mapping, stage: InputStage | None,
-                        policy: OutputPolicy, tuning: Mapping | None = None) -> Path:
+                        policy: OutputPolicy) -> Path:
     """Write what `tracker.params_file=path` needs to track exactly as this run did (with the same backend):
-    every class's effective parameters (the estimated score densities kept), the input stage, the output
-    policy and, for a sweep's best trial, the `tuning` section."""
+    every class's effective parameters (the estimated score densities kept), the input stage and the output
+    policy (a sweep's best_params.yaml adds a `tuning` section: nebp_lightning.tuning)."""
     from dataclasses import asdict
 
     from nebp_lightning.data.estimate import save_class_params
@@ -126,8 +126,6 @@ def save_tracker_params(path: Path, params: Mapping, estimated: Mapping, stage: 
     if stage is not None:
         content[INPUT_STAGE_KEY] = stage.as_dict()
     content[OUTPUT_POLICY_KEY] = policy.as_dict()
-    if tuning:
-        content[TUNING_KEY] = dict(tuning)
     return save_class_params(content, path, header="BP tracker parameters, input stage and output policy of a run "
                                                    "(tracker.params_file reads them)")
 
