@@ -7,19 +7,24 @@ import pytest
 import torch
 
 from nebp_lightning.data.labels import (
+    DEVKIT_GATE,
     IdentityLabeler,
+    REFERENCE_GATE,
     annotation_gate,
     association_targets,
     false_alarm_targets,
     match_detections,
 )
 
-CAR = [1.9, 4.5, 1.6]  # gate 2.0 m
-PED = [0.5, 0.4, 1.7]  # gate 0.6 m (clipped from below)
+CAR = [1.9, 4.5, 1.6]  # reference gate 2.0 m
+PED = [0.5, 0.4, 1.7]  # reference gate 0.6 m (clipped from below)
 
 
 def test_gate_is_clipped_box_extent():
-    assert annotation_gate([[1.9, 4.5, 1.6], [0.5, 0.4, 1.7], [1.0, 1.2, 1.0]]).tolist() == [2.0, 0.6, 1.2]
+    sizes = [[1.9, 4.5, 1.6], [0.5, 0.4, 1.7], [1.0, 1.2, 1.0]]
+    assert annotation_gate(sizes, REFERENCE_GATE).tolist() == [2.0, 0.6, 1.2]
+    # the default is the devkit's true-positive distance, the same for every class
+    assert annotation_gate(sizes).tolist() == [2.0, 2.0, 2.0]
 
 
 def test_match_with_false_alarm_and_miss():
@@ -33,10 +38,13 @@ def test_match_is_one_to_one_and_respects_the_gate():
     # two detections near one pedestrian: the closer one wins, the other is a false alarm
     det = torch.tensor([[0.5, 0.0], [0.1, 0.0]])
     assert match_detections(det, torch.tensor([[0.0, 0.0]]), torch.tensor([PED])).tolist() == [-1, 0]
-    # 0.7 m from a pedestrian is outside its 0.6 m gate but inside a car's 2 m gate
+    # 0.7 m from a pedestrian is outside its reference 0.6 m gate but inside a car's 2 m gate
     det = torch.tensor([[0.7, 0.0]])
-    assert match_detections(det, torch.tensor([[0.0, 0.0]]), torch.tensor([PED])).tolist() == [-1]
-    assert match_detections(det, torch.tensor([[0.0, 0.0]]), torch.tensor([CAR])).tolist() == [0]
+    assert match_detections(det, torch.tensor([[0.0, 0.0]]), torch.tensor([PED]), REFERENCE_GATE).tolist() == [-1]
+    assert match_detections(det, torch.tensor([[0.0, 0.0]]), torch.tensor([CAR]), REFERENCE_GATE).tolist() == [0]
+    # the devkit's gate: a hit for the pedestrian up to 2 m, as the tracking evaluation counts it
+    assert match_detections(det, torch.tensor([[0.0, 0.0]]), torch.tensor([PED])).tolist() == [0]
+    assert match_detections(torch.tensor([[2.1, 0.0]]), torch.tensor([[0.0, 0.0]]), torch.tensor([PED])).tolist() == [-1]
 
 
 def test_match_empty_inputs():
@@ -60,13 +68,14 @@ def _brute_force(det, gt, gate):
     return [best.get(r, -1) for r in range(j)]
 
 
+@pytest.mark.parametrize("gate", [DEVKIT_GATE, REFERENCE_GATE])
 @pytest.mark.parametrize("seed", range(12))
-def test_match_agrees_with_brute_force(seed):
+def test_match_agrees_with_brute_force(seed, gate):
     rng = np.random.default_rng(seed)
     det = rng.uniform(0, 4, size=(rng.integers(0, 5), 2))
     gt = rng.uniform(0, 4, size=(rng.integers(0, 5), 2))
     size = rng.uniform(0.3, 2.5, size=(len(gt), 3))
-    assert match_detections(det, gt, size).tolist() == _brute_force(det, gt, annotation_gate(size))
+    assert match_detections(det, gt, size, gate).tolist() == _brute_force(det, gt, annotation_gate(size, gate))
 
 
 def test_identity_labeler_keeps_swaps_misses_and_reassigns():

@@ -1,7 +1,15 @@
 """Ground-truth labels for training the networks (bp-mot.md, "Labels").
 
 - Detections are matched to annotations by Hungarian assignment on xy distance, only pairs within the
-  annotation's gate clip(max(width, length), 0.6, 2.0) m; a matched detection is a true detection.
+  annotation's gate clip(max(width, length), gate_min, gate_max) m; a matched detection is a true detection.
+  The gate is the devkit's: 2 m for every class (`DEVKIT_GATE`), the centre distance at which the tracking
+  evaluation counts a box as a true positive. The NEBP reference implementation's size-dependent gate
+  (`REFERENCE_GATE`, 0.6 to 2.0 m) labels a detection the devkit counts as a hit a false alarm whenever it lies
+  more than the object's extent away: 17 % of the true pedestrian detections of the embedded train split, which
+  D_Far then learns to reject, the BP parameter estimate (data/estimate.py) counts as clutter and the input
+  stage's estimate as removable. Measured with the 2 m gate against the reference's (BP, input stage and
+  parameters estimated from synth_train): synth_val AMOTA 0.914 -> 0.919, synth_test 0.886 -> 0.890, and the
+  false-alarm oracle on synth_test 0.910 -> 0.915.
 - A legacy PO keeps the identity of the annotation it carries while that annotation exists and the PO's
   estimate stays inside its gate; freed annotations go to unlabelled POs by Hungarian assignment.
 - Association targets are 1 where PO and measurement carry the same identity; false-alarm targets
@@ -16,8 +24,8 @@ from scipy.optimize import linear_sum_assignment
 
 from nebp_lightning.data.frames import ClassDetections
 
-GATE_MIN = 0.6
-GATE_MAX = 2.0
+DEVKIT_GATE = (2.0, 2.0)  # (gate_min, gate_max) m: the devkit's true-positive centre distance, every class
+REFERENCE_GATE = (0.6, 2.0)  # the NEBP reference implementation's clip(max(width, length), 0.6, 2.0)
 _INFEASIBLE = 1e9
 
 
@@ -29,10 +37,11 @@ def _as_numpy(x, columns: int | None = None) -> np.ndarray:
     return a
 
 
-def annotation_gate(gt_size) -> np.ndarray:
-    """Gate radius of each annotation [G] from its size [G, 3] (width, length, height)."""
+def annotation_gate(gt_size, gate: tuple[float, float] = DEVKIT_GATE) -> np.ndarray:
+    """Gate radius of each annotation [G] from its size [G, 3] (width, length, height):
+    clip(max(width, length), *gate)."""
     size = _as_numpy(gt_size, 3)
-    return np.clip(np.maximum(size[:, 0], size[:, 1]), GATE_MIN, GATE_MAX)
+    return np.clip(np.maximum(size[:, 0], size[:, 1]), gate[0], gate[1])
 
 
 def gated_assignment(xy_a: np.ndarray, xy_b: np.ndarray, gate_b: np.ndarray) -> np.ndarray:
@@ -55,17 +64,18 @@ def gated_assignment(xy_a: np.ndarray, xy_b: np.ndarray, gate_b: np.ndarray) -> 
     return out
 
 
-def match_detections(det_xy, gt_xy, gt_size) -> torch.Tensor:
+def match_detections(det_xy, gt_xy, gt_size, gate: tuple[float, float] = DEVKIT_GATE) -> torch.Tensor:
     """Annotation index per detection [J] (long, -1 = false alarm): gated Hungarian matching on xy.
 
-    det_xy [J, 2], gt_xy [G, 2], gt_size [G, 3] (width, length, height); tensors or arrays.
+    det_xy [J, 2], gt_xy [G, 2], gt_size [G, 3] (width, length, height); tensors or arrays; gate: see
+    `annotation_gate`.
     """
     det = _as_numpy(det_xy, 2)
     gt = _as_numpy(gt_xy, 2)
     size = _as_numpy(gt_size, 3)
     if len(gt) != len(size):
         raise ValueError(f"match_detections: gt_xy has {len(gt)} rows but gt_size has {len(size)}")
-    return torch.from_numpy(gated_assignment(det, gt, annotation_gate(size)))
+    return torch.from_numpy(gated_assignment(det, gt, annotation_gate(size, gate)))
 
 
 class IdentityLabeler:
