@@ -15,8 +15,11 @@ import hydra  # noqa: E402
 from hydra.core.hydra_config import HydraConfig  # noqa: E402
 from omegaconf import DictConfig  # noqa: E402
 
+from nebp_lightning.errors import exit_on_user_error  # noqa: E402
+
 
 @hydra.main(version_base="1.3", config_path="conf", config_name="eval")
+@exit_on_user_error  # bad data, config or checkpoint: its message and exit code 2, no traceback
 def main(cfg: DictConfig) -> float:
     from nebp_lightning.cli import run_eval
 

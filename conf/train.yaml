@@ -8,7 +8,7 @@ defaults:
   - logger: tensorboard
   - callbacks: default
   - paths: default
-  - hydra: default
+  - hydra: train       # hydra/default, and a resumed run continues in its own directory
   - experiment: null
   - hparams_search: null
   - debug: null

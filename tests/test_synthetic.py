@@ -15,6 +15,7 @@ from nebp_lightning.data.classes import NON_TRACKING_DETECTION_CLASSES, TRACKING
 from nebp_lightning.data.synthetic import (TEST_SPLIT, TRAIN_SPLIT, VAL_SPLIT, SyntheticConfig, default_data_root,
                                            detections_path, ensure_dataset, generate)
 from nebp_lightning.data.synthetic.detector import correct_class_detection_prob, pos_noise_std, vel_noise_std
+from nebp_lightning.errors import ConfigError
 
 # The base detector model (no outliers, no phantoms) is what the statistical checks below compare with;
 # outliers and phantoms have tests of their own.
@@ -281,7 +282,7 @@ def test_interrupted_generation_leaves_no_data_root(tmp_path, monkeypatch):
     assert list(tmp_path.iterdir()) == []
     (tmp_path / "other").mkdir()
     (tmp_path / "other" / "file").write_text("x")
-    with pytest.raises(FileExistsError, match="not a synthetic data root"):
+    with pytest.raises(ConfigError, match="not a synthetic data root"):
         ensure_dataset(TINY, root=tmp_path / "other")
 
 

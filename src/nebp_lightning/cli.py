@@ -9,10 +9,12 @@ from typing import Any, Callable, Mapping
 
 from omegaconf import DictConfig, OmegaConf
 
+from nebp_lightning.atomic import write_atomic
 from nebp_lightning.bp.params import load_class_params
 from nebp_lightning.bp.tracker import MultiClassTracker
 from nebp_lightning.data.input_stage import INPUT_STAGE_KEY, InputStage, estimate_input_stage
 from nebp_lightning.data.resolve import DataPaths, resolve_data
+from nebp_lightning.errors import ConfigError
 from nebp_lightning.eval.devkit import evaluate_tracking
 from nebp_lightning.eval.submission import TrackingSubmission
 from nebp_lightning.progress import bar as progress_bar
@@ -27,12 +29,8 @@ def to_plain(node: Any) -> Any:
 
 
 def write_json(path: Path, content: Mapping) -> Path:
-    """Atomic JSON write (temp file, then rename): an interrupted run never leaves half a file."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(content, indent=2, sort_keys=True))
-    tmp.replace(path)
-    return path
+    """Atomic JSON write (atomic.write_atomic): an interrupted run never leaves half a file."""
+    return write_atomic(path, json.dumps(content, indent=2, sort_keys=True))
 
 
 def estimate_or_load_params(tracker_cfg: Mapping, stage_cfg: Mapping | None, train_source: Callable[[], Any],
@@ -138,7 +136,7 @@ def run_eval(cfg: DictConfig, out_dir: Path) -> dict[str, Any]:
     stage_cfg = to_plain(cfg.get("input_stage"))
     oracle = to_plain(cfg.get("oracle"))
     if oracle and (cfg.get("ckpt_path") or cfg.get("model") is not None):
-        raise ValueError("experiment=oracle replaces the networks by the ground truth: it takes no ckpt_path "
+        raise ConfigError("experiment=oracle replaces the networks by the ground truth: it takes no ckpt_path "
                          "and no model")
     if cfg.get("ckpt_path"):
         from nebp_lightning.lit.module import load_module
@@ -148,7 +146,7 @@ def run_eval(cfg: DictConfig, out_dir: Path) -> dict[str, Any]:
         enhance_for = module.enhancer_factory(tracker)
         stage = InputStage.from_config(stage_cfg, module.hparams.get("input_stage"))
     elif cfg.get("model") is not None:
-        raise ValueError("eval.py with a trained model (experiment=nebp_plus or an ablation) needs "
+        raise ConfigError("eval.py with a trained model (experiment=nebp_plus or an ablation) needs "
                          "ckpt_path=CKPT, a checkpoint written by train.py")
     else:
         tracker_cfg = to_plain(cfg.tracker)
@@ -163,7 +161,7 @@ def run_eval(cfg: DictConfig, out_dir: Path) -> dict[str, Any]:
             enhance_for = OracleEnhancer(tracker, **oracle)
     source = open_split(paths, stage, bool(cfg.get("progress", True)))
     if oracle and not source.has_annotations:
-        raise ValueError(f"experiment=oracle needs the annotations of data.split={paths.split!r}: it has none")
+        raise ConfigError(f"experiment=oracle needs the annotations of data.split={paths.split!r}: it has none")
     metrics, stats = track_and_evaluate(cfg, out_dir, tracker, source, enhance_for, bool(cfg.get("progress", True)))
     print(format_metrics(metrics))
     print(f"tracking: {stats['frames']} frames in {stats['tracking_seconds']:.1f} s "
@@ -219,16 +217,16 @@ def held_out_source(datamodule):
     if not datamodule.test_split:
         return None
     if datamodule.test_split in (datamodule.split, datamodule.train_split):
-        raise ValueError(f"data.test_split={datamodule.test_split!r} is also data.split or data.train_split: a "
+        raise ConfigError(f"data.test_split={datamodule.test_split!r} is also data.split or data.train_split: a "
                          f"held-out report needs a split that neither training nor checkpoint selection sees "
                          f"(or data.test_split=null for none)")
     try:
         source = datamodule.test_source
     except ValueError as err:  # e.g. a split without scenes (on the embedded data: num_test_scenes=0)
-        raise ValueError(f"data.test_split={datamodule.test_split!r}: {err} (or data.test_split=null for no "
+        raise ConfigError(f"data.test_split={datamodule.test_split!r}: {err} (or data.test_split=null for no "
                          f"held-out report)") from err
     if not source.has_annotations:
-        raise ValueError(f"data.test_split={datamodule.test_split!r} has no annotations: no metrics to report")
+        raise ConfigError(f"data.test_split={datamodule.test_split!r} has no annotations: no metrics to report")
     return source
 
 
@@ -258,7 +256,11 @@ def run_train(cfg: DictConfig, out_dir: Path) -> dict[str, Any]:
     import lightning
 
     if cfg.get("oracle"):
-        raise ValueError("experiment=oracle (oracle=...) has nothing to train: run eval.py experiment=oracle")
+        raise ConfigError("experiment=oracle (oracle=...) has nothing to train: run eval.py experiment=oracle")
+    if cfg.get("ckpt_path"):
+        from nebp_lightning.lit.module import read_checkpoint
+
+        read_checkpoint(cfg.ckpt_path)  # fails here, naming the file, rather than in Lightning after the set-up
     apply_threads(cfg)
     lightning.seed_everything(int(cfg.seed), workers=True)
     datamodule = make_datamodule(cfg)

@@ -15,6 +15,7 @@ import torch
 
 from nebp_lightning.bp.tracker import MultiClassTracker, StepContext
 from nebp_lightning.data.labels import SceneLabels, association_targets, false_alarm_targets
+from nebp_lightning.errors import ConfigError
 from nebp_lightning.nn.enhancement import enhance_messages
 
 
@@ -41,10 +42,10 @@ class OracleEnhancer:
     def __init__(self, tracker: MultiClassTracker, false_alarm: bool = True, affinity: bool = True,
                  affinity_value: float = 100.0) -> None:
         if not (false_alarm or affinity):
-            raise ValueError("oracle.false_alarm and oracle.affinity are both false: that is plain BP "
+            raise ConfigError("oracle.false_alarm and oracle.affinity are both false: that is plain BP "
                              "(experiment=bp)")
         if not affinity_value > 0:
-            raise ValueError(f"oracle.affinity_value must be positive, got {affinity_value!r}")
+            raise ConfigError(f"oracle.affinity_value must be positive, got {affinity_value!r}")
         self.tracker = tracker
         self.false_alarm, self.affinity, self.affinity_value = bool(false_alarm), bool(affinity), float(affinity_value)
         self._scene, self._prev, self._labels = None, None, None
@@ -62,7 +63,7 @@ class OracleEnhancer:
         def enhance(ctx: StepContext) -> tuple[torch.Tensor, torch.Tensor]:
             meas_instance = ctx.detections.gt_instance
             if meas_instance is None:
-                raise ValueError("the oracle needs labelled detections (a split with annotations): class "
+                raise ConfigError("the oracle needs labelled detections (a split with annotations): class "
                                  f"{class_name} has gt_instance None")
             po_instance = self._labels.po_instance(class_name, ctx.legacy.ids.tolist())
             f_rho, f_omega = oracle_coefficients(po_instance, meas_instance, ctx.pair_mask, self.false_alarm,

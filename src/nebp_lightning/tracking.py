@@ -20,6 +20,7 @@ from nebp_lightning.bp.params import ClassParams
 from nebp_lightning.bp.tracker import MultiClassTracker, Tracks
 from nebp_lightning.data.classes import TRACKING_CLASSES
 from nebp_lightning.data.frames import Frame
+from nebp_lightning.errors import ConfigError
 from nebp_lightning.eval.submission import TrackBox, TrackingSubmission, tracking_score, yaw_to_quaternion
 
 
@@ -36,7 +37,7 @@ def build_class_params(defaults: Mapping, per_class: Mapping | None = None,
                  for name, values in dict(estimated or {}).items() if isinstance(values, Mapping)}
     unknown = sorted(set(per_class) - set(classes))
     if unknown:
-        raise ValueError(f"tracker.classes: unknown class(es) {unknown}; tracking classes: {list(classes)}")
+        raise ConfigError(f"tracker.classes: unknown class(es) {unknown}; tracking classes: {list(classes)}")
     out = {}
     for name in classes:
         values = {**dict(defaults), **dict(estimated.get(name, {})), **dict(per_class.get(name) or {})}
@@ -54,11 +55,30 @@ def make_tracker(tracker_cfg: Mapping, params: Mapping[str, ClassParams], seed: 
         from nebp_lightning.bp.gaussian import GaussianMultiClassTracker
 
         return GaussianMultiClassTracker(params, motion_model=motion_model, seed=int(seed))
-    raise ValueError(f"tracker.backend must be 'particle' or 'gaussian', got {backend!r}")
+    raise ConfigError(f"tracker.backend must be 'particle' or 'gaussian', got {backend!r}")
+
+
+def reset_peak_rss() -> bool:
+    """Start a new peak-memory window: Linux (>= 4.0) resets the process's resident high-water mark to its
+    current resident size when "5" is written to /proc/self/clear_refs. False where that is not possible."""
+    try:
+        with open("/proc/self/clear_refs", "w") as file:
+            file.write("5")
+        return True
+    except OSError:
+        return False
 
 
 def current_peak_rss_mb() -> float:
-    """Peak resident memory of this process so far (Linux reports ru_maxrss in KiB)."""
+    """Peak resident memory of this process since the last `reset_peak_rss` (else since it started), in MB:
+    VmHWM of /proc/self/status, or ru_maxrss (KiB on Linux) where there is no /proc."""
+    try:
+        with open("/proc/self/status") as file:
+            for line in file:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
@@ -83,16 +103,19 @@ def tracks_to_boxes(tracks: Tracks, class_name: str, sample_token: str, submit_t
 
 @dataclass
 class TrackingStats:
-    """Frames per second of the tracking loop alone (all classes of a frame count as one frame)."""
+    """Frames per second and peak resident memory of the tracking loop alone (all classes of a frame count as
+    one frame; the memory peak is taken from the loop's start, its resident data included, where
+    `reset_peak_rss` works, else from the process's start)."""
 
     frames: int = 0
     tracking_seconds: float = 0.0
     frame_seconds: list[float] = field(default_factory=list)
+    peak_rss_mb: float = 0.0
 
     def as_dict(self) -> dict[str, float]:
         fps = self.frames / self.tracking_seconds if self.tracking_seconds > 0 else 0.0
         return {"frames": self.frames, "tracking_seconds": self.tracking_seconds, "frames_per_second": fps,
-                "peak_rss_mb": current_peak_rss_mb()}
+                "peak_rss_mb": self.peak_rss_mb}
 
 
 def track_scenes(scenes: Iterable[tuple[str, list[Frame]]], tracker: MultiClassTracker,
@@ -107,6 +130,7 @@ def track_scenes(scenes: Iterable[tuple[str, list[Frame]]], tracker: MultiClassT
     """
     stats = stats or TrackingStats()
     scenes = list(scenes)
+    reset_peak_rss()
     bar = tqdm(scenes, desc="tracking scenes", unit="scene", disable=not progress)
     for scene_index, (scene_token, frames) in enumerate(bar):
         tracker.reset()
@@ -126,4 +150,5 @@ def track_scenes(scenes: Iterable[tuple[str, list[Frame]]], tracker: MultiClassT
                                                id_prefix=f"{scene_index}-"))
         if progress:
             bar.set_postfix(fps=f"{stats.frames / max(stats.tracking_seconds, 1e-9):.1f}")
+    stats.peak_rss_mb = max(stats.peak_rss_mb, current_peak_rss_mb())
     return stats

@@ -11,6 +11,8 @@ import math
 
 import torch
 
+from nebp_lightning.errors import ConfigError
+
 
 class MotionModel:
     """A linear motion model x_k = F(dt) x_{k-1} + W(dt) u, u ~ N(0, sigma^2 I_2) (discrete driving noise)."""
@@ -20,7 +22,7 @@ class MotionModel:
 
     def __init__(self, driving_noise_std: float) -> None:
         if not driving_noise_std > 0.0:
-            raise ValueError(f"driving_noise_std must be positive, got {driving_noise_std!r}")
+            raise ConfigError(f"driving_noise_std must be positive, got {driving_noise_std!r}")
         self.driving_noise_std = float(driving_noise_std)
 
     def _axis_transition(self, dt: float) -> list[list[float]]:
@@ -109,7 +111,7 @@ MOTION_MODELS: dict[str, type[MotionModel]] = {
 
 def make_motion_model(name: str, driving_noise_std: float) -> MotionModel:
     if name not in MOTION_MODELS:
-        raise ValueError(f"unknown motion model {name!r}; known: {sorted(MOTION_MODELS)}")
+        raise ConfigError(f"unknown motion model {name!r}; known: {sorted(MOTION_MODELS)}")
     return MOTION_MODELS[name](driving_noise_std)
 
 
@@ -121,7 +123,7 @@ class PositionVelocityMeasurement:
     def __init__(self, std_pos: float, std_vel: float) -> None:
         for name, value in (("meas_std_pos", std_pos), ("meas_std_vel", std_vel)):
             if not value > 0.0:
-                raise ValueError(f"{name} must be positive, got {value!r}")
+                raise ConfigError(f"{name} must be positive, got {value!r}")
         self.std_pos = float(std_pos)
         self.std_vel = float(std_vel)
 

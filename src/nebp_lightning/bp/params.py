@@ -7,6 +7,8 @@ from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Any, Mapping
 
+from nebp_lightning.errors import ConfigError, MissingFileError
+
 
 @dataclass(frozen=True)
 class ClassParams:
@@ -60,37 +62,37 @@ class ClassParams:
     def __post_init__(self) -> None:
         ratio = self.score_log_ratio
         if isinstance(ratio, (str, bytes)) or not hasattr(ratio, "__iter__"):
-            raise ValueError(f"ClassParams.score_log_ratio must be a list of numbers, got {ratio!r}")
+            raise ConfigError(f"ClassParams.score_log_ratio must be a list of numbers, got {ratio!r}")
         ratio = tuple(ratio)
         if not all(not isinstance(v, bool) and isinstance(v, (int, float)) and math.isfinite(v) for v in ratio):
-            raise ValueError(f"ClassParams.score_log_ratio must hold finite numbers, got {list(ratio)!r}")
+            raise ConfigError(f"ClassParams.score_log_ratio must hold finite numbers, got {list(ratio)!r}")
         object.__setattr__(self, "score_log_ratio", tuple(float(v) for v in ratio))
         for f in fields(self):
             if f.name == "score_log_ratio":
                 continue
             value = getattr(self, f.name)
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-                raise ValueError(f"ClassParams.{f.name} must be a finite number, got {value!r}")
+                raise ConfigError(f"ClassParams.{f.name} must be a finite number, got {value!r}")
         for name in ("survival_prob", "detection_prob"):
             if not 0.0 < getattr(self, name) <= 1.0:
-                raise ValueError(f"ClassParams.{name} must lie in (0, 1], got {getattr(self, name)!r}")
+                raise ConfigError(f"ClassParams.{name} must lie in (0, 1], got {getattr(self, name)!r}")
         for name in ("clutter_mean", "birth_mean", "meas_std_pos", "meas_std_vel", "driving_noise_std",
                      "birth_vel_std", "birth_acc_std", "clutter_vel_max", "gate_sigma", "roi_half_width"):
             if getattr(self, name) <= 0.0:
-                raise ValueError(f"ClassParams.{name} must be positive, got {getattr(self, name)!r}")
+                raise ConfigError(f"ClassParams.{name} must be positive, got {getattr(self, name)!r}")
         for name in ("num_particles", "num_iterations"):
             value = getattr(self, name)
             if int(value) != value or value < 1:
-                raise ValueError(f"ClassParams.{name} must be a positive integer, got {value!r}")
+                raise ConfigError(f"ClassParams.{name} must be a positive integer, got {value!r}")
         if not 0.0 <= self.rejuvenation_ess <= 1.0:
-            raise ValueError(f"ClassParams.rejuvenation_ess must lie in [0, 1], got {self.rejuvenation_ess!r}")
+            raise ConfigError(f"ClassParams.rejuvenation_ess must lie in [0, 1], got {self.rejuvenation_ess!r}")
         if self.tolerance < 0.0:
-            raise ValueError(f"ClassParams.tolerance must be non-negative, got {self.tolerance!r}")
+            raise ConfigError(f"ClassParams.tolerance must be non-negative, got {self.tolerance!r}")
         for name in ("prune_threshold", "declare_threshold"):
             if not 0.0 <= getattr(self, name) < 1.0:
-                raise ValueError(f"ClassParams.{name} must lie in [0, 1), got {getattr(self, name)!r}")
+                raise ConfigError(f"ClassParams.{name} must lie in [0, 1), got {getattr(self, name)!r}")
         if self.prune_threshold > self.declare_threshold:
-            raise ValueError(
+            raise ConfigError(
                 f"ClassParams.prune_threshold ({self.prune_threshold}) must not exceed "
                 f"declare_threshold ({self.declare_threshold})"
             )
@@ -106,7 +108,7 @@ class ClassParams:
         known = {f.name for f in fields(cls)}
         unknown = sorted(set(values) - known)
         if unknown:
-            raise ValueError(f"{where}: unknown tracker parameter(s) {unknown}; known: {sorted(known)}")
+            raise ConfigError(f"{where}: unknown tracker parameter(s) {unknown}; known: {sorted(known)}")
         return cls(**dict(values))
 
 
@@ -121,12 +123,12 @@ def load_class_params(path: str | Path) -> dict[str, dict[str, float]]:
 
     path = Path(path)
     if not path.is_file():
-        raise FileNotFoundError(f"tracker parameter file {path} does not exist")
+        raise MissingFileError(f"tracker parameter file {path} does not exist")
     text = path.read_text()
     try:
         values = json.loads(text) if path.suffix == ".json" else yaml.safe_load(text)
     except (json.JSONDecodeError, yaml.YAMLError) as err:
-        raise ValueError(f"{path}: not valid {'JSON' if path.suffix == '.json' else 'YAML'}: {err}") from err
+        raise ConfigError(f"{path}: not valid {'JSON' if path.suffix == '.json' else 'YAML'}: {err}") from err
     if not isinstance(values, dict) or not all(isinstance(v, dict) for v in values.values()):
-        raise ValueError(f"{path}: expected a mapping {{class_name: {{parameter: value}}}}")
+        raise ConfigError(f"{path}: expected a mapping {{class_name: {{parameter: value}}}}")
     return values

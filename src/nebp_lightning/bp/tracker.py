@@ -451,6 +451,21 @@ class MultiClassTracker:
         for tracker in self.trackers.values():
             tracker.reset()
 
+    def _generators(self) -> list[torch.Generator]:
+        return [self.generator] + [t.generator for t in self.trackers.values() if hasattr(t, "generator")]
+
+    def rng_state(self) -> list[torch.Tensor]:
+        """The states of every random stream (the batched one, then each class's), e.g. for a checkpoint:
+        `reset()` keeps the streams going, so a resumed training run restores them with `set_rng_state`."""
+        return [g.get_state() for g in self._generators()]
+
+    def set_rng_state(self, states: list[torch.Tensor]) -> None:
+        generators = self._generators()
+        if len(states) != len(generators):
+            raise ValueError(f"set_rng_state: {len(states)} states for {len(generators)} random streams")
+        for generator, state in zip(generators, states):
+            generator.set_state(state)
+
     def detach(self) -> None:
         if self._joint_valid():
             self._joint[0].existence = self._joint[0].existence.detach()

@@ -47,6 +47,7 @@ import torch
 import torch.nn.functional as F
 
 from nebp_lightning.data.classes import TRACKING_CLASSES
+from nebp_lightning.errors import ConfigError, MissingFileError, UserError
 
 SHAPE_CHANNELS = 64
 HEAT_CHANNELS = 32
@@ -54,7 +55,7 @@ HEAT_GROUP = 4  # heat channels per tracking class; the last 4 channels are obje
 _BACKGROUND_WAVES = 16
 
 
-class BevMapError(ValueError):
+class BevMapError(UserError, ValueError):
     """A BEV map file that does not follow the format of this module."""
 
 
@@ -65,9 +66,9 @@ class BevSource:
 
     def __init__(self, patch_size: int = 8, resolution: float = 0.5):
         if int(patch_size) != patch_size or patch_size < 1:
-            raise ValueError(f"BEV patch_size must be a positive integer, got {patch_size!r}")
+            raise ConfigError(f"BEV patch_size must be a positive integer, got {patch_size!r}")
         if not resolution > 0:
-            raise ValueError(f"BEV resolution must be positive, got {resolution!r}")
+            raise ConfigError(f"BEV resolution must be positive, got {resolution!r}")
         self.patch_size = int(patch_size)
         self.resolution = float(resolution)
 
@@ -123,7 +124,7 @@ class MapBev(BevSource):
         super().__init__(patch_size, resolution)
         self.directory = Path(directory)
         if not self.directory.is_dir():
-            raise FileNotFoundError(f"BEV map directory {self.directory} does not exist")
+            raise MissingFileError(f"BEV map directory {self.directory} does not exist")
         self._cache: OrderedDict[str, tuple] = OrderedDict()
         self._cache_size = cache_size
 
@@ -134,7 +135,7 @@ class MapBev(BevSource):
             return self._cache[sample_token]
         path = self.directory / f"{sample_token}.npz"
         if not path.is_file():
-            raise FileNotFoundError(f"no BEV map for sample {sample_token}: {path} does not exist")
+            raise MissingFileError(f"no BEV map for sample {sample_token}: {path} does not exist")
         with np.load(path, allow_pickle=False) as data:
             for key in ("shape", "heat", "resolution", "origin", "yaw"):
                 if key not in data.files:
@@ -179,7 +180,7 @@ class SyntheticBev(BevSource):
     def __init__(self, root: str | Path, patch_size: int | None = None, resolution: float | None = None):
         self.path = Path(root) / "bev" / "world.npz"
         if not self.path.is_file():
-            raise FileNotFoundError(f"synthetic BEV world file {self.path} does not exist")
+            raise MissingFileError(f"synthetic BEV world file {self.path} does not exist")
         with np.load(self.path, allow_pickle=False) as data:
             self.world = {key: data[key] for key in data.files}
         super().__init__(patch_size or int(self.world["patch_size"]), resolution or float(self.world["resolution"]))

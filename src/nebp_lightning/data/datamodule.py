@@ -21,6 +21,7 @@ from nebp_lightning.data.frames import Frame
 from nebp_lightning.data.input_stage import InputStage
 from nebp_lightning.data.resolve import resolve_data
 from nebp_lightning.data.nuscenes import NuScenesSource
+from nebp_lightning.errors import ConfigError
 
 
 @dataclass
@@ -69,7 +70,7 @@ class SceneWindowDataset(IterableDataset):
                  world_size: int = 1, shuffle: bool = True, equalize: bool = True) -> None:
         super().__init__()
         if window_length is not None and (int(window_length) != window_length or window_length < 0):
-            raise ValueError(f"window_length must be a non-negative integer (0 or None: whole scenes), "
+            raise ConfigError(f"window_length must be a non-negative integer (0 or None: whole scenes), "
                              f"got {window_length!r}")
         if not 0 <= rank < world_size:
             raise ValueError(f"rank {rank} is not in [0, {world_size})")
@@ -150,9 +151,9 @@ class SceneWindowDataModule(LightningDataModule):
         super().__init__()
         kind = kind or ("synthetic" if dataroot is None else "nuscenes")
         if kind not in ("synthetic", "nuscenes"):
-            raise ValueError(f"data.kind must be 'synthetic' or 'nuscenes', got {kind!r}")
+            raise ConfigError(f"data.kind must be 'synthetic' or 'nuscenes', got {kind!r}")
         if kind == "nuscenes" and dataroot is None:
-            raise ValueError("data.kind=nuscenes needs data.dataroot")
+            raise ConfigError("data.kind=nuscenes needs data.dataroot")
         self.kind, self.bev = kind, bev
         self.dataroot, self.version = dataroot, version
         self.split, self.detections = split, detections
@@ -244,9 +245,9 @@ class SceneWindowDataModule(LightningDataModule):
     def train_dataloader(self) -> DataLoader:
         source = self.train_source
         if source is None:
-            raise ValueError("training needs data.train_split and data.train_detections")
+            raise ConfigError("training needs data.train_split and data.train_detections")
         if not source.has_annotations:
-            raise ValueError(f"data.train_split={self.train_split!r} has no annotations: cannot train on it")
+            raise ConfigError(f"data.train_split={self.train_split!r} has no annotations: cannot train on it")
         rank, world_size = self._rank_and_world_size()
         trainer = getattr(self, "trainer", None)
         dataset = SceneWindowDataset(source, self.window_length, self.seed, rank, world_size)
@@ -255,7 +256,7 @@ class SceneWindowDataModule(LightningDataModule):
     def val_dataloader(self) -> DataLoader:
         rank, world_size = self._rank_and_world_size() if self.shard_val else (0, 1)
         if world_size > len(self.val_source.scene_tokens):
-            raise ValueError(f"validation split {self.split!r} has {len(self.val_source.scene_tokens)} scene(s) "
+            raise ConfigError(f"validation split {self.split!r} has {len(self.val_source.scene_tokens)} scene(s) "
                              f"for {world_size} DDP ranks: each rank validates whole scenes, so give at least "
                              f"{world_size} scenes (or data.shard_val=false)")
         dataset = SceneWindowDataset(self.val_source, None, self.seed, rank, world_size, shuffle=False,

@@ -26,6 +26,7 @@ import torch
 
 from nebp_lightning.data.classes import NON_TRACKING_DETECTION_CLASSES, TRACKING_CLASSES
 from nebp_lightning.data.frames import ClassDetections
+from nebp_lightning.errors import MissingFileError, UserError
 from nebp_lightning.progress import bar
 
 DETECTION_CLASSES: frozenset[str] = frozenset(TRACKING_CLASSES) | frozenset(NON_TRACKING_DETECTION_CLASSES)
@@ -43,7 +44,7 @@ _NUMERIC_FIELDS: dict[str, int | None] = {
 _NUMBERS_PER_BOX = sum(length or 1 for length in _NUMERIC_FIELDS.values())
 
 
-class DetectionsFormatError(ValueError):
+class DetectionsFormatError(UserError, ValueError):
     """A detection-results file does not follow the nuScenes format; the message names file and field."""
 
 
@@ -249,7 +250,7 @@ def load_detections(
     """
     path = Path(path)
     if not path.is_file():
-        raise FileNotFoundError(f"detections file {path} does not exist")
+        raise MissingFileError(f"detections file {path} does not exist")
     buffer = path.read_bytes()
     if not buffer.strip():
         raise DetectionsFormatError(f"{path}: not valid JSON: the file is empty")

@@ -15,9 +15,11 @@ from pathlib import Path
 
 import numpy as np
 
+from nebp_lightning.atomic import write_atomic
 from nebp_lightning.bp.score import score_log_ratio_table
 from nebp_lightning.data.classes import TRACKING_CLASSES
 from nebp_lightning.data.frames import Frame
+from nebp_lightning.errors import ConfigError
 
 log = logging.getLogger(__name__)
 
@@ -58,7 +60,7 @@ def _count_scene(frames: list[Frame], roi_half_width: float, counts: dict[str, _
             in_roi = {i for i, b in boxes.items() if np.all(np.abs(np.asarray(b.xy) - ego) <= roi_half_width)}
             dets = frame.detections[name]
             if dets.gt_instance is None:
-                raise ValueError(f"frame {frame.sample_token}: detections of {name} carry no labels; "
+                raise ConfigError(f"frame {frame.sample_token}: detections of {name} carry no labels; "
                                  f"parameter estimation needs a split with annotations")
             matched = [int(i) for i in dets.gt_instance.tolist()]
             detected = {i for i in matched if i >= 0}
@@ -168,9 +170,9 @@ def estimate_class_params(source, min_samples: int = MIN_SAMPLES) -> dict[str, d
     See `estimate_from_frames` for the estimators.
     """
     if source.detections_path is None:
-        raise ValueError(f"{source!r}: parameter estimation needs detections (data.train_detections)")
+        raise ConfigError(f"{source!r}: parameter estimation needs detections (data.train_detections)")
     if not source.has_annotations:
-        raise ValueError(f"{source!r}: split {source.split!r} has no annotations; parameters cannot be estimated")
+        raise ConfigError(f"{source!r}: split {source.split!r} has no annotations; parameters cannot be estimated")
     return estimate_from_frames([source.frames(s) for s in source.scene_tokens], source.roi_half_width,
                                 min_samples)
 
@@ -190,12 +192,8 @@ def save_class_params(params: dict[str, dict[str, float]], path: str | Path) -> 
 
     import yaml
 
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     plain = {str(name): {str(k): _plain_value(v) for k, v in values.items()} for name, values in params.items()}
-    if path.suffix == ".json":
-        path.write_text(json.dumps(plain, indent=2, sort_keys=True) + "\n")
-    else:
-        header = "# Per-class BP tracker parameters estimated by nebp_lightning.data.estimate\n"
-        path.write_text(header + yaml.safe_dump(plain, sort_keys=True))
-    return path
+    if Path(path).suffix == ".json":
+        return write_atomic(path, json.dumps(plain, indent=2, sort_keys=True) + "\n")
+    header = "# Per-class BP tracker parameters estimated by nebp_lightning.data.estimate\n"
+    return write_atomic(path, header + yaml.safe_dump(plain, sort_keys=True))

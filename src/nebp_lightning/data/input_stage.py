@@ -37,6 +37,7 @@ import torch
 from nebp_lightning.data.classes import TRACKING_CLASSES
 from nebp_lightning.data.frames import ClassDetections, Frame
 from nebp_lightning.data.labels import annotation_gate, label_detections
+from nebp_lightning.errors import ConfigError
 
 log = logging.getLogger(__name__)
 
@@ -59,14 +60,14 @@ class ClassInputStage:
         for f in fields(self):
             value = getattr(self, f.name)
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-                raise ValueError(f"input_stage.{f.name} must be a finite number, got {value!r}")
+                raise ConfigError(f"input_stage.{f.name} must be a finite number, got {value!r}")
         if not 0.0 <= self.score_threshold <= 1.0:
-            raise ValueError(f"input_stage.score_threshold must lie in [0, 1], got {self.score_threshold!r}")
+            raise ConfigError(f"input_stage.score_threshold must lie in [0, 1], got {self.score_threshold!r}")
         for name in ("nms_radius", "cross_nms_radius"):
             if getattr(self, name) < 0.0:
-                raise ValueError(f"input_stage.{name} must be non-negative, got {getattr(self, name)!r}")
+                raise ConfigError(f"input_stage.{name} must be non-negative, got {getattr(self, name)!r}")
         if int(self.max_boxes) != self.max_boxes or self.max_boxes < 1:
-            raise ValueError(f"input_stage.max_boxes must be a positive integer, got {self.max_boxes!r}")
+            raise ConfigError(f"input_stage.max_boxes must be a positive integer, got {self.max_boxes!r}")
         object.__setattr__(self, "max_boxes", int(self.max_boxes))
 
 
@@ -155,7 +156,7 @@ class InputStage:
         known = {f.name for f in fields(ClassInputStage)}
         unknown_classes = sorted(set(per_class) - set(TRACKING_CLASSES))
         if unknown_classes:
-            raise ValueError(f"input_stage.classes: unknown class(es) {unknown_classes}; tracking classes: "
+            raise ConfigError(f"input_stage.classes: unknown class(es) {unknown_classes}; tracking classes: "
                              f"{list(TRACKING_CLASSES)}")
         out = {}
         for name in TRACKING_CLASSES:
@@ -163,7 +164,7 @@ class InputStage:
                       **dict(per_class.get(name) or {})}
             unknown = sorted(set(merged) - known)
             if unknown:
-                raise ValueError(f"input_stage of class {name!r}: unknown setting(s) {unknown}; known: {sorted(known)}")
+                raise ConfigError(f"input_stage of class {name!r}: unknown setting(s) {unknown}; known: {sorted(known)}")
             out[name] = ClassInputStage(**merged)
         return cls(out)
 
@@ -264,7 +265,7 @@ def estimate_input_stage(frames: Iterable[Frame], true_detection_cost: float = 5
                          max_frames: int = MAX_ESTIMATION_FRAMES) -> InputStage:
     """Per-class settings from labelled frames (raw detections with ground truth; see the module docstring)."""
     if not true_detection_cost > 0.0:
-        raise ValueError(f"input_stage.true_detection_cost must be positive, got {true_detection_cost!r}")
+        raise ConfigError(f"input_stage.true_detection_cost must be positive, got {true_detection_cost!r}")
     cost = float(true_detection_cost)
     frames = _spread([f for f in frames if f.ground_truth or any(len(d) for d in f.detections.values())],
                      max_frames)

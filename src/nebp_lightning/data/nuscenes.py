@@ -18,6 +18,7 @@ from nebp_lightning.data.detections import load_detections, yaw_of_quaternion
 from nebp_lightning.data.frames import ClassDetections, Frame, GroundTruthBox
 from nebp_lightning.data.input_stage import InputStage
 from nebp_lightning.data.labels import label_detections  # noqa: F401 (the loader's labels; tests import it here)
+from nebp_lightning.errors import ConfigError, MissingFileError, UserError
 from nebp_lightning.progress import stage
 
 log = logging.getLogger(__name__)
@@ -28,7 +29,7 @@ TABLE_NAMES: tuple[str, ...] = (
 )
 
 
-class NuScenesFormatError(ValueError):
+class NuScenesFormatError(UserError, ValueError):
     """A data root, split or table entry the loader cannot use; the message names the file and the field."""
 
 
@@ -98,15 +99,15 @@ class NuScenesSource:
         self.split = split
         self.roi_half_width = float(roi_half_width)
         if not self.roi_half_width > 0.0:
-            raise ValueError(f"roi_half_width must be positive, got {roi_half_width!r}")
+            raise ConfigError(f"roi_half_width must be positive, got {roi_half_width!r}")
         table_root = self.dataroot / version
         if not self.dataroot.is_dir():
-            raise FileNotFoundError(f"nuScenes data root {self.dataroot} does not exist")
+            raise MissingFileError(f"nuScenes data root {self.dataroot} does not exist")
         if not table_root.is_dir():
-            raise FileNotFoundError(f"nuScenes version folder {table_root} does not exist (data.version={version!r})")
+            raise MissingFileError(f"nuScenes version folder {table_root} does not exist (data.version={version!r})")
         for table in TABLE_NAMES:
             if not (table_root / f"{table}.json").is_file():
-                raise FileNotFoundError(f"nuScenes table file {table_root / (table + '.json')} is missing")
+                raise MissingFileError(f"nuScenes table file {table_root / (table + '.json')} is missing")
 
         self.nusc = load_tables(self.dataroot, version)
 

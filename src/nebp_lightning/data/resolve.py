@@ -6,6 +6,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Mapping
 
+from nebp_lightning.errors import ConfigError
+
 
 @dataclass(frozen=True)
 class DataPaths:
@@ -30,7 +32,7 @@ def _synthetic_config(values):
     if isinstance(values, SyntheticConfig):
         return values
     if values is not None and not isinstance(values, Mapping):
-        raise TypeError(f"data.synthetic must be a SyntheticConfig or a mapping, got {type(values).__name__}")
+        raise ConfigError(f"data.synthetic must be a SyntheticConfig or a mapping, got {type(values).__name__}")
     return SyntheticConfig.from_dict(dict(values or {}), where="data.synthetic")
 
 
@@ -65,18 +67,18 @@ def resolve_data(cfg: Mapping[str, Any]) -> DataPaths:
                          float(cfg.get("roi_half_width", 54.0)), test_split,
                          Path(test_detections) if test_detections else None)
     if kind != "nuscenes":
-        raise ValueError(f"data.kind must be 'synthetic' or 'nuscenes', got {kind!r}")
+        raise ConfigError(f"data.kind must be 'synthetic' or 'nuscenes', got {kind!r}")
     missing += [k for k in ("dataroot", "detections") if cfg.get(k) in (None, "???")]
     if missing:
-        raise ValueError(f"data=nuscenes needs {', '.join('data.' + k for k in missing)} "
+        raise ConfigError(f"data=nuscenes needs {', '.join('data.' + k for k in missing)} "
                          f"(e.g. data.dataroot=/data/nuscenes data.version=v1.0-trainval data.split=val "
                          f"data.detections=results_val.json)")
     train_split, train_detections = cfg.get("train_split"), cfg.get("train_detections")
     if bool(train_split) != bool(train_detections):
-        raise ValueError("data.train_split and data.train_detections go together: give both or neither")
+        raise ConfigError("data.train_split and data.train_detections go together: give both or neither")
     test_split, test_detections = cfg.get("test_split"), cfg.get("test_detections")
     if bool(test_split) != bool(test_detections):
-        raise ValueError("data.test_split and data.test_detections go together: give both or neither")
+        raise ConfigError("data.test_split and data.test_detections go together: give both or neither")
     return DataPaths(Path(cfg["dataroot"]), cfg["version"], cfg["split"], Path(cfg["detections"]), train_split,
                      Path(train_detections) if train_detections else None, cfg.get("bev"),
                      float(cfg.get("roi_half_width", 54.0)), test_split or None,

@@ -31,6 +31,8 @@ import warnings
 from pathlib import Path
 from typing import Any
 
+from nebp_lightning.atomic import write_atomic
+from nebp_lightning.errors import MissingFileError, UserError
 from nebp_lightning.eval.submission import TrackBox, TrackingSubmission, load_submission
 
 METRIC_NAMES = ("amota", "amotp", "mota", "ids", "recall")
@@ -40,7 +42,7 @@ CONFIG_NAME = "tracking_nips_2019"
 _FAR_AWAY = 1.0e6
 
 
-class DevkitEvaluationError(ValueError):
+class DevkitEvaluationError(UserError, ValueError):
     """The devkit refused to evaluate a submission against a data set."""
 
 
@@ -75,9 +77,9 @@ def evaluate_tracking(
     """
     result_path, dataroot, output_dir = Path(result_path), Path(dataroot), Path(output_dir)
     if not result_path.is_file():
-        raise FileNotFoundError(f"tracking submission {result_path} does not exist")
+        raise MissingFileError(f"tracking submission {result_path} does not exist")
     if not (dataroot / version).is_dir():
-        raise FileNotFoundError(f"nuScenes tables {dataroot / version} (dataroot/version) do not exist")
+        raise MissingFileError(f"nuScenes tables {dataroot / version} (dataroot/version) do not exist")
     output_dir.mkdir(parents=True, exist_ok=True)
     if fast:
         from nebp_lightning.eval.fast import evaluate_fast
@@ -97,12 +99,13 @@ def evaluate_tracking(
             evaluated = _write_stand_in(submission, Path(scratch) / "no_box_stand_in.json")
         devkit_root, devkit_split = _custom_split_root(dataroot, version, split, Path(scratch) / "dataroot")
         where = f"submission {result_path}, split {split!r} of {dataroot / version}"
-        summary = _run_devkit(evaluated, devkit_root, version, devkit_split, output_dir, verbose, where, speedups)
+        devkit_out = Path(scratch) / "devkit_output"  # the devkit writes its files in place: moved atomically
+        summary = _run_devkit(evaluated, devkit_root, version, devkit_split, devkit_out, verbose, where, speedups)
+        written = json.loads((devkit_out / "metrics_summary.json").read_text())
+        written["evaluator"] = "devkit"
+        write_atomic(output_dir / "metrics_details.json", (devkit_out / "metrics_details.json").read_bytes())
+        write_atomic(output_dir / "metrics_summary.json", json.dumps(written, indent=2))
     summary["evaluator"] = "devkit"
-    summary_path = output_dir / "metrics_summary.json"
-    written = json.loads(summary_path.read_text())
-    written["evaluator"] = "devkit"
-    summary_path.write_text(json.dumps(written, indent=2))
     return summarize(summary)
 
 

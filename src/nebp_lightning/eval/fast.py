@@ -66,6 +66,8 @@ from typing import Any
 
 import numpy as np
 
+from nebp_lightning.atomic import write_atomic
+from nebp_lightning.errors import MissingFileError
 from nebp_lightning.eval.devkit import CONFIG_NAME, DevkitEvaluationError
 
 BIKE_RACK = "static_object.bicycle_rack"
@@ -781,9 +783,9 @@ def evaluate_fast(result_path: str | os.PathLike, dataroot: str | os.PathLike, v
     """
     result_path, dataroot, output_dir = Path(result_path), Path(dataroot), Path(output_dir)
     if not result_path.is_file():
-        raise FileNotFoundError(f"tracking submission {result_path} does not exist")
+        raise MissingFileError(f"tracking submission {result_path} does not exist")
     if not (dataroot / version).is_dir():
-        raise FileNotFoundError(f"nuScenes tables {dataroot / version} (dataroot/version) do not exist")
+        raise MissingFileError(f"nuScenes tables {dataroot / version} (dataroot/version) do not exist")
     if nusc is None:
         from nuscenes import NuScenes
 
@@ -796,9 +798,8 @@ def evaluate_fast(result_path: str | os.PathLike, dataroot: str | os.PathLike, v
     per_class = _evaluate_classes(scenes, cfg, workers)
     summary, details = summarize_classes(per_class, cfg, time.time() - start, meta)
     summary["evaluator"] = "fast"
-    output_dir.mkdir(parents=True, exist_ok=True)
-    (output_dir / "metrics_summary.json").write_text(json.dumps(summary, indent=2))
-    (output_dir / "metrics_details.json").write_text(json.dumps(details, indent=2))
+    write_atomic(output_dir / "metrics_summary.json", json.dumps(summary, indent=2))
+    write_atomic(output_dir / "metrics_details.json", json.dumps(details, indent=2))
     if verbose:
         print(f"fast evaluation of {result_path}: AMOTA {summary['amota']:.4f} in {summary['eval_time']:.1f} s")
     return summary

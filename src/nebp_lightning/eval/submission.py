@@ -11,7 +11,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import tempfile
 import warnings
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
@@ -20,7 +19,9 @@ from typing import Any
 
 import msgspec
 
+from nebp_lightning.atomic import write_atomic
 from nebp_lightning.data.classes import TRACKING_CLASSES
+from nebp_lightning.errors import MissingFileError, UserError
 
 MAX_BOXES_PER_SAMPLE = 500
 
@@ -45,7 +46,7 @@ _BOX_FIELDS = (
 _VECTOR_LENGTHS = {"translation": 3, "size": 3, "rotation": 4, "velocity": 2}
 
 
-class SubmissionError(ValueError):
+class SubmissionError(UserError, ValueError):
     """A tracking submission (in memory or on disk) that the official evaluation would reject."""
 
 
@@ -190,12 +191,10 @@ class TrackingSubmission:
                 "results": {token: [box.serialize() for box in boxes] for token, boxes in self.capped().items()}}
 
     def write(self, path: str | os.PathLike) -> Path:
-        """Write the submission JSON atomically (temporary file, then rename) and return its path.
+        """Write the submission JSON atomically (`atomic.write_atomic`) and return its path.
 
         A crash while writing leaves any file already at ``path`` as it was and no partial file.
         """
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
         # msgspec encodes the TrackBox dataclasses field by field (the same JSON as `serialize`, 10x faster at
         # nuScenes scale: 430,000 boxes). It writes NaN / inf as null: where a null appears, the boxes are
         # validated to name the bad one (as json's allow_nan=False refused it) before anything is written.
@@ -204,25 +203,14 @@ class TrackingSubmission:
             for token, boxes in self.results.items():
                 for box in boxes:
                     box.validate(where=f"box {box.tracking_id!r} of sample {token!r}")
-        content = b'{"meta": ' + msgspec.json.encode(self.meta) + b', "results": ' + results + b"}"
-        handle, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-        try:
-            with os.fdopen(handle, "wb") as file:
-                file.write(content)
-                file.flush()
-                os.fsync(file.fileno())
-            os.replace(temporary, path)
-        except BaseException:
-            Path(temporary).unlink(missing_ok=True)
-            raise
-        return path
+        return write_atomic(path, b'{"meta": ' + msgspec.json.encode(self.meta) + b', "results": ' + results + b"}")
 
 
 def load_submission(path: str | os.PathLike) -> TrackingSubmission:
     """Read and validate a tracking submission file; its sample tokens are the keys of ``results``."""
     path = Path(path)
     if not path.is_file():
-        raise FileNotFoundError(f"tracking submission {path} does not exist")
+        raise MissingFileError(f"tracking submission {path} does not exist")
     try:
         with path.open() as file:
             content = json.load(file)

@@ -20,6 +20,7 @@ import torch
 from nebp_lightning.bp.tracker import StepContext
 from nebp_lightning.data.bev import HEAT_CHANNELS, SHAPE_CHANNELS, BevSource, MapBev, NoBev, SyntheticBev
 from nebp_lightning.data.frames import ClassDetections
+from nebp_lightning.errors import ConfigError
 from nebp_lightning.nn.nebp_plus import Enhanced, NebpPlusNetworks
 
 
@@ -30,7 +31,7 @@ def make_bev_source(bev: str | None, dataroot: str | Path | None) -> BevSource:
         return NoBev()
     if bev == "synthetic":
         if dataroot is None:
-            raise ValueError("data.bev=synthetic needs the synthetic data root")
+            raise ConfigError("data.bev=synthetic needs the synthetic data root")
         return SyntheticBev(dataroot)
     return MapBev(bev)
 

@@ -11,11 +11,15 @@ from __future__ import annotations
 
 import logging
 import math
+import random
+import zipfile
 from pathlib import Path
 from typing import Any, Callable, Mapping
 
+import numpy as np
 import torch
 from lightning import LightningModule
+from lightning.pytorch.trainer.states import TrainerFn
 
 from nebp_lightning.bp.params import ClassParams
 from nebp_lightning.bp.tracker import MultiClassTracker
@@ -23,6 +27,7 @@ from nebp_lightning.data.bev import BevSource, NoBev
 from nebp_lightning.data.classes import TRACKING_CLASSES
 from nebp_lightning.data.datamodule import SceneWindow
 from nebp_lightning.data.labels import SceneLabels, association_targets, false_alarm_targets
+from nebp_lightning.errors import CheckpointError, ConfigError, MissingFileError
 from nebp_lightning.eval.devkit import evaluate_tracking
 from nebp_lightning.eval.submission import TrackingSubmission
 from nebp_lightning.lit.enhancer import frame_hooks, make_bev_source
@@ -74,7 +79,7 @@ class NebpPlusModule(LightningModule):
         _init_near_bp(self.networks, init_bias["affinity"], init_bias["false_alarm"])
         self.loss_cfg = {"u": 0.5, "affinity_weight": 1.0, "false_alarm_weight": 1.0, **dict(loss or {})}
         if not 0.0 <= float(self.loss_cfg["u"]) <= 1.0:
-            raise ValueError(f"model.loss.u must lie in [0, 1] (paper Sec. III-D), got {self.loss_cfg['u']!r}")
+            raise ConfigError(f"model.loss.u must lie in [0, 1] (paper Sec. III-D), got {self.loss_cfg['u']!r}")
         self.tracker_cfg = dict(tracker)
         self.class_params: dict[str, ClassParams] = build_class_params(
             self.tracker_cfg["params"], self.tracker_cfg.get("classes"), class_params,
@@ -166,6 +171,26 @@ class NebpPlusModule(LightningModule):
             return optimizer
         return {"optimizer": optimizer, "lr_scheduler": {"scheduler": self.scheduler_factory(optimizer=optimizer)}}
 
+    # --- checkpoints --------------------------------------------------------------------------------
+    def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        """Every random stream a training epoch draws from (the training tracker's, the process's), so that a
+        run resumed from this checkpoint continues exactly as the uninterrupted run (the window order is a
+        function of (seed, epoch), the weights and the optimizer are Lightning's)."""
+        kind, key, pos, has_gauss, gauss = np.random.get_state()
+        checkpoint["rng_states"] = {"tracker": self.tracker.rng_state(), "torch": torch.get_rng_state(),
+                                    "numpy": [kind, key.tolist(), pos, has_gauss, gauss],  # torch.load-safe
+                                    "python": random.getstate()}
+
+    def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        states = checkpoint.get("rng_states")
+        if states is None or self._trainer is None or self.trainer.state.fn != TrainerFn.FITTING:
+            return  # only a resumed fit takes the streams over (evaluation builds fresh trackers)
+        self.tracker.set_rng_state(states["tracker"])
+        torch.set_rng_state(states["torch"])
+        kind, key, pos, has_gauss, gauss = states["numpy"]
+        np.random.set_state((kind, np.array(key, dtype=np.uint32), pos, has_gauss, gauss))
+        random.setstate(states["python"])
+
     # --- validation ---------------------------------------------------------------------------------
     def enhancer_factory(self, tracker: MultiClassTracker) -> "EnhancerFactory":
         return EnhancerFactory(self.networks, self.bev, tracker)
@@ -255,12 +280,35 @@ class EnhancerFactory:
         return enhancer.hooks(self.tracker.trackers)
 
 
+def read_checkpoint(ckpt_path: str | Path) -> dict[str, Any]:
+    """The content of a checkpoint written by train.py; a CheckpointError naming the path and why otherwise."""
+    path = Path(ckpt_path)
+    if not path.is_file():
+        raise MissingFileError(f"ckpt_path={path} does not exist")
+    if not zipfile.is_zipfile(path):
+        raise CheckpointError(f"ckpt_path={path} is not a checkpoint: not an archive written by torch.save "
+                              f"({path.stat().st_size} bytes)")
+    try:
+        checkpoint = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as err:
+        reason = (str(err).strip().splitlines() or [""])[0]
+        raise CheckpointError(f"ckpt_path={path} cannot be read as a checkpoint ({type(err).__name__}: {reason})") \
+            from err
+    missing = [key for key in ("state_dict", "hyper_parameters", "epoch")
+               if not isinstance(checkpoint, dict) or key not in checkpoint]
+    if missing:
+        raise CheckpointError(f"ckpt_path={path} is not a checkpoint written by train.py (no {', '.join(missing)})")
+    return checkpoint
+
+
 def load_module(ckpt_path: str | Path, bev: str | None, dataroot) -> NebpPlusModule:
     """A trained module from a checkpoint, on CPU, in eval mode, with the BEV source of the data."""
-    ckpt_path = Path(ckpt_path)
-    if not ckpt_path.is_file():
-        raise FileNotFoundError(f"ckpt_path={ckpt_path} does not exist")
-    module = NebpPlusModule.load_from_checkpoint(ckpt_path, map_location="cpu")
+    read_checkpoint(ckpt_path)
+    try:
+        module = NebpPlusModule.load_from_checkpoint(Path(ckpt_path), map_location="cpu")
+    except (TypeError, KeyError, RuntimeError) as err:  # hyper-parameters or weights of another model version
+        raise CheckpointError(f"ckpt_path={ckpt_path} does not fit this NebpPlusModule "
+                              f"({type(err).__name__}: {(str(err).strip().splitlines() or [''])[0]})") from err
     module.eval()
     module.bev = make_bev_source(bev, dataroot) if module.hparams.bev_available else NoBev()
     return module

@@ -7,6 +7,7 @@ from typing import Sequence
 import torch
 from torch import nn
 
+from nebp_lightning.errors import ConfigError
 from nebp_lightning.nn.features import MeasurementFeatures, PoFeatures, feature_scale
 from nebp_lightning.nn.mlp import mlp
 
@@ -39,7 +40,7 @@ class AffinityNetwork(nn.Module):
         switches = dict(motion=use_motion, box=use_box, shape=use_shape, heat=use_heat)
         self.features = tuple(name for name in FEATURES if switches[name])
         if not self.features:
-            raise ValueError("AffinityNetwork: at least one of use_motion, use_box, use_shape, use_heat must be "
+            raise ConfigError("AffinityNetwork: at least one of use_motion, use_box, use_shape, use_heat must be "
                              "on (D_w's input Omega would be empty); switch the affinity network off instead")
         self.similarities = self.features + (("bp",) if use_bp else ())
         dims = dict(motion=4, box=3, shape=int(shape_dim), heat=int(heat_dim))

@@ -7,6 +7,7 @@ from typing import Sequence
 import torch
 from torch import nn
 
+from nebp_lightning.errors import ConfigError
 from nebp_lightning.nn.mlp import mlp
 
 
@@ -17,10 +18,10 @@ class PatchEncoder(nn.Module):
                  hidden: Sequence[int] = (128,), negative_slope: float = 0.01, name: str = "patch"):
         super().__init__()
         if len(conv_channels) != 2:
-            raise ValueError(f"{name} encoder: conv_channels must list the two convolution widths, "
+            raise ConfigError(f"{name} encoder: conv_channels must list the two convolution widths, "
                              f"got {list(conv_channels)}")
         if patch_size < 1:
-            raise ValueError(f"{name} encoder: patch_size must be positive, got {patch_size}")
+            raise ConfigError(f"{name} encoder: patch_size must be positive, got {patch_size}")
         self.name, self.in_channels, self.patch_size = name, int(in_channels), int(patch_size)
         c1, c2 = (int(c) for c in conv_channels)
         self.conv = nn.Sequential(

@@ -7,6 +7,7 @@ from typing import Sequence
 import torch
 from torch import nn
 
+from nebp_lightning.errors import ConfigError
 from nebp_lightning.nn.features import MeasurementFeatures, feature_scale
 from nebp_lightning.nn.mlp import mlp
 
@@ -26,7 +27,7 @@ class FalseAlarmNetwork(nn.Module):
         switches = dict(box=use_box, shape=use_shape, heat=use_heat, score=use_score)
         self.inputs = tuple(name for name in ("box", "shape", "heat", "score") if switches[name])
         if not self.inputs:
-            raise ValueError("FalseAlarmNetwork: at least one of use_box, use_shape, use_heat, use_score must be on")
+            raise ConfigError("FalseAlarmNetwork: at least one of use_box, use_shape, use_heat, use_score must be on")
         self.dims = {name: d for name, d in dict(box=3, shape=int(shape_dim), heat=int(heat_dim), score=1).items()
                      if name in self.inputs}
         self.net = mlp(sum(self.dims.values()), hidden, 1, negative_slope)

@@ -6,6 +6,8 @@ from typing import Sequence
 
 from torch import nn
 
+from nebp_lightning.errors import ConfigError
+
 
 def mlp(in_dim: int, hidden: Sequence[int], out_dim: int, negative_slope: float = 0.01) -> nn.Sequential:
     """Linear layers with leaky ReLU activations in the hidden layers and a linear output layer.
@@ -15,7 +17,7 @@ def mlp(in_dim: int, hidden: Sequence[int], out_dim: int, negative_slope: float 
     """
     sizes = [in_dim, *hidden, out_dim]
     if any(int(s) != s or s < 1 for s in sizes):
-        raise ValueError(f"mlp layer sizes must be positive integers, got in={in_dim}, hidden={list(hidden)}, "
+        raise ConfigError(f"mlp layer sizes must be positive integers, got in={in_dim}, hidden={list(hidden)}, "
                          f"out={out_dim}")
     layers: list[nn.Module] = []
     for d_in, d_out in zip(sizes[:-2], sizes[1:-1]):

@@ -35,6 +35,7 @@ from nebp_lightning.data.synthetic.config import SyntheticConfig
 from nebp_lightning.data.synthetic.detector import simulate_detections
 from nebp_lightning.data.synthetic.world import point_counts, simulate_scene
 from nebp_lightning.data.synthetic.writer import DataRootWriter
+from nebp_lightning.errors import ConfigError
 
 __all__ = ["GENERATOR_VERSION", "TRAIN_SPLIT", "VAL_SPLIT", "TEST_SPLIT", "SyntheticConfig", "generate", "default_data_root",
            "ensure_dataset", "detections_path", "split_of"]
@@ -129,7 +130,7 @@ def _read_marker(root: Path) -> dict | None:
     try:
         return json.loads(marker.read_text())
     except json.JSONDecodeError as err:
-        raise ValueError(f"{marker}: not valid JSON ({err}); delete {root} to regenerate") from err
+        raise ConfigError(f"{marker}: not valid JSON ({err}); delete {root} to regenerate") from err
 
 
 def ensure_dataset(config: SyntheticConfig | None = None, root: str | Path | None = None) -> Path:
@@ -141,7 +142,7 @@ def ensure_dataset(config: SyntheticConfig | None = None, root: str | Path | Non
     root = Path(root) if root is not None else default_data_root(config)
     stored = _read_marker(root)
     if stored is None and root.exists() and any(root.iterdir()):
-        raise FileExistsError(f"{root} exists, is not empty and has no {CONFIG_FILE}: not a synthetic data root")
+        raise ConfigError(f"{root} exists, is not empty and has no {CONFIG_FILE}: not a synthetic data root")
     if stored is None:
         root.parent.mkdir(parents=True, exist_ok=True)
         print(f"Generating the synthetic nuScenes data set "
@@ -162,6 +163,6 @@ def ensure_dataset(config: SyntheticConfig | None = None, root: str | Path | Non
         stored = _read_marker(root)
     differing = sorted(k for k, v in config.to_dict().items() if stored.get(k) != v)
     if differing:
-        raise ValueError(f"{root / CONFIG_FILE}: data root was generated with another config "
+        raise ConfigError(f"{root / CONFIG_FILE}: data root was generated with another config "
                          f"(fields {differing} differ); use another root or delete it")
     return root

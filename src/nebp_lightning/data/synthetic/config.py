@@ -13,6 +13,7 @@ from dataclasses import asdict, dataclass, field, fields
 from typing import Any
 
 from nebp_lightning.data.classes import TRACKING_CLASSES
+from nebp_lightning.errors import ConfigError
 
 
 def _per_class(**values: float) -> Any:
@@ -109,36 +110,36 @@ class SyntheticConfig:
             missing = sorted(set(TRACKING_CLASSES) - set(values))
             unknown = sorted(set(values) - set(TRACKING_CLASSES))
             if missing or unknown:
-                raise ValueError(f"SyntheticConfig.{name}: missing classes {missing}, unknown classes {unknown}")
+                raise ConfigError(f"SyntheticConfig.{name}: missing classes {missing}, unknown classes {unknown}")
             if any(not math.isfinite(v) or v < 0 for v in values.values()):
-                raise ValueError(f"SyntheticConfig.{name} must be finite and non-negative, got {values}")
+                raise ConfigError(f"SyntheticConfig.{name} must be finite and non-negative, got {values}")
             object.__setattr__(self, name, dict(sorted(values.items())))
         if sum(self.class_mix.values()) <= 0:
-            raise ValueError("SyntheticConfig.class_mix must have a positive entry")
+            raise ConfigError("SyntheticConfig.class_mix must have a positive entry")
         for name in ("num_train_scenes", "num_val_scenes", "num_test_scenes", "bev_patch_size", "seed", "phantom_frames_min",
                      "phantom_frames_max"):
             value = getattr(self, name)
             if isinstance(value, bool) or int(value) != value or value < 0:
-                raise ValueError(f"SyntheticConfig.{name} must be a non-negative integer, got {value!r}")
+                raise ConfigError(f"SyntheticConfig.{name} must be a non-negative integer, got {value!r}")
             object.__setattr__(self, name, int(value))
         if self.bev_patch_size < 1:
-            raise ValueError(f"SyntheticConfig.bev_patch_size must be at least 1, got {self.bev_patch_size}")
+            raise ConfigError(f"SyntheticConfig.bev_patch_size must be at least 1, got {self.bev_patch_size}")
         for name in ("scene_seconds", "keyframe_hz", "roi_half_width", "annotation_range", "bev_resolution"):
             if not getattr(self, name) > 0:
-                raise ValueError(f"SyntheticConfig.{name} must be positive, got {getattr(self, name)!r}")
+                raise ConfigError(f"SyntheticConfig.{name} must be positive, got {getattr(self, name)!r}")
         if self.phantom_frames_min < 1 or self.phantom_frames_max < self.phantom_frames_min:
-            raise ValueError(f"SyntheticConfig: need 1 <= phantom_frames_min <= phantom_frames_max, got "
+            raise ConfigError(f"SyntheticConfig: need 1 <= phantom_frames_min <= phantom_frames_max, got "
                              f"{self.phantom_frames_min}, {self.phantom_frames_max}")
         for name in ("outlier_std", "phantoms_per_scene"):
             if not getattr(self, name) >= 0:
-                raise ValueError(f"SyntheticConfig.{name} must be non-negative, got {getattr(self, name)!r}")
+                raise ConfigError(f"SyntheticConfig.{name} must be non-negative, got {getattr(self, name)!r}")
         for name in ("detection_prob_near", "occluded_detection_prob", "class_confusion_prob", "yaw_flip_prob",
                      "duplicate_prob", "parked_fraction", "stop_go_fraction", "outlier_prob",
                      "phantom_detection_prob"):
             if not 0.0 <= getattr(self, name) <= 1.0:
-                raise ValueError(f"SyntheticConfig.{name} must lie in [0, 1], got {getattr(self, name)!r}")
+                raise ConfigError(f"SyntheticConfig.{name} must lie in [0, 1], got {getattr(self, name)!r}")
         if self.num_frames < 2:
-            raise ValueError(f"SyntheticConfig: scene_seconds * keyframe_hz must give at least 2 key frames, "
+            raise ConfigError(f"SyntheticConfig: scene_seconds * keyframe_hz must give at least 2 key frames, "
                              f"got {self.num_frames}")
 
     @property
@@ -165,5 +166,5 @@ class SyntheticConfig:
         known = {f.name for f in fields(cls)}
         unknown = sorted(set(values) - known)
         if unknown:
-            raise ValueError(f"{where}: unknown SyntheticConfig field(s) {unknown}")
+            raise ConfigError(f"{where}: unknown SyntheticConfig field(s) {unknown}")
         return cls(**values)

@@ -23,13 +23,12 @@ of the seed.
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from pathlib import Path
 
 import msgspec
 import numpy as np
 
+from nebp_lightning.atomic import atomic_open
 from nebp_lightning.data.classes import NON_TRACKING_DETECTION_CLASSES, TRACKING_CLASSES
 
 RAW_BOXES_PER_SAMPLE = 500
@@ -112,19 +111,11 @@ def write_results(path: Path, meta: dict, results) -> None:
     """Stream {"meta": meta, "results": {token: boxes}} to path atomically, one sample at a time
     (results: an iterable of (token, boxes)); a killed write leaves no file."""
     encoder = msgspec.json.Encoder()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(b'{"meta": ' + encoder.encode(meta) + b', "results": {')
-            for k, (token, boxes) in enumerate(results):
-                f.write((b", " if k else b"") + encoder.encode(token) + b": " + encoder.encode(boxes))
-            f.write(b"}}")
-        os.chmod(tmp, 0o644)  # mkstemp creates it private; a data file is readable like its neighbours
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with atomic_open(path) as f:
+        f.write(b'{"meta": ' + encoder.encode(meta) + b', "results": {')
+        for k, (token, boxes) in enumerate(results):
+            f.write((b", " if k else b"") + encoder.encode(token) + b": " + encoder.encode(boxes))
+        f.write(b"}}")
 
 
 def ensure_raw_detections(root: Path, clean: Path, version: str, seed: int, roi_half_width: float,
