@@ -28,7 +28,7 @@ def resume_run_dir(ckpt_path: str | None, new_run_dir: str) -> str:
     return new_run_dir
 
 
-OmegaConf.register_new_resolver("resume_run_dir", resume_run_dir)
+OmegaConf.register_new_resolver("resume_run_dir", resume_run_dir, replace=True)
 
 
 @hydra.main(version_base="1.3", config_path="conf", config_name="train")

@@ -7,6 +7,7 @@ model_checkpoint:
   save_last: false          # last.ckpt comes from last_checkpoint below
   save_top_k: 1
   auto_insert_metric_name: false
+  enable_version_counter: false   # a resumed run that saves an epoch again overwrites its file (no -v1 copy)
 last_checkpoint:            # the weights after every epoch (resume, held-out checks of later epochs): lightning
   _target_: lightning.pytorch.callbacks.ModelCheckpoint   # 2.6's save_last writes only when a new best is kept
   dirpath: ${paths.output_dir}/checkpoints

@@ -85,6 +85,13 @@ def estimated_params(paths: DataPaths, tracker_cfg: Mapping, out_dir: Path, stag
     return estimate_or_load_params(tracker_cfg, stage_cfg, train_source, out_dir)
 
 
+def configured_tracker(tracker_cfg: Mapping, estimated: Mapping, seed: int) -> MultiClassTracker:
+    """The tracker of a tracker config, with the per-class values estimated from the training split."""
+    return make_tracker(tracker_cfg, build_class_params(tracker_cfg["params"], tracker_cfg.get("classes"), estimated,
+                                                        score_likelihood=bool(tracker_cfg.get("score_likelihood"))),
+                        seed)
+
+
 def open_split(paths: DataPaths, input_stage: InputStage | None = None, progress: bool = True):
     from nebp_lightning.data.nuscenes import NuScenesSource
 
@@ -132,6 +139,8 @@ def run_eval(cfg: DictConfig, out_dir: Path) -> dict[str, Any]:
     the three files, print the metrics."""
     apply_threads(cfg)
     paths = resolve_data(to_plain(cfg.data))
+    # The evaluated split first (its detections parsed and checked): bad data fails before a file is written.
+    source = open_split(paths, None, bool(cfg.get("progress", True)))
     enhance_for = None
     stage_cfg = to_plain(cfg.get("input_stage"))
     oracle = to_plain(cfg.get("oracle"))
@@ -150,16 +159,14 @@ def run_eval(cfg: DictConfig, out_dir: Path) -> dict[str, Any]:
                          "ckpt_path=CKPT, a checkpoint written by train.py")
     else:
         tracker_cfg = to_plain(cfg.tracker)
+        configured_tracker(tracker_cfg, {}, int(cfg.seed))  # a bad tracker config fails before class_params.yaml
         estimated, stage = estimated_params(paths, tracker_cfg, out_dir, stage_cfg, bool(cfg.get("progress", True)))
-        tracker = make_tracker(tracker_cfg, build_class_params(tracker_cfg["params"], tracker_cfg.get("classes"),
-                                                               estimated, score_likelihood=bool(
-                                                                   tracker_cfg.get("score_likelihood", False))),
-                               int(cfg.seed))
+        tracker = configured_tracker(tracker_cfg, estimated, int(cfg.seed))
         if oracle:
             from nebp_lightning.oracle import OracleEnhancer
 
             enhance_for = OracleEnhancer(tracker, **oracle)
-    source = open_split(paths, stage, bool(cfg.get("progress", True)))
+    source.set_input_stage(stage)
     if oracle and not source.has_annotations:
         raise ConfigError(f"experiment=oracle needs the annotations of data.split={paths.split!r}: it has none")
     metrics, stats = track_and_evaluate(cfg, out_dir, tracker, source, enhance_for, bool(cfg.get("progress", True)))
@@ -266,8 +273,10 @@ def run_train(cfg: DictConfig, out_dir: Path) -> dict[str, Any]:
     datamodule = make_datamodule(cfg)
     datamodule.prepare_data()
     datamodule.setup("fit")
+    _ = datamodule.val_source  # parsed and checked now: bad data fails before a file is written
     test_source = held_out_source(datamodule)
     tracker_cfg = to_plain(cfg.tracker)
+    configured_tracker(tracker_cfg, {}, int(cfg.seed))  # a bad tracker config fails before class_params.yaml
     estimated, stage = estimate_or_load_params(tracker_cfg, to_plain(cfg.get("input_stage")),
                                                lambda: datamodule.train_source, out_dir)
     datamodule.set_input_stage(stage)

@@ -53,7 +53,7 @@ def detections_path(root: str | Path, split: str, raw: bool = False) -> Path:
     same detections padded to 500 boxes per sample with a low-score tail, as a real detector writes them
     (`data.raw_detections`, generated on first use as `detections/<split>_raw.json`)."""
     if split not in _DETECTION_FILES:
-        raise KeyError(f"synthetic data root {root}: no detections for split {split!r}; "
+        raise ConfigError(f"synthetic data root {root}: no detections for split {split!r}; "
                        f"splits are {sorted(_DETECTION_FILES)}")
     clean = Path(root) / "detections" / _DETECTION_FILES[split]
     if not raw:
