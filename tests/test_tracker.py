@@ -248,3 +248,24 @@ def test_in_place_particle_prediction_is_the_transition_matrix_plus_the_noise_ga
     got = motion.predict_particles(particles.clone(), 0.5, torch.Generator().manual_seed(1))
     u = 2.0 * torch.randn(3, 2, 50, generator=torch.Generator().manual_seed(1), dtype=torch.float64)
     torch.testing.assert_close(got, f @ particles + motion.noise_gain(0.5) @ u, rtol=1e-12, atol=1e-12)
+
+
+def test_peak_rss_of_track_scenes_is_the_tracking_loops_alone():
+    """tracking_stats.json's peak_rss_mb (interfaces.md): the loop's peak, not what loading held before it."""
+    import mmap
+
+    from nebp_lightning.data.frames import ClassDetections, Frame
+    from nebp_lightning.eval.submission import TrackingSubmission
+    from nebp_lightning.tracking import current_peak_rss_mb, make_tracker, track_scenes
+
+    loading = mmap.mmap(-1, 300 << 20)  # 300 MB held by "loading" and released before tracking
+    loading.write(b"x" * (300 << 20))
+    before = current_peak_rss_mb()
+    loading.close()
+    frames = [Frame("scene", f"s{k}", 0.5 * k, (0.0, 0.0), {"car": ClassDetections.from_z(
+        torch.tensor([[1.0 + k, 2.0, 2.0, 0.0]], dtype=torch.float64))}) for k in range(3)]
+    tracker = make_tracker({"backend": "gaussian"}, {"car": ClassParams()})
+    stats = track_scenes([("scene", frames)], tracker, TrackingSubmission([f.sample_token for f in frames]),
+                         progress=False)
+    peak = stats.as_dict()["peak_rss_mb"]
+    assert stats.frames == 3 and 0 < peak < before - 250, (peak, before)
