@@ -44,7 +44,8 @@ from nebp_lightning.data.nuscenes import NuScenesSource
 from nebp_lightning.data.resolve import DataPaths, resolve_data
 from nebp_lightning.eval.devkit import evaluate_tracking
 from nebp_lightning.eval.submission import TrackingSubmission
-from nebp_lightning.tracking import TrackingStats, build_class_params, current_peak_rss_mb, track_scenes
+from nebp_lightning.tracking import (TrackingStats, build_class_params, current_peak_rss_mb, reset_peak_rss,
+                                     track_scenes)
 
 CONF = Path(__file__).resolve().parents[1] / "conf"
 SUBMIT_THRESHOLD = 0.01
@@ -106,6 +107,7 @@ def track_once(config: dict, scenes: list, params: dict, submission: TrackingSub
 
         tracker = StoneSoupJpdaTracker(params)
     stats = TrackingStats()
+    reset_peak_rss()  # the loop's own peak memory, as track_scenes measures it
     for _, frames in scenes:
         tracker.reset()
         for frame in frames:
@@ -116,6 +118,7 @@ def track_once(config: dict, scenes: list, params: dict, submission: TrackingSub
             stats.tracking_seconds += elapsed
             stats.frame_seconds.append(elapsed)
             submission.add(boxes)
+    stats.peak_rss_mb = current_peak_rss_mb()
     return stats
 
 

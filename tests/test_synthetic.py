@@ -168,7 +168,7 @@ def test_detection_files_have_every_sample_and_valid_boxes(root, nusc):
         assert {"car", "pedestrian", "barrier", "traffic_cone"} <= names
     assert seen == {s["token"] for s in nusc.sample}
     assert detections_path(root, TRAIN_SPLIT).name == "train.json"
-    with pytest.raises(KeyError, match="split 'test'"):
+    with pytest.raises(ConfigError, match="split 'test'"):
         detections_path(root, "test")
 
 
