@@ -206,7 +206,9 @@ def _run(script, args):
                           text=True, timeout=300)
 
 
-def test_the_entry_points_exit_2_with_the_message(paths, tmp_path):
+def test_eval_py_exits_2_with_the_message(paths, tmp_path):
+    """The entry point as users run it (train.py wraps its task function the same way; one process start costs
+    several seconds, so the other kinds run in this process through the same wrapper)."""
     bad = tmp_path / "bad_val.json"
     bad.write_bytes(_set("detection_score", 57.0)(json.loads(Path(paths.detections).read_text())))
     out = tmp_path / "eval"
@@ -218,9 +220,3 @@ def test_the_entry_points_exit_2_with_the_message(paths, tmp_path):
     assert re.search(rf"Error: {re.escape(str(bad))}: results\['[^']+'\]\[0\]\.detection_score: 57.0 is outside",
                      proc.stderr), proc.stderr[-3000:]
     assert_no_result_file(out)
-
-    ckpt = tmp_path / "not.ckpt"
-    ckpt.write_text("{}")
-    proc = _run("train.py", ["experiment=nebp_plus", f"ckpt_path={ckpt}", f"hydra.run.dir={tmp_path / 'train'}"])
-    assert proc.returncode == 2 and "Traceback" not in proc.stderr, proc.stderr[-3000:]
-    assert f"Error: ckpt_path={ckpt} is not a checkpoint" in proc.stderr
