@@ -138,7 +138,8 @@ def track_box(draw, tokens):
     return TrackBox(sample_token=draw(st.sampled_from(tokens)), translation=(draw(finite), draw(finite), draw(finite)),
                     size=(draw(positive), draw(positive), draw(positive)),
                     rotation=tuple(draw(st.floats(-1.0, 1.0)) for _ in range(4)),
-                    velocity=(draw(finite), draw(finite)), tracking_id=draw(st.text("xyz-0123", min_size=1, max_size=6)),
+                    velocity=(draw(finite), draw(finite)),
+                    tracking_id=draw(st.text("xyz-0123", min_size=1, max_size=6)),
                     tracking_name=draw(st.sampled_from(TRACKING_CLASSES)), tracking_score=draw(probability))
 
 

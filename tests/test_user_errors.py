@@ -120,7 +120,8 @@ def test_bad_detections_name_file_and_field_without_traceback_or_result(kind, pa
     bad.write_bytes(mutate(json.loads(Path(paths.detections).read_text())))
     out = tmp_path / "run"
     cfg = compose_config("eval", ["experiment=bp", "data=nuscenes", f"data.dataroot={paths.dataroot}",
-                                  f"data.version={paths.version}", f"data.split={paths.split}", f"data.detections={bad}",
+                                  f"data.version={paths.version}", f"data.split={paths.split}",
+                                  f"data.detections={bad}",
                                   f"data.train_split={paths.train_split}",
                                   f"data.train_detections={paths.train_detections}", "progress=false"], out)
     line = user_error(lambda: run_eval(cfg, out), capsys)

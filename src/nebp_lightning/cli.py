@@ -146,7 +146,7 @@ def run_eval(cfg: DictConfig, out_dir: Path) -> dict[str, Any]:
     oracle = to_plain(cfg.get("oracle"))
     if oracle and (cfg.get("ckpt_path") or cfg.get("model") is not None):
         raise ConfigError("experiment=oracle replaces the networks by the ground truth: it takes no ckpt_path "
-                         "and no model")
+                          "and no model")
     if cfg.get("ckpt_path"):
         from nebp_lightning.lit.module import load_module
 
@@ -156,7 +156,7 @@ def run_eval(cfg: DictConfig, out_dir: Path) -> dict[str, Any]:
         stage = InputStage.from_config(stage_cfg, module.hparams.get("input_stage"))
     elif cfg.get("model") is not None:
         raise ConfigError("eval.py with a trained model (experiment=nebp_plus or an ablation) needs "
-                         "ckpt_path=CKPT, a checkpoint written by train.py")
+                          "ckpt_path=CKPT, a checkpoint written by train.py")
     else:
         tracker_cfg = to_plain(cfg.tracker)
         configured_tracker(tracker_cfg, {}, int(cfg.seed))  # a bad tracker config fails before class_params.yaml
@@ -225,13 +225,13 @@ def held_out_source(datamodule):
         return None
     if datamodule.test_split in (datamodule.split, datamodule.train_split):
         raise ConfigError(f"data.test_split={datamodule.test_split!r} is also data.split or data.train_split: a "
-                         f"held-out report needs a split that neither training nor checkpoint selection sees "
-                         f"(or data.test_split=null for none)")
+                          f"held-out report needs a split that neither training nor checkpoint selection sees "
+                          f"(or data.test_split=null for none)")
     try:
         source = datamodule.test_source
     except ValueError as err:  # e.g. a split without scenes (on the embedded data: num_test_scenes=0)
         raise ConfigError(f"data.test_split={datamodule.test_split!r}: {err} (or data.test_split=null for no "
-                         f"held-out report)") from err
+                          f"held-out report)") from err
     if not source.has_annotations:
         raise ConfigError(f"data.test_split={datamodule.test_split!r} has no annotations: no metrics to report")
     return source

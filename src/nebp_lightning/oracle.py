@@ -43,7 +43,7 @@ class OracleEnhancer:
                  affinity_value: float = 100.0) -> None:
         if not (false_alarm or affinity):
             raise ConfigError("oracle.false_alarm and oracle.affinity are both false: that is plain BP "
-                             "(experiment=bp)")
+                              "(experiment=bp)")
         if not affinity_value > 0:
             raise ConfigError(f"oracle.affinity_value must be positive, got {affinity_value!r}")
         self.tracker = tracker
@@ -64,7 +64,7 @@ class OracleEnhancer:
             meas_instance = ctx.detections.gt_instance
             if meas_instance is None:
                 raise ConfigError("the oracle needs labelled detections (a split with annotations): class "
-                                 f"{class_name} has gt_instance None")
+                                  f"{class_name} has gt_instance None")
             po_instance = self._labels.po_instance(class_name, ctx.legacy.ids.tolist())
             f_rho, f_omega = oracle_coefficients(po_instance, meas_instance, ctx.pair_mask, self.false_alarm,
                                                  self.affinity, self.affinity_value, ctx.messages.beta.dtype)

@@ -71,7 +71,7 @@ class SceneWindowDataset(IterableDataset):
         super().__init__()
         if window_length is not None and (int(window_length) != window_length or window_length < 0):
             raise ConfigError(f"window_length must be a non-negative integer (0 or None: whole scenes), "
-                             f"got {window_length!r}")
+                              f"got {window_length!r}")
         if not 0 <= rank < world_size:
             raise ValueError(f"rank {rank} is not in [0, {world_size})")
         self.source = source
@@ -257,8 +257,8 @@ class SceneWindowDataModule(LightningDataModule):
         rank, world_size = self._rank_and_world_size() if self.shard_val else (0, 1)
         if world_size > len(self.val_source.scene_tokens):
             raise ConfigError(f"validation split {self.split!r} has {len(self.val_source.scene_tokens)} scene(s) "
-                             f"for {world_size} DDP ranks: each rank validates whole scenes, so give at least "
-                             f"{world_size} scenes (or data.shard_val=false)")
+                              f"for {world_size} DDP ranks: each rank validates whole scenes, so give at least "
+                              f"{world_size} scenes (or data.shard_val=false)")
         dataset = SceneWindowDataset(self.val_source, None, self.seed, rank, world_size, shuffle=False,
                                      equalize=False)
         return self._loader(dataset)

@@ -61,7 +61,7 @@ def _count_scene(frames: list[Frame], roi_half_width: float, counts: dict[str, _
             dets = frame.detections[name]
             if dets.gt_instance is None:
                 raise ConfigError(f"frame {frame.sample_token}: detections of {name} carry no labels; "
-                                 f"parameter estimation needs a split with annotations")
+                                  f"parameter estimation needs a split with annotations")
             matched = [int(i) for i in dets.gt_instance.tolist()]
             detected = {i for i in matched if i >= 0}
             for i in in_roi:

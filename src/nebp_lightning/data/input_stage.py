@@ -157,14 +157,15 @@ class InputStage:
         unknown_classes = sorted(set(per_class) - set(TRACKING_CLASSES))
         if unknown_classes:
             raise ConfigError(f"input_stage.classes: unknown class(es) {unknown_classes}; tracking classes: "
-                             f"{list(TRACKING_CLASSES)}")
+                              f"{list(TRACKING_CLASSES)}")
         out = {}
         for name in TRACKING_CLASSES:
             merged = {**dict(values.get(name) or {}), **{k: v for k, v in overrides.items() if v is not None},
                       **dict(per_class.get(name) or {})}
             unknown = sorted(set(merged) - known)
             if unknown:
-                raise ConfigError(f"input_stage of class {name!r}: unknown setting(s) {unknown}; known: {sorted(known)}")
+                raise ConfigError(f"input_stage of class {name!r}: unknown setting(s) {unknown}; "
+                                  f"known: {sorted(known)}")
             out[name] = ClassInputStage(**merged)
         return cls(out)
 

@@ -71,8 +71,8 @@ def resolve_data(cfg: Mapping[str, Any]) -> DataPaths:
     missing += [k for k in ("dataroot", "detections") if cfg.get(k) in (None, "???")]
     if missing:
         raise ConfigError(f"data=nuscenes needs {', '.join('data.' + k for k in missing)} "
-                         f"(e.g. data.dataroot=/data/nuscenes data.version=v1.0-trainval data.split=val "
-                         f"data.detections=results_val.json)")
+                          f"(e.g. data.dataroot=/data/nuscenes data.version=v1.0-trainval data.split=val "
+                          f"data.detections=results_val.json)")
     train_split, train_detections = cfg.get("train_split"), cfg.get("train_detections")
     if bool(train_split) != bool(train_detections):
         raise ConfigError("data.train_split and data.train_detections go together: give both or neither")

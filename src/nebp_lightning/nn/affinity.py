@@ -41,7 +41,7 @@ class AffinityNetwork(nn.Module):
         self.features = tuple(name for name in FEATURES if switches[name])
         if not self.features:
             raise ConfigError("AffinityNetwork: at least one of use_motion, use_box, use_shape, use_heat must be "
-                             "on (D_w's input Omega would be empty); switch the affinity network off instead")
+                              "on (D_w's input Omega would be empty); switch the affinity network off instead")
         self.similarities = self.features + (("bp",) if use_bp else ())
         dims = dict(motion=4, box=3, shape=int(shape_dim), heat=int(heat_dim))
         # D_m, D_b, D_s, D_h: difference -> scalar similarity R_*.

@@ -19,7 +19,7 @@ class PatchEncoder(nn.Module):
         super().__init__()
         if len(conv_channels) != 2:
             raise ConfigError(f"{name} encoder: conv_channels must list the two convolution widths, "
-                             f"got {list(conv_channels)}")
+                              f"got {list(conv_channels)}")
         if patch_size < 1:
             raise ConfigError(f"{name} encoder: patch_size must be positive, got {patch_size}")
         self.name, self.in_channels, self.patch_size = name, int(in_channels), int(patch_size)

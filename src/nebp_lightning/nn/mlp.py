@@ -18,7 +18,7 @@ def mlp(in_dim: int, hidden: Sequence[int], out_dim: int, negative_slope: float 
     sizes = [in_dim, *hidden, out_dim]
     if any(int(s) != s or s < 1 for s in sizes):
         raise ConfigError(f"mlp layer sizes must be positive integers, got in={in_dim}, hidden={list(hidden)}, "
-                         f"out={out_dim}")
+                          f"out={out_dim}")
     layers: list[nn.Module] = []
     for d_in, d_out in zip(sizes[:-2], sizes[1:-1]):
         layers += [nn.Linear(int(d_in), int(d_out)), nn.LeakyReLU(negative_slope)]

@@ -54,7 +54,7 @@ def detections_path(root: str | Path, split: str, raw: bool = False) -> Path:
     (`data.raw_detections`, generated on first use as `detections/<split>_raw.json`)."""
     if split not in _DETECTION_FILES:
         raise ConfigError(f"synthetic data root {root}: no detections for split {split!r}; "
-                       f"splits are {sorted(_DETECTION_FILES)}")
+                          f"splits are {sorted(_DETECTION_FILES)}")
     clean = Path(root) / "detections" / _DETECTION_FILES[split]
     if not raw:
         return clean
@@ -164,5 +164,5 @@ def ensure_dataset(config: SyntheticConfig | None = None, root: str | Path | Non
     differing = sorted(k for k, v in config.to_dict().items() if stored.get(k) != v)
     if differing:
         raise ConfigError(f"{root / CONFIG_FILE}: data root was generated with another config "
-                         f"(fields {differing} differ); use another root or delete it")
+                          f"(fields {differing} differ); use another root or delete it")
     return root

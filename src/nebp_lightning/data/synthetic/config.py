@@ -129,7 +129,7 @@ class SyntheticConfig:
                 raise ConfigError(f"SyntheticConfig.{name} must be positive, got {getattr(self, name)!r}")
         if self.phantom_frames_min < 1 or self.phantom_frames_max < self.phantom_frames_min:
             raise ConfigError(f"SyntheticConfig: need 1 <= phantom_frames_min <= phantom_frames_max, got "
-                             f"{self.phantom_frames_min}, {self.phantom_frames_max}")
+                              f"{self.phantom_frames_min}, {self.phantom_frames_max}")
         for name in ("outlier_std", "phantoms_per_scene"):
             if not getattr(self, name) >= 0:
                 raise ConfigError(f"SyntheticConfig.{name} must be non-negative, got {getattr(self, name)!r}")
@@ -140,7 +140,7 @@ class SyntheticConfig:
                 raise ConfigError(f"SyntheticConfig.{name} must lie in [0, 1], got {getattr(self, name)!r}")
         if self.num_frames < 2:
             raise ConfigError(f"SyntheticConfig: scene_seconds * keyframe_hz must give at least 2 key frames, "
-                             f"got {self.num_frames}")
+                              f"got {self.num_frames}")
 
     @property
     def num_frames(self) -> int:
