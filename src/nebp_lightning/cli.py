@@ -9,10 +9,12 @@ from typing import Any, Callable, Mapping
 
 from omegaconf import DictConfig, OmegaConf
 
+from nebp_lightning.atomic import write_atomic
 from nebp_lightning.bp.params import load_class_params
 from nebp_lightning.bp.tracker import MultiClassTracker
 from nebp_lightning.data.input_stage import INPUT_STAGE_KEY, InputStage, estimate_input_stage
 from nebp_lightning.data.resolve import DataPaths, resolve_data
+from nebp_lightning.errors import ConfigError
 from nebp_lightning.eval.devkit import evaluate_tracking
 from nebp_lightning.eval.submission import TrackingSubmission
 from nebp_lightning.progress import bar as progress_bar
@@ -27,12 +29,8 @@ def to_plain(node: Any) -> Any:
 
 
 def write_json(path: Path, content: Mapping) -> Path:
-    """Atomic JSON write (temp file, then rename): an interrupted run never leaves half a file."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(content, indent=2, sort_keys=True))
-    tmp.replace(path)
-    return path
+    """Atomic JSON write (atomic.write_atomic): an interrupted run never leaves half a file."""
+    return write_atomic(path, json.dumps(content, indent=2, sort_keys=True))
 
 
 def estimate_or_load_params(tracker_cfg: Mapping, stage_cfg: Mapping | None, train_source: Callable[[], Any],
@@ -87,6 +85,13 @@ def estimated_params(paths: DataPaths, tracker_cfg: Mapping, out_dir: Path, stag
     return estimate_or_load_params(tracker_cfg, stage_cfg, train_source, out_dir)
 
 
+def configured_tracker(tracker_cfg: Mapping, estimated: Mapping, seed: int) -> MultiClassTracker:
+    """The tracker of a tracker config, with the per-class values estimated from the training split."""
+    return make_tracker(tracker_cfg, build_class_params(tracker_cfg["params"], tracker_cfg.get("classes"), estimated,
+                                                        score_likelihood=bool(tracker_cfg.get("score_likelihood"))),
+                        seed)
+
+
 def open_split(paths: DataPaths, input_stage: InputStage | None = None, progress: bool = True):
     from nebp_lightning.data.nuscenes import NuScenesSource
 
@@ -134,12 +139,14 @@ def run_eval(cfg: DictConfig, out_dir: Path) -> dict[str, Any]:
     the three files, print the metrics."""
     apply_threads(cfg)
     paths = resolve_data(to_plain(cfg.data))
+    # The evaluated split first (its detections parsed and checked): bad data fails before a file is written.
+    source = open_split(paths, None, bool(cfg.get("progress", True)))
     enhance_for = None
     stage_cfg = to_plain(cfg.get("input_stage"))
     oracle = to_plain(cfg.get("oracle"))
     if oracle and (cfg.get("ckpt_path") or cfg.get("model") is not None):
-        raise ValueError("experiment=oracle replaces the networks by the ground truth: it takes no ckpt_path "
-                         "and no model")
+        raise ConfigError("experiment=oracle replaces the networks by the ground truth: it takes no ckpt_path "
+                          "and no model")
     if cfg.get("ckpt_path"):
         from nebp_lightning.lit.module import load_module
 
@@ -148,22 +155,20 @@ def run_eval(cfg: DictConfig, out_dir: Path) -> dict[str, Any]:
         enhance_for = module.enhancer_factory(tracker)
         stage = InputStage.from_config(stage_cfg, module.hparams.get("input_stage"))
     elif cfg.get("model") is not None:
-        raise ValueError("eval.py with a trained model (experiment=nebp_plus or an ablation) needs "
-                         "ckpt_path=CKPT, a checkpoint written by train.py")
+        raise ConfigError("eval.py with a trained model (experiment=nebp_plus or an ablation) needs "
+                          "ckpt_path=CKPT, a checkpoint written by train.py")
     else:
         tracker_cfg = to_plain(cfg.tracker)
+        configured_tracker(tracker_cfg, {}, int(cfg.seed))  # a bad tracker config fails before class_params.yaml
         estimated, stage = estimated_params(paths, tracker_cfg, out_dir, stage_cfg, bool(cfg.get("progress", True)))
-        tracker = make_tracker(tracker_cfg, build_class_params(tracker_cfg["params"], tracker_cfg.get("classes"),
-                                                               estimated, score_likelihood=bool(
-                                                                   tracker_cfg.get("score_likelihood", False))),
-                               int(cfg.seed))
+        tracker = configured_tracker(tracker_cfg, estimated, int(cfg.seed))
         if oracle:
             from nebp_lightning.oracle import OracleEnhancer
 
             enhance_for = OracleEnhancer(tracker, **oracle)
-    source = open_split(paths, stage, bool(cfg.get("progress", True)))
+    source.set_input_stage(stage)
     if oracle and not source.has_annotations:
-        raise ValueError(f"experiment=oracle needs the annotations of data.split={paths.split!r}: it has none")
+        raise ConfigError(f"experiment=oracle needs the annotations of data.split={paths.split!r}: it has none")
     metrics, stats = track_and_evaluate(cfg, out_dir, tracker, source, enhance_for, bool(cfg.get("progress", True)))
     print(format_metrics(metrics))
     print(f"tracking: {stats['frames']} frames in {stats['tracking_seconds']:.1f} s "
@@ -219,16 +224,16 @@ def held_out_source(datamodule):
     if not datamodule.test_split:
         return None
     if datamodule.test_split in (datamodule.split, datamodule.train_split):
-        raise ValueError(f"data.test_split={datamodule.test_split!r} is also data.split or data.train_split: a "
-                         f"held-out report needs a split that neither training nor checkpoint selection sees "
-                         f"(or data.test_split=null for none)")
+        raise ConfigError(f"data.test_split={datamodule.test_split!r} is also data.split or data.train_split: a "
+                          f"held-out report needs a split that neither training nor checkpoint selection sees "
+                          f"(or data.test_split=null for none)")
     try:
         source = datamodule.test_source
     except ValueError as err:  # e.g. a split without scenes (on the embedded data: num_test_scenes=0)
-        raise ValueError(f"data.test_split={datamodule.test_split!r}: {err} (or data.test_split=null for no "
-                         f"held-out report)") from err
+        raise ConfigError(f"data.test_split={datamodule.test_split!r}: {err} (or data.test_split=null for no "
+                          f"held-out report)") from err
     if not source.has_annotations:
-        raise ValueError(f"data.test_split={datamodule.test_split!r} has no annotations: no metrics to report")
+        raise ConfigError(f"data.test_split={datamodule.test_split!r} has no annotations: no metrics to report")
     return source
 
 
@@ -258,14 +263,20 @@ def run_train(cfg: DictConfig, out_dir: Path) -> dict[str, Any]:
     import lightning
 
     if cfg.get("oracle"):
-        raise ValueError("experiment=oracle (oracle=...) has nothing to train: run eval.py experiment=oracle")
+        raise ConfigError("experiment=oracle (oracle=...) has nothing to train: run eval.py experiment=oracle")
+    if cfg.get("ckpt_path"):
+        from nebp_lightning.lit.module import read_checkpoint
+
+        read_checkpoint(cfg.ckpt_path)  # fails here, naming the file, rather than in Lightning after the set-up
     apply_threads(cfg)
     lightning.seed_everything(int(cfg.seed), workers=True)
     datamodule = make_datamodule(cfg)
     datamodule.prepare_data()
     datamodule.setup("fit")
+    _ = datamodule.val_source  # parsed and checked now: bad data fails before a file is written
     test_source = held_out_source(datamodule)
     tracker_cfg = to_plain(cfg.tracker)
+    configured_tracker(tracker_cfg, {}, int(cfg.seed))  # a bad tracker config fails before class_params.yaml
     estimated, stage = estimate_or_load_params(tracker_cfg, to_plain(cfg.get("input_stage")),
                                                lambda: datamodule.train_source, out_dir)
     datamodule.set_input_stage(stage)
