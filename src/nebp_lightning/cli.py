@@ -9,10 +9,12 @@ from typing import Any, Callable, Mapping
 
 from omegaconf import DictConfig, OmegaConf
 
-from nebp_lightning.bp.params import load_class_params
+from nebp_lightning.atomic import write_atomic
+from nebp_lightning.bp.params import ClassParams, load_class_params
 from nebp_lightning.bp.tracker import MultiClassTracker
 from nebp_lightning.data.input_stage import INPUT_STAGE_KEY, InputStage, estimate_input_stage
 from nebp_lightning.data.resolve import DataPaths, resolve_data
+from nebp_lightning.errors import ConfigError
 from nebp_lightning.eval.devkit import evaluate_tracking
 from nebp_lightning.eval.output_policy import OUTPUT_POLICY_KEY, OutputPolicy
 from nebp_lightning.eval.submission import TrackingSubmission
@@ -29,12 +31,8 @@ def to_plain(node: Any) -> Any:
 
 
 def write_json(path: Path, content: Mapping) -> Path:
-    """Atomic JSON write (temp file, then rename): an interrupted run never leaves half a file."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(content, indent=2, sort_keys=True))
-    tmp.replace(path)
-    return path
+    """Atomic JSON write (atomic.write_atomic): an interrupted run never leaves half a file."""
+    return write_atomic(path, json.dumps(content, indent=2, sort_keys=True))
 
 
 def estimate_or_load_params(tracker_cfg: Mapping, stage_cfg: Mapping | None, train_source: Callable[[], Any],
@@ -130,15 +128,26 @@ def save_tracker_params(path: Path, params: Mapping, estimated: Mapping, stage: 
                                                    "(tracker.params_file reads them)")
 
 
-_REUSED: dict[str, tuple] = {}  # eval.reuse_inputs: (estimated, stage, source) per data and input-stage config
+_REUSED: dict[str, Any] = {}  # eval.reuse_inputs: the evaluated split and the estimate, per config they depend on
 
 
-def reused_inputs(key: Any, make: Callable[[], tuple]) -> tuple:
+def reused_inputs(key: Any, make: Callable[[], Any]) -> Any:
     """make() once per process for each key (JSON of the configs it depends on)."""
     text = json.dumps(key, sort_keys=True, default=str)
     if text not in _REUSED:
         _REUSED[text] = make()
     return _REUSED[text]
+
+
+def configured_params(tracker_cfg: Mapping, estimated: Mapping) -> dict[str, ClassParams]:
+    """The per-class parameters of a tracker config over the values estimated from the training split."""
+    return build_class_params(tracker_cfg["params"], tracker_cfg.get("classes"), estimated,
+                              score_likelihood=bool(tracker_cfg.get("score_likelihood")), scale=tracker_cfg.get("scale"))
+
+
+def configured_tracker(tracker_cfg: Mapping, estimated: Mapping, seed: int) -> MultiClassTracker:
+    """The tracker of a tracker config, with the per-class values estimated from the training split."""
+    return make_tracker(tracker_cfg, configured_params(tracker_cfg, estimated), seed)
 
 
 def open_split(paths: DataPaths, input_stage: InputStage | None = None, progress: bool = True):
@@ -190,13 +199,17 @@ def run_eval(cfg: DictConfig, out_dir: Path) -> dict[str, Any]:
     the three files, print the metrics."""
     apply_threads(cfg)
     paths = resolve_data(to_plain(cfg.data))
-    enhance_for, policy, source = None, None, None
     progress = bool(cfg.get("progress", True))
+    reuse = bool(OmegaConf.select(cfg, "eval.reuse_inputs", default=False))
+    # The evaluated split first (its detections parsed and checked): bad data fails before a file is written.
+    source = (reused_inputs(["split", to_plain(cfg.data)], lambda: open_split(paths, None, progress)) if reuse
+              else open_split(paths, None, progress))
+    enhance_for, policy = None, None
     stage_cfg = to_plain(cfg.get("input_stage"))
     oracle = to_plain(cfg.get("oracle"))
     if oracle and (cfg.get("ckpt_path") or cfg.get("model") is not None):
-        raise ValueError("experiment=oracle replaces the networks by the ground truth: it takes no ckpt_path "
-                         "and no model")
+        raise ConfigError("experiment=oracle replaces the networks by the ground truth: it takes no ckpt_path "
+                          "and no model")
     if cfg.get("ckpt_path"):
         from nebp_lightning.lit.module import load_module
 
@@ -205,24 +218,19 @@ def run_eval(cfg: DictConfig, out_dir: Path) -> dict[str, Any]:
         enhance_for, policy = module.enhancer_factory(tracker), module.output_policy
         stage = InputStage.from_config(stage_cfg, module.hparams.get("input_stage"))
     elif cfg.get("model") is not None:
-        raise ValueError("eval.py with a trained model (experiment=nebp_plus or an ablation) needs "
-                         "ckpt_path=CKPT, a checkpoint written by train.py")
+        raise ConfigError("eval.py with a trained model (experiment=nebp_plus or an ablation) needs "
+                          "ckpt_path=CKPT, a checkpoint written by train.py")
     else:
         tracker_cfg = to_plain(cfg.tracker)
-
-        def inputs():
-            estimated, stage = estimated_params(paths, tracker_cfg, out_dir, stage_cfg, progress)
-            return estimated, stage, open_split(paths, stage, progress)
-
-        if OmegaConf.select(cfg, "eval.reuse_inputs", default=False):
-            key = [to_plain(cfg.data), stage_cfg, tracker_cfg.get("params_file"), tracker_cfg.get("estimate", True)]
-            estimated, stage, source = reused_inputs(key, inputs)
-        else:
-            estimated, stage, source = inputs()
-        params = build_class_params(tracker_cfg["params"], tracker_cfg.get("classes"), estimated,
-                                    score_likelihood=bool(tracker_cfg.get("score_likelihood", False)),
-                                    scale=tracker_cfg.get("scale"))
+        configured_tracker(tracker_cfg, {}, int(cfg.seed))  # a bad tracker config fails before class_params.yaml
         policy = output_policy(tracker_cfg)
+
+        def estimate():
+            return estimated_params(paths, tracker_cfg, out_dir, stage_cfg, progress)
+
+        key = ["estimate", to_plain(cfg.data), stage_cfg, tracker_cfg.get("params_file"), tracker_cfg.get("estimate", True)]
+        estimated, stage = reused_inputs(key, estimate) if reuse else estimate()
+        params = configured_params(tracker_cfg, estimated)
         save_tracker_params(out_dir / "tracker_params.yaml", params, estimated, stage, policy)
         warn_if_tuned_on(tracker_cfg, paths)
         tracker = make_tracker(tracker_cfg, params, int(cfg.seed))
@@ -230,9 +238,9 @@ def run_eval(cfg: DictConfig, out_dir: Path) -> dict[str, Any]:
             from nebp_lightning.oracle import OracleEnhancer
 
             enhance_for = OracleEnhancer(tracker, **oracle)
-    source = source or open_split(paths, stage, progress)
+    source.set_input_stage(stage)
     if oracle and not source.has_annotations:
-        raise ValueError(f"experiment=oracle needs the annotations of data.split={paths.split!r}: it has none")
+        raise ConfigError(f"experiment=oracle needs the annotations of data.split={paths.split!r}: it has none")
     metrics, stats = track_and_evaluate(cfg, out_dir, tracker, source, enhance_for, progress, policy)
     print(format_metrics(metrics))
     print(f"tracking: {stats['frames']} frames in {stats['tracking_seconds']:.1f} s "
@@ -288,16 +296,16 @@ def held_out_source(datamodule):
     if not datamodule.test_split:
         return None
     if datamodule.test_split in (datamodule.split, datamodule.train_split):
-        raise ValueError(f"data.test_split={datamodule.test_split!r} is also data.split or data.train_split: a "
-                         f"held-out report needs a split that neither training nor checkpoint selection sees "
-                         f"(or data.test_split=null for none)")
+        raise ConfigError(f"data.test_split={datamodule.test_split!r} is also data.split or data.train_split: a "
+                          f"held-out report needs a split that neither training nor checkpoint selection sees "
+                          f"(or data.test_split=null for none)")
     try:
         source = datamodule.test_source
     except ValueError as err:  # e.g. a split without scenes (on the embedded data: num_test_scenes=0)
-        raise ValueError(f"data.test_split={datamodule.test_split!r}: {err} (or data.test_split=null for no "
-                         f"held-out report)") from err
+        raise ConfigError(f"data.test_split={datamodule.test_split!r}: {err} (or data.test_split=null for no "
+                          f"held-out report)") from err
     if not source.has_annotations:
-        raise ValueError(f"data.test_split={datamodule.test_split!r} has no annotations: no metrics to report")
+        raise ConfigError(f"data.test_split={datamodule.test_split!r} has no annotations: no metrics to report")
     return source
 
 
@@ -327,17 +335,23 @@ def run_train(cfg: DictConfig, out_dir: Path) -> dict[str, Any]:
     import lightning
 
     if cfg.get("oracle"):
-        raise ValueError("experiment=oracle (oracle=...) has nothing to train: run eval.py experiment=oracle")
+        raise ConfigError("experiment=oracle (oracle=...) has nothing to train: run eval.py experiment=oracle")
+    if cfg.get("ckpt_path"):
+        from nebp_lightning.lit.module import read_checkpoint
+
+        read_checkpoint(cfg.ckpt_path)  # fails here, naming the file, rather than in Lightning after the set-up
     apply_threads(cfg)
     lightning.seed_everything(int(cfg.seed), workers=True)
     datamodule = make_datamodule(cfg)
     datamodule.prepare_data()
     datamodule.setup("fit")
+    _ = datamodule.val_source  # parsed and checked now: bad data fails before a file is written
     test_source = held_out_source(datamodule)
     tracker_cfg = to_plain(cfg.tracker)
+    configured_tracker(tracker_cfg, {}, int(cfg.seed))  # a bad tracker config fails before class_params.yaml
+    tracker_cfg["output_policy"] = output_policy(tracker_cfg).as_dict()  # a params file's policy included
     estimated, stage = estimate_or_load_params(tracker_cfg, to_plain(cfg.get("input_stage")),
                                                lambda: datamodule.train_source, out_dir)
-    tracker_cfg["output_policy"] = output_policy(tracker_cfg).as_dict()  # a params file's policy included
     datamodule.set_input_stage(stage)
     if test_source is not None:
         test_source.set_input_stage(stage)

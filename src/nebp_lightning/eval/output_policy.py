@@ -25,6 +25,7 @@ from typing import TYPE_CHECKING, Any, Mapping
 
 import torch
 
+from nebp_lightning.errors import ConfigError
 from nebp_lightning.eval.submission import TrackBox, yaw_to_quaternion
 
 if TYPE_CHECKING:
@@ -52,17 +53,17 @@ class OutputPolicy:
 
     def __post_init__(self) -> None:
         if self.combine not in ("arithmetic", "geometric"):
-            raise ValueError(f"output_policy.combine must be 'arithmetic' or 'geometric', got {self.combine!r}")
+            raise ConfigError(f"output_policy.combine must be 'arithmetic' or 'geometric', got {self.combine!r}")
         for name, low, high in (("submit_threshold", 0.0, 1.0), ("existence_weight", 0.0, 1.0),
                                 ("missed_decay", 0.0, 1.0)):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not low <= value <= high:
-                raise ValueError(f"output_policy.{name} must be a number in [{low}, {high}], got {value!r}")
+                raise ConfigError(f"output_policy.{name} must be a number in [{low}, {high}], got {value!r}")
         if self.missed_decay == 0.0:
-            raise ValueError("output_policy.missed_decay must be positive (1: no decay), got 0")
+            raise ConfigError("output_policy.missed_decay must be positive (1: no decay), got 0")
         if self.max_missed is not None and (isinstance(self.max_missed, bool) or int(self.max_missed) != self.max_missed
                                             or self.max_missed < 0):
-            raise ValueError(f"output_policy.max_missed must be a non-negative integer or null, got {self.max_missed!r}")
+            raise ConfigError(f"output_policy.max_missed must be a non-negative integer or null, got {self.max_missed!r}")
 
     @classmethod
     def from_config(cls, policy_cfg: Mapping | None, values: Mapping | None = None) -> "OutputPolicy":
@@ -72,7 +73,7 @@ class OutputPolicy:
         known = {f.name for f in fields(cls)}
         unknown = sorted(set(merged) - known)
         if unknown:
-            raise ValueError(f"output_policy: unknown setting(s) {unknown}; known: {sorted(known)}")
+            raise ConfigError(f"output_policy: unknown setting(s) {unknown}; known: {sorted(known)}")
         return cls(**merged)
 
     def as_dict(self) -> dict[str, Any]:
