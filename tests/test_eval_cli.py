@@ -133,15 +133,19 @@ def small_cache(tmp_path):
 def test_oracle_rows_on_the_test_split_need_no_checkpoint(small_cache, tmp_path):
     """experiment=oracle and its two one-coefficient variants track the held-out split with f_omega / f_rho
     from the annotations; the full oracle is the ceiling of BP there."""
-    amota = {}
+    amota, results = {}, {}
     for experiment in ("bp", "oracle", "oracle_false_alarm", "oracle_affinity"):
         out = tmp_path / experiment
         cfg = compose_eval([f"experiment={experiment}", *SMALL_DATA, "data.split=synth_test", "progress=false"], out)
         assert cfg.task_name == experiment
         amota[experiment] = run_eval(cfg, out)["amota"]
         assert (out / "metrics_summary.json").is_file() and (out / "tracking_results.json").is_file()
+        results[experiment] = json.loads((out / "tracking_results.json").read_text())["results"]
     assert amota["oracle"] >= amota["bp"], amota
-    assert all(amota[e] != amota["bp"] for e in ("oracle", "oracle_false_alarm", "oracle_affinity")), amota
+    # each oracle's coefficients reach the tracker: its submission differs from BP's (on one 8 s scene the
+    # AMOTA of some rows may still tie with BP's)
+    for experiment in ("oracle", "oracle_false_alarm", "oracle_affinity"):
+        assert results[experiment] != results["bp"], experiment
 
 
 @pytest.mark.parametrize("overrides,message", [
