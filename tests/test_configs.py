@@ -164,3 +164,12 @@ def test_features_label_names_the_false_alarm_inputs_and_form():
     assert features_label({"use_affinity": False}) == "false_alarm"
     assert features_label({"use_affinity": False, "use_class": True, "use_range": True,
                            "false_alarm_form": "likelihood_ratio"}) == "false_alarm[class,range,likelihood_ratio]"
+
+
+@pytest.mark.parametrize("config", ["train", "eval"])
+def test_logger_none_composes_to_no_logger(config, tmp_path):
+    from nebp_lightning.cli import _instantiate_group
+
+    assert list(composed(config, ["experiment=bp" if config == "eval" else "experiment=nebp_plus"], tmp_path).logger)
+    cfg = composed(config, ["experiment=bp" if config == "eval" else "experiment=nebp_plus", "logger=none"], tmp_path)
+    assert not cfg.logger and _instantiate_group(cfg.get("logger")) == []

@@ -4,7 +4,7 @@ defaults:
   - input_stage: default   # score threshold, NMS and cap between the detection file and BP
   - tracker: gaussian   # closed-form BP messages; tracker=particle is the paper's particle implementation
   - model: null       # experiment=nebp_plus sets it; eval.py then needs ckpt_path
-  - logger: tensorboard   # metrics and HPARAMS under OUT/tensorboard (logger=null: none)
+  - logger: tensorboard   # metrics and HPARAMS under OUT/tensorboard (logger=none: none)
   - paths: default
   - hydra: default
   - experiment: null
