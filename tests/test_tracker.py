@@ -269,3 +269,18 @@ def test_peak_rss_of_track_scenes_is_the_tracking_loops_alone():
                          progress=False)
     peak = stats.as_dict()["peak_rss_mb"]
     assert stats.frames == 3 and 0 < peak < before - 250, (peak, before)
+
+
+def test_the_tracking_bar_prints_a_few_lines_into_a_log_not_a_redraw_per_scene(capsys):
+    """Off a terminal (a log file, CI, SLURM) the scene bar redraws at most every 30 s (progress.bar)."""
+    from nebp_lightning.data.frames import ClassDetections, Frame
+    from nebp_lightning.eval.submission import TrackingSubmission
+    from nebp_lightning.tracking import make_tracker, track_scenes
+
+    scenes = [(f"scene{s}", [Frame(f"scene{s}", f"s{s}-{k}", 0.5 * k, (0.0, 0.0), {"car": ClassDetections.from_z(
+        torch.tensor([[1.0 + k, 2.0, 2.0, 0.0]], dtype=torch.float64))}) for k in range(2)]) for s in range(12)]
+    tokens = [f.sample_token for _, frames in scenes for f in frames]
+    tracker = make_tracker({"backend": "gaussian"}, {"car": ClassParams()})
+    stats = track_scenes(scenes, tracker, TrackingSubmission(tokens), progress=True)
+    redraws = capsys.readouterr().err.replace("\r", "\n").count("tracking scenes")
+    assert stats.frames == 24 and 1 <= redraws <= 3, redraws

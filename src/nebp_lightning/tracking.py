@@ -14,7 +14,6 @@ from dataclasses import dataclass, field
 from typing import Callable, Iterable, Mapping
 
 import torch
-from tqdm.auto import tqdm
 
 from nebp_lightning.bp.params import ClassParams, scale_params
 from nebp_lightning.bp.tracker import MultiClassTracker
@@ -23,6 +22,7 @@ from nebp_lightning.data.frames import Frame
 from nebp_lightning.errors import ConfigError
 from nebp_lightning.eval.output_policy import OutputPolicy
 from nebp_lightning.eval.submission import TrackingSubmission
+from nebp_lightning.progress import bar
 
 
 # ClassParams fields that only one backend reads (the Gaussian backend has no particles); conf/tracker/base.yaml
@@ -144,8 +144,8 @@ def track_scenes(scenes: Iterable[tuple[str, list[Frame]]], tracker: MultiClassT
     policy = policy or OutputPolicy()
     scenes = list(scenes)
     reset_peak_rss()
-    bar = tqdm(scenes, desc="tracking scenes", unit="scene", disable=not progress)
-    for scene_index, (scene_token, frames) in enumerate(bar):
+    scene_bar = bar(scenes, "tracking scenes", unit="scene", enabled=progress)
+    for scene_index, (scene_token, frames) in enumerate(scene_bar):
         tracker.reset()
         for frame in frames:
             start = time.perf_counter()
@@ -161,6 +161,6 @@ def track_scenes(scenes: Iterable[tuple[str, list[Frame]]], tracker: MultiClassT
             for class_name, tracks in out.items():
                 submission.add(policy.submit(tracks, class_name, frame.sample_token, id_prefix=f"{scene_index}-"))
         if progress:
-            bar.set_postfix(fps=f"{stats.frames / max(stats.tracking_seconds, 1e-9):.1f}")
+            scene_bar.set_postfix(fps=f"{stats.frames / max(stats.tracking_seconds, 1e-9):.1f}", refresh=False)
     stats.peak_rss_mb = max(stats.peak_rss_mb, current_peak_rss_mb())
     return stats
