@@ -10,7 +10,12 @@ import pytest
 import yaml
 from test_eval_cli import ROOT, SMALL_DATA, compose_eval
 
+from omegaconf import OmegaConf
+
+import nebp_lightning.commands  # noqa: F401  (registers the start_tpe sampler config)
 from nebp_lightning.cli import CONFIG_DIR, run_eval
+from nebp_lightning.errors import ConfigError
+from nebp_lightning.sampler import StartTPESampler
 
 
 @pytest.mark.slow  # a multirun: two launcher processes import torch and the devkit (~40 s on 2 busy cores)
@@ -25,6 +30,10 @@ def test_a_three_trial_sweep_writes_a_parameter_file_that_reproduces_its_best_tr
     trials = [json.loads(line) for line in (sweep / "trials.jsonl").read_text().splitlines()]
     assert sorted(t["num"] for t in trials) == [0, 1, 2]
     assert len({t["value"] for t in trials}) > 1  # the trials differ: the overrides reached the tracker
+    first = yaml.safe_load((tmp_path / next(t["dir"] for t in trials if t["num"] == 0) / ".hydra/overrides.yaml")
+                           .read_text())
+    assert {"tracker.scale.survival_prob=1.0", "tracker.params.gate_sigma=5.0",
+            "tracker.output_policy.combine=arithmetic", "tracker.output_policy.max_missed=8"} <= set(first)  # the estimate
     best = yaml.safe_load((sweep / "best_params.yaml").read_text())
     optuna_best = yaml.safe_load((sweep / "optimization_results.yaml").read_text())["best_value"]
     assert best["tuning"]["amota"] == max(t["value"] for t in trials) == optuna_best
@@ -78,3 +87,42 @@ def test_a_broken_trials_line_is_skipped_with_a_warning_naming_it(tmp_path, capl
     assert best["car"]["survival"] == pytest.approx(0.91)
     warnings = [r.getMessage() for r in caplog.records if r.levelname == "WARNING"]
     assert any("trials.jsonl line 2" in w for w in warnings) and any("line 3" in w and "dir" in w for w in warnings)
+
+
+@pytest.mark.parametrize("config, search", [("eval", "bp_optuna"), ("train", "nebp_optuna")])
+def test_trial_0_of_a_search_is_the_configured_tracker(config, search, tmp_path):
+    """The sampler's first trial is the estimate and the defaults: every searched key, at the composed value
+    (the output policy at OutputPolicy's defaults), inside its search space; trials 1.. are TPE's."""
+    import optuna
+    from hydra import compose, initialize_config_dir
+    from hydra.utils import instantiate
+    from hydra_plugins.hydra_optuna_sweeper._impl import create_optuna_distribution_from_override
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    from nebp_lightning.eval.output_policy import OutputPolicy
+
+    overrides = [f"hparams_search={search}", f"paths.output_dir={tmp_path}", f"paths.root_dir={ROOT}"]
+    with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
+        cfg = compose(config, overrides=[*(["experiment=bp"] if config == "eval" else []), *overrides],
+                      return_hydra_config=True)
+    sampler = instantiate(cfg.hydra.sweeper.sampler)
+    parser = OverridesParser.create()
+    space = {key: create_optuna_distribution_from_override(parser.parse_override(f"{key}={value}"))
+             for key, value in cfg.hydra.sweeper.params.items()}
+    study = optuna.create_study(sampler=sampler, direction="maximize")
+    first, second = study.ask(space), study.ask(space)
+    assert set(first.params) == set(space)
+    default_policy = OutputPolicy()
+    for key, value in first.params.items():
+        group, name = key.rsplit(".", 1)
+        expected = getattr(default_policy, name) if group == "tracker.output_policy" else OmegaConf.select(cfg, key)
+        if key == "tracker.output_policy.max_missed":
+            expected = 8  # the range's top for the default's "no limit"
+        elif group == "tracker.scale":
+            expected = 1.0  # the estimate itself
+        assert value == expected, key
+    assert first.params != second.params
+
+    sampler = StartTPESampler(first_trial={"tracker.params.gate_sigma": 20.0}, seed=0)
+    with pytest.raises(ConfigError, match=r"first_trial.tracker.params.gate_sigma=20.0 is outside"):
+        optuna.create_study(sampler=sampler).ask({"tracker.params.gate_sigma": optuna.distributions.UniformDistribution(3.0, 8.0)})

@@ -5,6 +5,11 @@ and output policy). In a sweep each finished trial appends its directory and obj
 `SWEEP/trials.jsonl`; when the sweep ends, the trial with the highest objective (the first of equals, as
 Optuna's best trial) is copied to `SWEEP/best_params.yaml` with a `tuning` section (data root, split,
 AMOTA, trial directory, trials), which `eval.py tracker.params_file=SWEEP/best_params.yaml` reads.
+
+The searches' sampler (`override /hydra/sweeper/sampler: start_tpe`) is TPE whose trial 0 is given
+(`hydra.sweeper.sampler.first_trial`: the estimate, factors 1, the configured thresholds and the default
+output policy; `nebp_lightning.sampler.StartTPESampler`), so a search starts from the estimated tracker and
+its best trial is never below that start on the tuning split.
 """
 
 from __future__ import annotations
@@ -13,16 +18,31 @@ import json
 import logging
 import math
 from pathlib import Path
-from typing import Any
+from dataclasses import dataclass, field
+from typing import Any, Dict
 
+from hydra.core.config_store import ConfigStore
 from hydra.experimental.callback import Callback
 from hydra.types import RunMode
+from hydra_plugins.hydra_optuna_sweeper.config import TPESamplerConfig
 from omegaconf import DictConfig, OmegaConf
 
 log = logging.getLogger(__name__)
 
 TRIALS_FILE = "trials.jsonl"
 BEST_PARAMS_FILE = "best_params.yaml"
+
+
+@dataclass
+class StartTPESamplerConfig(TPESamplerConfig):
+    """The sweeper's TPE config with first_trial (searched key -> value of trial 0)."""
+
+    _target_: str = "nebp_lightning.sampler.StartTPESampler"
+    first_trial: Dict[str, Any] = field(default_factory=dict)
+
+
+ConfigStore.instance().store(group="hydra/sweeper/sampler", name="start_tpe", node=StartTPESamplerConfig,
+                             provider="nebp_lightning")
 
 
 class BestParams(Callback):
@@ -87,3 +107,4 @@ def write_best_params(sweep_dir: Path, dataroot: str, split: str) -> Path:
                                     f"report a held-out split")
     log.info("best trial %s (AMOTA %.4f of %d trials): %s", best["dir"], best["value"], len(trials), path)
     return path
+

@@ -2,12 +2,13 @@
 # Tune BP's parameters and output policy on a train split (README, "Tuning for your detector"):
 #   python eval.py -m experiment=bp hparams_search=bp_optuna data.split=synth_train [hydra.sweeper.n_trials=N]
 # TPE (Optuna) over the factors of tracker.scale (on each class's estimate), thresholds and the output
-# policy; the objective is the AMOTA of data.split (the fast devkit-exact evaluator). Two trials run at a
+# policy, trial 0 being the estimate; the objective is the AMOTA of data.split (the fast devkit-exact evaluator). Two trials run at a
 # time (joblib, one process each), sharing the estimate and the frames within a process. The best trial is
 # written as SWEEP/best_params.yaml (nebp_lightning.tuning.BestParams), which tracker.params_file reads.
 # data.split is the tuning split: report another one.
 defaults:
   - override /hydra/sweeper: optuna
+  - override /hydra/sweeper/sampler: start_tpe   # TPE whose trial 0 is first_trial (nebp_lightning.sampler)
   - override /hydra/launcher: joblib
 
 progress: false
@@ -34,9 +35,20 @@ hydra:
     n_trials: 40
     n_jobs: 2           # trials asked per batch: one per launcher process
     sampler:
-      _target_: optuna.samplers.TPESampler
       seed: ${seed}
       n_startup_trials: 10
+      first_trial:      # the estimate (factors 1), the configured thresholds and the default output policy
+        tracker.scale.survival_prob: 1.0
+        tracker.scale.birth_mean: 1.0
+        tracker.scale.birth_vel_std: 1.0
+        tracker.scale.driving_noise_std: 1.0
+        tracker.params.gate_sigma: ${tracker.params.gate_sigma}
+        tracker.params.prune_threshold: ${tracker.params.prune_threshold}
+        tracker.output_policy.submit_threshold: 0.01    # OutputPolicy's defaults (eval/output_policy.py)
+        tracker.output_policy.combine: arithmetic
+        tracker.output_policy.existence_weight: 0.5
+        tracker.output_policy.missed_decay: 1.0
+        tracker.output_policy.max_missed: 8             # the range's top (the default is no limit)
     params:
       tracker.scale.survival_prob: tag(log, interval(0.2, 5.0))
       tracker.scale.birth_mean: tag(log, interval(0.1, 10.0))

@@ -7,6 +7,7 @@
 # report the test figure of the best one. Two trials run at a time (joblib, one process each).
 defaults:
   - override /hydra/sweeper: optuna
+  - override /hydra/sweeper/sampler: start_tpe   # TPE whose trial 0 is first_trial (nebp_lightning.sampler)
   - override /hydra/launcher: joblib
 
 progress: false
@@ -21,9 +22,12 @@ hydra:
     n_trials: 20
     n_jobs: 2
     sampler:
-      _target_: optuna.samplers.TPESampler
       seed: ${seed}
       n_startup_trials: 8
+      first_trial:      # the configured defaults
+        model.loss.u: ${model.loss.u}
+        model.optimizer.lr: ${model.optimizer.lr}
+        data.window_length: ${data.window_length}
     params:
       model.loss.u: interval(0.0, 1.0)
       model.optimizer.lr: tag(log, interval(1.0e-4, 3.0e-3))
