@@ -174,7 +174,7 @@ def test_oracle_coefficients_from_the_identities():
     expected[2, 0] = 50.0
     assert torch.equal(f_rho, expected.double())
     f_rho, f_omega = oracle_coefficients(po, meas, gate, false_alarm=False)
-    assert f_omega.tolist() == [1.0] * 4 and f_rho[2, 0] == 100.0
+    assert f_omega.tolist() == [1.0] * 4 and f_rho[2, 0] == 10.0
     f_rho, f_omega = oracle_coefficients(po, meas, gate, affinity=False)
     assert not f_rho.any() and f_omega.tolist() == [1.0, 0.0, 1.0, 1.0]
 

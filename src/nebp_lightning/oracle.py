@@ -20,7 +20,7 @@ from nebp_lightning.nn.enhancement import enhance_messages
 
 
 def oracle_coefficients(po_instance: torch.Tensor, meas_instance: torch.Tensor, pair_mask: torch.Tensor,
-                        false_alarm: bool = True, affinity: bool = True, affinity_value: float = 100.0,
+                        false_alarm: bool = True, affinity: bool = True, affinity_value: float = 10.0,
                         dtype: torch.dtype = torch.float64) -> tuple[torch.Tensor, torch.Tensor]:
     """(f_rho [I, J], f_omega [J]) from the identities of the legacy POs [I] and the measurements [J] (-1: none);
     f_rho is affinity_value on the true pairs inside pair_mask [I, J]."""
@@ -40,7 +40,7 @@ class OracleEnhancer:
     """
 
     def __init__(self, tracker: MultiClassTracker, false_alarm: bool = True, affinity: bool = True,
-                 affinity_value: float = 100.0) -> None:
+                 affinity_value: float = 10.0) -> None:
         if not (false_alarm or affinity):
             raise ConfigError("oracle.false_alarm and oracle.affinity are both false: that is plain BP "
                               "(experiment=bp)")

@@ -6,4 +6,4 @@ tags: [oracle]
 oracle:
   false_alarm: true       # f_omega = 1 for an object-originated detection, 0 for a false alarm
   affinity: true          # f_rho = affinity_value for the true PO-measurement pair, 0 (off) otherwise
-  affinity_value: 100.0   # beta_hat <= 1: the true pair's enhanced message dominates its row
+  affinity_value: 10.0    # beta_hat <= 1: the true pair dominates its row (100 overrides the rest: README)
