@@ -29,6 +29,7 @@ import math
 import sys
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import yaml
 
@@ -98,12 +99,31 @@ def t_half_width(std: float, n: int, level: float = 0.95) -> float:
     return float(t.ppf(0.5 + level / 2.0, n - 1)) * std / math.sqrt(n)
 
 
+def _flat(tree: Any, prefix: str = "") -> dict[str, Any]:
+    if not isinstance(tree, dict):
+        return {prefix: tree}
+    out: dict[str, Any] = {}
+    for key, value in tree.items():
+        out.update(_flat(value, f"{prefix}.{key}" if prefix else str(key)))
+    return out
+
+
+def same_tracker(a: str, b: str) -> bool:
+    """Whether two runs' tracker configs (canonical JSON) are the same tracker: the same backend, and every
+    key both configs have with the same value. A key only one of them has (a key added to the configs between
+    the two runs) does not separate them."""
+    flat_a, flat_b = _flat(json.loads(a)), _flat(json.loads(b))
+    if flat_a.get("backend") is None or flat_a.get("backend") != flat_b.get("backend"):
+        return a == b
+    return all(flat_a[key] == flat_b[key] for key in flat_a.keys() & flat_b.keys())
+
+
 def paired_differences(runs: list[Run], baseline: list[Run]) -> list[float]:
-    """AMOTA of each run minus that of its baseline run (same split and tracker; same seed, or the single
-    baseline run of that split and tracker). Runs without a baseline are left out."""
+    """AMOTA of each run minus that of its baseline run (same split and tracker, `same_tracker`; same seed, or
+    the single baseline run of that split and tracker). Runs without a baseline are left out."""
     out = []
     for run in runs:
-        candidates = [b for b in baseline if (b.split, b.tracker) == (run.split, run.tracker)]
+        candidates = [b for b in baseline if b.split == run.split and same_tracker(b.tracker, run.tracker)]
         same_seed = [b for b in candidates if b.seed == run.seed]
         match = same_seed or (candidates if len(candidates) == 1 else [])
         if match:

@@ -114,3 +114,20 @@ def test_command_line_prints_the_table_and_names_runs_without_metrics(runs, caps
     assert "bp_val" in capsys.readouterr().err
     with pytest.raises(SystemExit, match="no run directory"):
         collect.main([str(runs[-1])])
+
+
+def test_a_key_added_to_the_tracker_config_between_runs_does_not_break_the_pairing(tmp_path):
+    """A BP run made before a config key existed still pairs; a shared key with another value does not."""
+    collect = load_script()
+    older = {**TRACKER, "params": {**TRACKER["params"], "gate_sigma": 5.0}}
+    newer = {**older, "score_likelihood": False, "params": {**older["params"], "lazy_births": True}}
+    gate4 = {**older, "params": {**older["params"], "gate_sigma": 4.0}}
+    runs = [make_run(tmp_path / "n0", "nebp_plus", 0, ["experiment=nebp_plus"], val=(0.91,), tracker=newer),
+            make_run(tmp_path / "g4", "bp", 0, ["experiment=bp", "tracker.params.gate_sigma=4"], val=(0.5,),
+                     tracker=gate4),
+            make_run(tmp_path / "b0", "bp", 0, ["experiment=bp"], val=(0.89,), tracker=older)]
+    rows = {row.label: row for row in collect.table_rows([collect.load_run(r, "val") for r in runs])}
+    assert rows["nebp_plus"].delta == pytest.approx([0.02])  # paired with b0, not with the gate-4 run
+    assert collect.same_tracker(json.dumps(older), json.dumps(newer))
+    assert not collect.same_tracker(json.dumps(older), json.dumps(gate4))
+    assert not collect.same_tracker(json.dumps(older), json.dumps({**older, "backend": "particle"}))
