@@ -472,9 +472,10 @@ def report_held_out(cfg: DictConfig, module, source, out_dir: Path, loggers, ste
     return metrics
 
 
-def run_train(cfg: DictConfig, out_dir: Path, overrides: list[str] | None = None) -> dict[str, Any]:
-    """train.py: estimate BP parameters on the train split, fit NEBP+, validate the best checkpoint (selected on
-    data.split) and report it on the held-out data.test_split (OUT/test/). Returns the validation metrics."""
+def build_training(cfg: DictConfig, out_dir: Path):
+    """The set-up of train.py up to the model: data module (fit), held-out source, BP parameters and input
+    stage estimated on the train split (written to out_dir), the LightningModule. Returns (datamodule, model,
+    test_source, tracker_cfg, bev_available)."""
     import hydra
     import lightning
 
@@ -504,6 +505,15 @@ def run_train(cfg: DictConfig, out_dir: Path, overrides: list[str] | None = None
                                     bev_available=bev_available, fast_eval=eval_fast(cfg),
                                     input_stage=stage.as_dict() if stage is not None else None)
     model.output_dir = out_dir
+    return datamodule, model, test_source, tracker_cfg, bev_available
+
+
+def run_train(cfg: DictConfig, out_dir: Path, overrides: list[str] | None = None) -> dict[str, Any]:
+    """train.py: estimate BP parameters on the train split, fit NEBP+, validate the best checkpoint (selected on
+    data.split) and report it on the held-out data.test_split (OUT/test/). Returns the validation metrics."""
+    import hydra
+
+    datamodule, model, test_source, tracker_cfg, bev_available = build_training(cfg, out_dir)
     callbacks = _instantiate_group(cfg.get("callbacks"))
     loggers = _instantiate_group(cfg.get("logger"))
     trainer = hydra.utils.instantiate(cfg.trainer, callbacks=callbacks, logger=loggers or False)
