@@ -110,10 +110,11 @@ def callbacks_of(cfg):
 
 
 def test_one_file_per_callback_composed_by_default(tmp_path):
-    default = {"ModelCheckpoint(val/amota)", "ModelCheckpoint(None)", "LearningRateMonitor", "ModelSummary"}
+    default = {"ModelCheckpoint(val/amota)", "ModelCheckpoint(None)", "LearningRateMonitor", "ModelSummary",
+               "ProgressBar"}
     assert callbacks_of(composed("train", ["experiment=nebp_plus"], tmp_path)) == default
     cfg = composed("train", ["experiment=nebp_plus", "callbacks=[default,early_stopping,rich_progress_bar]"], tmp_path)
-    assert callbacks_of(cfg) == default | {"EarlyStopping(val/amota)", "RichProgressBar"}
+    assert callbacks_of(cfg) == default - {"ProgressBar"} | {"EarlyStopping(val/amota)", "RichProgressBar"}
     assert cfg.callbacks.early_stopping.mode == "max"
     cfg = composed("train", ["experiment=nebp_plus", "callbacks.learning_rate_monitor=null"], tmp_path)
     assert callbacks_of(cfg) == default - {"LearningRateMonitor"}

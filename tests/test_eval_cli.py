@@ -23,9 +23,9 @@ def compose_eval(overrides, out_dir):
         return compose("eval", overrides=[f"paths.output_dir={out_dir}", f"paths.root_dir={ROOT}", *overrides])
 
 
-def test_eval_bp_writes_the_three_files_and_a_plausible_amota(tmp_path):
+def test_eval_bp_writes_the_three_files_and_a_plausible_amota(data_cache, tmp_path):
     out = tmp_path / "run"
-    env = {**os.environ, "NEBP_DATA_CACHE": str(tmp_path / "cache"), "MPLBACKEND": "Agg"}
+    env = {**os.environ, "MPLBACKEND": "Agg"}
     proc = subprocess.run([sys.executable, str(ROOT / "eval.py"), "experiment=bp", *SMALL_DATA,
                            "progress=false", f"hydra.run.dir={out}"],
                           cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
@@ -62,15 +62,11 @@ def test_a_trained_experiment_needs_a_checkpoint(tmp_path):
         run_eval(cfg, tmp_path)
 
 
-def test_unknown_tracker_parameter_names_the_key(tmp_path):
+def test_unknown_tracker_parameter_names_the_key(data_cache, tmp_path):
     cfg = compose_eval(["experiment=bp", "+tracker.classes.car.detection_probability=0.5", *SMALL_DATA,
                         "tracker.estimate=false"], tmp_path)
-    os.environ["NEBP_DATA_CACHE"] = str(tmp_path / "cache")
-    try:
-        with pytest.raises(ValueError, match="unknown tracker parameter.*detection_probability"):
-            run_eval(cfg, tmp_path)
-    finally:
-        os.environ.pop("NEBP_DATA_CACHE")
+    with pytest.raises(ValueError, match="unknown tracker parameter.*detection_probability"):
+        run_eval(cfg, tmp_path)
 
 
 @pytest.mark.parametrize("row", sorted(set(TABLE_II_ROWS) - {"bp"}))
@@ -123,20 +119,14 @@ def test_the_training_module_tracks_with_the_configured_backend(tmp_path):
     assert isinstance(module.make_tracker(), GaussianMultiClassTracker)
 
 
-@pytest.fixture()
-def small_cache(tmp_path):
-    os.environ["NEBP_DATA_CACHE"] = str(tmp_path / "cache")
-    yield
-    os.environ.pop("NEBP_DATA_CACHE")
-
-
-def test_oracle_rows_on_the_test_split_need_no_checkpoint(small_cache, tmp_path):
+def test_oracle_rows_on_the_test_split_need_no_checkpoint(data_cache, tmp_path):
     """experiment=oracle and its two one-coefficient variants track the held-out split with f_omega / f_rho
     from the annotations; the full oracle is the ceiling of BP there."""
     amota, results = {}, {}
     for experiment in ("bp", "oracle", "oracle_false_alarm", "oracle_affinity"):
         out = tmp_path / experiment
-        cfg = compose_eval([f"experiment={experiment}", *SMALL_DATA, "data.split=synth_test", "progress=false"], out)
+        cfg = compose_eval([f"experiment={experiment}", *SMALL_DATA, "data.split=synth_test", "progress=false",
+                            "eval.fast=true"], out)
         assert cfg.task_name == experiment
         amota[experiment] = run_eval(cfg, out)["amota"]
         assert (out / "metrics_summary.json").is_file() and (out / "tracking_results.json").is_file()
@@ -153,7 +143,7 @@ def test_oracle_rows_on_the_test_split_need_no_checkpoint(small_cache, tmp_path)
     (["experiment=oracle", "oracle.false_alarm=false", "oracle.affinity=false"], "both false: that is plain BP"),
     (["experiment=oracle", "oracle.affinity_value=0"], "oracle.affinity_value must be positive"),
 ])
-def test_bad_oracle_configs_name_the_field(overrides, message, small_cache, tmp_path):
+def test_bad_oracle_configs_name_the_field(overrides, message, data_cache, tmp_path):
     cfg = compose_eval([*overrides, *SMALL_DATA, "progress=false"], tmp_path)
     with pytest.raises(ValueError, match=message):
         run_eval(cfg, tmp_path)
@@ -224,7 +214,7 @@ def eval_with_checkpoint(ckpt, overrides, out_dir, caplog):
     return trackers[-1], [r.getMessage() for r in caplog.records if r.name == "nebp_lightning.cli"]
 
 
-def test_checkpoint_settings_are_kept_unless_the_command_line_sets_them(trained_checkpoint, small_cache,
+def test_checkpoint_settings_are_kept_unless_the_command_line_sets_them(trained_checkpoint, data_cache,
                                                                          tmp_path, caplog):
     from nebp_lightning.bp.gaussian import GaussianMultiClassTracker
 
@@ -248,7 +238,7 @@ def test_checkpoint_settings_are_kept_unless_the_command_line_sets_them(trained_
         assert line in lines, (line, lines)
 
 
-def test_the_command_line_train_split_re_estimates_the_checkpoint_parameters(trained_checkpoint, small_cache,
+def test_the_command_line_train_split_re_estimates_the_checkpoint_parameters(trained_checkpoint, data_cache,
                                                                              tmp_path, caplog):
     out = tmp_path / "estimated"
     tracker, lines = eval_with_checkpoint(trained_checkpoint, ["data.train_split=synth_train"], out, caplog)
@@ -266,7 +256,7 @@ def test_the_command_line_train_split_re_estimates_the_checkpoint_parameters(tra
     ("tracker.params.num_particles=10000", "tracker.params.num_particles=10000: the gaussian backend "
                                            "(tracker=gaussian) does not read it"),  # the checkpoint's backend
 ])
-def test_a_model_setting_cannot_change_for_a_trained_model(override, message, trained_checkpoint, small_cache,
+def test_a_model_setting_cannot_change_for_a_trained_model(override, message, trained_checkpoint, data_cache,
                                                           tmp_path, capsys):
     from nebp_lightning.errors import exit_on_user_error
 
@@ -304,7 +294,7 @@ def hparams_table(directory):
             [info.name.tag for info in experiment.metric_infos], tags)
 
 
-def test_eval_logs_metrics_and_hparams_led_by_the_ablation_axes(small_cache, tmp_path):
+def test_eval_logs_metrics_and_hparams_led_by_the_ablation_axes(data_cache, tmp_path):
     from nebp_lightning.hparams import AXES, METRIC_TAGS, run_label
 
     out = tmp_path / "bp"

@@ -1,23 +1,20 @@
 """The input stage (score threshold, NMS within and across classes, cap) and the raw detector files."""
 
 import json
-import os
-import subprocess
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 import yaml
 
+from nebp_lightning.cli import run_eval
 from nebp_lightning.data.classes import TRACKING_CLASSES
 from nebp_lightning.data.frames import ClassDetections, Frame, GroundTruthBox
 from nebp_lightning.data.input_stage import ClassInputStage, InputStage, _best_threshold, estimate_input_stage
 from nebp_lightning.data.synthetic import VAL_SPLIT, detections_path
+from test_eval_cli import compose_eval
 from test_nuscenes_loader import synthetic_root  # noqa: F401 (shared generated data root)
 
-ROOT = Path(__file__).resolve().parents[1]
 
 
 def _dets(xy, score):
@@ -175,21 +172,17 @@ def test_raw_file_is_a_superset_padded_to_500(synthetic_root):
     assert detections_path(synthetic_root, VAL_SPLIT, raw=True).stat().st_mtime == raw_path.stat().st_mtime
 
 
-@pytest.mark.slow
-def test_eval_on_raw_detections_estimates_the_stage_and_tracks_well(tmp_path):
-    small = ["data.synthetic.num_train_scenes=3", "data.synthetic.num_val_scenes=1",
-             "data.synthetic.scene_seconds=10", "progress=false"]
-    env = {**os.environ, "NEBP_DATA_CACHE": str(tmp_path / "cache"), "MPLBACKEND": "Agg"}
+def test_eval_on_raw_detections_estimates_the_stage_and_tracks_well(data_cache, tmp_path, capsys):
+    """eval.py's task in this process (test_eval_cli runs eval.py itself): the fast evaluator is the devkit's
+    metrics (test_fast_eval), the test scenes are not read."""
+    small = ["experiment=bp", "data.synthetic.num_train_scenes=3", "data.synthetic.num_val_scenes=1",
+             "data.synthetic.num_test_scenes=1", "data.synthetic.scene_seconds=10", "progress=false", "eval.fast=true"]
     amota = {}
     for raw in ("false", "true"):
         out = tmp_path / f"raw-{raw}"
-        proc = subprocess.run([sys.executable, str(ROOT / "eval.py"), "experiment=bp", *small,
-                               f"data.raw_detections={raw}", f"hydra.run.dir={out}"],
-                              cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
-        assert proc.returncode == 0, proc.stderr[-4000:]
-        amota[raw] = json.loads((out / "metrics_summary.json").read_text())["amota"]
+        amota[raw] = run_eval(compose_eval([*small, f"data.raw_detections={raw}"], out), out)["amota"]
         saved = yaml.safe_load((out / "class_params.yaml").read_text())
         assert set(saved["input_stage"]) == set(TRACKING_CLASSES)
-        assert "estimating the input stage" in proc.stderr
+        assert "estimating the input stage" in capsys.readouterr().err
     assert amota["false"] > 0.6
     assert amota["true"] > amota["false"] - 0.05, amota

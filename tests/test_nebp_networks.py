@@ -9,7 +9,7 @@ from nebp_lightning.cli import CONFIG_DIR
 from nebp_lightning.errors import ConfigError
 from nebp_lightning.nn import NebpNetworks, NebpPlusNetworks, affinity_loss, build_networks, false_alarm_loss
 from test_nn_networks import features, inputs
-from test_train import ROOT, TINY, cache, compose_train  # noqa: F401  (cache is a fixture)
+from test_train import ROOT, TINY, compose_train
 
 TINY_GNN = dict(encoder_conv_channels=(4, 4), encoder_hidden=(16,), node_dim=8, edge_dim=4, gnn_hidden=(8,))
 
@@ -108,7 +108,7 @@ def test_the_architecture_comes_from_the_config_and_bad_keys_name_themselves(tmp
 
 
 @pytest.mark.slow
-def test_a_trained_nebp_checkpoint_is_rebuilt_by_eval_and_reproduces_validation(cache, tmp_path):
+def test_a_trained_nebp_checkpoint_is_rebuilt_by_eval_and_reproduces_validation(data_cache, tmp_path):
     from nebp_lightning.cli import run_eval, run_train
     from nebp_lightning.lit.module import load_module
 

@@ -45,17 +45,11 @@ class KillAt(Callback):
 
 
 @pytest.fixture(scope="module")
-def reference(tmp_path_factory):
-    """The uninterrupted run (NEBP_DATA_CACHE points at a fresh cache for the module)."""
-    old = os.environ.get("NEBP_DATA_CACHE")
-    os.environ["NEBP_DATA_CACHE"] = str(tmp_path_factory.mktemp("cache"))
+def reference(data_cache, tmp_path_factory):
+    """The uninterrupted run."""
     out = tmp_path_factory.mktemp("uninterrupted")
     run_train(compose_train([], out), out)
-    yield out
-    if old is None:
-        os.environ.pop("NEBP_DATA_CACHE")
-    else:
-        os.environ["NEBP_DATA_CACHE"] = old
+    return out
 
 
 def compose_train(overrides, out_dir, **kwargs):

@@ -23,18 +23,6 @@ TINY = [
 ]
 
 
-@pytest.fixture(scope="module")
-def cache(tmp_path_factory):
-    path = tmp_path_factory.mktemp("synthetic-cache")
-    old = os.environ.get("NEBP_DATA_CACHE")
-    os.environ["NEBP_DATA_CACHE"] = str(path)
-    yield path
-    if old is None:
-        os.environ.pop("NEBP_DATA_CACHE")
-    else:
-        os.environ["NEBP_DATA_CACHE"] = old
-
-
 def tracker(backend):
     """The overrides selecting a backend (the particle one with few particles)."""
     return [f"tracker={backend}", *(["tracker.params.num_particles=100"] if backend == "particle" else [])]
@@ -65,13 +53,13 @@ def event_tags(directory):
 
 
 @pytest.mark.parametrize("backend", ["gaussian", "particle"])
-def test_fast_dev_run_trains_and_validates(backend, cache, tmp_path):
+def test_fast_dev_run_trains_and_validates(backend, data_cache, tmp_path):
     cfg = compose_train(["experiment=nebp_plus", "debug=fdr", *tracker(backend)], tmp_path)
     metrics = run_train(cfg, tmp_path)
     assert 0.0 <= metrics["amota"] <= 1.0
 
 
-def test_data_without_bev_features_trains_without_shape_and_heat(cache, tmp_path):
+def test_data_without_bev_features_trains_without_shape_and_heat(data_cache, tmp_path):
     cfg = compose_train(["experiment=nebp_plus", "debug=fdr", "data.bev=none"], tmp_path)
     with pytest.warns(UserWarning, match="no BEV feature maps"):
         metrics = run_train(cfg, tmp_path)
@@ -79,7 +67,7 @@ def test_data_without_bev_features_trains_without_shape_and_heat(cache, tmp_path
 
 
 @pytest.mark.parametrize("backend", ["gaussian", "particle"])
-def test_gradients_reach_every_network_parameter_through_the_unrolled_association(backend, cache, tmp_path):
+def test_gradients_reach_every_network_parameter_through_the_unrolled_association(backend, data_cache, tmp_path):
     import hydra
 
     cfg = compose_train(["experiment=nebp_plus", *tracker(backend)], tmp_path)
@@ -103,9 +91,25 @@ def test_gradients_reach_every_network_parameter_through_the_unrolled_associatio
         assert parameter.grad.abs().sum() > 0, f"{name}: zero gradient"
 
 
-def test_train_checkpoint_eval_and_resume(cache, tmp_path):
-    out = tmp_path / "train"
-    run_cli("train.py", ["experiment=nebp_plus", *TINY, f"hydra.run.dir={out}"], cache)
+def test_multirun_trains_checkpoints_reports_held_out_and_eval_and_resume_reproduce(data_cache, tmp_path):
+    """train.py -m over two loss weights (one process), then eval.py of run 0's best checkpoint and a resume of
+    its last one. train.py's single-run mode as users start it is test_ddp_two_processes."""
+    sweep = tmp_path / "sweep"
+    with_progress = [o for o in TINY if o != "trainer.enable_progress_bar=false"]
+    proc = run_cli("train.py", ["-m", "experiment=nebp_plus", "model.loss.u=0.5,1.0", *with_progress,
+                                f"hydra.sweep.dir={sweep}"], data_cache)
+    # stderr is a pipe: the training progress is a line at each epoch's end (and every 30 s), not redraws
+    assert "\r" not in proc.stderr and proc.stderr.count("Epoch 0: step 6/6, ") == 2, proc.stderr[-3000:]
+    runs = sorted(p for p in sweep.iterdir() if p.is_dir() and p.name[0].isdigit())
+    # <n>_<task>_<overrides> (this many overrides are cut to 120 characters and a hash)
+    assert [p.name[:12] for p in runs] == ["0_nebp_plus_", "1_nebp_plus_"] and runs[0].name != runs[1].name
+    for run, u in zip(runs, (0.5, 1.0)):
+        overrides = (run / ".hydra" / "overrides.yaml").read_text()
+        assert f"model.loss.u={u}" in overrides
+        assert list((run / "tensorboard").glob("events.out.tfevents.*"))
+        assert list((run / "val").glob("epoch_*/metrics_summary.json"))
+
+    out = runs[0]  # model.loss.u=0.5 is the default: the run of `train.py experiment=nebp_plus`
     for name in ("tracking_results.json", "metrics_summary.json", "class_params.yaml"):
         assert (out / name).is_file(), name
     tags = event_tags(out / "tensorboard")
@@ -135,7 +139,7 @@ def test_train_checkpoint_eval_and_resume(cache, tmp_path):
     # eval.py reports any split; on synth_test with the selected checkpoint it is train.py's held-out report.
     evaluated = tmp_path / "eval"
     proc = run_cli("eval.py", ["experiment=nebp_plus", f"ckpt_path={best}", *TINY[:5], "data.split=synth_test",
-                               "progress=false", "eval.fast=true", f"hydra.run.dir={evaluated}"], cache)
+                               "progress=false", "eval.fast=true", f"hydra.run.dir={evaluated}"], data_cache)
     # the settings a trained model keeps, and where each came from, one line each
     for line in ("tracker.backend=gaussian from the checkpoint", "seed=0 from the checkpoint",
                  "data: split 'synth_test' of", "BP parameters and input stage from the checkpoint"):
@@ -151,9 +155,9 @@ def test_train_checkpoint_eval_and_resume(cache, tmp_path):
     assert columns[:len(AXES)] == sorted(AXES) and {k: values.get(k) for k in AXES} == proposed
     assert values["task"] == "nebp_plus" and "test/amota" in tags
 
-    resumed = tmp_path / "resumed"
-    run_cli("train.py", ["experiment=nebp_plus", *TINY, "trainer.max_epochs=2", f"ckpt_path={last}",
-                         f"hydra.run.dir={resumed}"], cache)
+    resumed = tmp_path / "resumed"  # in this process (a process start costs more than the epoch)
+    run_train(compose_train(["experiment=nebp_plus", "trainer.max_epochs=2", f"ckpt_path={last}",
+                             "final_validation=false"], resumed), resumed)
     state = torch.load(resumed / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=False)
     first = torch.load(last, map_location="cpu", weights_only=False)
     # last.ckpt holds the last epoch whether or not it improved on the best
@@ -166,32 +170,18 @@ def test_train_checkpoint_eval_and_resume(cache, tmp_path):
     ("data.synthetic.num_test_scenes=0", "data.test_split='synth_test': split 'synth_test': none of its 0 scenes"),
     ("+oracle.affinity=true", "experiment=oracle .* has nothing to train"),
 ])
-def test_a_held_out_split_that_is_not_held_out_fails_before_training(override, message, cache, tmp_path):
+def test_a_held_out_split_that_is_not_held_out_fails_before_training(override, message, data_cache, tmp_path):
     cfg = compose_train(["experiment=nebp_plus", override], tmp_path)
     with pytest.raises(ValueError, match=message):
         run_train(cfg, tmp_path)
     assert not (tmp_path / "checkpoints").exists()
 
 
-def test_multirun_over_two_loss_weights(cache, tmp_path):
-    sweep = tmp_path / "sweep"
-    run_cli("train.py", ["-m", "experiment=nebp_plus", "model.loss.u=0.1,1.0", *TINY, "final_validation=false",
-                         f"hydra.sweep.dir={sweep}"], cache)
-    runs = sorted(p for p in sweep.iterdir() if p.is_dir() and p.name[0].isdigit())
-    # <n>_<task>_<overrides> (this many overrides are cut to 120 characters and a hash)
-    assert [p.name[:12] for p in runs] == ["0_nebp_plus_", "1_nebp_plus_"] and runs[0].name != runs[1].name
-    for run, u in zip(runs, (0.1, 1.0)):
-        overrides = (run / ".hydra" / "overrides.yaml").read_text()
-        assert f"model.loss.u={u}" in overrides
-        assert list((run / "tensorboard").glob("events.out.tfevents.*"))
-        assert list((run / "val").glob("epoch_*/metrics_summary.json"))
-
-
 @pytest.mark.slow
-def test_ddp_two_processes(cache, tmp_path):
+def test_ddp_two_processes(data_cache, tmp_path):
     out = tmp_path / "ddp"
     run_cli("train.py", ["experiment=nebp_plus", *TINY, "data.synthetic.num_val_scenes=2", "trainer=ddp",
-                         f"hydra.run.dir={out}"], cache)
+                         f"hydra.run.dir={out}"], data_cache)
     summary = json.loads((out / "metrics_summary.json").read_text())
     assert 0.0 <= summary["amota"] <= 1.0
     submission = json.loads((out / "tracking_results.json").read_text())

@@ -14,9 +14,8 @@ from nebp_lightning.cli import CONFIG_DIR, run_eval
 
 
 @pytest.mark.slow  # a multirun: two launcher processes import torch and the devkit (~40 s on 2 busy cores)
-def test_a_three_trial_sweep_writes_a_parameter_file_that_reproduces_its_best_trial(tmp_path, monkeypatch):
+def test_a_three_trial_sweep_writes_a_parameter_file_that_reproduces_its_best_trial(data_cache, tmp_path):
     sweep = tmp_path / "sweep"
-    monkeypatch.setenv("NEBP_DATA_CACHE", str(tmp_path / "cache"))
     env = {**os.environ, "MPLBACKEND": "Agg"}
     proc = subprocess.run([sys.executable, str(ROOT / "eval.py"), "-m", "experiment=bp", "hparams_search=bp_optuna",
                            *SMALL_DATA, "data.split=synth_train", "hydra.sweeper.n_trials=3",

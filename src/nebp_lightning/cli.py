@@ -424,6 +424,16 @@ def _instantiate_group(node) -> list:
     return [hydra.utils.instantiate(item) for item in node.values() if item is not None and "_target_" in item]
 
 
+def train_callbacks(cfg: DictConfig) -> list:
+    """cfg.callbacks, without the progress bar when trainer.enable_progress_bar=false (Lightning refuses both)."""
+    from lightning.pytorch.callbacks import ProgressBar
+
+    callbacks = _instantiate_group(cfg.get("callbacks"))
+    if cfg.trainer.get("enable_progress_bar", True):
+        return callbacks
+    return [callback for callback in callbacks if not isinstance(callback, ProgressBar)]
+
+
 def train_hparams(cfg: DictConfig, tracker_cfg: Mapping, bev_available: bool, overrides: list[str]) -> dict[str, Any]:
     """The HPARAMS columns of a training run (nebp_lightning.hparams): the ablation axes and tags, the run's
     label (as collect_results.py names its row), the task, the flattened model, tracker, data and input-stage
@@ -504,9 +514,8 @@ def run_train(cfg: DictConfig, out_dir: Path, overrides: list[str] | None = None
                                     bev_available=bev_available, fast_eval=eval_fast(cfg),
                                     input_stage=stage.as_dict() if stage is not None else None)
     model.output_dir = out_dir
-    callbacks = _instantiate_group(cfg.get("callbacks"))
     loggers = _instantiate_group(cfg.get("logger"))
-    trainer = hydra.utils.instantiate(cfg.trainer, callbacks=callbacks, logger=loggers or False)
+    trainer = hydra.utils.instantiate(cfg.trainer, callbacks=train_callbacks(cfg), logger=loggers or False)
     trainer.fit(model, datamodule=datamodule, ckpt_path=cfg.get("ckpt_path"))
 
     metrics = getattr(model, "last_val_metrics", None)

@@ -1,8 +1,9 @@
 """Progress of long stages: a bar on a terminal, periodic lines in a log file, and a timed line per stage.
 
 `bar(iterable, desc)` is tqdm on a terminal; when stderr is not a terminal (a log file, CI) it redraws at
-most every 30 s, so a log holds a few lines instead of thousands of redraws. `stage(name)` prints
-"name ..." and "name: done in S s" around a block (table load, detection parse, estimation, evaluation).
+most every 30 s (LOG_INTERVAL), so a log holds a few lines instead of thousands of redraws (train.py's
+Lightning progress does the same: lit/progress_bar.py). `stage(name)` prints "name ..." and
+"name: done in S s" around a block (table load, detection parse, estimation, evaluation).
 """
 
 from __future__ import annotations
@@ -15,16 +16,18 @@ from typing import Iterable, Iterator, TypeVar
 from tqdm.auto import tqdm
 
 T = TypeVar("T")
+LOG_INTERVAL = 30.0  # seconds between two lines of progress when stderr is not a terminal
 
 
-def _is_terminal() -> bool:
+def is_terminal() -> bool:
+    """Whether stderr (where progress goes) is a terminal."""
     return bool(getattr(sys.stderr, "isatty", lambda: False)())
 
 
 def bar(iterable: Iterable[T], desc: str, total: int | None = None, unit: str = "it", enabled: bool = True,
         **kwargs) -> tqdm:
     """A tqdm bar over iterable that degrades to a line every 30 s when stderr is not a terminal."""
-    interval = 0.1 if _is_terminal() else 30.0
+    interval = 0.1 if is_terminal() else LOG_INTERVAL
     return tqdm(iterable, desc=desc, total=total, unit=unit, disable=not enabled, mininterval=interval,
                 maxinterval=max(interval, 10.0), **kwargs)
 

@@ -4,4 +4,5 @@ defaults:
   - model_checkpoint
   - learning_rate_monitor
   - model_summary
+  - progress_bar
   - _self_
