@@ -1,9 +1,6 @@
-"""eval.py as users run it: the BP tracker on a small generated data set, and clear errors on bad configs."""
+"""eval.py's task: the BP tracker on a small generated data set, and clear errors on bad configs."""
 
 import json
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
@@ -23,14 +20,12 @@ def compose_eval(overrides, out_dir):
         return compose("eval", overrides=[f"paths.output_dir={out_dir}", f"paths.root_dir={ROOT}", *overrides])
 
 
-def test_eval_bp_writes_the_three_files_and_a_plausible_amota(data_cache, tmp_path):
+def test_eval_bp_writes_the_three_files_and_a_plausible_amota(data_cache, tmp_path, capsys):
+    """eval.py's task in this process (eval.py itself runs in test_train and test_user_errors)."""
     out = tmp_path / "run"
-    env = {**os.environ, "MPLBACKEND": "Agg"}
-    proc = subprocess.run([sys.executable, str(ROOT / "eval.py"), "experiment=bp", *SMALL_DATA,
-                           "progress=false", f"hydra.run.dir={out}"],
-                          cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
-    assert proc.returncode == 0, proc.stderr[-4000:]
-    assert "amota" in proc.stdout and "frames/s" in proc.stdout
+    run_eval(compose_eval(["experiment=bp", *SMALL_DATA, "progress=false"], out), out)
+    printed = capsys.readouterr().out
+    assert "amota" in printed and "frames/s" in printed
     submission = json.loads((out / "tracking_results.json").read_text())
     assert len(submission["results"]) == 16  # every sample token of the 8 s validation scene at 2 Hz
     summary = json.loads((out / "metrics_summary.json").read_text())

@@ -98,8 +98,11 @@ def test_multirun_trains_checkpoints_reports_held_out_and_eval_and_resume_reprod
     with_progress = [o for o in TINY if o != "trainer.enable_progress_bar=false"]
     proc = run_cli("train.py", ["-m", "experiment=nebp_plus", "model.loss.u=0.5,1.0", *with_progress,
                                 f"hydra.sweep.dir={sweep}"], data_cache)
-    # stderr is a pipe: the training progress is a line at each epoch's end (and every 30 s), not redraws
-    assert "\r" not in proc.stderr and proc.stderr.count("Epoch 0: step 6/6, ") == 2, proc.stderr[-3000:]
+    # stderr is a pipe: the training progress is a line at each epoch's end (after its validation) and every
+    # 30 s, not redraws
+    epoch_ends = [line for line in proc.stderr.splitlines()
+                  if line.startswith("Epoch 0: step 6/6, ") and "val/amota=" in line]
+    assert "\r" not in proc.stderr and len(epoch_ends) == 2, proc.stderr[-3000:]
     runs = sorted(p for p in sweep.iterdir() if p.is_dir() and p.name[0].isdigit())
     # <n>_<task>_<overrides> (this many overrides are cut to 120 characters and a hash)
     assert [p.name[:12] for p in runs] == ["0_nebp_plus_", "1_nebp_plus_"] and runs[0].name != runs[1].name
