@@ -174,3 +174,17 @@ def test_logger_none_composes_to_no_logger(config, tmp_path):
     assert list(composed(config, ["experiment=bp" if config == "eval" else "experiment=nebp_plus"], tmp_path).logger)
     cfg = composed(config, ["experiment=bp" if config == "eval" else "experiment=nebp_plus", "logger=none"], tmp_path)
     assert not cfg.logger and _instantiate_group(cfg.get("logger")) == []
+
+
+def test_a_path_with_the_overrides_of_its_run_directory_is_quoted_for_hydra():
+    from nebp_lightning.commands import quote_path_values
+
+    run = "outputs/multiruns/T/0_nebp_plus_model.loss.u=0.5,seed=1/checkpoints/last.ckpt"
+    assert quote_path_values(["-m", f"ckpt_path={run}", "seed=0,1", "experiment=glob(ablation_*)",
+                              "tracker.params_file='a=b/c.yaml'", "data.dataroot=/data/nuscenes"]) == [
+        "-m", f"ckpt_path='{run}'", "seed=0,1", "experiment=glob(ablation_*)", "tracker.params_file='a=b/c.yaml'",
+        "data.dataroot=/data/nuscenes"]
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    parsed = OverridesParser.create().parse_overrides(quote_path_values([f"ckpt_path={run}"]))
+    assert parsed[0].value() == run

@@ -141,8 +141,8 @@ def test_multirun_trains_checkpoints_reports_held_out_and_eval_and_resume_reprod
 
     # eval.py reports any split; on synth_test with the selected checkpoint it is train.py's held-out report.
     evaluated = tmp_path / "eval"
-    # a sweep's run directory names its overrides (`=` and `,`): a path to it is quoted on a command line
-    proc = run_cli("eval.py", ["experiment=nebp_plus", f"ckpt_path='{best}'", *TINY[:5], "data.split=synth_test",
+    # a sweep's run directory names its overrides (`=` and `,`): the path works as typed (quote_path_values)
+    proc = run_cli("eval.py", ["experiment=nebp_plus", f"ckpt_path={best}", *TINY[:5], "data.split=synth_test",
                                "progress=false", "eval.fast=true", f"hydra.run.dir={evaluated}"], data_cache)
     # the settings a trained model keeps, and where each came from, one line each
     for line in ("tracker.backend=gaussian from the checkpoint", "seed=0 from the checkpoint",

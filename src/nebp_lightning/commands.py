@@ -4,7 +4,9 @@ Both read the Hydra configs inside the package (`pkg://nebp_lightning.conf`), so
 from any directory; run directories go to `outputs/` under the working directory, as before.
 """
 
+import functools
 import os
+import sys
 import warnings
 from pathlib import Path
 
@@ -39,10 +41,38 @@ def name_suffix(override_dirname: str) -> str:
     return f"_{short_name(override_dirname)}" if override_dirname else ""
 
 
+def quote_path_values(argv: list[str]) -> list[str]:
+    """The command line with every path value that holds `=` quoted. Run and sweep directories are named by
+    their overrides (outputs/multiruns/T/0_nebp_plus_model.loss.u=0.5,seed=1/...), and Hydra's override
+    grammar refuses `=` in an unquoted value, so `ckpt_path=RUN/checkpoints/last.ckpt` of such a run would
+    be a parse error as typed. Values already quoted, flags and sweep functions (`glob(...)`) are left alone."""
+    out = []
+    for arg in argv:
+        key, sep, value = arg.partition("=")
+        if (sep and not arg.startswith("-") and "/" in value and "=" in value and "(" not in value
+                and not any(quote in value for quote in "'\"")):
+            arg = f"{key}='{value}'"
+        out.append(arg)
+    return out
+
+
+def _quoting_paths(main):
+    """main (a @hydra.main function) with `quote_path_values` applied to sys.argv when it reads the command line."""
+
+    @functools.wraps(main)
+    def run(*args, **kwargs):
+        if not args and not kwargs:
+            sys.argv[1:] = quote_path_values(sys.argv[1:])
+        return main(*args, **kwargs)
+
+    return run
+
+
 OmegaConf.register_new_resolver("resume_run_dir", resume_run_dir, replace=True)
 OmegaConf.register_new_resolver("name_suffix", name_suffix, replace=True)
 
 
+@_quoting_paths
 @hydra.main(version_base="1.3", config_path=CONFIG_PATH, config_name="train")
 @exit_on_user_error  # bad data, config or checkpoint: its message and exit code 2, no traceback
 def train(cfg: DictConfig) -> float:
@@ -60,6 +90,7 @@ def train(cfg: DictConfig) -> float:
     return float(metrics["amota"])
 
 
+@_quoting_paths
 @hydra.main(version_base="1.3", config_path=CONFIG_PATH, config_name="eval")
 @exit_on_user_error  # bad data, config or checkpoint: its message and exit code 2, no traceback
 def evaluate(cfg: DictConfig) -> float:
