@@ -28,8 +28,10 @@ def test_both_backends_compose_from_one_base_with_only_their_own_keys(tmp_path):
     particle = to_plain(composed("eval", ["experiment=bp", "tracker=particle"], tmp_path).tracker)
     assert (gaussian.pop("backend"), particle.pop("backend")) == ("gaussian", "particle")
     own = BACKEND_ONLY_PARAMS["particle"]
-    assert {name: particle["params"].pop(name) for name in own} == {"num_particles": 1000, "rejuvenation_ess": 0.1}
-    assert {name: gaussian["params"].pop(name) for name in own} == {"num_particles": None, "rejuvenation_ess": None}
+    assert {name: particle["params"].pop(name) for name in own} == {"num_particles": 1000, "rejuvenation_ess": 0.1,
+                                                                      "lazy_births": True}
+    assert {name: gaussian["params"].pop(name) for name in own} == {"num_particles": None, "rejuvenation_ess": None,
+                                                                      "lazy_births": None}
     assert gaussian == particle  # every other key is the base's
     # the two files hold nothing of the base: a shared default is changed in one place
     gaussian_file = OmegaConf.load(CONFIG_DIR / "tracker" / "gaussian.yaml")

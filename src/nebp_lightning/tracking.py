@@ -27,7 +27,7 @@ from nebp_lightning.eval.submission import TrackingSubmission
 
 # ClassParams fields that only one backend reads (the Gaussian backend has no particles); conf/tracker/base.yaml
 # has them null, the backend's own file sets them.
-BACKEND_ONLY_PARAMS = {"particle": ("num_particles", "rejuvenation_ess")}
+BACKEND_ONLY_PARAMS = {"particle": ("num_particles", "rejuvenation_ess", "lazy_births")}
 
 
 def ignored_params(backend: str | None) -> dict[str, str]:

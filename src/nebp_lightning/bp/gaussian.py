@@ -30,6 +30,7 @@ import torch
 
 from typing import Sequence
 
+from nebp_lightning.bp.kalman import birth_gaussian, kalman_prediction
 from nebp_lightning.bp.messages import beta_from_likelihoods, gate, mixture_weights
 from nebp_lightning.bp.models import MotionModel
 from nebp_lightning.bp.params import ClassParams
@@ -113,22 +114,10 @@ def moment_matched_update(legacy: GaussianPoSet, messages: GaussianMessages, p_l
     legacy.estimate = mean
 
 
-def predict_covariance(cov: torch.Tensor, f: torch.Tensor) -> torch.Tensor:
-    """F P F^T for symmetric P [N, d, d] as two plain matrix products: Y = P F^T, F P F^T = Y^T F^T (P = P^T).
-    A broadcast F @ P is a batched product of N small matrices, 2x slower (measured at N ~ 100)."""
-    num, dim = cov.shape[0], cov.shape[1]
-    y = (cov.reshape(-1, dim) @ f.T).reshape(num, dim, dim)
-    return (y.mT.reshape(-1, dim) @ f.T).reshape(num, dim, dim)
-
-
 def new_gaussian_pos(detections: ClassDetections, existence: torch.Tensor, gain: torch.Tensor,
                      var: torch.Tensor) -> GaussianPoSet:
     """New POs at the measurements: gain [J], var [J, d] of their birth belief (`table.birth_belief`)."""
-    z, num = detections.z, len(detections)
-    mean = torch.zeros(num, var.shape[-1], dtype=z.dtype, device=z.device)
-    mean[:, 0:2] = z[:, 0:2]
-    mean[:, 2:4] = gain[..., None] * z[:, 2:4]
-    cov = torch.diag_embed(var)
+    mean, cov = birth_gaussian(detections.z, gain, var)
     return GaussianPoSet(mean=mean, covariance=cov, **GaussianPoSet.new_fields(detections, existence, mean.clone()))
 
 
@@ -168,8 +157,7 @@ class GaussianBeliefs:
     def predict(self, pos: GaussianPoSet, cls: torch.Tensor, dt: float, table: ClassTable) -> None:
         """m <- F m, P <- F P F^T + Q of the PO's class."""
         f, q = self.transition(dt, pos.mean.dtype, pos.mean.device)
-        pos.mean = pos.mean @ f.T
-        pos.covariance = predict_covariance(pos.covariance, f) + q[cls]
+        pos.mean, pos.covariance = kalman_prediction(pos.mean, pos.covariance, f, q[cls])
 
     def legacy_messages(self, pos: GaussianPoSet, cls: torch.Tensor, z: torch.Tensor, zcls: torch.Tensor,
                         table: ClassTable) -> tuple[GaussianMessages, torch.Tensor]:

@@ -121,9 +121,11 @@ def predicted_moments(particles: torch.Tensor, dtype: torch.dtype, mean: torch.T
     return mean, (sub * sub).mean(2).to(dtype)
 
 
-def centred_measurements(particles: torch.Tensor, mean: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
-    """H x^(p) - c_i [I', 4, P] of the POs `rows`, in the particles' dtype (the input of pair_log_likelihood)."""
-    centred = torch.index_select(particles[:, :4], 0, rows)
+def centred_measurements(particles: torch.Tensor, mean: torch.Tensor, rows: torch.Tensor,
+                          particle_rows: torch.Tensor | None = None) -> torch.Tensor:
+    """H x^(p) - c_i [I', 4, P] of the POs `rows`, in the particles' dtype (the input of pair_log_likelihood);
+    particle_rows: the rows of `particles` that hold them (default: `rows`)."""
+    centred = torch.index_select(particles[:, :4], 0, rows if particle_rows is None else particle_rows)
     return centred.sub_(mean[rows].to(particles.dtype)[:, :, None])
 
 
@@ -137,10 +139,19 @@ def legacy_messages(particles: torch.Tensor, existence: torch.Tensor, cls: torch
     """
     mean, var = predicted_moments(particles, z.dtype, predicted_mean)
     pair_index = gate(mean, var, cls, z, zcls, table)
+    return gated_messages(particles, mean, existence, cls, z, pair_index, table)
+
+
+def gated_messages(particles: torch.Tensor, mean: torch.Tensor, existence: torch.Tensor, cls: torch.Tensor,
+                   z: torch.Tensor, pair_index: torch.Tensor, table: "ClassTable",
+                   slot: torch.Tensor | None = None) -> LegacyMessages:
+    """`legacy_messages` of the gated pairs pair_index [K, 2] (`gate`), the POs centred on mean [I, 4];
+    slot [I]: the row of `particles` of each PO (default: PO i is row i). Only the POs with pairs are read."""
     pi = pair_index[:, 0]
     rows = torch.unique_consecutive(pi)
-    offset, term = pair_log_likelihood(centred_measurements(particles, mean, rows), mean, z, pair_index,
-                                       1.0 / table.meas_std[cls[rows]], table.log_normaliser[cls[pi]], rows)
+    centred = centred_measurements(particles, mean, rows, None if slot is None else slot[rows])
+    offset, term = pair_log_likelihood(centred, mean, z, pair_index, 1.0 / table.meas_std[cls[rows]],
+                                       table.log_normaliser[cls[pi]], rows)
     log_mean_l, shape = particle_pair_messages(offset, term, table.ratio_const[cls[pi]])
     beta, share = beta_from_likelihoods(existence, log_mean_l, pair_index, len(existence), len(z),
                                         table.detection[cls])

@@ -44,10 +44,13 @@ class MotionModel:
         gain = torch.tensor(self._axis_noise_gain(dt), dtype=dtype, device=device)[:, None]
         return torch.kron(gain, torch.eye(2, dtype=dtype, device=device))
 
-    def noise_covariance(self, dt: float, dtype=torch.float64, device: torch.device | str = "cpu") -> torch.Tensor:
-        """Q(dt) = sigma^2 W W^T."""
+    def noise_covariance(self, dt: float, dtype=torch.float64, device: torch.device | str = "cpu",
+                         noise_std: torch.Tensor | None = None) -> torch.Tensor:
+        """Q(dt) = sigma^2 W W^T; noise_std [N] replaces sigma per PO (as in `predict_particles`): [N, d, d]."""
         w = self.noise_gain(dt, dtype, device)
-        return self.driving_noise_std**2 * w @ w.T
+        if noise_std is None:
+            return self.driving_noise_std**2 * w @ w.T
+        return noise_std.to(dtype)[:, None, None] ** 2 * (w @ w.T)
 
     def predict_particles(self, particles: torch.Tensor, dt: float,
                           noise: "FreshNormals | torch.Generator | None" = None,

@@ -34,6 +34,10 @@ class ClassParams:
     rejuvenation_ess: particle backend only. A PO whose effective sample size after a measurement update
         falls below this fraction of its particles is redrawn from the Gaussian with its weighted particles'
         mean and covariance (`particles.rejuvenate_degenerate`); 0 keeps the plain bootstrap update.
+    lazy_births: particle backend only. A new PO keeps its Gaussian birth belief, predicted in closed form,
+        until it is first gated with a measurement, and only then draws its particles (from that predicted
+        Gaussian: the distribution the eagerly drawn and predicted particles have, so exact in
+        distribution); most new POs are pruned before, and never cost particles. False: draw at birth.
     score_log_ratio: log f_D(s) - log f_FA,s(s) of the detection score s on K equal bins of [0, 1] (not in
         the paper; `bp.score`): the score densities of object-originated detections and of false alarms.
         Empty (the default): the score carries no information, the paper's measurement model.
@@ -57,6 +61,7 @@ class ClassParams:
     gate_sigma: float = 5.0
     roi_half_width: float = 54.0
     rejuvenation_ess: float = 0.1
+    lazy_births: bool = True
     score_log_ratio: tuple[float, ...] = ()
 
     def __post_init__(self) -> None:
@@ -67,8 +72,10 @@ class ClassParams:
         if not all(not isinstance(v, bool) and isinstance(v, (int, float)) and math.isfinite(v) for v in ratio):
             raise ConfigError(f"ClassParams.score_log_ratio must hold finite numbers, got {list(ratio)!r}")
         object.__setattr__(self, "score_log_ratio", tuple(float(v) for v in ratio))
+        if not isinstance(self.lazy_births, bool):
+            raise ConfigError(f"ClassParams.lazy_births must be true or false, got {self.lazy_births!r}")
         for f in fields(self):
-            if f.name == "score_log_ratio":
+            if f.name in ("score_log_ratio", "lazy_births"):
                 continue
             value = getattr(self, f.name)
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
@@ -121,7 +128,7 @@ def scale_params(params: ClassParams, scale: Mapping[str, float] | None) -> Clas
     factor multiplies the complement 1 - p (the death and the miss probability), p kept >= 1e-3."""
     if not scale:
         return params
-    known = {f.name for f in fields(ClassParams)} - {"score_log_ratio"}
+    known = {f.name for f in fields(ClassParams)} - {"score_log_ratio", "lazy_births"}
     unknown = sorted(set(scale) - known)
     if unknown:
         raise ConfigError(f"tracker.scale: unknown tracker parameter(s) {unknown}; known: {sorted(known)}")

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import torch
 
+from nebp_lightning.bp.kalman import birth_gaussian
 from nebp_lightning.bp.messages import mixture_weights
 from nebp_lightning.bp.noise import FreshNormals, normal_source
 
@@ -22,11 +23,23 @@ def sample_birth_particles(z: torch.Tensor, gain: torch.Tensor, var: torch.Tenso
     num_meas, state_dim = z.shape[0], var.shape[-1]
     dtype = dtype or z.dtype
     u = normal_source(noise).draw((num_meas, state_dim, num_particles), dtype, z.device)  # read-only
-    mean = torch.zeros(num_meas, state_dim, 1, dtype=dtype, device=z.device)
-    mean[:, 0:2, 0] = z[:, 0:2]
-    mean[:, 2:4, 0] = gain[:, None] * z[:, 2:4]
+    mean = birth_gaussian(z, gain, var)[0].to(dtype)[:, :, None]
     std = var.sqrt().to(dtype)[:, :, None]
     return torch.addcmul(mean, u, std)
+
+
+def gaussian_particles(mean: torch.Tensor, cov: torch.Tensor, num_particles: int,
+                       noise: FreshNormals | torch.Generator | None, dtype: torch.dtype
+                       ) -> tuple[torch.Tensor, torch.Tensor]:
+    """num_particles samples [D, d, P] in dtype of each Gaussian N(mean [D, d], cov [D, d, d]), and ok [D]:
+    False where the covariance could not be factorised (those samples are not valid). The d x d
+    factorisation is in float64, with a 1e-9 relative jitter."""
+    cov = cov.to(torch.float64)
+    scale = torch.diagonal(cov, dim1=1, dim2=2).mean(1).clamp_min(1e-12)
+    eye = torch.eye(cov.shape[-1], dtype=cov.dtype, device=cov.device)
+    chol, info = torch.linalg.cholesky_ex(cov + 1e-9 * scale[:, None, None] * eye)
+    u = normal_source(noise).draw((mean.shape[0], mean.shape[1], num_particles), dtype, mean.device)  # read-only
+    return torch.baddbmm(mean.to(dtype)[:, :, None], chol.to(dtype), u), info == 0
 
 
 def posterior_weights(shape: torch.Tensor, pair_index: torch.Tensor, p_legacy: torch.Tensor,
@@ -103,12 +116,8 @@ def moment_matched_redraw(particles: torch.Tensor, weights: torch.Tensor,
     x = particles.detach()  # [D, d, P]
     mean = torch.bmm(x, w[:, :, None])  # [D, d, 1]
     centred = x - mean
-    cov = torch.bmm(centred * w[:, None, :], centred.mT).to(torch.float64)
-    scale = torch.diagonal(cov, dim1=1, dim2=2).mean(1).clamp_min(1e-12)
-    eye = torch.eye(cov.shape[-1], dtype=cov.dtype, device=cov.device)
-    chol, info = torch.linalg.cholesky_ex(cov + 1e-9 * scale[:, None, None] * eye)
-    u = normal_source(noise).draw(tuple(x.shape), dtype, x.device)  # read-only
-    return torch.baddbmm(mean, chol.to(dtype), u), info == 0
+    cov = torch.bmm(centred * w[:, None, :], centred.mT)
+    return gaussian_particles(mean[:, :, 0], cov, x.shape[2], noise, dtype)
 
 
 def mmse(particles: torch.Tensor, dtype: torch.dtype = torch.float64) -> torch.Tensor:

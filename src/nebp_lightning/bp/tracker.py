@@ -29,12 +29,13 @@ import torch
 
 from nebp_lightning.bp.association import association_marginals
 from nebp_lightning.bp.memory import reuse_freed_memory
-from nebp_lightning.bp.messages import LegacyMessages, legacy_messages, new_po_messages
+from nebp_lightning.bp.kalman import birth_gaussian, kalman_prediction
+from nebp_lightning.bp.messages import LegacyMessages, gate, gated_messages, new_po_messages, predicted_moments
 from nebp_lightning.bp.noise import FreshNormals, NormalPool
 from nebp_lightning.bp.models import MotionModel, PositionVelocityMeasurement, make_motion_model
 from nebp_lightning.bp.params import ClassParams
-from nebp_lightning.bp.particles import (degenerate, mmse, moment_matched_redraw, posterior_weights,
-                                         sample_birth_particles, systematic_resample)
+from nebp_lightning.bp.particles import (degenerate, gaussian_particles, mmse, moment_matched_redraw,
+                                         posterior_weights, sample_birth_particles, systematic_resample)
 from nebp_lightning.bp.score import apply_score_likelihood, batched_score_log_ratio
 from nebp_lightning.bp.table import ClassTable
 from nebp_lightning.data.frames import ClassDetections
@@ -86,8 +87,9 @@ class _PoFields:
             return self
         return type(self)(*(getattr(self, f).to(device) for f in self.__dataclass_fields__))
 
-    def select(self, index: torch.Tensor | slice):
-        """The POs picked by an index tensor, a boolean mask or a slice, every field copied (a slice: viewed)."""
+    def select(self, index: torch.Tensor | slice, share: bool = False):
+        """The POs picked by an index tensor, a boolean mask or a slice, every field copied (a slice: viewed;
+        share: what a caller that discards self allows, see `PoSet.select`)."""
         if isinstance(index, slice):
             return type(self)(*(getattr(self, f)[index] for f in self.__dataclass_fields__))
         if index.dtype == torch.bool:
@@ -115,10 +117,71 @@ class _PoFields:
 
 @dataclass
 class PoSet(_PoFields):
-    """The POs with particle beliefs: particles [N, d, P] (component-major, equal weights), the estimate
-    being their MMSE estimate; the other fields those of every PO set (`_PoFields`)."""
+    """The POs with particle beliefs; the other fields those of every PO set (`_PoFields`).
 
+    A PO holds either particles or, while lazy (a new PO not yet gated, `ParticleBeliefs`), a Gaussian
+    belief. particles [M, d, P] (component-major, equal weights) are the particles of the M particle POs,
+    slot [N] the row of each PO's (-1: lazy); mean [N, d] and covariance [N, d, d] the Gaussian of the lazy
+    POs (stale in the rows of particle POs). The estimate is the MMSE estimate: the particles' mean or the
+    Gaussian's. Selecting POs keeps the particles of the particle POs selected, in slot order."""
+
+    mean: torch.Tensor
+    covariance: torch.Tensor
+    slot: torch.Tensor
     particles: torch.Tensor
+
+    PER_PO = ("existence", "ids", "birth_box", "size", "height", "yaw", "score", "estimate", "misses", "mean",
+              "covariance", "slot")
+
+    @property
+    def lazy(self) -> torch.Tensor:
+        """[N] bool: the POs without particles (Gaussian beliefs)."""
+        return self.slot < 0
+
+    def particles_of(self, index: torch.Tensor) -> torch.Tensor:
+        """The particles [n, d, P] of the POs `index` (an index tensor or a boolean mask), which must have them."""
+        slot = self.slot[index]
+        if bool((slot < 0).any()):
+            raise ValueError("particles_of: lazy POs have no particles yet (ParticleBeliefs.materialise draws them)")
+        return torch.index_select(self.particles, 0, slot)
+
+    def select(self, index: torch.Tensor | slice, share: bool = False) -> "PoSet":
+        """The POs picked by an index tensor, a boolean mask or a slice, with the particles of those that have
+        them (copied; share: the same particle tensor when every particle PO is kept, for a caller that
+        discards self)."""
+        if isinstance(index, slice):
+            index = torch.arange(len(self), device=self.slot.device)[index]
+        elif index.dtype == torch.bool:
+            index = torch.nonzero(index).squeeze(1)
+        fields = {f: torch.index_select(getattr(self, f), 0, index) for f in self.PER_PO}
+        slot = fields["slot"]
+        has = slot >= 0
+        rows = slot[has]
+        if share and len(rows) == len(self.particles) and bool((rows == torch.arange(
+                len(rows), device=rows.device)).all()):
+            particles = self.particles
+        else:
+            particles = torch.index_select(self.particles, 0, rows)
+            fields["slot"] = torch.where(has, torch.cumsum(has, 0) - 1, -1)
+        return PoSet(particles=particles, **fields)
+
+    @classmethod
+    def cat(cls, parts: Sequence["PoSet"], share: bool = False) -> "PoSet":
+        """The POs of all parts in order (their particles copied; share: the one part with particles keeps
+        its particle tensor, for a caller that discards the parts)."""
+        offsets = [0]
+        for p in parts[:-1]:
+            offsets.append(offsets[-1] + len(p.particles))
+        fields = {f: torch.cat([getattr(p, f) for p in parts]) for f in cls.PER_PO if f != "slot"}
+        slot = torch.cat([torch.where(p.slot >= 0, p.slot + o, -1) for p, o in zip(parts, offsets)])
+        with_particles = [p.particles for p in parts if len(p.particles)]
+        particles = with_particles[0] if share and len(with_particles) == 1 else torch.cat([p.particles for p in parts])
+        return PoSet(slot=slot, particles=particles, **fields)
+
+    def select_cat(self, keep: torch.Tensor, new: "PoSet") -> "PoSet":
+        """self.select(keep) followed by cat with new (bp_step's pruning and birth: self and new are
+        discarded, so particles are copied only where POs with particles are dropped or added)."""
+        return PoSet.cat([self.select(keep, share=True), new], share=True)
 
 
 @dataclass
@@ -266,7 +329,7 @@ def bp_step(beliefs, table: ClassTable, pos, cls: torch.Tensor, meas: ClassDetec
         new.ids = new_identities(zcls[born], trackers)
         pos, cls = pos.select_cat(keep, new), torch.cat([cls[keep], zcls[born]])
     elif len(keep) < len(pos):
-        pos, cls = pos.select(keep), cls[keep]
+        pos, cls = pos.select(keep, share=True), cls[keep]
     return pos, cls, p_legacy
 
 
@@ -290,13 +353,22 @@ class ParticleBeliefs:
     """Particle beliefs (the paper's implementation, Sec. IV-A): `num_particles` equally weighted particles
     per PO, stored in `particle_dtype` [N, d, P]; random numbers from `generator` (on the tracker's device),
     standard normals from a `bp.noise.NormalPool` of it (fresh draws with normal_pool=False). The steps of
-    `bp_step` that depend on the representation: predict, legacy_messages, update, birth."""
+    `bp_step` that depend on the representation: predict, legacy_messages, update, birth.
+
+    Lazy births (lazy_births=True, `ClassParams.lazy_births`): a new PO keeps its Gaussian birth belief
+    (`kalman.birth_gaussian`), predicted in closed form (`kalman.kalman_prediction`), until the frame it is
+    first gated with a measurement; only then are its particles drawn (`materialise`), from that predicted
+    Gaussian. The eager path's particles of such a PO are birth samples pushed through the linear-Gaussian
+    motion model and never re-weighted (no gated pair, equal weights), i.e. i.i.d. samples of the same
+    Gaussian: the lazy path is exact in distribution. Its estimate meanwhile is the Gaussian's mean (the
+    expectation of the eager path's MMSE estimate), and the gate uses the Gaussian's exact moments."""
 
     def __init__(self, motion: MotionModel, num_particles: int, particle_dtype: torch.dtype,
-                 generator: torch.Generator, normal_pool: bool = True) -> None:
+                 generator: torch.Generator, normal_pool: bool = True, lazy_births: bool = True) -> None:
         reuse_freed_memory()  # see bp/memory.py: large per-frame tensors without page faults
         self.motion, self.num_particles, self.particle_dtype = motion, int(num_particles), particle_dtype
         self.normals = NormalPool(generator) if normal_pool else FreshNormals(generator)
+        self.lazy_births = bool(lazy_births)
 
     @property
     def generator(self) -> torch.Generator:
@@ -307,31 +379,73 @@ class ParticleBeliefs:
         self.normals.reset()
 
     def empty(self, dtype: torch.dtype, device: torch.device) -> PoSet:
-        particles = torch.zeros(0, self.motion.state_dim, self.num_particles, dtype=self.particle_dtype,
-                                device=device)
-        return PoSet(particles=particles, **_PoFields.empty_fields(self.motion.state_dim, dtype, device))
+        d = self.motion.state_dim
+        particles = torch.zeros(0, d, self.num_particles, dtype=self.particle_dtype, device=device)
+        return PoSet(mean=torch.zeros(0, d, dtype=dtype, device=device),
+                     covariance=torch.zeros(0, d, d, dtype=dtype, device=device),
+                     slot=torch.zeros(0, dtype=torch.long, device=device), particles=particles,
+                     **_PoFields.empty_fields(d, dtype, device))
 
     def to(self, device: torch.device) -> None:
         self.normals.to(generator_on(self.generator, device))
 
     def predict(self, pos: PoSet, cls: torch.Tensor, dt: float, table: ClassTable) -> None:
-        """Every particle through the motion model with its class's driving noise, in place."""
-        pos.particles = self.motion.predict_particles(pos.particles, dt, self.normals,
-                                                      noise_std=table.driving_std[cls])
+        """Every particle through the motion model with its class's driving noise, in place; the Gaussian of
+        every lazy PO by the Kalman prediction with the same model."""
+        has = torch.nonzero(~pos.lazy).squeeze(1)
+        if len(has):
+            row_cls = torch.zeros(len(pos.particles), dtype=torch.long, device=cls.device)
+            row_cls[pos.slot[has]] = cls[has]
+            pos.particles = self.motion.predict_particles(pos.particles, dt, self.normals,
+                                                          noise_std=table.driving_std[row_cls])
+        lazy = torch.nonzero(pos.lazy).squeeze(1)
+        if len(lazy):
+            dtype, device = pos.mean.dtype, pos.mean.device
+            mean, cov = kalman_prediction(pos.mean[lazy], pos.covariance[lazy],
+                                          self.motion.transition_matrix(dt, dtype, device),
+                                          self.motion.noise_covariance(dt, dtype, device, table.driving_std[cls[lazy]]))
+            pos.mean, pos.covariance = pos.mean.index_copy(0, lazy, mean), pos.covariance.index_copy(0, lazy, cov)
+
+    def materialise(self, pos: PoSet, index: torch.Tensor) -> None:
+        """Particles for the lazy POs `index`, drawn from their Gaussian, in place (appended to pos.particles)."""
+        if not len(index):
+            return
+        mean, cov = pos.mean[index], pos.covariance[index]
+        drawn, ok = gaussian_particles(mean, cov, self.num_particles, self.normals, self.particle_dtype)
+        if not bool(ok.all()):  # numerically singular (extreme parameters): its marginal variances
+            bad = torch.nonzero(~ok).squeeze(1)
+            diagonal = torch.diag_embed(torch.diagonal(cov[bad], dim1=1, dim2=2))
+            drawn[bad] = gaussian_particles(mean[bad], diagonal, self.num_particles, self.normals,
+                                            self.particle_dtype)[0]
+        first = len(pos.particles)
+        pos.slot = pos.slot.index_copy(0, index, torch.arange(first, first + len(index), device=index.device))
+        pos.particles = torch.cat([pos.particles, drawn])
 
     def legacy_messages(self, pos: PoSet, cls: torch.Tensor, z: torch.Tensor, zcls: torch.Tensor,
                         table: ClassTable) -> tuple[LegacyMessages, torch.Tensor]:
-        """(beta and the particle re-weighting of the gated pairs, the predicted MMSE estimate [N, d])."""
-        predicted_estimate = mmse(pos.particles, z.dtype)
-        return legacy_messages(pos.particles, pos.existence, cls, z, zcls, table, predicted_estimate), \
-            predicted_estimate
+        """(beta and the particle re-weighting of the gated pairs, the predicted MMSE estimate [N, d]).
+        The gate of a particle PO uses its particles' moments, of a lazy PO its Gaussian's; the lazy POs
+        with a gated pair are then materialised."""
+        estimate, var = pos.mean.to(z.dtype), torch.diagonal(pos.covariance[:, :4, :4], dim1=1, dim2=2).to(z.dtype)
+        has = torch.nonzero(~pos.lazy).squeeze(1)
+        if len(has):
+            rows = pos.slot[has]
+            row_estimate = mmse(pos.particles, z.dtype)
+            _, row_var = predicted_moments(pos.particles, z.dtype, row_estimate)
+            estimate, var = estimate.index_copy(0, has, row_estimate[rows]), var.index_copy(0, has, row_var[rows])
+        pair_index = gate(estimate[:, :4], var, cls, z, zcls, table)
+        gated = torch.unique_consecutive(pair_index[:, 0])
+        self.materialise(pos, gated[pos.lazy[gated]])
+        messages = gated_messages(pos.particles, estimate[:, :4], pos.existence, cls, z, pair_index, table, pos.slot)
+        return messages, estimate
 
     def update(self, pos: PoSet, messages: LegacyMessages, p_legacy: torch.Tensor, cls: torch.Tensor,
                table: ClassTable, predicted_estimate: torch.Tensor) -> None:
         """Belief update of the legacy POs in place: existence and weights (`posterior_weights`), then new
         equally weighted particles: systematic resampling, or for a degenerate PO (effective sample size
         below rejuvenation_ess P) the redraw from its weighted moments (`moment_matched_redraw`, which
-        replaces its resampling); MMSE estimates."""
+        replaces its resampling); MMSE estimates. The POs with gated pairs all have particles (see
+        `legacy_messages`); a lazy PO keeps its predicted Gaussian."""
         existence, touched, weights = posterior_weights(messages.shape, messages.pair_index, p_legacy,
                                                         messages.missed_detection_share)
         pos.existence = existence
@@ -340,36 +454,47 @@ class ParticleBeliefs:
         estimate = predicted_estimate
         if len(touched):
             estimate = estimate.clone()
+            slot = pos.slot[touched]
             redraw = degenerate(weights, table.rejuvenation_ess[cls[touched]])
             if bool(redraw.any()):
                 rows = torch.nonzero(redraw).squeeze(1)
-                drawn, ok = moment_matched_redraw(torch.index_select(pos.particles, 0, touched[rows]),
+                drawn, ok = moment_matched_redraw(torch.index_select(pos.particles, 0, slot[rows]),
                                                   weights[rows], self.normals)
                 if not bool(ok.all()):  # a covariance that could not be factorised: that PO is resampled
                     rows, drawn = rows[ok], drawn[ok]
                     redraw[:] = False
                     redraw[rows] = True
-                self._replace(pos, estimate, touched[rows], drawn)
+                self._replace(pos, estimate, touched[rows], slot[rows], drawn)
             rows = torch.nonzero(~redraw).squeeze(1)
             if len(rows):
-                index = touched[rows]
-                before = torch.index_select(pos.particles, 0, index)
-                self._replace(pos, estimate, index, systematic_resample(before, weights[rows], self.generator))
+                before = torch.index_select(pos.particles, 0, slot[rows])
+                self._replace(pos, estimate, touched[rows], slot[rows],
+                              systematic_resample(before, weights[rows], self.generator))
         pos.estimate = estimate
 
     @staticmethod
-    def _replace(pos: PoSet, estimate: torch.Tensor, index: torch.Tensor, particles: torch.Tensor) -> None:
-        """The particles of the POs `index`, in place (a PO set's particles are its own tensor: every select,
-        cat and birth copies), and their MMSE estimates."""
-        pos.particles.index_copy_(0, index, particles)
+    def _replace(pos: PoSet, estimate: torch.Tensor, index: torch.Tensor, slot: torch.Tensor,
+                 particles: torch.Tensor) -> None:
+        """The particles (rows `slot`) of the POs `index`, in place (a PO set's particles are its own tensor:
+        `bp_step` shares them only between the PO sets before and after a step), and their MMSE estimates."""
+        pos.particles.index_copy_(0, slot, particles)
         estimate[index] = mmse(particles, estimate.dtype)
 
     def birth(self, detections: ClassDetections, existence: torch.Tensor, zcls: torch.Tensor,
               table: ClassTable) -> PoSet:
-        """New POs (identity -1 until named) with particles drawn from their birth belief (`birth_belief`)."""
-        particles = sample_birth_particles(detections.z, table.birth_gain[zcls], table.birth_var[zcls],
-                                           self.num_particles, self.normals, self.particle_dtype)
-        return PoSet(particles=particles,
+        """New POs (identity -1 until named) with their birth belief (`birth_belief`): lazy (its Gaussian),
+        or with particles drawn from it."""
+        gain, var = table.birth_gain[zcls], table.birth_var[zcls]
+        mean, cov = birth_gaussian(detections.z, gain, var)
+        num, device = len(detections), detections.z.device
+        if self.lazy_births:
+            particles = torch.zeros(0, self.motion.state_dim, self.num_particles, dtype=self.particle_dtype,
+                                    device=device)
+            return PoSet(mean=mean, covariance=cov, slot=torch.full((num,), -1, dtype=torch.long, device=device),
+                         particles=particles, **PoSet.new_fields(detections, existence, mean.clone()))
+        particles = sample_birth_particles(detections.z, gain, var, self.num_particles, self.normals,
+                                           self.particle_dtype)
+        return PoSet(mean=mean, covariance=cov, slot=torch.arange(num, device=device), particles=particles,
                      **PoSet.new_fields(detections, existence, mmse(particles, detections.z.dtype)))
 
 
@@ -481,7 +606,8 @@ class ClassTracker(BpClassTracker):
                  seed: int = 0, dtype: torch.dtype = torch.float64,
                  particle_dtype: torch.dtype = torch.float32) -> None:
         motion = as_motion_model(motion_model, params)
-        beliefs = ParticleBeliefs(motion, params.num_particles, particle_dtype, torch.Generator().manual_seed(seed))
+        beliefs = ParticleBeliefs(motion, params.num_particles, particle_dtype, torch.Generator().manual_seed(seed),
+                                  lazy_births=params.lazy_births)
         super().__init__(params, motion, beliefs, dtype)
 
     @property
@@ -522,9 +648,11 @@ class MultiClassTracker:
         self.beliefs = self._beliefs(trackers, torch.Generator().manual_seed(self.seed))
 
     def _batchable(self, trackers: list) -> bool:
-        """One batched program needs one belief layout: same motion model and particles for every class."""
+        """One batched program needs one belief layout: same motion model, particles and births for every
+        class."""
         return (len({(type(t.motion), t.motion.state_dim) for t in trackers}) == 1
                 and len({t.params.num_particles for t in trackers}) == 1
+                and len({t.params.lazy_births for t in trackers}) == 1
                 and len({t.particle_dtype for t in trackers}) == 1)
 
     def _make(self, params: ClassParams, index: int) -> BpClassTracker:
@@ -533,7 +661,8 @@ class MultiClassTracker:
     def _beliefs(self, trackers: list, generator: torch.Generator):
         """The belief backend of the batched program (the classes' layout, this tracker's random stream)."""
         first = trackers[0] if trackers else ClassTracker(ClassParams(), self.motion_model)
-        return ParticleBeliefs(first.motion, first.params.num_particles, first.particle_dtype, generator)
+        return ParticleBeliefs(first.motion, first.params.num_particles, first.particle_dtype, generator,
+                               lazy_births=first.params.lazy_births)
 
     @property
     def generator(self) -> torch.Generator:

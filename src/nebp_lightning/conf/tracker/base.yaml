@@ -30,6 +30,7 @@ params:
   roi_half_width: ${data.roi_half_width}
   num_particles: null                 # particle backend only (particle.yaml)
   rejuvenation_ess: null              # particle backend only (particle.yaml)
+  lazy_births: null                   # particle backend only (particle.yaml)
 classes: {}
 scale: {}                             # field -> factor on every class's value (after estimates and `classes`);
                                       # for survival_prob and detection_prob the factor scales 1 - p

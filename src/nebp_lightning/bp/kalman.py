@@ -1,0 +1,33 @@
+"""Closed-form Gaussian beliefs of the linear-Gaussian models: the birth belief and the Kalman prediction.
+
+Shared by the Gaussian backend (`bp.gaussian`), whose beliefs are Gaussian throughout, and the particle
+backend's lazy births (`bp.tracker.ParticleBeliefs`), whose new POs stay Gaussian until first gated.
+"""
+
+from __future__ import annotations
+
+import torch
+
+
+def birth_gaussian(z: torch.Tensor, gain: torch.Tensor, var: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(mean [J, d], covariance [J, d, d]) of the birth belief f_u(x) f(z_j | x), normalised
+    (`table.birth_belief`): N((z_p, gain z_v, 0), diag(var)); gain [J], var [J, d]; in z's dtype."""
+    mean = torch.zeros(z.shape[0], var.shape[-1], dtype=z.dtype, device=z.device)
+    mean[:, 0:2] = z[:, 0:2]
+    mean[:, 2:4] = gain[..., None] * z[:, 2:4]
+    return mean, torch.diag_embed(var.to(z.dtype))
+
+
+def predict_covariance(cov: torch.Tensor, f: torch.Tensor) -> torch.Tensor:
+    """F P F^T for symmetric P [N, d, d] as two plain matrix products: Y = P F^T, F P F^T = Y^T F^T (P = P^T).
+    A broadcast F @ P is a batched product of N small matrices, 2x slower (measured at N ~ 100)."""
+    num, dim = cov.shape[0], cov.shape[1]
+    y = (cov.reshape(-1, dim) @ f.T).reshape(num, dim, dim)
+    return (y.mT.reshape(-1, dim) @ f.T).reshape(num, dim, dim)
+
+
+def kalman_prediction(mean: torch.Tensor, cov: torch.Tensor, f: torch.Tensor, q: torch.Tensor
+                      ) -> tuple[torch.Tensor, torch.Tensor]:
+    """The prediction of Gaussian beliefs through x' = F x + w, w ~ N(0, Q): m <- F m, P <- F P F^T + Q.
+    mean [N, d], cov [N, d, d], f [d, d], q [d, d] or one per belief [N, d, d]."""
+    return mean @ f.T, predict_covariance(cov, f) + q
