@@ -120,10 +120,11 @@ class PoSet(_PoFields):
     """The POs with particle beliefs; the other fields those of every PO set (`_PoFields`).
 
     A PO holds either particles or, while lazy (a new PO not yet gated, `ParticleBeliefs`), a Gaussian
-    belief. particles [M, d, P] (component-major, equal weights) are the particles of the M particle POs,
-    slot [N] the row of each PO's (-1: lazy); mean [N, d] and covariance [N, d, d] the Gaussian of the lazy
-    POs (stale in the rows of particle POs). The estimate is the MMSE estimate: the particles' mean or the
-    Gaussian's. Selecting POs keeps the particles of the particle POs selected, in slot order."""
+    belief: mean [N, d] and covariance [N, d, d] (stale in the rows of particle POs). The particles live in
+    a buffer particles [C, d, P] (component-major, equal weights): slot [N] names each PO's row (-1: lazy).
+    The buffer has spare rows, so that POs get particles (`append_particles`) and are pruned (`select`)
+    without copying everyone's: rows no slot names are free, and the rows in use are those below
+    `rows_in_use()`. The estimate is the MMSE estimate: the particles' mean or the Gaussian's."""
 
     mean: torch.Tensor
     covariance: torch.Tensor
@@ -138,6 +139,10 @@ class PoSet(_PoFields):
         """[N] bool: the POs without particles (Gaussian beliefs)."""
         return self.slot < 0
 
+    def rows_in_use(self) -> int:
+        """1 + the highest row of the buffer a PO holds (the rows a pass over every particle must cover)."""
+        return int(self.slot.max()) + 1 if len(self.slot) else 0
+
     def particles_of(self, index: torch.Tensor) -> torch.Tensor:
         """The particles [n, d, P] of the POs `index` (an index tensor or a boolean mask), which must have them."""
         slot = self.slot[index]
@@ -145,43 +150,63 @@ class PoSet(_PoFields):
             raise ValueError("particles_of: lazy POs have no particles yet (ParticleBeliefs.materialise draws them)")
         return torch.index_select(self.particles, 0, slot)
 
+    def append_particles(self, index: torch.Tensor, particles: torch.Tensor) -> None:
+        """Give the lazy POs `index` these particles [n, d, P], in place: written into spare rows of the buffer,
+        or (none left) the buffer's particles in use compacted into a new one of twice the size needed."""
+        start = self.rows_in_use()
+        if start + len(index) > len(self.particles):
+            live = int((self.slot >= 0).sum())
+            self._compact(2 * (live + len(index)))
+            start = live
+        self.particles[start:start + len(index)] = particles
+        self.slot = self.slot.index_copy(0, index, torch.arange(start, start + len(index), device=index.device))
+
+    def _compact(self, capacity: int) -> None:
+        """The particles of the POs that have them copied to rows 0, 1, ... (in PO order) of a new buffer."""
+        has = torch.nonzero(self.slot >= 0).squeeze(1)
+        particles = self.particles.new_zeros((capacity, *self.particles.shape[1:]))
+        torch.index_select(self.particles, 0, self.slot[has], out=particles[:len(has)])
+        self.particles = particles
+        self.slot = self.slot.index_copy(0, has, torch.arange(len(has), device=has.device))
+
     def select(self, index: torch.Tensor | slice, share: bool = False) -> "PoSet":
         """The POs picked by an index tensor, a boolean mask or a slice, with the particles of those that have
-        them (copied; share: the same particle tensor when every particle PO is kept, for a caller that
-        discards self)."""
+        them (copied; share: in the same buffer, unless most of its rows in use would be free: for a caller
+        that discards self)."""
         if isinstance(index, slice):
             index = torch.arange(len(self), device=self.slot.device)[index]
         elif index.dtype == torch.bool:
             index = torch.nonzero(index).squeeze(1)
-        fields = {f: torch.index_select(getattr(self, f), 0, index) for f in self.PER_PO}
-        slot = fields["slot"]
-        has = slot >= 0
-        rows = slot[has]
-        if share and len(rows) == len(self.particles) and bool((rows == torch.arange(
-                len(rows), device=rows.device)).all()):
-            particles = self.particles
-        else:
-            particles = torch.index_select(self.particles, 0, rows)
-            fields["slot"] = torch.where(has, torch.cumsum(has, 0) - 1, -1)
-        return PoSet(particles=particles, **fields)
+        out = PoSet(particles=self.particles, **{f: torch.index_select(getattr(self, f), 0, index)
+                                                 for f in self.PER_PO})
+        live = int((out.slot >= 0).sum())
+        if not share:
+            out._compact(live)
+        elif 2 * live < out.rows_in_use():
+            out._compact(2 * live)
+        return out
 
     @classmethod
-    def cat(cls, parts: Sequence["PoSet"], share: bool = False) -> "PoSet":
-        """The POs of all parts in order (their particles copied; share: the one part with particles keeps
-        its particle tensor, for a caller that discards the parts)."""
+    def cat(cls, parts: Sequence["PoSet"]) -> "PoSet":
+        """The POs of all parts in order, their particles copied into one buffer without spare rows."""
+        parts = [p.select(slice(None)) for p in parts]  # compacted: rows 0.. in use
         offsets = [0]
         for p in parts[:-1]:
             offsets.append(offsets[-1] + len(p.particles))
         fields = {f: torch.cat([getattr(p, f) for p in parts]) for f in cls.PER_PO if f != "slot"}
         slot = torch.cat([torch.where(p.slot >= 0, p.slot + o, -1) for p, o in zip(parts, offsets)])
-        with_particles = [p.particles for p in parts if len(p.particles)]
-        particles = with_particles[0] if share and len(with_particles) == 1 else torch.cat([p.particles for p in parts])
-        return PoSet(slot=slot, particles=particles, **fields)
+        return PoSet(slot=slot, particles=torch.cat([p.particles for p in parts]), **fields)
 
     def select_cat(self, keep: torch.Tensor, new: "PoSet") -> "PoSet":
         """self.select(keep) followed by cat with new (bp_step's pruning and birth: self and new are
-        discarded, so particles are copied only where POs with particles are dropped or added)."""
-        return PoSet.cat([self.select(keep, share=True), new], share=True)
+        discarded, so the buffer is kept and only new particles are written)."""
+        kept = self.select(keep, share=True)
+        fields = {f: torch.cat([getattr(kept, f), getattr(new, f)]) for f in self.PER_PO if f != "slot"}
+        out = PoSet(slot=torch.cat([kept.slot, torch.full_like(new.slot, -1)]), particles=kept.particles, **fields)
+        has = torch.nonzero(new.slot >= 0).squeeze(1)
+        if len(has):
+            out.append_particles(len(kept) + has, torch.index_select(new.particles, 0, new.slot[has]))
+        return out
 
 
 @dataclass
@@ -394,10 +419,10 @@ class ParticleBeliefs:
         every lazy PO by the Kalman prediction with the same model."""
         has = torch.nonzero(~pos.lazy).squeeze(1)
         if len(has):
-            row_cls = torch.zeros(len(pos.particles), dtype=torch.long, device=cls.device)
+            rows = pos.rows_in_use()  # free rows among them are predicted too (no gather)
+            row_cls = torch.zeros(rows, dtype=torch.long, device=cls.device)
             row_cls[pos.slot[has]] = cls[has]
-            pos.particles = self.motion.predict_particles(pos.particles, dt, self.normals,
-                                                          noise_std=table.driving_std[row_cls])
+            self.motion.predict_particles(pos.particles[:rows], dt, self.normals, noise_std=table.driving_std[row_cls])
         lazy = torch.nonzero(pos.lazy).squeeze(1)
         if len(lazy):
             dtype, device = pos.mean.dtype, pos.mean.device
@@ -407,7 +432,7 @@ class ParticleBeliefs:
             pos.mean, pos.covariance = pos.mean.index_copy(0, lazy, mean), pos.covariance.index_copy(0, lazy, cov)
 
     def materialise(self, pos: PoSet, index: torch.Tensor) -> None:
-        """Particles for the lazy POs `index`, drawn from their Gaussian, in place (appended to pos.particles)."""
+        """Particles for the lazy POs `index`, drawn from their Gaussian, in place (`PoSet.append_particles`)."""
         if not len(index):
             return
         mean, cov = pos.mean[index], pos.covariance[index]
@@ -417,9 +442,7 @@ class ParticleBeliefs:
             diagonal = torch.diag_embed(torch.diagonal(cov[bad], dim1=1, dim2=2))
             drawn[bad] = gaussian_particles(mean[bad], diagonal, self.num_particles, self.normals,
                                             self.particle_dtype)[0]
-        first = len(pos.particles)
-        pos.slot = pos.slot.index_copy(0, index, torch.arange(first, first + len(index), device=index.device))
-        pos.particles = torch.cat([pos.particles, drawn])
+        pos.append_particles(index, drawn)
 
     def legacy_messages(self, pos: PoSet, cls: torch.Tensor, z: torch.Tensor, zcls: torch.Tensor,
                         table: ClassTable) -> tuple[LegacyMessages, torch.Tensor]:
@@ -429,9 +452,9 @@ class ParticleBeliefs:
         estimate, var = pos.mean.to(z.dtype), torch.diagonal(pos.covariance[:, :4, :4], dim1=1, dim2=2).to(z.dtype)
         has = torch.nonzero(~pos.lazy).squeeze(1)
         if len(has):
-            rows = pos.slot[has]
-            row_estimate = mmse(pos.particles, z.dtype)
-            _, row_var = predicted_moments(pos.particles, z.dtype, row_estimate)
+            rows, particles = pos.slot[has], pos.particles[:pos.rows_in_use()]
+            row_estimate = mmse(particles, z.dtype)
+            _, row_var = predicted_moments(particles, z.dtype, row_estimate)
             estimate, var = estimate.index_copy(0, has, row_estimate[rows]), var.index_copy(0, has, row_var[rows])
         pair_index = gate(estimate[:, :4], var, cls, z, zcls, table)
         gated = torch.unique_consecutive(pair_index[:, 0])
