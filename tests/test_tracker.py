@@ -57,7 +57,8 @@ def test_single_object_follows_kalman_filter():
         sigma = np.sqrt(np.diag(kf_covs[k]))
         errors.append((tracks.state[first][0].numpy() - kf_means[k]) / sigma)
         pos = tracker.pos  # a lazy PO (the new one of frame 0) holds its Gaussian
-        spread = pos.covariance[first][0].diagonal().sqrt() if bool(pos.lazy[first]) else pos.particles_of(first)[0].std(1)
+        spread = (pos.covariance[first][0].diagonal().sqrt() if bool(pos.lazy[first])
+                  else pos.particles_of(first)[0].std(1))
         std_ratios.append(spread.numpy() / sigma)
     errors, std_ratios = np.array(errors), np.array(std_ratios)
     # Monte Carlo tolerance, in units of the KF's posterior standard deviation: the bootstrap filter's

@@ -178,7 +178,7 @@ def estimate_class_params(source, min_samples: int = MIN_SAMPLES) -> dict[str, d
 
 
 def _plain_value(value):
-    if value is None or isinstance(value, str):
+    if value is None or isinstance(value, (str, bool)):  # a switch (ClassParams.lazy_births) stays true / false
         return value
     if isinstance(value, dict):
         return {str(k): _plain_value(v) for k, v in value.items()}
