@@ -110,12 +110,14 @@ def _flat(tree: Any, prefix: str = "") -> dict[str, Any]:
 
 def same_tracker(a: str, b: str) -> bool:
     """Whether two runs' tracker configs (canonical JSON) are the same tracker: the same backend, and every
-    key both configs have with the same value. A key only one of them has (a key added to the configs between
-    the two runs) does not separate them."""
+    key both configs set (not null) with the same value. A key only one of them sets (a key added to the
+    configs between the two runs, or one the backend ignores and a later config version leaves null) does not
+    separate them."""
     flat_a, flat_b = _flat(json.loads(a)), _flat(json.loads(b))
     if flat_a.get("backend") is None or flat_a.get("backend") != flat_b.get("backend"):
         return a == b
-    return all(flat_a[key] == flat_b[key] for key in flat_a.keys() & flat_b.keys())
+    shared = [key for key in flat_a.keys() & flat_b.keys() if flat_a[key] is not None and flat_b[key] is not None]
+    return all(flat_a[key] == flat_b[key] for key in shared)
 
 
 def paired_differences(runs: list[Run], baseline: list[Run]) -> list[float]:

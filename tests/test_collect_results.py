@@ -121,6 +121,8 @@ def test_a_key_added_to_the_tracker_config_between_runs_does_not_break_the_pairi
     collect = load_script()
     older = {**TRACKER, "params": {**TRACKER["params"], "gate_sigma": 5.0}}
     newer = {**older, "score_likelihood": False, "params": {**older["params"], "lazy_births": True}}
+    older["params"]["num_particles"] = 1000  # an older config set what the gaussian backend ignores; now null
+    newer["params"]["num_particles"] = None
     gate4 = {**older, "params": {**older["params"], "gate_sigma": 4.0}}
     runs = [make_run(tmp_path / "n0", "nebp_plus", 0, ["experiment=nebp_plus"], val=(0.91,), tracker=newer),
             make_run(tmp_path / "g4", "bp", 0, ["experiment=bp", "tracker.params.gate_sigma=4"], val=(0.5,),
