@@ -183,9 +183,10 @@ def test_a_path_with_the_overrides_of_its_run_directory_is_quoted_for_hydra():
 
     run = "outputs/multiruns/T/0_nebp_plus_model.loss.u=0.5,seed=1/checkpoints/last.ckpt"
     assert quote_path_values(["-m", f"ckpt_path={run}", "seed=0,1", "experiment=glob(ablation_*)",
-                              "tracker.params_file='a=b/c.yaml'", "data.dataroot=/data/nuscenes"]) == [
+                              "tracker.params_file='a=b/c.yaml'", "data.dataroot=/data/nuscenes",
+                              "+paths.extra=[a/b=1,c]"]) == [
         "-m", f"ckpt_path='{run}'", "seed=0,1", "experiment=glob(ablation_*)", "tracker.params_file='a=b/c.yaml'",
-        "data.dataroot=/data/nuscenes"]
+        "data.dataroot=/data/nuscenes", "+paths.extra=[a/b=1,c]"]
     from hydra.core.override_parser.overrides_parser import OverridesParser
 
     parsed = OverridesParser.create().parse_overrides(quote_path_values([f"ckpt_path={run}"]))

@@ -45,12 +45,13 @@ def quote_path_values(argv: list[str]) -> list[str]:
     """The command line with every path value that holds `=` quoted. Run and sweep directories are named by
     their overrides (outputs/multiruns/T/0_nebp_plus_model.loss.u=0.5,seed=1/...), and Hydra's override
     grammar refuses `=` in an unquoted value, so `ckpt_path=RUN/checkpoints/last.ckpt` of such a run would
-    be a parse error as typed. Values already quoted, flags and sweep functions (`glob(...)`) are left alone."""
+    be a parse error as typed. Values already quoted, flags, lists, dicts and sweep functions (`glob(...)`)
+    are left alone."""
     out = []
     for arg in argv:
         key, sep, value = arg.partition("=")
         if (sep and not arg.startswith("-") and "/" in value and "=" in value and "(" not in value
-                and not any(quote in value for quote in "'\"")):
+                and value[:1] not in "[{" and not any(quote in value for quote in "'\"")):
             arg = f"{key}='{value}'"
         out.append(arg)
     return out
