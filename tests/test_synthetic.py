@@ -252,6 +252,35 @@ def test_test_scenes_come_after_train_and_val_and_leave_them_unchanged(tmp_path)
             assert new[key] == old[key], key
 
 
+def test_with_split_streams_a_larger_train_or_val_split_leaves_the_test_split_unchanged(tmp_path):
+    """data.synthetic.split_streams=true: each split from its own streams, so growing train and val keeps the
+    test scenes (detections, annotations' boxes, BEV signatures) bit for bit; the default keeps today's data."""
+    small = SyntheticConfig(**{**TINY.to_dict(), "split_streams": True, "num_test_scenes": 1})
+    large = SyntheticConfig(**{**small.to_dict(), "num_train_scenes": 2, "num_val_scenes": 2})
+    a, b = generate(tmp_path / "small", small), generate(tmp_path / "large", large)
+    assert json.loads((b / TINY.version / "splits.json").read_text()) == {
+        TRAIN_SPLIT: ["synth-0000", "synth-0001"], VAL_SPLIT: ["synth-1000", "synth-1001"], TEST_SPLIT: ["synth-2000"]}
+    assert detections_path(a, TEST_SPLIT).read_bytes() == detections_path(b, TEST_SPLIT).read_bytes()
+    assert detections_path(a, VAL_SPLIT).read_bytes() != detections_path(b, VAL_SPLIT).read_bytes()  # 2 scenes now
+
+    def test_boxes(root):
+        nusc_samples = {s["token"] for s in json.loads((root / TINY.version / "sample.json").read_text())
+                        if s["scene_token"] in {sc["token"] for sc in json.loads(
+                            (root / TINY.version / "scene.json").read_text()) if sc["name"] == "synth-2000"}}
+        return sorted((a["sample_token"], tuple(a["translation"]), tuple(a["size"]))
+                      for a in json.loads((root / TINY.version / "sample_annotation.json").read_text())
+                      if a["sample_token"] in nusc_samples)
+
+    assert test_boxes(a) == test_boxes(b) and test_boxes(a)
+    sig_a, sig_b = np.load(a / "bev" / "world.npz"), np.load(b / "bev" / "world.npz")
+    for key in ("signature_base", "signature_drift"):  # per instance; the test instances' block comes last
+        assert len(sig_b[key]) > len(sig_a[key]) and np.array_equal(sig_a[key][-1], sig_b[key][-1]), key
+    assert small.short_hash() != TINY.short_hash()
+    assert SyntheticConfig(**{**TINY.to_dict(), "split_streams": False}).short_hash() == TINY.short_hash()
+    with pytest.raises(ConfigError, match="split_streams must be true or false"):
+        SyntheticConfig(**{**TINY.to_dict(), "split_streams": "yes"})
+
+
 def test_ensure_dataset_generates_once_then_reuses(tmp_path, monkeypatch, capsys):
     monkeypatch.setenv("NEBP_DATA_CACHE", str(tmp_path / "cache"))
     root = default_data_root(TINY)

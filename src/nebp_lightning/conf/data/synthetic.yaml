@@ -19,5 +19,6 @@ synthetic:               # SyntheticConfig fields (any of them may be set here);
   num_train_scenes: 16
   num_val_scenes: 4
   num_test_scenes: 8     # scenes after train and val: adding them leaves those unchanged
+  split_streams: false   # true: every split from its own random streams (grow one split, keep the others); other scenes
   scene_seconds: 20.0
   objects_per_scene: 32.0

@@ -65,43 +65,73 @@ def detections_path(root: str | Path, split: str, raw: bool = False) -> Path:
 
 
 def split_of(config: SyntheticConfig, scene_index: int) -> str:
-    """Scene indices: train first, then val, then test."""
+    """The split of scene `scene_index` (`scene_plan`): train first, then val, then test; with split_streams
+    the thousands digit is the split."""
+    if config.split_streams:
+        return (TRAIN_SPLIT, VAL_SPLIT, TEST_SPLIT)[scene_index // 1000]
     if scene_index < config.num_train_scenes:
         return TRAIN_SPLIT
     return VAL_SPLIT if scene_index < config.num_train_scenes + config.num_val_scenes else TEST_SPLIT
 
 
+_SPLIT_CODE = {TRAIN_SPLIT: 0, VAL_SPLIT: 1, TEST_SPLIT: 2}
+
+
+def scene_plan(config: SyntheticConfig) -> list[tuple[int, str, list[int]]]:
+    """(scene index, split, random stream) of every scene, train first, then val, then test
+    (SyntheticConfig.split_streams: one stream sequence for the world, or one per split)."""
+    counts = [(TRAIN_SPLIT, config.num_train_scenes), (VAL_SPLIT, config.num_val_scenes),
+              (TEST_SPLIT, config.num_test_scenes)]
+    plan, index = [], 0
+    for split, count in counts:
+        for position in range(count):
+            if config.split_streams:  # scene names too are per split: synth-1000 is val's first scene
+                plan.append((1000 * _SPLIT_CODE[split] + position, split,
+                             [config.seed, 2_000_000 + _SPLIT_CODE[split], position]))
+            else:
+                plan.append((index, split, [config.seed, index]))
+            index += 1
+    return plan
+
+
+def signature_streams(config: SyntheticConfig, instances: dict[str, int]) -> list[tuple[int, np.random.Generator]]:
+    """The BEV signature blocks, in instance order (train, val, test): the train and val instances share the
+    stream (seed, 1_000_003) and the test instances have (seed, 1_000_004); with split_streams val has its own,
+    (seed, 1_000_005)."""
+    held_in = instances[TRAIN_SPLIT] + instances[VAL_SPLIT]
+    if config.split_streams:
+        return [(instances[TRAIN_SPLIT], np.random.default_rng([config.seed, 1_000_003])),
+                (instances[VAL_SPLIT], np.random.default_rng([config.seed, 1_000_005])),
+                (instances[TEST_SPLIT], np.random.default_rng([config.seed, 1_000_004]))]
+    return [(held_in, np.random.default_rng([config.seed, 1_000_003])),
+            (instances[TEST_SPLIT], np.random.default_rng([config.seed, 1_000_004]))]
+
+
 def generate(root: str | Path, config: SyntheticConfig) -> Path:
     """Write a complete data root for `config` into root (created if missing) and return it.
 
-    Scene i is simulated from the random stream (seed, i), so scenes do not depend on each other. The BEV
-    signatures of the train and val instances come from the stream (seed, 1_000_003), those of the test
-    instances from (seed, 1_000_004), so the test scenes change nothing in the train and val scenes.
+    Every scene is simulated from its own random stream (`scene_plan`), so scenes do not depend on each other;
+    the BEV signatures come in blocks per split (`signature_streams`), so the test scenes change nothing in the
+    train and val scenes (and, with split_streams, no split changes another).
     """
     root = Path(root)
     root.mkdir(parents=True, exist_ok=True)
     writer = DataRootWriter(config)
     next_instance = 0
-    num_held_in = config.num_train_scenes + config.num_val_scenes
-    held_in_instances = None  # instances of the train and val scenes
-    for index in range(num_held_in + config.num_test_scenes):
-        if index == num_held_in:
-            held_in_instances = next_instance
-        rng = np.random.default_rng([config.seed, index])
+    instances = {TRAIN_SPLIT: 0, VAL_SPLIT: 0, TEST_SPLIT: 0}  # instances per split
+    for index, split, stream in scene_plan(config):
+        rng = np.random.default_rng(stream)
         world = simulate_scene(config, rng)
         lidar, radar = point_counts(world, rng)
         ids = np.arange(next_instance, next_instance + len(world.classes))
         next_instance += len(world.classes)
+        instances[split] += len(world.classes)
         detections, emitters = simulate_detections(world, lidar, ids, config, rng)
-        writer.add_scene(index, split_of(config, index), world, lidar, radar, detections, emitters, rng)
-    if held_in_instances is None:
-        held_in_instances = next_instance
+        writer.add_scene(index, split, world, lidar, radar, detections, emitters, rng)
     for split in _DETECTION_FILES:  # an empty split still gets its entry and an empty results file
         writer.splits.setdefault(split, [])
         writer.results.setdefault(split, {})
-    signatures = [(held_in_instances, np.random.default_rng([config.seed, 1_000_003])),
-                  (next_instance - held_in_instances, np.random.default_rng([config.seed, 1_000_004]))]
-    writer.write(root, _DETECTION_FILES, signatures)
+    writer.write(root, _DETECTION_FILES, signature_streams(config, instances))
     # The marker is written last: a root without it is incomplete.
     (root / CONFIG_FILE).write_text(json.dumps(config.to_dict(), indent=1, sort_keys=True))
     return root
@@ -161,6 +191,7 @@ def ensure_dataset(config: SyntheticConfig | None = None, root: str | Path | Non
         finally:
             shutil.rmtree(tmp, ignore_errors=True)
         stored = _read_marker(root)
+    stored = {**SyntheticConfig().to_dict(), **stored}  # a field added since the root was written: its default
     differing = sorted(k for k, v in config.to_dict().items() if stored.get(k) != v)
     if differing:
         raise ConfigError(f"{root / CONFIG_FILE}: data root was generated with another config "

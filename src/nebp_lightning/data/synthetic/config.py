@@ -45,6 +45,12 @@ class SyntheticConfig:
     BEV: bev_patch_size cells of bev_resolution m; signature_drift_per_s (rad/s the appearance signature
     turns), signature_noise (per-frame noise std per channel, signature channels have unit std),
     heat_noise, bev_background_noise (std per channel of the background field).
+
+    split_streams: false (the default): scene i of the world comes from the random stream (seed, i), train
+    first, then val, then test, so changing num_train_scenes or num_val_scenes changes the later splits'
+    scenes. true: scene p of each split comes from its own stream (seed, split, p) and each split's
+    instances draw their BEV signatures from their own stream, so each split can grow or shrink without
+    changing another (its scenes are then other scenes than with false).
     """
 
     seed: int = 0
@@ -103,8 +109,14 @@ class SyntheticConfig:
     signature_noise: float = 0.5
     heat_noise: float = 0.2
     bev_background_noise: float = 0.3
+    split_streams: bool = False
 
     def __post_init__(self) -> None:
+        if not isinstance(self.split_streams, bool):
+            raise ConfigError(f"SyntheticConfig.split_streams must be true or false, got {self.split_streams!r}")
+        if self.split_streams and max(self.num_train_scenes, self.num_val_scenes, self.num_test_scenes) >= 1000:
+            raise ConfigError("SyntheticConfig.split_streams: at most 999 scenes per split (scene names "
+                              "synth-<split><position>)")
         for name in ("class_mix", "detection_prob_class", "clutter_mean"):
             values = {str(k): float(v) for k, v in dict(getattr(self, name)).items()}
             missing = sorted(set(TRACKING_CLASSES) - set(values))
@@ -155,7 +167,10 @@ class SyntheticConfig:
         """10 hex digits identifying the config (and the generator's format version)."""
         from nebp_lightning.data.synthetic import GENERATOR_VERSION
 
-        text = json.dumps({"generator": GENERATOR_VERSION, **asdict(self)}, sort_keys=True)
+        fields_ = asdict(self)
+        if not self.split_streams:  # the default, and every data root generated before the field existed
+            del fields_["split_streams"]
+        text = json.dumps({"generator": GENERATOR_VERSION, **fields_}, sort_keys=True)
         return hashlib.sha1(text.encode()).hexdigest()[:10]
 
     def to_dict(self) -> dict[str, Any]:
