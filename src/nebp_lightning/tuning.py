@@ -17,8 +17,8 @@ from __future__ import annotations
 import json
 import logging
 import math
-from pathlib import Path
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, Dict
 
 from hydra.core.config_store import ConfigStore
@@ -107,4 +107,3 @@ def write_best_params(sweep_dir: Path, dataroot: str, split: str) -> Path:
                                     f"report a held-out split")
     log.info("best trial %s (AMOTA %.4f of %d trials): %s", best["dir"], best["value"], len(trials), path)
     return path
-
