@@ -29,11 +29,10 @@ import math
 import sys
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import yaml
 
-from nebp_lightning.hparams import run_label
+from nebp_lightning.hparams import flatten, run_label
 
 
 
@@ -99,24 +98,15 @@ def t_half_width(std: float, n: int, level: float = 0.95) -> float:
     return float(t.ppf(0.5 + level / 2.0, n - 1)) * std / math.sqrt(n)
 
 
-def _flat(tree: Any, prefix: str = "") -> dict[str, Any]:
-    if not isinstance(tree, dict):
-        return {prefix: tree}
-    out: dict[str, Any] = {}
-    for key, value in tree.items():
-        out.update(_flat(value, f"{prefix}.{key}" if prefix else str(key)))
-    return out
-
-
 def same_tracker(a: str, b: str) -> bool:
     """Whether two runs' tracker configs (canonical JSON) are the same tracker: the same backend, and every
     key both configs set (not null) with the same value. A key only one of them sets (a key added to the
     configs between the two runs, or one the backend ignores and a later config version leaves null) does not
     separate them."""
-    flat_a, flat_b = _flat(json.loads(a)), _flat(json.loads(b))
-    if flat_a.get("backend") is None or flat_a.get("backend") != flat_b.get("backend"):
+    flat_a, flat_b = flatten(json.loads(a) or {}), flatten(json.loads(b) or {})  # null values read "null"
+    if flat_a.get("backend") in (None, "null") or flat_a.get("backend") != flat_b.get("backend"):
         return a == b
-    shared = [key for key in flat_a.keys() & flat_b.keys() if flat_a[key] is not None and flat_b[key] is not None]
+    shared = [key for key in flat_a.keys() & flat_b.keys() if "null" not in (flat_a[key], flat_b[key])]
     return all(flat_a[key] == flat_b[key] for key in shared)
 
 
