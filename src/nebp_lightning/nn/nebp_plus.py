@@ -40,7 +40,10 @@ class NebpPlusNetworks(EnhancementNetworks):
 
     use_affinity / use_false_alarm switch the two coefficients; use_motion, use_box, use_shape, use_heat,
     use_bp select the features (motion and BP enter the affinity network only; box, shape and heat both);
-    use_score, use_class, use_range add inputs of D_Far that are not in the paper (see FalseAlarmNetwork).
+    use_score, use_class, use_range add inputs of D_Far that are not in the paper (see FalseAlarmNetwork);
+    false_alarm_shape=False (not in the paper) keeps the shape feature out of D_Far and in the affinity network
+    only: a shape signature identifies an object, and a per-measurement classifier fed with it learns the
+    training split's objects instead of what tells a false alarm (README, "Results on the embedded data").
     false_alarm_form: "coefficient" (the paper: f_omega scales the messages) or "likelihood_ratio" (not in
     the paper: LR = false_alarm_u f_omega / (1 - f_omega) does, see nn/enhancement.py); false_alarm_u is
     the loss weight u that D_Far is trained with.
@@ -64,7 +67,8 @@ class NebpPlusNetworks(EnhancementNetworks):
                  affinity_hidden: Sequence[int] = (16, 16), false_alarm_hidden: Sequence[int] = (128, 64),
                  motion_scale: float | Sequence[float] = 1.0, box_scale: float | Sequence[float] = 1.0,
                  negative_slope: float = 0.01, use_class: bool = False, use_range: bool = False,
-                 range_scale: float = 54.0, false_alarm_form: str = "coefficient", false_alarm_u: float = 0.5):
+                 range_scale: float = 54.0, false_alarm_form: str = "coefficient", false_alarm_u: float = 0.5,
+                 false_alarm_shape: bool = True):
         super().__init__()
         if false_alarm_form not in FALSE_ALARM_FORMS:
             raise ConfigError(f"model.networks.false_alarm_form must be one of {list(FALSE_ALARM_FORMS)}, got "
@@ -81,7 +85,8 @@ class NebpPlusNetworks(EnhancementNetworks):
         self.affinity = (AffinityNetwork(use_motion, use_box, self.use_shape, self.use_heat, use_bp, shape_dim,
                                          heat_dim, similarity_hidden, weight_hidden, affinity_hidden, motion_scale,
                                          box_scale, negative_slope) if use_affinity else None)
-        self.false_alarm = (FalseAlarmNetwork(use_box, self.use_shape, self.use_heat, use_score, shape_dim,
+        self.false_alarm = (FalseAlarmNetwork(use_box, self.use_shape and bool(false_alarm_shape), self.use_heat,
+                                              use_score, shape_dim,
                                               heat_dim, false_alarm_hidden, box_scale, negative_slope, use_class,
                                               use_range, range_scale)
                             if use_false_alarm else None)
