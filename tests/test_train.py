@@ -118,7 +118,7 @@ def test_multirun_trains_checkpoints_reports_held_out_and_eval_and_resume_reprod
     tags = event_tags(out / "tensorboard")
     for tag in ("train/L_A1_epoch", "train/L_A2_epoch", "train/L_F1_epoch", "train/L_F2_epoch", "val/amota",
                 "val_amota/car", "fusion_weight/bp", "val/bev_tracks", "_hparams_/experiment", "hp/amota",
-                "test/amota", "test/ids"):
+                "test/amota", "test/ids", "val/f_omega_auc", "val/score_auc", "val/f_rho_auc", "val/L_F", "val/L_A"):
         assert tag in tags, f"{tag} not logged to TensorBoard"
     # the HPARAMS tab: the same leading columns and metric columns as eval.py's runs (one table with BP)
     columns, values, metric_columns, _ = hparams_table(out / "tensorboard")

@@ -28,11 +28,12 @@ from nebp_lightning.data.classes import TRACKING_CLASSES
 from nebp_lightning.data.datamodule import SceneWindow
 from nebp_lightning.data.labels import SceneLabels, association_targets, false_alarm_targets
 from nebp_lightning.errors import CheckpointError, ConfigError, MissingFileError
+from nebp_lightning.eval.classification import roc_auc
 from nebp_lightning.eval.devkit import evaluate_tracking
 from nebp_lightning.eval.submission import TrackingSubmission
 from nebp_lightning.hparams import METRIC_KEYS as METRICS
 from nebp_lightning.hparams import log_run
-from nebp_lightning.lit.enhancer import frame_hooks, make_bev_source
+from nebp_lightning.lit.enhancer import FrameEnhancer, frame_hooks, make_bev_source
 from nebp_lightning.lit.plots import SceneTrace
 from nebp_lightning.nn.losses import affinity_loss, false_alarm_loss
 from nebp_lightning.nn.base import EnhancementNetworks, build_networks
@@ -198,21 +199,31 @@ class NebpPlusModule(LightningModule):
         random.setstate(states["python"])
 
     # --- validation ---------------------------------------------------------------------------------
-    def enhancer_factory(self, tracker: MultiClassTracker) -> "EnhancerFactory":
-        return EnhancerFactory(self.networks, self.bev, tracker)
+    def enhancer_factory(self, tracker: MultiClassTracker, record: bool = False) -> "EnhancerFactory":
+        return EnhancerFactory(self.networks, self.bev, tracker, record=record)
 
     def on_validation_epoch_start(self) -> None:
         self._val_boxes, self._val_trace = [], None
         self._val_tracker = self.make_tracker()
+        self._val_diagnostics = CoefficientDiagnostics()
 
     def validation_step(self, window: SceneWindow, batch_idx: int) -> None:
         tracker = self._val_tracker
-        factory = self.enhancer_factory(tracker)
+        labelled = all(d.gt_instance is not None for frame in window.frames for d in frame.detections.values())
+        factory = self.enhancer_factory(tracker, record=labelled)
+        labels = SceneLabels(tracker.trackers) if labelled else None
         tracker.reset()
         trace = SceneTrace() if self._val_trace is None and self.global_rank == 0 else None
         for frame in window.frames:
             with torch.no_grad():
                 out = tracker.step(frame.detections, frame.timestamp, frame.ego_xy, factory(frame))
+                if labels is not None:
+                    for record in factory.last.records:
+                        po_instance = labels.po_instance(record.class_name, record.context.legacy.ids.tolist(),
+                                                         record.context.legacy.ids.device)
+                        self._val_diagnostics.add(record, po_instance, self._losses(record, po_instance),
+                                                  self.networks.use_affinity)
+                    labels.update(frame, out)
             for name, tracks in out.items():
                 self._val_boxes.extend(self.output_policy.submit(tracks, name, frame.sample_token,
                                                                  id_prefix=f"{window.scene_token[:8]}-"))
@@ -259,6 +270,9 @@ class NebpPlusModule(LightningModule):
                 value = float(values[key])
                 if math.isfinite(value):
                     self.log(f"val_{key}/{name}", value, batch_size=1)
+        for key, value in self._val_diagnostics.gathered(self.trainer.world_size).summary().items():
+            if math.isfinite(value):
+                self.log(f"val/{key}", value, batch_size=1)
 
     def _log_figure(self) -> None:
         experiment = getattr(self.logger, "experiment", None)
@@ -272,16 +286,67 @@ class EnhancerFactory:
     """`enhance_for(frame)` for `track_scenes`: the per-class hooks of each frame, remembering the previous
     sample of the same scene (a PO's BEV patch is taken in the previous frame)."""
 
-    def __init__(self, networks: EnhancementNetworks, bev: BevSource, tracker: MultiClassTracker) -> None:
-        self.networks, self.bev, self.tracker = networks, bev, tracker
+    def __init__(self, networks: EnhancementNetworks, bev: BevSource, tracker: MultiClassTracker,
+                 record: bool = False) -> None:
+        self.networks, self.bev, self.tracker, self.record = networks, bev, tracker, record
         self._scene, self._prev = None, None
+        self.last: FrameEnhancer | None = None  # the last frame's enhancer (its records with record=True)
 
     def __call__(self, frame) -> dict:
         if frame.scene_token != self._scene:
             self._scene, self._prev = frame.scene_token, None
-        enhancer = frame_hooks(self.networks, self.bev, self.tracker, frame, self._prev)
+        self.last = frame_hooks(self.networks, self.bev, self.tracker, frame, self._prev, record=self.record)
         self._prev = frame.sample_token
-        return enhancer.hooks(self.tracker.trackers)
+        return self.last.hooks(self.tracker.trackers)
+
+
+class CoefficientDiagnostics:
+    """What validation says about the networks beside the devkit: the loss terms (L_A, L_F, ...: means over
+    the (class, frame) pairs, as in training) and how well each coefficient separates its classes, as ROC AUC:
+    f_omega_auc (true detections vs false alarms), score_auc (the detection score on the same detections, the
+    separation D_Far has to beat), f_rho_auc (true vs other gated PO-measurement pairs)."""
+
+    def __init__(self) -> None:
+        self.terms: dict[str, list[float]] = {}
+        self.values: dict[str, list[torch.Tensor]] = {}
+        self.targets: dict[str, list[torch.Tensor]] = {}
+
+    def _add(self, key: str, value: torch.Tensor, target: torch.Tensor) -> None:
+        self.values.setdefault(key, []).append(value.detach().float().cpu())
+        self.targets.setdefault(key, []).append(target.detach().float().cpu())
+
+    def add(self, record, po_instance: torch.Tensor, terms: Mapping[str, torch.Tensor], affinity: bool) -> None:
+        for key, value in terms.items():
+            self.terms.setdefault(key, []).append(float(value))
+        ctx, out = record.context, record.out
+        if not len(ctx.detections):
+            return
+        meas_instance = ctx.detections.gt_instance
+        fa_target = false_alarm_targets(meas_instance)
+        self._add("score_auc", ctx.detections.score, fa_target)
+        if out.f_omega_logit is not None:
+            self._add("f_omega_auc", out.f_omega_logit, fa_target)
+        if affinity and bool(ctx.pair_mask.any()):
+            self._add("f_rho_auc", out.f_rho[ctx.pair_mask], association_targets(po_instance, meas_instance)[ctx.pair_mask])
+
+    def gathered(self, world_size: int) -> "CoefficientDiagnostics":
+        """All processes' diagnostics in one (a DDP validation splits the scenes)."""
+        if world_size <= 1 or not torch.distributed.is_initialized():
+            return self
+        parts = [None] * world_size
+        torch.distributed.all_gather_object(parts, (self.terms, self.values, self.targets))
+        merged = CoefficientDiagnostics()
+        for terms, values, targets in parts:
+            for mine, theirs in ((merged.terms, terms), (merged.values, values), (merged.targets, targets)):
+                for key, items in theirs.items():
+                    mine.setdefault(key, []).extend(items)
+        return merged
+
+    def summary(self) -> dict[str, float]:
+        out = {key: sum(items) / len(items) for key, items in self.terms.items() if items}
+        for key, values in self.values.items():
+            out[key] = roc_auc(torch.cat(values), torch.cat(self.targets[key]))
+        return out
 
 
 def read_checkpoint(ckpt_path: str | Path) -> dict[str, Any]:
