@@ -132,6 +132,20 @@ def test_false_alarm_network_inputs_follow_the_switches():
         FalseAlarmNetwork(use_box=False, use_shape=False, use_heat=False)
 
 
+def test_false_alarm_shape_off_keeps_the_shape_feature_in_the_affinity_network_only():
+    """model.networks.false_alarm_shape=false: the measurement's shape patch moves f_rho but not f_omega."""
+    torch.manual_seed(0)
+    nets = NebpPlusNetworks(false_alarm_shape=False, **SMALL)
+    assert nets.false_alarm.inputs == ("box", "heat") and "shape" in nets.affinity.similarities
+    data = inputs()
+    other = dict(data, meas_patches=(data["meas_patches"][0] + 1.0, data["meas_patches"][1]))
+    mask = data["beta"][:, 1:] > 0
+    out, moved = (nets(d["beta"], d["xi"], *features(nets, d), mask) for d in (data, other))
+    assert torch.equal(out.f_omega, moved.f_omega)
+    assert not torch.equal(out.f_rho[mask], moved.f_rho[mask])
+    assert NebpPlusNetworks(**SMALL).false_alarm.inputs == ("box", "shape", "heat")  # the paper
+
+
 def test_measurement_features_carry_the_class_and_the_distance_to_ego():
     det = inputs(num_meas=3)["det"]
     meas = MeasurementFeatures.from_detections(det, class_name="truck", ego_xy=(99.0, 101.5))
