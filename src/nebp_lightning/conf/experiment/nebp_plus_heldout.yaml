@@ -1,9 +1,9 @@
 # @package _global_
-# NEBP+ with the false-alarm network made to hold on scenes it never saw (not the paper's row; README,
-# "Results on the embedded data"): D_Far sees heat, score and class but not the shape feature (a shape
-# signature identifies an object: a per-measurement classifier memorises the training split's objects),
-# its output scales the messages as a likelihood ratio, and it trains long enough to converge (the unroll
-# makes one optimizer step per window). The affinity network keeps every feature.
+# NEBP+ trained so that validation AMOTA rises and plateaus over epochs instead of falling (not the paper's
+# row; README, "Results on the embedded data"): D_Far also sees the detection score and class, its output
+# scales the messages as a likelihood ratio, and training runs long enough for D_Far to converge (the unroll
+# makes one optimizer step per window: 80 per epoch on the embedded data). model.networks.false_alarm_shape=false
+# keeps the shape feature out of D_Far (validation AUC up, held-out AMOTA down on the embedded data).
 defaults:
   - nebp_plus
 
@@ -11,7 +11,6 @@ task_name: nebp_plus_heldout
 tags: [nebp_plus, heldout]
 model:
   networks:
-    false_alarm_shape: false
     use_score: true
     use_class: true
     false_alarm_form: likelihood_ratio
