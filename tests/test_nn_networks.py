@@ -91,10 +91,22 @@ def test_weight_network_size_follows_the_switches(switches, omega_in, similariti
     d_w = nets.affinity.weight_net
     assert (d_w[0].in_features, d_w[-1].out_features) == (omega_in, len(similarities))
     assert nets.affinity.similarities == similarities
-    po, meas = features(nets, inputs())
-    nets(inputs()["beta"], inputs()["xi"], po, meas)
+    omegas = []
+    for seed, num_po in ((0, 3), (1, 5)):  # two calls (two classes of a window): the mean over all their pairs
+        data = inputs(num_po=num_po, seed=seed)
+        po, meas = features(nets, data)
+        pair_index = (data["beta"][:, 1:] > 0).nonzero()
+        diffs = nets.affinity.differences(po, meas, pair_index)
+        omegas.append(torch.sigmoid(nets.affinity.weight_net(torch.cat([diffs[n] for n in nets.affinity.features], 1))))
+        nets(data["beta"], data["xi"], po, meas)
     weights = nets.fusion_weights()
     assert tuple(weights) == similarities and all(0 < w < 1 for w in weights.values())
+    expected = torch.cat(omegas).mean(0)
+    assert list(weights.values()) == pytest.approx(expected.tolist(), rel=1e-6)
+    assert nets.fusion_weights() == {}  # read once per training step
+    nets.eval()
+    nets(data["beta"], data["xi"], po, meas)
+    assert nets.fusion_weights() == {}  # validation calls are not training steps
 
 
 def test_affinity_network_matches_its_equations_pair_by_pair():

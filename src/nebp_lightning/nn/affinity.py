@@ -53,7 +53,9 @@ class AffinityNetwork(nn.Module):
         self.dims = {name: dims[name] for name in self.features}
         self.register_buffer("motion_scale", feature_scale(motion_scale, 4, "motion_scale"), persistent=False)
         self.register_buffer("box_scale", feature_scale(box_scale, 3, "box_scale"), persistent=False)
-        self.last_weights: torch.Tensor | None = None  # mean omega over the pairs of the last call
+        # sum of omega over the pairs of the training calls since the last mean_weights(), and their number
+        self._weight_sum: torch.Tensor | None = None
+        self._weight_pairs = 0
 
     def differences(self, po: PoFeatures, meas: MeasurementFeatures, pair_index: torch.Tensor
                     ) -> dict[str, torch.Tensor]:
@@ -100,12 +102,17 @@ class AffinityNetwork(nn.Module):
         r_vector = torch.cat(terms, dim=1)  # [K, n]
         omega = torch.sigmoid(self.weight_net(torch.cat([diffs[name] for name in self.features], dim=1)))
         r_overall = (omega * r_vector).sum(dim=1, keepdim=True)  # R = omega^T R
-        if k:
-            self.last_weights = omega.detach().mean(dim=0)
+        if k and self.training:
+            total = omega.detach().sum(dim=0)
+            self._weight_sum = total if self._weight_sum is None else self._weight_sum + total
+            self._weight_pairs += k
         return self.affinity_net(r_overall).squeeze(1)
 
     def mean_weights(self) -> dict[str, float]:
-        """The mean fusion weight per similarity over the pairs of the last call ({} before any pair)."""
-        if self.last_weights is None:
+        """The mean fusion weight omega per similarity over every pair of the training-mode calls since the
+        last read (a training step: all classes and frames of its window), then reset; {} without pairs."""
+        if not self._weight_pairs:
             return {}
-        return {name: float(w) for name, w in zip(self.similarities, self.last_weights)}
+        mean = self._weight_sum / self._weight_pairs
+        self._weight_sum, self._weight_pairs = None, 0
+        return {name: float(w) for name, w in zip(self.similarities, mean)}
