@@ -42,8 +42,9 @@ class NebpPlusNetworks(EnhancementNetworks):
     use_bp select the features (motion and BP enter the affinity network only; box, shape and heat both);
     use_score, use_class, use_range add inputs of D_Far that are not in the paper (see FalseAlarmNetwork);
     false_alarm_shape=False (not in the paper) keeps the shape feature out of D_Far and in the affinity network
-    only: a shape signature identifies an object, and a per-measurement classifier fed with it learns the
-    training split's objects instead of what tells a false alarm (README, "Results on the embedded data").
+    only: a shape signature identifies an object, so a per-measurement classifier fed with it can learn the
+    training split's objects (on the embedded data its held-out AUC is lower with shape, its held-out AMOTA
+    higher: README, "Results on the embedded data").
     false_alarm_form: "coefficient" (the paper: f_omega scales the messages) or "likelihood_ratio" (not in
     the paper: LR = false_alarm_u f_omega / (1 - f_omega) does, see nn/enhancement.py); false_alarm_u is
     the loss weight u that D_Far is trained with.
@@ -86,9 +87,8 @@ class NebpPlusNetworks(EnhancementNetworks):
                                          heat_dim, similarity_hidden, weight_hidden, affinity_hidden, motion_scale,
                                          box_scale, negative_slope) if use_affinity else None)
         self.false_alarm = (FalseAlarmNetwork(use_box, self.use_shape and bool(false_alarm_shape), self.use_heat,
-                                              use_score, shape_dim,
-                                              heat_dim, false_alarm_hidden, box_scale, negative_slope, use_class,
-                                              use_range, range_scale)
+                                              use_score, shape_dim, heat_dim, false_alarm_hidden, box_scale,
+                                              negative_slope, use_class, use_range, range_scale)
                             if use_false_alarm else None)
 
     @classmethod
