@@ -91,6 +91,35 @@ def test_optimizer_and_scheduler_come_from_the_config(scheduler, tmp_path):
     assert type(configured["lr_scheduler"]["scheduler"]).__name__ == expected
 
 
+def test_affinity_lr_scale_puts_the_affinity_network_in_its_own_group(tmp_path):
+    """model.affinity_lr_scale: the affinity network's parameters train at lr x scale, D_Far and the shared
+    encoder at lr; every parameter is in exactly one group, and a scheduler starts from the scaled rates."""
+    import hydra
+
+    from nebp_lightning.cli import to_plain
+    from nebp_lightning.errors import ConfigError
+
+    def build(*overrides):
+        with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
+            cfg = compose("train", overrides=["experiment=nebp_plus", "model.optimizer.lr=0.002",
+                                              f"paths.output_dir={tmp_path}", f"paths.root_dir={ROOT}", *overrides])
+        return hydra.utils.instantiate(cfg.model, tracker=to_plain(cfg.tracker), class_params={}, bev_available=True)
+
+    module = build("model.affinity_lr_scale=0.25", "model/scheduler=cosine")
+    configured = module.configure_optimizers()
+    rest, affinity = configured["optimizer"].param_groups
+    assert rest["lr"] == 0.002 and affinity["lr"] == pytest.approx(0.0005)
+    assert {id(p) for p in affinity["params"]} == {id(p) for p in module.networks.affinity.parameters()}
+    assert {id(p) for p in rest["params"]} | {id(p) for p in affinity["params"]} == {id(p) for p in module.parameters()}
+    assert not {id(p) for p in rest["params"]} & {id(p) for p in affinity["params"]}
+    assert {id(p) for p in module.networks.encoder.parameters()} <= {id(p) for p in rest["params"]}
+    assert configured["lr_scheduler"]["scheduler"].base_lrs == [0.002, pytest.approx(0.0005)]
+    assert len(build().configure_optimizers().param_groups) == 1  # the default: one group, as in the paper
+    with pytest.raises(Exception, match="model.affinity_lr_scale=0.5 applies to NEBP") as error:
+        build("model=nebp", "model.affinity_lr_scale=0.5")
+    assert isinstance(error.value.__cause__, ConfigError)  # Hydra's InstantiationException wraps it
+
+
 @pytest.mark.parametrize("config,experiment", [("eval", "bp"), ("train", "nebp_plus"),
                                                ("train", "ablation_affinity_motion_bp")])
 def test_command_line_tracker_choice_wins_over_the_experiment(config, experiment, tmp_path):

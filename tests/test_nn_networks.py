@@ -46,6 +46,32 @@ def test_bev_encoder_output_shapes(patch_size, n):
     assert bool(torch.isfinite(shape).all() and torch.isfinite(heat).all())
 
 
+def test_encoder_statistics_hand_each_channel_max_and_mean_to_the_mlp():
+    """encoder_statistics=true: the MLP's input is the conv trunk followed by the per-channel max and mean of the
+    patch, so a peak anywhere in a channel moves the feature even with the convolutions zeroed."""
+    torch.manual_seed(0)
+    plain, pooled = (BevEncoder(conv_channels=(4, 4), hidden=(16,), statistics=on).heat for on in (False, True))
+    assert pooled.mlp[0].in_features == plain.mlp[0].in_features + 2 * 32
+    patch = torch.randn(3, 32, 8, 8)
+    first = pooled.mlp[0]
+    expected_input = torch.cat([pooled.conv(patch), patch.amax(dim=(2, 3)), patch.mean(dim=(2, 3))], dim=1)
+    captured = []
+    handle = first.register_forward_hook(lambda module, args, out: captured.append(args[0]))
+    pooled(patch)
+    handle.remove()
+    assert torch.equal(captured[0], expected_input)
+    for layer in pooled.conv:
+        if isinstance(layer, torch.nn.Conv2d):
+            torch.nn.init.zeros_(layer.weight), torch.nn.init.zeros_(layer.bias)
+    peaked = patch.clone()
+    peaked[0, 5, 7, 0] = 50.0
+    moved = pooled(peaked) != pooled(patch)
+    assert bool(moved[0].any()) and not bool(moved[1:].any())
+    nets = NebpPlusNetworks(encoder_statistics=True, **SMALL)
+    assert nets.encoder.shape.statistics and nets.encoder.heat.statistics
+    assert not NebpPlusNetworks(**SMALL).encoder.heat.statistics  # the paper
+
+
 def test_bev_encoder_rejects_wrong_patches():
     encoder = BevEncoder(conv_channels=(4, 4), hidden=(16,))
     with pytest.raises(ValueError, match=r"shape_patch must have shape \[N, 64, 8, 8\]"):

@@ -65,8 +65,11 @@ class NebpPlusModule(LightningModule):
                  optimizer: Callable | None = None, scheduler: Callable | None = None, bev_available: bool = True,
                  init_bias: Mapping[str, float] | None = None, seed: int = 0, plot_every_n_epochs: int = 1,
                  fast_eval: bool = False, input_stage: Mapping[str, Mapping] | None = None,
-                 detach_between_frames: bool = False, architecture: str = "nebp_plus") -> None:
+                 detach_between_frames: bool = False, architecture: str = "nebp_plus",
+                 affinity_lr_scale: float = 1.0) -> None:
         super().__init__()
+        if not float(affinity_lr_scale) >= 0:
+            raise ConfigError(f"model.affinity_lr_scale must be >= 0, got {affinity_lr_scale!r}")
         self.save_hyperparameters(ignore=["optimizer", "scheduler"])
         self.optimizer_factory, self.scheduler_factory = optimizer, scheduler
         self.loss_cfg = {"u": 0.5, "affinity_weight": 1.0, "false_alarm_weight": 1.0, **dict(loss or {})}
@@ -74,6 +77,9 @@ class NebpPlusModule(LightningModule):
             raise ConfigError(f"model.loss.u must lie in [0, 1] (paper Sec. III-D), got {self.loss_cfg['u']!r}")
         self.networks = build_networks(architecture, {"false_alarm_u": float(self.loss_cfg["u"]), **dict(networks)},
                                        bev_available=bev_available)
+        if float(affinity_lr_scale) != 1.0 and architecture != "nebp_plus":
+            raise ConfigError(f"model.affinity_lr_scale={affinity_lr_scale} applies to NEBP+'s affinity network only; "
+                              f"model.architecture={architecture!r} has none")
         init_bias = {"affinity": -3.0, "false_alarm": 3.0, **dict(init_bias or {})}
         self.networks.init_near_bp(init_bias["affinity"], init_bias["false_alarm"])
         self.tracker_cfg = dict(tracker)
@@ -170,13 +176,27 @@ class NebpPlusModule(LightningModule):
         return terms["loss"]
 
     def configure_optimizers(self):
+        groups = self.parameter_groups()
         if self.optimizer_factory is None:
-            optimizer = torch.optim.Adam(self.parameters(), lr=1e-3)
+            optimizer = torch.optim.Adam(groups, lr=1e-3)
         else:
-            optimizer = self.optimizer_factory(params=self.parameters())
+            optimizer = self.optimizer_factory(params=groups)
+        for group in optimizer.param_groups:
+            group["lr"] *= group.get("lr_scale", 1.0)
         if self.scheduler_factory is None:
             return optimizer
         return {"optimizer": optimizer, "lr_scheduler": {"scheduler": self.scheduler_factory(optimizer=optimizer)}}
+
+    def parameter_groups(self) -> list[dict]:
+        """The optimizer's parameter groups: the affinity network's parameters (not the shared BEV encoder)
+        train at model.optimizer.lr x model.affinity_lr_scale, everything else at model.optimizer.lr."""
+        scale = float(self.hparams.affinity_lr_scale)
+        affinity = getattr(self.networks, "affinity", None)
+        if scale == 1.0 or affinity is None:
+            return [{"params": list(self.parameters())}]
+        own = {id(p) for p in affinity.parameters()}
+        return [{"params": [p for p in self.parameters() if id(p) not in own]},
+                {"params": list(affinity.parameters()), "lr_scale": scale}]
 
     # --- checkpoints --------------------------------------------------------------------------------
     def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:

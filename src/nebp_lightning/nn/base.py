@@ -68,10 +68,10 @@ class EnhancementNetworks(nn.Module):
 
     def _build_encoder(self, use_shape: bool, use_heat: bool, shape_channels: int, heat_channels: int,
                        patch_size: int, shape_dim: int, heat_dim: int, conv_channels: Sequence[int],
-                       hidden: Sequence[int], negative_slope: float) -> None:
+                       hidden: Sequence[int], negative_slope: float, statistics: bool = False) -> None:
         self.use_shape, self.use_heat = use_shape, use_heat
         self.encoder = (BevEncoder(use_shape, use_heat, shape_channels, heat_channels, patch_size, shape_dim,
-                                   heat_dim, conv_channels, hidden, negative_slope)
+                                   heat_dim, conv_channels, hidden, negative_slope, statistics)
                         if use_shape or use_heat else None)
 
     def encode(self, shape_patch: torch.Tensor | None, heat_patch: torch.Tensor | None

@@ -12,10 +12,16 @@ from nebp_lightning.nn.mlp import mlp
 
 
 class PatchEncoder(nn.Module):
-    """Two 3x3 convolutions (the second with stride 2) and an MLP: [N, C, S, S] -> [N, out_dim]."""
+    """Two 3x3 convolutions (the second with stride 2) and an MLP: [N, C, S, S] -> [N, out_dim].
+
+    statistics=True (not in the paper) also hands the MLP each input channel's maximum and mean over the
+    patch: whether a heatmap peaks anywhere in the patch is what tells a false alarm from an object, and two
+    small convolutions reach that statistic only after many optimizer steps.
+    """
 
     def __init__(self, in_channels: int, patch_size: int, out_dim: int, conv_channels: Sequence[int] = (32, 32),
-                 hidden: Sequence[int] = (128,), negative_slope: float = 0.01, name: str = "patch"):
+                 hidden: Sequence[int] = (128,), negative_slope: float = 0.01, name: str = "patch",
+                 statistics: bool = False):
         super().__init__()
         if len(conv_channels) != 2:
             raise ConfigError(f"{name} encoder: conv_channels must list the two convolution widths, "
@@ -23,6 +29,7 @@ class PatchEncoder(nn.Module):
         if patch_size < 1:
             raise ConfigError(f"{name} encoder: patch_size must be positive, got {patch_size}")
         self.name, self.in_channels, self.patch_size = name, int(in_channels), int(patch_size)
+        self.statistics = bool(statistics)
         c1, c2 = (int(c) for c in conv_channels)
         self.conv = nn.Sequential(
             nn.Conv2d(self.in_channels, c1, kernel_size=3, padding=1), nn.LeakyReLU(negative_slope),
@@ -30,14 +37,18 @@ class PatchEncoder(nn.Module):
             nn.Flatten(),
         )
         reduced = (self.patch_size + 1) // 2
-        self.mlp = mlp(c2 * reduced * reduced, hidden, out_dim, negative_slope)
+        pooled = 2 * self.in_channels if self.statistics else 0
+        self.mlp = mlp(c2 * reduced * reduced + pooled, hidden, out_dim, negative_slope)
 
     def forward(self, patch: torch.Tensor) -> torch.Tensor:
         expected = [self.in_channels, self.patch_size, self.patch_size]
         if patch.dim() != 4 or list(patch.shape[1:]) != expected:
             raise ValueError(f"{self.name}_patch must have shape [N, {', '.join(map(str, expected))}], "
                              f"got {list(patch.shape)}")
-        return self.mlp(self.conv(patch))
+        trunk = self.conv(patch)
+        if self.statistics:
+            trunk = torch.cat([trunk, patch.amax(dim=(2, 3)), patch.mean(dim=(2, 3))], dim=1)
+        return self.mlp(trunk)
 
 
 class BevEncoder(nn.Module):
@@ -48,17 +59,18 @@ class BevEncoder(nn.Module):
     The paper specifies "two convolution layers followed by an MLP" without saying whether the two maps
     share them; here each map has its own trunk, because the feature map (geometry) and the heatmap
     (class presence) have unrelated channels, and a switched-off feature then has no parameters at all.
+    statistics: see PatchEncoder.
     """
 
     def __init__(self, use_shape: bool = True, use_heat: bool = True, shape_channels: int = 64,
                  heat_channels: int = 32, patch_size: int = 8, shape_dim: int = 64, heat_dim: int = 32,
                  conv_channels: Sequence[int] = (32, 32), hidden: Sequence[int] = (128,),
-                 negative_slope: float = 0.01):
+                 negative_slope: float = 0.01, statistics: bool = False):
         super().__init__()
         self.shape = (PatchEncoder(shape_channels, patch_size, shape_dim, conv_channels, hidden, negative_slope,
-                                   name="shape") if use_shape else None)
+                                   name="shape", statistics=statistics) if use_shape else None)
         self.heat = (PatchEncoder(heat_channels, patch_size, heat_dim, conv_channels, hidden, negative_slope,
-                                  name="heat") if use_heat else None)
+                                  name="heat", statistics=statistics) if use_heat else None)
 
     def forward(self, shape_patch: torch.Tensor | None, heat_patch: torch.Tensor | None
                 ) -> tuple[torch.Tensor | None, torch.Tensor | None]:

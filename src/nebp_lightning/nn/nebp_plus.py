@@ -48,6 +48,8 @@ class NebpPlusNetworks(EnhancementNetworks):
     false_alarm_form: "coefficient" (the paper: f_omega scales the messages) or "likelihood_ratio" (not in
     the paper: LR = false_alarm_u f_omega / (1 - f_omega) does, see nn/enhancement.py); false_alarm_u is
     the loss weight u that D_Far is trained with.
+    encoder_statistics=True (not in the paper) gives the encoder's MLP each patch channel's max and mean
+    (see PatchEncoder).
     bev_available=False (a data set without BEV maps) switches shape and heat off with a warning.
     Coefficients are computed in the networks' dtype (float32 by default) and returned in beta's dtype.
 
@@ -69,7 +71,7 @@ class NebpPlusNetworks(EnhancementNetworks):
                  motion_scale: float | Sequence[float] = 1.0, box_scale: float | Sequence[float] = 1.0,
                  negative_slope: float = 0.01, use_class: bool = False, use_range: bool = False,
                  range_scale: float = 54.0, false_alarm_form: str = "coefficient", false_alarm_u: float = 0.5,
-                 false_alarm_shape: bool = True):
+                 false_alarm_shape: bool = True, encoder_statistics: bool = False):
         super().__init__()
         if false_alarm_form not in FALSE_ALARM_FORMS:
             raise ConfigError(f"model.networks.false_alarm_form must be one of {list(FALSE_ALARM_FORMS)}, got "
@@ -82,7 +84,7 @@ class NebpPlusNetworks(EnhancementNetworks):
         self.use_affinity, self.use_false_alarm = bool(use_affinity), bool(use_false_alarm)
         on = self.use_affinity or self.use_false_alarm
         self._build_encoder(use_shape and on, use_heat and on, shape_channels, heat_channels, patch_size, shape_dim,
-                            heat_dim, encoder_conv_channels, encoder_hidden, negative_slope)
+                            heat_dim, encoder_conv_channels, encoder_hidden, negative_slope, encoder_statistics)
         self.affinity = (AffinityNetwork(use_motion, use_box, self.use_shape, self.use_heat, use_bp, shape_dim,
                                          heat_dim, similarity_hidden, weight_hidden, affinity_hidden, motion_scale,
                                          box_scale, negative_slope) if use_affinity else None)

@@ -22,6 +22,7 @@ networks:
   patch_size: 8             # BEV patch side in cells (the synthetic BEV renders 8 x 8 at 0.5 m)
   encoder_conv_channels: [32, 32]
   encoder_hidden: [128]
+  encoder_statistics: false # not in the paper: the encoder's MLP also takes each patch channel's max and mean
   similarity_hidden: [64, 32]
   weight_hidden: [128, 64]
   affinity_hidden: [16, 16]
@@ -32,6 +33,7 @@ loss:
   u: 0.5                    # weight of L_F2 (false alarms), u in [0, 1]
   affinity_weight: 1.0
   false_alarm_weight: 1.0
+affinity_lr_scale: 1.0      # not in the paper: the affinity network trains at optimizer.lr x this (D_Far and the encoder at lr)
 detach_between_frames: false  # true: no gradient from a frame's losses into the earlier frames of its window
 init_bias:                  # start near plain BP: relu(f_rho) ~ 0, f_omega ~ 1 (likelihood_ratio form: LR = 1)
   affinity: -3.0
