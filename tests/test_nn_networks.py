@@ -6,6 +6,7 @@ import pytest
 import torch
 
 from nebp_lightning.data.frames import ClassDetections
+from nebp_lightning.errors import ConfigError
 from nebp_lightning.nn import (TABLE_II_ROWS, AffinityNetwork, BevEncoder, FalseAlarmNetwork, MeasurementFeatures,
                                NebpPlusNetworks, PoFeatures, affinity_loss, false_alarm_loss, normalise_beta)
 
@@ -214,6 +215,19 @@ def test_false_alarm_network_class_and_range_inputs():
         net.logit(MeasurementFeatures.from_detections(det, ego_xy=(100.0, 100.0)))
     with pytest.raises(ValueError, match="range_scale"):
         FalseAlarmNetwork(use_range=True, range_scale=0.0)
+
+
+def test_false_alarm_network_speed_input():
+    """use_speed: D_Far's last input column is |(vx, vy)| of the measurement / speed_scale."""
+    det = inputs(num_meas=4)["det"]
+    net = FalseAlarmNetwork(use_shape=False, use_heat=False, use_speed=True, speed_scale=5.0, hidden=(8,)).double()
+    assert net.inputs == ("box", "speed") and net.net[0].in_features == 3 + 1
+    meas = MeasurementFeatures.from_detections(det)
+    speed = torch.tensor([(det.z[j, 2] ** 2 + det.z[j, 3] ** 2).sqrt().item() / 5.0 for j in range(4)], dtype=D)
+    torch.testing.assert_close(net.logit(meas), net.net(torch.cat([det.size, speed[:, None]], dim=1)).squeeze(1))
+    with pytest.raises(ConfigError, match="speed_scale"):
+        FalseAlarmNetwork(use_speed=True, speed_scale=-1.0)
+    assert NebpPlusNetworks(use_speed=True, **SMALL).false_alarm.inputs[-1] == "speed"
 
 
 def test_data_without_bev_runs_with_a_warning():
