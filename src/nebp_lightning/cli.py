@@ -5,6 +5,8 @@ from __future__ import annotations
 import copy
 import json
 import logging
+import sys
+import time
 from pathlib import Path
 from typing import Any, Callable, Iterable, Mapping
 
@@ -20,10 +22,9 @@ from nebp_lightning.eval.devkit import evaluate_tracking
 from nebp_lightning.eval.output_policy import OUTPUT_POLICY_KEY, OutputPolicy
 from nebp_lightning.eval.submission import TrackingSubmission
 from nebp_lightning.hparams import METRIC_KEYS, axes, features_label, flatten, log_run, run_label
-from nebp_lightning.progress import bar as progress_bar
 from nebp_lightning.progress import stage as progress_stage
 from nebp_lightning.tracking import (BACKEND_ONLY_PARAMS, TrackingStats, build_class_params, check_backend_params,
-                                     ignored_params, make_tracker, track_scenes)
+                                     ignored_params, make_tracker, track_split)
 
 log = logging.getLogger(__name__)
 TUNING_KEY = "tuning"  # the section of a sweep's best_params.yaml naming the split it was tuned on
@@ -180,12 +181,13 @@ def track_and_evaluate(cfg: DictConfig, out_dir: Path, tracker: MultiClassTracke
     """Track every scene of the split, write the submission of `policy` (default: tracker.output_policy)
     and stats, evaluate (the devkit, or the fast evaluator with eval.fast=true). Returns (metrics, stats)."""
     submission = TrackingSubmission(source.sample_tokens())
-    scenes = [(token, source.frames(token)) for token in
-              progress_bar(source.scene_tokens, "building frames (ROI, input stage, labels)", unit="scene",
-                           enabled=progress)]
     policy = policy or OutputPolicy.from_config(to_plain(cfg.tracker).get("output_policy"))
-    stats: TrackingStats = track_scenes(scenes, tracker, submission, policy, enhance_for=enhance_for,
-                                        progress=progress)
+    processes = OmegaConf.select(cfg, "eval.processes", default=1)
+    start = time.perf_counter()
+    stats: TrackingStats = track_split(source, tracker, submission, policy, enhance_for, progress, processes)
+    if processes != 1:
+        print(f"frames built and tracked in {time.perf_counter() - start:.1f} s over {processes} processes",
+              file=sys.stderr, flush=True)
     result_path = submission.write(out_dir / "tracking_results.json")
     write_json(out_dir / "tracking_stats.json", stats.as_dict())
     metrics = evaluate_tracking(result_path, source.dataroot, source.version, source.split, out_dir,

@@ -8,6 +8,7 @@ recall range.
 
 from __future__ import annotations
 
+import multiprocessing
 import resource
 import time
 from dataclasses import dataclass, field
@@ -132,20 +133,20 @@ class TrackingStats:
 def track_scenes(scenes: Iterable[tuple[str, list[Frame]]], tracker: MultiClassTracker,
                  submission: TrackingSubmission, policy: OutputPolicy | None = None,
                  enhance_for: Callable[[Frame], Mapping] | None = None, progress: bool = True,
-                 stats: TrackingStats | None = None) -> TrackingStats:
+                 stats: TrackingStats | None = None, first_index: int = 0) -> TrackingStats:
     """Track every scene from scratch (tracker reset per scene) and add the boxes of `policy` (default:
     `OutputPolicy()`) to `submission`.
 
     `enhance_for(frame)` returns the per-class enhancement hooks of a frame (NEBP+), or None for plain BP.
     Only the tracker steps (with the networks' feature encoding for NEBP+) are timed, not loading and not
-    building boxes.
+    building boxes. Track ids are prefixed by the scene's index in the split (first_index for the first scene).
     """
     stats = stats or TrackingStats()
     policy = policy or OutputPolicy()
     scenes = list(scenes)
     reset_peak_rss()
     scene_bar = bar(scenes, "tracking scenes", unit="scene", enabled=progress)
-    for scene_index, (scene_token, frames) in enumerate(scene_bar):
+    for scene_index, (scene_token, frames) in enumerate(scene_bar, start=first_index):
         tracker.reset()
         for frame in frames:
             start = time.perf_counter()
@@ -163,4 +164,71 @@ def track_scenes(scenes: Iterable[tuple[str, list[Frame]]], tracker: MultiClassT
         if progress:
             scene_bar.set_postfix(fps=f"{stats.frames / max(stats.tracking_seconds, 1e-9):.1f}", refresh=False)
     stats.peak_rss_mb = max(stats.peak_rss_mb, current_peak_rss_mb())
+    return stats
+
+
+class _Boxes(list):
+    """A submission stand-in for a worker process: the boxes in the order they were added."""
+
+    def add(self, boxes: Iterable) -> None:
+        self.extend(boxes)
+
+
+_WORKER_INPUTS: tuple | None = None  # (source, tracker, policy, enhance_for), set before the pool forks
+
+
+def _track_scene_in_worker(index: int) -> tuple[list, TrackingStats]:
+    source, tracker, policy, enhance_for = _WORKER_INPUTS
+    token = source.scene_tokens[index]
+    boxes = _Boxes()
+    stats = track_scenes([(token, source.frames(token))], tracker, boxes, policy, enhance_for, progress=False,
+                         first_index=index)
+    return list(boxes), stats
+
+
+def _init_worker(threads: int) -> None:
+    torch.set_num_threads(threads)
+
+
+def track_split(source, tracker: MultiClassTracker, submission: TrackingSubmission, policy: OutputPolicy,
+                enhance_for: Callable[[Frame], Mapping] | None = None, progress: bool = True,
+                processes: int = 1) -> TrackingStats:
+    """Build the frames of every scene of `source` (a NuScenesSource) and track them (`track_scenes`).
+
+    processes > 1: the scenes are spread over that many forked worker processes, each tracking whole scenes
+    with its copy of the tracker, networks and data; the boxes are gathered in scene order, so the submission
+    is the one of a single process for the Gaussian backend (deterministic), and equal in distribution for the
+    particle backend (a worker's random stream starts from the parent's state at its first scene). In the
+    stats, tracking_seconds is the sum over the workers (frames_per_second stays a per-process figure) and
+    peak_rss_mb the largest worker's. CPU only: a CUDA context does not survive fork.
+    """
+    if int(processes) != processes or processes < 1:
+        raise ConfigError(f"eval.processes must be a positive integer, got {processes!r}")
+    tokens = list(source.scene_tokens)
+    if processes == 1 or len(tokens) <= 1:
+        scenes = [(token, source.frames(token)) for token in
+                  bar(tokens, "building frames (ROI, input stage, labels)", unit="scene", enabled=progress)]
+        return track_scenes(scenes, tracker, submission, policy, enhance_for=enhance_for, progress=progress)
+    if tracker.device.type != "cpu":
+        raise ConfigError(f"eval.processes={processes} forks CPU worker processes; the tracker is on "
+                          f"{tracker.device} (use eval.processes=1 on a GPU)")
+    if "fork" not in multiprocessing.get_all_start_methods():
+        raise ConfigError(f"eval.processes={processes} needs the 'fork' start method, which this platform lacks")
+    global _WORKER_INPUTS
+    _WORKER_INPUTS = (source, tracker, policy, enhance_for)
+    stats = TrackingStats()
+    try:
+        context = multiprocessing.get_context("fork")
+        with context.Pool(min(int(processes), len(tokens)), initializer=_init_worker,
+                          initargs=(torch.get_num_threads(),)) as pool:
+            results = pool.imap(_track_scene_in_worker, range(len(tokens)))
+            for boxes, scene_stats in bar(results, f"tracking scenes ({processes} processes)", unit="scene",
+                                          enabled=progress, total=len(tokens)):
+                submission.add(boxes)
+                stats.frames += scene_stats.frames
+                stats.tracking_seconds += scene_stats.tracking_seconds
+                stats.frame_seconds.extend(scene_stats.frame_seconds)
+                stats.peak_rss_mb = max(stats.peak_rss_mb, scene_stats.peak_rss_mb)
+    finally:
+        _WORKER_INPUTS = None
     return stats

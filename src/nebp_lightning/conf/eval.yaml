@@ -20,6 +20,7 @@ torch_threads: 1   # torch intra-op threads; small tensor programs run fastest s
 verbose_devkit: false
 eval:
   fast: false        # true: the fast devkit-exact evaluator (eval/fast.py) instead of the devkit's TrackingEval
+  processes: 1       # > 1: the split's scenes tracked in that many forked CPU processes, evaluated once
   reuse_inputs: false  # true: runs in one process with the same data and input stage share the estimate and frames
 hydra:
   searchpath:
