@@ -330,3 +330,28 @@ def test_bp_only_networks_in_the_tracker_change_nothing_and_full_networks_run():
     enhanced = run_tracker(tracker_hook(nets))
     assert len(enhanced) == len(plain) and bool(torch.isfinite(enhanced.existence).all())
     assert enhanced.existence.requires_grad
+
+
+def test_affinity_trains_encoder_off_keeps_l_a_out_of_the_encoder():
+    """affinity_trains_encoder=false: L_A gives the BEV encoder no gradient (the affinity network's own weights
+    still get theirs), L_F still does; the coefficients are those of the shared-encoder model with the same
+    weights. The default (the paper) lets L_A reach the encoder."""
+    data = inputs(4, 5, seed=4)
+    mask = data["beta"][:, 1:] > 0
+    target_rho = torch.rand(mask.shape, generator=torch.Generator().manual_seed(5)) > 0.7
+    outputs = {}
+    for shared in (True, False):
+        torch.manual_seed(0)
+        nets = NebpPlusNetworks(affinity_trains_encoder=shared, **SMALL)
+        out = nets(data["beta"], data["xi"], *features(nets, data), mask)
+        outputs[shared] = out
+        affinity_loss(out.f_rho[mask], target_rho[mask]).total.backward(retain_graph=True)
+        encoder_grad = sum(float(p.grad.abs().sum()) for p in nets.encoder.parameters() if p.grad is not None)
+        assert (encoder_grad > 0) == shared
+        assert all(p.grad is not None and float(p.grad.abs().sum()) > 0 for p in nets.affinity.parameters()
+                   if p.requires_grad and p.dim() > 1)
+        nets.zero_grad()
+        false_alarm_loss(out.f_omega, data["det"].score > 0.5, u=0.5, logit=out.f_omega_logit).total.backward()
+        assert sum(float(p.grad.abs().sum()) for p in nets.encoder.heat.parameters()) > 0
+    torch.testing.assert_close(outputs[True].f_rho, outputs[False].f_rho)
+    torch.testing.assert_close(outputs[True].f_omega, outputs[False].f_omega)

@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
-
 from typing import Sequence
 
 import torch
@@ -35,6 +35,12 @@ TABLE_II_ROWS: dict[str, dict[str, bool]] = {
 }
 
 
+def detached_bev(features):
+    """The same PoFeatures / MeasurementFeatures with the BEV encoder's outputs (shape, heat) detached."""
+    return dataclasses.replace(features, **{name: getattr(features, name).detach() for name in ("shape", "heat")
+                                            if getattr(features, name) is not None})
+
+
 class NebpPlusNetworks(EnhancementNetworks):
     """The BEV encoder, the affinity network and the false-alarm rejection network of one NEBP+ model.
 
@@ -48,6 +54,9 @@ class NebpPlusNetworks(EnhancementNetworks):
     false_alarm_form: "coefficient" (the paper: f_omega scales the messages) or "likelihood_ratio" (not in
     the paper: LR = false_alarm_u f_omega / (1 - f_omega) does, see nn/enhancement.py); false_alarm_u is
     the loss weight u that D_Far is trained with.
+    affinity_trains_encoder=False (not in the paper): L_A does not reach the shared BEV encoder (the affinity
+    network reads the shape and heat features detached), so only L_F trains it; with it on, the affinity
+    loss, large while f_rho is still near 0, moves the heat features D_Far relies on.
     encoder_statistics=True (not in the paper) gives the encoder's MLP each patch channel's max and mean
     (see PatchEncoder).
     bev_available=False (a data set without BEV maps) switches shape and heat off with a warning.
@@ -72,7 +81,7 @@ class NebpPlusNetworks(EnhancementNetworks):
                  negative_slope: float = 0.01, use_class: bool = False, use_range: bool = False,
                  range_scale: float = 54.0, false_alarm_form: str = "coefficient", false_alarm_u: float = 0.5,
                  false_alarm_shape: bool = True, encoder_statistics: bool = False, use_speed: bool = False,
-                 speed_scale: float = 10.0):
+                 speed_scale: float = 10.0, affinity_trains_encoder: bool = True):
         super().__init__()
         if false_alarm_form not in FALSE_ALARM_FORMS:
             raise ConfigError(f"model.networks.false_alarm_form must be one of {list(FALSE_ALARM_FORMS)}, got "
@@ -81,6 +90,7 @@ class NebpPlusNetworks(EnhancementNetworks):
             raise ConfigError(f"model.networks.false_alarm_form=likelihood_ratio needs model.loss.u in (0, 1], got "
                               f"{false_alarm_u!r}")
         self.false_alarm_form, self.false_alarm_u = false_alarm_form, float(false_alarm_u)
+        self.affinity_trains_encoder = bool(affinity_trains_encoder)
         use_shape, use_heat = bev_switches(bev_available, use_shape, use_heat, "NEBP+")
         self.use_affinity, self.use_false_alarm = bool(use_affinity), bool(use_false_alarm)
         on = self.use_affinity or self.use_false_alarm
@@ -116,7 +126,8 @@ class NebpPlusNetworks(EnhancementNetworks):
         if self.affinity is not None:
             pair_index = pair_mask.nonzero()
             beta_hat_pairs = normalise_beta(beta)[:, 1:][pair_mask]
-            values = self.affinity(po, meas, beta_hat_pairs, pair_index).to(beta.dtype)
+            po_in, meas_in = (po, meas) if self.affinity_trains_encoder else (detached_bev(po), detached_bev(meas))
+            values = self.affinity(po_in, meas_in, beta_hat_pairs, pair_index).to(beta.dtype)
             f_rho = f_rho.index_put((pair_index[:, 0], pair_index[:, 1]), values)
         f_omega, logit = beta.new_ones(num_meas), None
         weight = f_omega

@@ -24,6 +24,7 @@ networks:
   patch_size: 8             # BEV patch side in cells (the synthetic BEV renders 8 x 8 at 0.5 m)
   encoder_conv_channels: [32, 32]
   encoder_hidden: [128]
+  affinity_trains_encoder: true # the paper: L_A and L_F both train the shared BEV encoder; false: L_F only
   encoder_statistics: false # not in the paper: the encoder's MLP also takes each patch channel's max and mean
   similarity_hidden: [64, 32]
   weight_hidden: [128, 64]
