@@ -185,9 +185,9 @@ def track_and_evaluate(cfg: DictConfig, out_dir: Path, tracker: MultiClassTracke
     processes = OmegaConf.select(cfg, "eval.processes", default=1)
     start = time.perf_counter()
     stats: TrackingStats = track_split(source, tracker, submission, policy, enhance_for, progress, processes)
-    if processes != 1:
-        print(f"frames built and tracked in {time.perf_counter() - start:.1f} s over {processes} processes",
-              file=sys.stderr, flush=True)
+    if progress:
+        over = f" over {processes} processes" if processes != 1 else ""
+        print(f"frames built and tracked in {time.perf_counter() - start:.1f} s{over}", file=sys.stderr, flush=True)
     result_path = submission.write(out_dir / "tracking_results.json")
     write_json(out_dir / "tracking_stats.json", stats.as_dict())
     metrics = evaluate_tracking(result_path, source.dataroot, source.version, source.split, out_dir,
