@@ -172,6 +172,19 @@ def test_features_label_names_the_false_alarm_inputs_and_form():
     assert features_label({"use_affinity": False, "encoder_statistics": True}, bev_available=False) == "false_alarm"
 
 
+def test_train_without_a_logger_drops_the_learning_rate_monitor(tmp_path):
+    """train.py logger=none: Lightning's LearningRateMonitor refuses a trainer without a logger at fit time, so
+    train_callbacks leaves it out then (and keeps it, and every other callback, with a logger)."""
+    from lightning.pytorch.callbacks import LearningRateMonitor
+
+    from nebp_lightning.cli import train_callbacks
+
+    cfg = composed("train", ["experiment=nebp_plus", "logger=none"], tmp_path)
+    with_logger, without = train_callbacks(cfg, True), train_callbacks(cfg, False)
+    assert any(isinstance(c, LearningRateMonitor) for c in with_logger)
+    assert [type(c) for c in without] == [type(c) for c in with_logger if not isinstance(c, LearningRateMonitor)]
+
+
 @pytest.mark.parametrize("config", ["train", "eval"])
 def test_logger_none_composes_to_no_logger(config, tmp_path):
     from nebp_lightning.cli import _instantiate_group

@@ -426,14 +426,17 @@ def _instantiate_group(node) -> list:
     return [hydra.utils.instantiate(item) for item in node.values() if item is not None and "_target_" in item]
 
 
-def train_callbacks(cfg: DictConfig) -> list:
-    """cfg.callbacks, without the progress bar when trainer.enable_progress_bar=false (Lightning refuses both)."""
-    from lightning.pytorch.callbacks import ProgressBar
+def train_callbacks(cfg: DictConfig, has_logger: bool = True) -> list:
+    """cfg.callbacks, without the progress bar when trainer.enable_progress_bar=false and without the
+    learning-rate monitor when there is no logger (logger=none): Lightning refuses either combination."""
+    from lightning.pytorch.callbacks import LearningRateMonitor, ProgressBar
 
     callbacks = _instantiate_group(cfg.get("callbacks"))
-    if cfg.trainer.get("enable_progress_bar", True):
-        return callbacks
-    return [callback for callback in callbacks if not isinstance(callback, ProgressBar)]
+    if not cfg.trainer.get("enable_progress_bar", True):
+        callbacks = [callback for callback in callbacks if not isinstance(callback, ProgressBar)]
+    if not has_logger:
+        callbacks = [callback for callback in callbacks if not isinstance(callback, LearningRateMonitor)]
+    return callbacks
 
 
 def train_hparams(cfg: DictConfig, tracker_cfg: Mapping, bev_available: bool, overrides: list[str]) -> dict[str, Any]:
@@ -527,7 +530,8 @@ def run_train(cfg: DictConfig, out_dir: Path, overrides: list[str] | None = None
 
     datamodule, model, test_source, tracker_cfg, bev_available = build_training(cfg, out_dir)
     loggers = _instantiate_group(cfg.get("logger"))
-    trainer = hydra.utils.instantiate(cfg.trainer, callbacks=train_callbacks(cfg), logger=loggers or False)
+    trainer = hydra.utils.instantiate(cfg.trainer, callbacks=train_callbacks(cfg, bool(loggers)),
+                                      logger=loggers or False)
     trainer.fit(model, datamodule=datamodule, ckpt_path=cfg.get("ckpt_path"))
 
     metrics = getattr(model, "last_val_metrics", None)
