@@ -1,10 +1,12 @@
-"""The NEBP+ hook: features encoded for all classes in one batch equal the per-class computation."""
+"""The NEBP+ hook: features encoded for all classes in one batch equal the per-class computation, and the
+measurements' BEV patches kept across epochs give the losses and gradients of fresh ones."""
 
 import copy
 
 import torch
 
 from nebp_lightning.bp import ClassParams, MultiClassTracker
+from nebp_lightning.data.bev import PatchCache
 from nebp_lightning.data.classes import TRACKING_CLASSES
 from nebp_lightning.data.nuscenes import NuScenesSource
 from nebp_lightning.data.synthetic import VAL_SPLIT, SyntheticConfig, detections_path, ensure_dataset
@@ -30,7 +32,7 @@ def test_batched_precompute_matches_per_class_features(tmp_path):
     per_class = FrameEnhancer(networks, bev, frame.sample_token, frames[0].sample_token, record=True)
     with torch.no_grad():
         tracker.step(frame.detections, frame.timestamp, frame.ego_xy, batched.hooks(TRACKING_CLASSES))
-        twin.step(frame.detections, frame.timestamp, frame.ego_xy, per_class.hooks(TRACKING_CLASSES))
+        twin.step(frame.detections, frame.timestamp, frame.ego_xy, dict(per_class.hooks(TRACKING_CLASSES)))
     assert len(batched.records) == len(per_class.records) > 0
     assert any(len(r.context.legacy) and len(r.context.detections) for r in batched.records)
     for a, b in zip(batched.records, per_class.records):
@@ -56,3 +58,55 @@ def test_hook_gives_the_false_alarm_network_the_class_and_the_ego_distance(tmp_p
                                                               for k, v in vars(det).items()}),
                                              class_name=record.class_name, ego_xy=frame.ego_xy)
         torch.testing.assert_close(record.out.f_omega.float(), networks.false_alarm(meas), rtol=1e-5, atol=1e-6)
+
+
+def _frame_losses_and_gradients(networks, bev, frames, patch_cache):
+    """Track two frames with the hooks (autograd on); the sum of f_rho and f_omega of the second frame and
+    the gradient of every parameter."""
+    params = {name: ClassParams(num_particles=50) for name in TRACKING_CLASSES}
+    tracker = MultiClassTracker(params)
+    tracker.step(frames[0].detections, frames[0].timestamp, frames[0].ego_xy)
+    enhancer = frame_hooks(networks, bev, tracker, frames[1], frames[0].sample_token, record=True,
+                           patch_cache=patch_cache)
+    tracker.step(frames[1].detections, frames[1].timestamp, frames[1].ego_xy, enhancer.hooks(TRACKING_CLASSES))
+    assert any(r.context.pair_mask.any() for r in enhancer.records)
+    loss = sum(r.out.f_rho.sum() + r.out.f_omega.sum() for r in enhancer.records)
+    networks.zero_grad()
+    loss.backward()
+    return loss.detach(), [p.grad.clone() for p in networks.parameters() if p.grad is not None]
+
+
+def test_cached_measurement_patches_give_the_losses_and_gradients_of_fresh_ones(tmp_path):
+    config = SyntheticConfig(num_train_scenes=0, num_val_scenes=1, num_test_scenes=0, scene_seconds=3.0)
+    root = ensure_dataset(config, tmp_path / "data")
+    source = NuScenesSource(root, config.version, VAL_SPLIT, detections_path(root, VAL_SPLIT))
+    frames = source.frames(source.scene_tokens[0])[:2]
+    bev = make_bev_source("synthetic", root)
+    torch.manual_seed(0)
+    networks = NebpPlusNetworks(patch_size=bev.patch_size)
+    fresh = _frame_losses_and_gradients(networks, bev, frames, None)
+
+    cache = PatchCache(bev)
+    # A stale entry for the sample (patches of other points): must be rendered anew, not served.
+    cache.patches(frames[1].sample_token, torch.zeros(3, 2))
+    for _ in range(2):  # a miss that fills the cache, then a hit (a later epoch)
+        loss, grads = _frame_losses_and_gradients(networks, bev, frames, cache)
+        assert torch.equal(loss, fresh[0])
+        assert len(grads) == len(fresh[1]) and all(torch.equal(a, b) for a, b in zip(grads, fresh[1]))
+    assert list(cache._entries) == [frames[1].sample_token]
+
+
+def test_patch_cache_keeps_at_most_max_bytes(tmp_path):
+    config = SyntheticConfig(num_train_scenes=0, num_val_scenes=1, num_test_scenes=0, scene_seconds=2.0)
+    root = ensure_dataset(config, tmp_path / "data")
+    source = NuScenesSource(root, config.version, VAL_SPLIT, detections_path(root, VAL_SPLIT))
+    tokens = [f.sample_token for f in source.frames(source.scene_tokens[0])[:3]]
+    bev = make_bev_source("synthetic", root)
+    xy = torch.tensor([[1.0, 2.0], [3.0, 4.0]])
+    one = sum(t.numel() * t.element_size() for t in (xy, *bev.patches(tokens[0], xy)))
+    cache = PatchCache(bev, max_bytes=2 * one)
+    for token in tokens:
+        shape, heat = cache.patches(token, xy)
+        expected = bev.patches(token, xy)
+        assert torch.equal(shape, expected[0]) and torch.equal(heat, expected[1])
+    assert list(cache._entries) == tokens[1:]

@@ -177,18 +177,26 @@ def inside_roi(meas: ClassDetections, zcls: torch.Tensor, ego_xy, table: ClassTa
     return (meas, zcls) if bool(inside.all()) else (meas.select(inside), zcls[inside])
 
 
-def enhancement(enhance: Enhance, legacy, predicted_estimate: torch.Tensor, meas: ClassDetections,
-                messages, xi: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """The NEBP+ hook (paper Sec. III-C): (beta, xi) enhanced by `enhance(StepContext)`; the hook is not
-    called for a frame without measurements, and without legacy POs only its xi is used."""
+def hook_context(legacy, predicted_estimate: torch.Tensor, meas: ClassDetections, messages,
+                 xi: torch.Tensor) -> StepContext | None:
+    """What the enhancement hook sees in this step, the gated pairs as pair_mask [N, J]; None for a frame
+    without measurements (the hook is not called)."""
     if not len(meas):
-        return messages.beta, xi
-    if not len(legacy):
-        pair_mask = torch.zeros(0, len(meas), dtype=torch.bool, device=xi.device)
-        return messages.beta, enhance(StepContext(legacy, predicted_estimate, meas, messages, xi, pair_mask))[1]
+        return None
     pair_mask = torch.zeros(len(legacy), len(meas), dtype=torch.bool, device=xi.device)
-    pair_mask[messages.pair_index[:, 0], messages.pair_index[:, 1]] = True
-    return enhance(StepContext(legacy, predicted_estimate, meas, messages, xi, pair_mask))
+    if len(legacy):
+        pair_mask[messages.pair_index[:, 0], messages.pair_index[:, 1]] = True
+    return StepContext(legacy, predicted_estimate, meas, messages, xi, pair_mask)
+
+
+def enhancement(enhance: Enhance, context: StepContext | None, messages, xi: torch.Tensor
+                ) -> tuple[torch.Tensor, torch.Tensor]:
+    """The NEBP+ hook (paper Sec. III-C): (beta, xi) enhanced by `enhance(context)`; without a context (no
+    measurements) the messages as they are, and without legacy POs only the hook's xi is used."""
+    if context is None:
+        return messages.beta, xi
+    beta_enh, xi_enh = enhance(context)
+    return (messages.beta, xi_enh) if not len(context.legacy) else (beta_enh, xi_enh)
 
 
 def update_attributes(legacy, detections: ClassDetections, p_legacy: torch.Tensor) -> None:
@@ -237,12 +245,24 @@ def new_identities(born_cls: torch.Tensor, trackers: Sequence) -> torch.Tensor:
     return next_ids[born_cls] + torch.arange(len(born_cls), device=born_cls.device) - first[born_cls]
 
 
-def bp_step(beliefs, table: ClassTable, pos, cls: torch.Tensor, meas: ClassDetections, zcls: torch.Tensor,
-            dt: float | None, trackers: Sequence, enhance: Enhance | None = None):
-    """One time step (paper Sec. III-A; bp-mot.md "One time step") of the POs `pos` of classes cls [N] with the
-    measurements `meas` of classes zcls [J] (sorted by class), dt seconds after the last step (None: the
-    first). trackers: one per class (row of `table`), whose `next_id` names the new POs. Returns (the POs
-    after the step, their classes, the association probabilities p_legacy [N, J+1])."""
+@dataclass
+class PendingStep:
+    """A time step up to the enhancement hook (`step_messages`): the predicted POs and their classes, the
+    measurements and theirs, the messages beta and xi, and the context the hook will see."""
+
+    pos: object
+    cls: torch.Tensor
+    meas: ClassDetections
+    zcls: torch.Tensor
+    messages: object
+    predicted_estimate: torch.Tensor
+    xi: torch.Tensor
+    context: StepContext | None
+
+
+def step_messages(beliefs, table: ClassTable, pos, cls: torch.Tensor, meas: ClassDetections, zcls: torch.Tensor,
+                  dt: float | None) -> PendingStep:
+    """The first half of `bp_step`: prediction, the legacy messages beta and the new-PO messages xi."""
     if dt is not None and len(pos):
         prediction(beliefs, pos, cls, dt, table)
     messages, predicted_estimate = beliefs.legacy_messages(pos, cls, meas.z, zcls, table)
@@ -250,11 +270,18 @@ def bp_step(beliefs, table: ClassTable, pos, cls: torch.Tensor, meas: ClassDetec
     if table.score_log_ratio is not None:
         messages.beta, xi = apply_score_likelihood(
             messages.beta, xi, batched_score_log_ratio(meas.score, zcls, table.score_log_ratio))
+    return PendingStep(pos, cls, meas, zcls, messages, predicted_estimate, xi,
+                       hook_context(pos, predicted_estimate, meas, messages, xi))
+
+
+def step_update(beliefs, table: ClassTable, step: PendingStep, trackers: Sequence, enhance: Enhance | None = None):
+    """The second half of `bp_step`: the enhancement hook, data association, belief update, pruning, birth."""
+    pos, cls, meas, zcls, messages, xi = step.pos, step.cls, step.meas, step.zcls, step.messages, step.xi
     beta = messages.beta
     if enhance is not None:
-        beta, xi = enhancement(enhance, pos, predicted_estimate, meas, messages, xi)
+        beta, xi = enhancement(enhance, step.context, messages, xi)
     p_legacy, p_new = association_marginals(beta, xi, table.num_iterations, table.tolerance)
-    beliefs.update(pos, messages, p_legacy, cls, table, predicted_estimate)
+    beliefs.update(pos, messages, p_legacy, cls, table, step.predicted_estimate)
     update_attributes(pos, meas, p_legacy)
 
     # New POs (one per measurement), pruned before their beliefs are drawn: a PO below T_pru never gets any.
@@ -268,6 +295,15 @@ def bp_step(beliefs, table: ClassTable, pos, cls: torch.Tensor, meas: ClassDetec
     elif len(keep) < len(pos):
         pos, cls = pos.select(keep), cls[keep]
     return pos, cls, p_legacy
+
+
+def bp_step(beliefs, table: ClassTable, pos, cls: torch.Tensor, meas: ClassDetections, zcls: torch.Tensor,
+            dt: float | None, trackers: Sequence, enhance: Enhance | None = None):
+    """One time step (paper Sec. III-A; bp-mot.md "One time step") of the POs `pos` of classes cls [N] with the
+    measurements `meas` of classes zcls [J] (sorted by class), dt seconds after the last step (None: the
+    first). trackers: one per class (row of `table`), whose `next_id` names the new POs. Returns (the POs
+    after the step, their classes, the association probabilities p_legacy [N, J+1])."""
+    return step_update(beliefs, table, step_messages(beliefs, table, pos, cls, meas, zcls, dt), trackers, enhance)
 
 
 def as_detections(detections: ClassDetections | torch.Tensor, dtype: torch.dtype, device: torch.device,
@@ -447,6 +483,11 @@ class BpClassTracker:
     def step(self, detections: ClassDetections | torch.Tensor, timestamp: float,
              ego_xy: tuple[float, float] | torch.Tensor | None = None, enhance: Enhance | None = None) -> Tracks:
         """One time step with the detections of this class (inside the ROI around ego_xy, when given)."""
+        return self.finish_step(self.begin_step(detections, timestamp, ego_xy), enhance)
+
+    def begin_step(self, detections: ClassDetections | torch.Tensor, timestamp: float,
+                   ego_xy: tuple[float, float] | torch.Tensor | None = None) -> PendingStep:
+        """`step` up to the enhancement hook (`step_messages`); `finish_step` completes it."""
         meas = as_detections(detections, self.dtype, self.device)
         zcls = torch.zeros(len(meas), dtype=torch.long, device=self.device)
         meas, zcls = inside_roi(meas, zcls, ego_xy, self.table)
@@ -454,8 +495,10 @@ class BpClassTracker:
         self.last_timestamp = float(timestamp)
         pos = self.pos
         cls = torch.zeros(len(pos), dtype=torch.long, device=self.device)
-        self.pos, _, self.last_association = bp_step(self.beliefs, self.table, pos, cls, meas, zcls, dt, [self],
-                                                     enhance)
+        return step_messages(self.beliefs, self.table, pos, cls, meas, zcls, dt)
+
+    def finish_step(self, step: PendingStep, enhance: Enhance | None = None) -> Tracks:
+        self.pos, _, self.last_association = step_update(self.beliefs, self.table, step, [self], enhance)
         return self.tracks()
 
     def tracks(self) -> Tracks:
@@ -501,7 +544,11 @@ class MultiClassTracker:
     Without enhancement hooks, `step` runs all classes as one `bp_step` (a `ClassTable` of all classes, one
     data association on the block-diagonal beta). Between batched steps the stacked state is kept (see "the
     batched step" below); a class tracker's `pos` is copied out of it when read, so both paths can be mixed;
-    with hooks (NEBP+) every class's tracker steps on its own (the same program with one class). The batched
+    with hooks (NEBP+) every class's tracker steps on its own (the same program with one class): every class
+    up to its hook first (`begin_step`), then, when the hooks' mapping has a `prepare` method, one call
+    `prepare({class: StepContext})` with the contexts of the classes whose hook will be called (e.g. to
+    encode what all of them need in one batch), then each class's hook and the rest of its step (each class
+    has its own random stream, so this order draws the same numbers as class after class). The batched
     particle path draws from one random stream (seeded with `seed`), so its Monte Carlo noise differs from
     the per-class one. `.to(device)` moves the whole tracker.
     """
@@ -601,13 +648,17 @@ class MultiClassTracker:
         self.check_classes(detections)
         if enhance is None and self._batched and len({t.last_timestamp for t in self.trackers.values()}) == 1:
             return self._batched_step(detections, timestamp, ego_xy)
-        out = {}
+        steps = {}
         for name, tracker in self.trackers.items():
             dets = detections.get(name)
             if dets is None:
                 dets = ClassDetections.empty(self.dtype, tracker.device)
-            out[name] = tracker.step(dets, timestamp, ego_xy, None if enhance is None else enhance.get(name))
-        return out
+            steps[name] = tracker.begin_step(dets, timestamp, ego_xy)
+        prepare = getattr(enhance, "prepare", None)
+        if prepare is not None:
+            prepare({name: s.context for name, s in steps.items() if s.context is not None})
+        return {name: tracker.finish_step(steps[name], None if enhance is None else enhance.get(name))
+                for name, tracker in self.trackers.items()}
 
     # --- the batched step ------------------------------------------------------------------------------
     # Between batched steps the POs of all classes stay stacked in one joint state (POs of a class in their

@@ -100,6 +100,42 @@ class NoBev(BevSource):
         return empty, empty.clone()
 
 
+class PatchCache:
+    """A BEV source's patches of each sample at one set of points, kept across calls (training epochs): the
+    measurements of a sample never change, so their patches are rendered once. A hit needs the very same
+    points (compared exactly), so a changed input is rendered anew, never served stale. At most max_bytes of
+    patches are kept (the least recently used sample goes first)."""
+
+    def __init__(self, source: BevSource, max_bytes: int = 2**30) -> None:
+        self.source, self.max_bytes = source, int(max_bytes)
+        self._entries: OrderedDict[str, tuple[torch.Tensor, torch.Tensor, torch.Tensor]] = OrderedDict()
+        self._bytes = 0
+
+    def patches(self, sample_token: str, xy: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        entry = self._entries.get(sample_token)
+        if entry is not None and entry[0].shape == xy.shape and torch.equal(entry[0], xy):
+            self._entries.move_to_end(sample_token)
+            return entry[1], entry[2]
+        shape, heat = self.source.patches(sample_token, xy)
+        self._store(sample_token, (xy.clone(), shape, heat))
+        return shape, heat
+
+    def _store(self, sample_token: str, entry: tuple) -> None:
+        if sample_token in self._entries:
+            self._bytes -= _nbytes(self._entries.pop(sample_token))
+        size = _nbytes(entry)
+        if size > self.max_bytes:
+            return
+        self._entries[sample_token] = entry
+        self._bytes += size
+        while self._bytes > self.max_bytes:
+            self._bytes -= _nbytes(self._entries.popitem(last=False)[1])
+
+
+def _nbytes(tensors) -> int:
+    return sum(t.numel() * t.element_size() for t in tensors)
+
+
 def write_map(path: str | Path, shape: np.ndarray, heat: np.ndarray, resolution: float,
               origin: tuple[float, float], yaw: float = 0.0) -> Path:
     """Write one sample's maps in the MapBev format (module docstring); returns the path."""

@@ -5,9 +5,11 @@ box stored at birth, BEV patch of the previous frame at the previous estimate, e
 features (the measurement, its box, its BEV patch of the current frame, eq. D2), the networks' coefficients
 and the enhanced messages. With `record=True` it keeps what the losses need.
 
-The shape and heat features of every class of a frame are encoded in one batch before the tracker steps
-(`precompute`): the PO estimates of the previous frame and the measurements are known then, and one call
-on all patches is much cheaper than one per class.
+The shape and heat features of every class of a frame are encoded in one batch before the hooks run
+(`prepare`, called by `MultiClassTracker.step` once every class has its messages): one call on all patches
+is much cheaper than one per class. Only the POs inside the gate of some measurement get a patch: the
+networks read a PO's shape and heat in its gated pairs only, so the others' rows are left at zero. The
+measurements' patches of a sample (fixed detections) are kept across epochs in a `PatchCache`.
 """
 
 from __future__ import annotations
@@ -18,7 +20,8 @@ from pathlib import Path
 import torch
 
 from nebp_lightning.bp.tracker import StepContext
-from nebp_lightning.data.bev import HEAT_CHANNELS, SHAPE_CHANNELS, BevSource, MapBev, NoBev, SyntheticBev
+from nebp_lightning.data.bev import (HEAT_CHANNELS, SHAPE_CHANNELS, BevSource, MapBev, NoBev, PatchCache,
+                                     SyntheticBev)
 from nebp_lightning.data.frames import ClassDetections
 from nebp_lightning.errors import ConfigError
 from nebp_lightning.nn.base import Enhanced, EnhancementNetworks
@@ -50,12 +53,22 @@ def _as_dtype(detections: ClassDetections, dtype: torch.dtype) -> ClassDetection
                               for k, v in vars(detections).items()})
 
 
+class FrameHooks(dict):
+    """{class: hook} of one frame, with the frame's `prepare` (`MultiClassTracker.step` calls it first)."""
+
+    def __init__(self, hooks: dict, prepare) -> None:
+        super().__init__(hooks)
+        self.prepare = prepare
+
+
 class FrameEnhancer:
-    """Per-class enhancement hooks for one frame (sample_token) following prev_sample_token."""
+    """Per-class enhancement hooks for one frame (sample_token) following prev_sample_token; patch_cache
+    keeps the measurements' BEV patches across frames and epochs."""
 
     def __init__(self, networks: EnhancementNetworks, bev: BevSource, sample_token: str,
-                 prev_sample_token: str | None, record: bool = False, ego_xy=None) -> None:
-        self.networks, self.bev, self.ego_xy = networks, bev, ego_xy
+                 prev_sample_token: str | None, record: bool = False, ego_xy=None,
+                 patch_cache: PatchCache | None = None) -> None:
+        self.networks, self.bev, self.ego_xy, self.patch_cache = networks, bev, ego_xy, patch_cache
         self.sample_token, self.prev_sample_token = sample_token, prev_sample_token
         self.records: list[Record] | None = [] if record else None
         parameter = next(iter(networks.parameters()), None)
@@ -67,40 +80,47 @@ class FrameEnhancer:
     def uses_bev(self) -> bool:
         return self.networks.encoder is not None and self.bev.has_features
 
-    def _patches(self, sample_token: str | None, xy: torch.Tensor):
-        """(shape, heat) BEV patches at xy, on the networks' device (the BEV source reads them on the CPU)."""
+    def _patches(self, sample_token: str | None, xy: torch.Tensor, cached: bool = False):
+        """(shape, heat) BEV patches at xy, on the networks' device (the BEV source reads them on the CPU);
+        cached: through the patch cache (the measurements of a sample)."""
         if sample_token is None or len(xy) == 0:  # no previous frame (scene start): no legacy PO needs one
             size, device = self.bev.patch_size, self.device
             return (torch.zeros(len(xy), SHAPE_CHANNELS, size, size, device=device),
                     torch.zeros(len(xy), HEAT_CHANNELS, size, size, device=device))
-        shape, heat = self.bev.patches(sample_token, xy.detach().to("cpu", torch.float32))
+        xy = xy.detach().to("cpu", torch.float32)
+        source = self.patch_cache if cached and self.patch_cache is not None else self.bev
+        shape, heat = source.patches(sample_token, xy)
         return shape.to(self.device), heat.to(self.device)
 
-    def precompute(self, po_xy: dict[str, torch.Tensor], meas_xy: dict[str, torch.Tensor]) -> None:
-        """Encode the BEV patches of every class's POs (previous frame) and measurements (this frame) at once."""
-        if not self.uses_bev:
+    def prepare(self, contexts: dict[str, StepContext]) -> None:
+        """Encode the BEV patches of every class's gated POs (previous frame, at their estimate there) and
+        measurements (this frame) at once."""
+        if not self.uses_bev or not contexts:
             return
-        names = list(po_xy)
-        po_shape, po_heat = self._patches(self.prev_sample_token, torch.cat([po_xy[n] for n in names]))
-        meas_shape, meas_heat = self._patches(self.sample_token, torch.cat([meas_xy[n] for n in names]))
+        names = list(contexts)
+        rows = {n: torch.nonzero(contexts[n].pair_mask.any(1)).squeeze(1) for n in names}
+        po_xy = torch.cat([contexts[n].legacy.estimate[rows[n], :2] for n in names])
+        po_shape, po_heat = self._patches(self.prev_sample_token, po_xy)
+        meas_shape, meas_heat = self._patches(self.sample_token,
+                                              torch.cat([contexts[n].detections.z[:, :2] for n in names]), cached=True)
         shape, heat = self.networks.encode(torch.cat([po_shape, meas_shape]), torch.cat([po_heat, meas_heat]))
-        counts = [len(po_xy[n]) for n in names] + [len(meas_xy[n]) for n in names]
+        counts = [len(rows[n]) for n in names] + [len(contexts[n].detections) for n in names]
         split = lambda t: t.split(counts) if t is not None else [None] * len(counts)  # noqa: E731
         shapes, heats = split(shape), split(heat)
         k = len(names)
         for i, name in enumerate(names):
-            self._encoded[name] = (shapes[i], heats[i], shapes[k + i], heats[k + i])
+            size = len(contexts[name].legacy)
+            self._encoded[name] = (_rows(shapes[i], rows[name], size), _rows(heats[i], rows[name], size),
+                                   shapes[k + i], heats[k + i])
 
     def _features(self, class_name: str, ctx: StepContext):
         """(po shape, po heat, measurement shape, measurement heat) of a class, None where a feature is off."""
         if not self.uses_bev:
             return None, None, None, None
-        cached = self._encoded.get(class_name)
-        if cached is not None and len(cached[0] if cached[0] is not None else cached[1]) == len(ctx.legacy) \
-                and len(cached[2] if cached[2] is not None else cached[3]) == len(ctx.detections):
-            return cached
+        if class_name in self._encoded:
+            return self._encoded[class_name]
         po = self.networks.encode(*self._patches(self.prev_sample_token, ctx.legacy.estimate[:, :2]))
-        meas = self.networks.encode(*self._patches(self.sample_token, ctx.detections.z[:, :2]))
+        meas = self.networks.encode(*self._patches(self.sample_token, ctx.detections.z[:, :2], cached=True))
         return (*po, *meas)
 
     def hook(self, class_name: str):
@@ -119,19 +139,21 @@ class FrameEnhancer:
 
         return enhance
 
-    def hooks(self, class_names) -> dict:
-        return {name: self.hook(name) for name in class_names}
+    def hooks(self, class_names) -> FrameHooks:
+        """The hooks of the classes, with `prepare` (which encodes the BEV features of all classes in one batch)."""
+        return FrameHooks({name: self.hook(name) for name in class_names}, self.prepare)
+
+
+def _rows(encoded: torch.Tensor | None, rows: torch.Tensor, size: int) -> torch.Tensor | None:
+    """[size, D]: the encoded features at `rows`, zero elsewhere (POs outside every gate: never read)."""
+    if encoded is None:
+        return None
+    return encoded.new_zeros(size, encoded.shape[1]).index_copy(0, rows, encoded)
 
 
 def frame_hooks(networks: EnhancementNetworks, bev: BevSource, tracker, frame, prev_sample_token: str | None,
-                record: bool = False) -> FrameEnhancer:
-    """A FrameEnhancer for `frame` with the BEV features of all classes encoded in one batch."""
-    enhancer = FrameEnhancer(networks, bev, frame.sample_token, prev_sample_token, record=record,
-                             ego_xy=frame.ego_xy)
-    if enhancer.uses_bev:
-        names = list(tracker.trackers)
-        po_xy = {n: tracker.trackers[n].pos.estimate[:, :2] for n in names}
-        meas_xy = {n: (frame.detections[n].z[:, :2] if n in frame.detections
-                       else torch.zeros(0, 2, device=enhancer.device)) for n in names}
-        enhancer.precompute(po_xy, meas_xy)
-    return enhancer
+                record: bool = False, patch_cache: PatchCache | None = None) -> FrameEnhancer:
+    """A FrameEnhancer for `frame` (its `hooks` encode the BEV features of all classes in one batch).
+    tracker: unused, kept for callers."""
+    return FrameEnhancer(networks, bev, frame.sample_token, prev_sample_token, record=record,
+                         ego_xy=frame.ego_xy, patch_cache=patch_cache)

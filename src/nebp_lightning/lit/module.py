@@ -23,7 +23,7 @@ from lightning.pytorch.trainer.states import TrainerFn
 
 from nebp_lightning.bp.params import ClassParams
 from nebp_lightning.bp.tracker import MultiClassTracker
-from nebp_lightning.data.bev import BevSource, NoBev
+from nebp_lightning.data.bev import BevSource, NoBev, PatchCache
 from nebp_lightning.data.classes import TRACKING_CLASSES
 from nebp_lightning.data.datamodule import SceneWindow
 from nebp_lightning.data.labels import SceneLabels, association_targets, false_alarm_targets
@@ -82,6 +82,7 @@ class NebpPlusModule(LightningModule):
         self.output_policy = OutputPolicy.from_config(self.tracker_cfg.get("output_policy"))
         self.tracker = self.make_tracker()
         self.bev: BevSource = NoBev()
+        self._patch_cache: PatchCache | None = None
         self.output_dir: Path | None = None
         self.final_validation = False
         self.run_hparams: dict | None = None
@@ -114,6 +115,13 @@ class NebpPlusModule(LightningModule):
             datamodule.setup(stage)
             self.bev = make_bev_source(datamodule.bev, datamodule.dataroot)
 
+    @property
+    def patch_cache(self) -> PatchCache:
+        """The measurements' BEV patches of every sample seen, kept across epochs (of the current `bev`)."""
+        if self._patch_cache is None or self._patch_cache.source is not self.bev:
+            self._patch_cache = PatchCache(self.bev)
+        return self._patch_cache
+
     # --- training -----------------------------------------------------------------------------------
     def _losses(self, record, po_instance: torch.Tensor) -> dict[str, torch.Tensor]:
         ctx, out = record.context, record.out
@@ -141,7 +149,8 @@ class NebpPlusModule(LightningModule):
         for k, frame in enumerate(window.frames):
             if k and self.hparams.detach_between_frames:
                 self.tracker.detach()
-            enhancer = frame_hooks(self.networks, self.bev, self.tracker, frame, self._prev_token, record=True)
+            enhancer = frame_hooks(self.networks, self.bev, self.tracker, frame, self._prev_token, record=True,
+                                   patch_cache=self.patch_cache)
             tracks = self.tracker.step(frame.detections, frame.timestamp, frame.ego_xy,
                                        enhancer.hooks(self.class_params))
             for record in enhancer.records:
@@ -199,7 +208,7 @@ class NebpPlusModule(LightningModule):
 
     # --- validation ---------------------------------------------------------------------------------
     def enhancer_factory(self, tracker: MultiClassTracker) -> "EnhancerFactory":
-        return EnhancerFactory(self.networks, self.bev, tracker)
+        return EnhancerFactory(self.networks, self.bev, tracker, self.patch_cache)
 
     def on_validation_epoch_start(self) -> None:
         self._val_boxes, self._val_trace = [], None
@@ -272,14 +281,15 @@ class EnhancerFactory:
     """`enhance_for(frame)` for `track_scenes`: the per-class hooks of each frame, remembering the previous
     sample of the same scene (a PO's BEV patch is taken in the previous frame)."""
 
-    def __init__(self, networks: EnhancementNetworks, bev: BevSource, tracker: MultiClassTracker) -> None:
-        self.networks, self.bev, self.tracker = networks, bev, tracker
+    def __init__(self, networks: EnhancementNetworks, bev: BevSource, tracker: MultiClassTracker,
+                 patch_cache: PatchCache | None = None) -> None:
+        self.networks, self.bev, self.tracker, self.patch_cache = networks, bev, tracker, patch_cache
         self._scene, self._prev = None, None
 
     def __call__(self, frame) -> dict:
         if frame.scene_token != self._scene:
             self._scene, self._prev = frame.scene_token, None
-        enhancer = frame_hooks(self.networks, self.bev, self.tracker, frame, self._prev)
+        enhancer = frame_hooks(self.networks, self.bev, self.tracker, frame, self._prev, patch_cache=self.patch_cache)
         self._prev = frame.sample_token
         return enhancer.hooks(self.tracker.trackers)
 
