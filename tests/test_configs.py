@@ -28,8 +28,10 @@ def test_both_backends_compose_from_one_base_with_only_their_own_keys(tmp_path):
     particle = to_plain(composed("eval", ["experiment=bp", "tracker=particle"], tmp_path).tracker)
     assert (gaussian.pop("backend"), particle.pop("backend")) == ("gaussian", "particle")
     own = BACKEND_ONLY_PARAMS["particle"]
-    assert {name: particle["params"].pop(name) for name in own} == {"num_particles": 1000, "rejuvenation_ess": 0.1}
-    assert {name: gaussian["params"].pop(name) for name in own} == {"num_particles": None, "rejuvenation_ess": None}
+    assert {name: particle["params"].pop(name) for name in own} == {"num_particles": 1000, "rejuvenation_ess": 0.1,
+                                                                      "lazy_births": True}
+    assert {name: gaussian["params"].pop(name) for name in own} == {"num_particles": None, "rejuvenation_ess": None,
+                                                                      "lazy_births": None}
     assert gaussian == particle  # every other key is the base's
     # the two files hold nothing of the base: a shared default is changed in one place
     gaussian_file = OmegaConf.load(CONFIG_DIR / "tracker" / "gaussian.yaml")
@@ -165,6 +167,9 @@ def test_features_label_names_the_false_alarm_inputs_and_form():
     assert features_label({"use_affinity": False}) == "false_alarm"
     assert features_label({"use_affinity": False, "use_class": True, "use_range": True,
                            "false_alarm_form": "likelihood_ratio"}) == "false_alarm[class,range,likelihood_ratio]"
+    assert features_label({"use_affinity": False, "use_speed": True, "encoder_statistics": True}) \
+        == "false_alarm[speed]+encoder_statistics"
+    assert features_label({"use_affinity": False, "encoder_statistics": True}, bev_available=False) == "false_alarm"
 
 
 @pytest.mark.parametrize("config", ["train", "eval"])
@@ -181,9 +186,10 @@ def test_a_path_with_the_overrides_of_its_run_directory_is_quoted_for_hydra():
 
     run = "outputs/multiruns/T/0_nebp_plus_model.loss.u=0.5,seed=1/checkpoints/last.ckpt"
     assert quote_path_values(["-m", f"ckpt_path={run}", "seed=0,1", "experiment=glob(ablation_*)",
-                              "tracker.params_file='a=b/c.yaml'", "data.dataroot=/data/nuscenes"]) == [
+                              "tracker.params_file='a=b/c.yaml'", "data.dataroot=/data/nuscenes",
+                              "+paths.extra=[a/b=1,c]"]) == [
         "-m", f"ckpt_path='{run}'", "seed=0,1", "experiment=glob(ablation_*)", "tracker.params_file='a=b/c.yaml'",
-        "data.dataroot=/data/nuscenes"]
+        "data.dataroot=/data/nuscenes", "+paths.extra=[a/b=1,c]"]
     from hydra.core.override_parser.overrides_parser import OverridesParser
 
     parsed = OverridesParser.create().parse_overrides(quote_path_values([f"ckpt_path={run}"]))

@@ -91,6 +91,35 @@ def test_optimizer_and_scheduler_come_from_the_config(scheduler, tmp_path):
     assert type(configured["lr_scheduler"]["scheduler"]).__name__ == expected
 
 
+def test_affinity_lr_scale_puts_the_affinity_network_in_its_own_group(tmp_path):
+    """model.affinity_lr_scale: the affinity network's parameters train at lr x scale, D_Far and the shared
+    encoder at lr; every parameter is in exactly one group, and a scheduler starts from the scaled rates."""
+    import hydra
+
+    from nebp_lightning.cli import to_plain
+    from nebp_lightning.errors import ConfigError
+
+    def build(*overrides):
+        with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
+            cfg = compose("train", overrides=["experiment=nebp_plus", "model.optimizer.lr=0.002",
+                                              f"paths.output_dir={tmp_path}", f"paths.root_dir={ROOT}", *overrides])
+        return hydra.utils.instantiate(cfg.model, tracker=to_plain(cfg.tracker), class_params={}, bev_available=True)
+
+    module = build("model.affinity_lr_scale=0.25", "model/scheduler=cosine")
+    configured = module.configure_optimizers()
+    rest, affinity = configured["optimizer"].param_groups
+    assert rest["lr"] == 0.002 and affinity["lr"] == pytest.approx(0.0005)
+    assert {id(p) for p in affinity["params"]} == {id(p) for p in module.networks.affinity.parameters()}
+    assert {id(p) for p in rest["params"]} | {id(p) for p in affinity["params"]} == {id(p) for p in module.parameters()}
+    assert not {id(p) for p in rest["params"]} & {id(p) for p in affinity["params"]}
+    assert {id(p) for p in module.networks.encoder.parameters()} <= {id(p) for p in rest["params"]}
+    assert configured["lr_scheduler"]["scheduler"].base_lrs == [0.002, pytest.approx(0.0005)]
+    assert len(build().configure_optimizers().param_groups) == 1  # the default: one group, as in the paper
+    with pytest.raises(Exception, match="model.affinity_lr_scale=0.5 applies to NEBP") as error:
+        build("model=nebp", "model.affinity_lr_scale=0.5")
+    assert isinstance(error.value.__cause__, ConfigError)  # Hydra's InstantiationException wraps it
+
+
 @pytest.mark.parametrize("config,experiment", [("eval", "bp"), ("train", "nebp_plus"),
                                                ("train", "ablation_affinity_motion_bp")])
 def test_command_line_tracker_choice_wins_over_the_experiment(config, experiment, tmp_path):
@@ -314,3 +343,36 @@ def test_eval_logs_metrics_and_hparams_led_by_the_ablation_axes(data_cache, tmp_
     assert (values["backend"], values["particles"], values["seed"]) == ("particle", 100, 2)
     assert "hp/amota" in tags and "test/amota" not in tags  # synth_val is not the held-out split
     assert metrics["amota"] > 0
+
+
+def test_eval_over_processes_gives_the_single_process_submission(trained_checkpoint, data_cache, tmp_path):
+    """eval.processes=2 forks workers that track whole scenes; the boxes, gathered in scene order, give the
+    same submission as one process: BP and an NEBP+ checkpoint (its networks in the workers), Gaussian
+    backend; the particle backend gives a complete submission of the same size class."""
+    split = [*SMALL_DATA, "data.split=synth_train", "eval.fast=true", "progress=false"]  # 2 scenes
+    runs = {"bp": ["experiment=bp"], "nebp_plus": ["experiment=nebp_plus", f"ckpt_path={trained_checkpoint}"]}
+    for name, overrides in runs.items():
+        texts, stats = [], []
+        for processes in (1, 2):
+            out = tmp_path / f"{name}_{processes}"
+            command_line = [*overrides, *split, f"eval.processes={processes}"]
+            run_eval(compose_eval(command_line, out), out, command_line)
+            texts.append((out / "tracking_results.json").read_text())
+            stats.append(json.loads((out / "tracking_stats.json").read_text()))
+        assert texts[0] == texts[1], name
+        assert stats[0]["frames"] == stats[1]["frames"] == 32 and stats[1]["frames_per_second"] > 0
+    out = tmp_path / "particle_2"
+    run_eval(compose_eval(["experiment=bp", "tracker=particle", "tracker.params.num_particles=200", *split,
+                           "eval.processes=2"], out), out)
+    submission = json.loads((out / "tracking_results.json").read_text())
+    assert len(submission["results"]) == 32 and sum(map(len, submission["results"].values())) > 0
+    assert json.loads((out / "metrics_summary.json").read_text())["amota"] > 0.3
+
+
+@pytest.mark.parametrize("processes", [0, 1.5])
+def test_eval_processes_must_be_a_positive_integer(processes, data_cache, tmp_path):
+    from nebp_lightning.errors import ConfigError
+
+    with pytest.raises(ConfigError, match=f"eval.processes must be a positive integer, got {processes}"):
+        run_eval(compose_eval(["experiment=bp", *SMALL_DATA, "progress=false", f"eval.processes={processes}"],
+                              tmp_path), tmp_path)

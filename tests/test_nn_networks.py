@@ -6,6 +6,7 @@ import pytest
 import torch
 
 from nebp_lightning.data.frames import ClassDetections
+from nebp_lightning.errors import ConfigError
 from nebp_lightning.nn import (TABLE_II_ROWS, AffinityNetwork, BevEncoder, FalseAlarmNetwork, MeasurementFeatures,
                                NebpPlusNetworks, PoFeatures, affinity_loss, false_alarm_loss, normalise_beta)
 
@@ -44,6 +45,32 @@ def test_bev_encoder_output_shapes(patch_size, n):
     shape, heat = encoder(torch.randn(n, 64, patch_size, patch_size), torch.randn(n, 32, patch_size, patch_size))
     assert shape.shape == (n, 64) and heat.shape == (n, 32)
     assert bool(torch.isfinite(shape).all() and torch.isfinite(heat).all())
+
+
+def test_encoder_statistics_hand_each_channel_max_and_mean_to_the_mlp():
+    """encoder_statistics=true: the MLP's input is the conv trunk followed by the per-channel max and mean of the
+    patch, so a peak anywhere in a channel moves the feature even with the convolutions zeroed."""
+    torch.manual_seed(0)
+    plain, pooled = (BevEncoder(conv_channels=(4, 4), hidden=(16,), statistics=on).heat for on in (False, True))
+    assert pooled.mlp[0].in_features == plain.mlp[0].in_features + 2 * 32
+    patch = torch.randn(3, 32, 8, 8)
+    first = pooled.mlp[0]
+    expected_input = torch.cat([pooled.conv(patch), patch.amax(dim=(2, 3)), patch.mean(dim=(2, 3))], dim=1)
+    captured = []
+    handle = first.register_forward_hook(lambda module, args, out: captured.append(args[0]))
+    pooled(patch)
+    handle.remove()
+    assert torch.equal(captured[0], expected_input)
+    for layer in pooled.conv:
+        if isinstance(layer, torch.nn.Conv2d):
+            torch.nn.init.zeros_(layer.weight), torch.nn.init.zeros_(layer.bias)
+    peaked = patch.clone()
+    peaked[0, 5, 7, 0] = 50.0
+    moved = pooled(peaked) != pooled(patch)
+    assert bool(moved[0].any()) and not bool(moved[1:].any())
+    nets = NebpPlusNetworks(encoder_statistics=True, **SMALL)
+    assert nets.encoder.shape.statistics and nets.encoder.heat.statistics
+    assert not NebpPlusNetworks(**SMALL).encoder.heat.statistics  # the paper
 
 
 def test_bev_encoder_rejects_wrong_patches():
@@ -91,10 +118,22 @@ def test_weight_network_size_follows_the_switches(switches, omega_in, similariti
     d_w = nets.affinity.weight_net
     assert (d_w[0].in_features, d_w[-1].out_features) == (omega_in, len(similarities))
     assert nets.affinity.similarities == similarities
-    po, meas = features(nets, inputs())
-    nets(inputs()["beta"], inputs()["xi"], po, meas)
+    omegas = []
+    for seed, num_po in ((0, 3), (1, 5)):  # two calls (two classes of a window): the mean over all their pairs
+        data = inputs(num_po=num_po, seed=seed)
+        po, meas = features(nets, data)
+        pair_index = (data["beta"][:, 1:] > 0).nonzero()
+        diffs = nets.affinity.differences(po, meas, pair_index)
+        omegas.append(torch.sigmoid(nets.affinity.weight_net(torch.cat([diffs[n] for n in nets.affinity.features], 1))))
+        nets(data["beta"], data["xi"], po, meas)
     weights = nets.fusion_weights()
     assert tuple(weights) == similarities and all(0 < w < 1 for w in weights.values())
+    expected = torch.cat(omegas).mean(0)
+    assert list(weights.values()) == pytest.approx(expected.tolist(), rel=1e-6)
+    assert nets.fusion_weights() == {}  # read once per training step
+    nets.eval()
+    nets(data["beta"], data["xi"], po, meas)
+    assert nets.fusion_weights() == {}  # validation calls are not training steps
 
 
 def test_affinity_network_matches_its_equations_pair_by_pair():
@@ -132,6 +171,20 @@ def test_false_alarm_network_inputs_follow_the_switches():
         FalseAlarmNetwork(use_box=False, use_shape=False, use_heat=False)
 
 
+def test_false_alarm_shape_off_keeps_the_shape_feature_in_the_affinity_network_only():
+    """model.networks.false_alarm_shape=false: the measurement's shape patch moves f_rho but not f_omega."""
+    torch.manual_seed(0)
+    nets = NebpPlusNetworks(false_alarm_shape=False, **SMALL)
+    assert nets.false_alarm.inputs == ("box", "heat") and "shape" in nets.affinity.similarities
+    data = inputs()
+    other = dict(data, meas_patches=(data["meas_patches"][0] + 1.0, data["meas_patches"][1]))
+    mask = data["beta"][:, 1:] > 0
+    out, moved = (nets(d["beta"], d["xi"], *features(nets, d), mask) for d in (data, other))
+    assert torch.equal(out.f_omega, moved.f_omega)
+    assert not torch.equal(out.f_rho[mask], moved.f_rho[mask])
+    assert NebpPlusNetworks(**SMALL).false_alarm.inputs == ("box", "shape", "heat")  # the paper
+
+
 def test_measurement_features_carry_the_class_and_the_distance_to_ego():
     det = inputs(num_meas=3)["det"]
     meas = MeasurementFeatures.from_detections(det, class_name="truck", ego_xy=(99.0, 101.5))
@@ -162,6 +215,19 @@ def test_false_alarm_network_class_and_range_inputs():
         net.logit(MeasurementFeatures.from_detections(det, ego_xy=(100.0, 100.0)))
     with pytest.raises(ValueError, match="range_scale"):
         FalseAlarmNetwork(use_range=True, range_scale=0.0)
+
+
+def test_false_alarm_network_speed_input():
+    """use_speed: D_Far's last input column is |(vx, vy)| of the measurement / speed_scale."""
+    det = inputs(num_meas=4)["det"]
+    net = FalseAlarmNetwork(use_shape=False, use_heat=False, use_speed=True, speed_scale=5.0, hidden=(8,)).double()
+    assert net.inputs == ("box", "speed") and net.net[0].in_features == 3 + 1
+    meas = MeasurementFeatures.from_detections(det)
+    speed = torch.tensor([(det.z[j, 2] ** 2 + det.z[j, 3] ** 2).sqrt().item() / 5.0 for j in range(4)], dtype=D)
+    torch.testing.assert_close(net.logit(meas), net.net(torch.cat([det.size, speed[:, None]], dim=1)).squeeze(1))
+    with pytest.raises(ConfigError, match="speed_scale"):
+        FalseAlarmNetwork(use_speed=True, speed_scale=-1.0)
+    assert NebpPlusNetworks(use_speed=True, **SMALL).false_alarm.inputs[-1] == "speed"
 
 
 def test_data_without_bev_runs_with_a_warning():
@@ -264,3 +330,28 @@ def test_bp_only_networks_in_the_tracker_change_nothing_and_full_networks_run():
     enhanced = run_tracker(tracker_hook(nets))
     assert len(enhanced) == len(plain) and bool(torch.isfinite(enhanced.existence).all())
     assert enhanced.existence.requires_grad
+
+
+def test_affinity_trains_encoder_off_keeps_l_a_out_of_the_encoder():
+    """affinity_trains_encoder=false: L_A gives the BEV encoder no gradient (the affinity network's own weights
+    still get theirs), L_F still does; the coefficients are those of the shared-encoder model with the same
+    weights. The default (the paper) lets L_A reach the encoder."""
+    data = inputs(4, 5, seed=4)
+    mask = data["beta"][:, 1:] > 0
+    target_rho = torch.rand(mask.shape, generator=torch.Generator().manual_seed(5)) > 0.7
+    outputs = {}
+    for shared in (True, False):
+        torch.manual_seed(0)
+        nets = NebpPlusNetworks(affinity_trains_encoder=shared, **SMALL)
+        out = nets(data["beta"], data["xi"], *features(nets, data), mask)
+        outputs[shared] = out
+        affinity_loss(out.f_rho[mask], target_rho[mask]).total.backward(retain_graph=True)
+        encoder_grad = sum(float(p.grad.abs().sum()) for p in nets.encoder.parameters() if p.grad is not None)
+        assert (encoder_grad > 0) == shared
+        assert all(p.grad is not None and float(p.grad.abs().sum()) > 0 for p in nets.affinity.parameters()
+                   if p.requires_grad and p.dim() > 1)
+        nets.zero_grad()
+        false_alarm_loss(out.f_omega, data["det"].score > 0.5, u=0.5, logit=out.f_omega_logit).total.backward()
+        assert sum(float(p.grad.abs().sum()) for p in nets.encoder.heat.parameters()) > 0
+    torch.testing.assert_close(outputs[True].f_rho, outputs[False].f_rho)
+    torch.testing.assert_close(outputs[True].f_omega, outputs[False].f_omega)

@@ -17,10 +17,15 @@ networks:
   use_class: false          # not in the paper: the detection class (one-hot) as an input of D_Far
   use_range: false          # not in the paper: the distance to the ego vehicle (/ range_scale m) as an input of D_Far
   range_scale: 54.0
+  use_speed: false          # not in the paper: the detection's speed |(vx, vy)| (/ speed_scale m/s) as an input of D_Far
+  speed_scale: 10.0
+  false_alarm_shape: true   # D_Far takes the shape feature (the paper); false (not in the paper): the affinity network only
   false_alarm_form: coefficient  # the paper; likelihood_ratio (not in the paper): u f_omega / (1 - f_omega) scales the messages
   patch_size: 8             # BEV patch side in cells (the synthetic BEV renders 8 x 8 at 0.5 m)
   encoder_conv_channels: [32, 32]
   encoder_hidden: [128]
+  affinity_trains_encoder: true # the paper: L_A and L_F both train the shared BEV encoder; false: L_F only
+  encoder_statistics: false # not in the paper: the encoder's MLP also takes each patch channel's max and mean
   similarity_hidden: [64, 32]
   weight_hidden: [128, 64]
   affinity_hidden: [16, 16]
@@ -31,6 +36,7 @@ loss:
   u: 0.5                    # weight of L_F2 (false alarms), u in [0, 1]
   affinity_weight: 1.0
   false_alarm_weight: 1.0
+affinity_lr_scale: 1.0      # not in the paper: the affinity network trains at optimizer.lr x this (D_Far and the encoder at lr)
 detach_between_frames: false  # true: no gradient from a frame's losses into the earlier frames of its window
 init_bias:                  # start near plain BP: relu(f_rho) ~ 0, f_omega ~ 1 (likelihood_ratio form: LR = 1)
   affinity: -3.0
