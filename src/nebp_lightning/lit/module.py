@@ -23,7 +23,7 @@ from lightning.pytorch.trainer.states import TrainerFn
 
 from nebp_lightning.bp.params import ClassParams
 from nebp_lightning.bp.tracker import MultiClassTracker
-from nebp_lightning.data.bev import BevSource, NoBev
+from nebp_lightning.data.bev import BevSource, NoBev, PatchCache
 from nebp_lightning.data.classes import TRACKING_CLASSES
 from nebp_lightning.data.datamodule import SceneWindow
 from nebp_lightning.data.labels import SceneLabels, association_targets, false_alarm_targets
@@ -89,6 +89,7 @@ class NebpPlusModule(LightningModule):
         self.output_policy = OutputPolicy.from_config(self.tracker_cfg.get("output_policy"))
         self.tracker = self.make_tracker()
         self.bev: BevSource = NoBev()
+        self._patch_cache: PatchCache | None = None
         self.output_dir: Path | None = None
         self.final_validation = False
         self.run_hparams: dict | None = None
@@ -121,6 +122,13 @@ class NebpPlusModule(LightningModule):
             datamodule.setup(stage)
             self.bev = make_bev_source(datamodule.bev, datamodule.dataroot)
 
+    @property
+    def patch_cache(self) -> PatchCache:
+        """The measurements' BEV patches of every sample seen, kept across epochs (of the current `bev`)."""
+        if self._patch_cache is None or self._patch_cache.source is not self.bev:
+            self._patch_cache = PatchCache(self.bev)
+        return self._patch_cache
+
     # --- training -----------------------------------------------------------------------------------
     def _losses(self, record, po_instance: torch.Tensor) -> dict[str, torch.Tensor]:
         ctx, out = record.context, record.out
@@ -148,7 +156,8 @@ class NebpPlusModule(LightningModule):
         for k, frame in enumerate(window.frames):
             if k and self.hparams.detach_between_frames:
                 self.tracker.detach()
-            enhancer = frame_hooks(self.networks, self.bev, self.tracker, frame, self._prev_token, record=True)
+            enhancer = frame_hooks(self.networks, self.bev, self.tracker, frame, self._prev_token, record=True,
+                                   patch_cache=self.patch_cache)
             tracks = self.tracker.step(frame.detections, frame.timestamp, frame.ego_xy,
                                        enhancer.hooks(self.class_params))
             for record in enhancer.records:
@@ -220,7 +229,7 @@ class NebpPlusModule(LightningModule):
 
     # --- validation ---------------------------------------------------------------------------------
     def enhancer_factory(self, tracker: MultiClassTracker, record: bool = False) -> "EnhancerFactory":
-        return EnhancerFactory(self.networks, self.bev, tracker, record=record)
+        return EnhancerFactory(self.networks, self.bev, tracker, self.patch_cache, record=record)
 
     def on_validation_epoch_start(self) -> None:
         self._val_boxes, self._val_trace = [], None
@@ -307,15 +316,17 @@ class EnhancerFactory:
     sample of the same scene (a PO's BEV patch is taken in the previous frame)."""
 
     def __init__(self, networks: EnhancementNetworks, bev: BevSource, tracker: MultiClassTracker,
-                 record: bool = False) -> None:
-        self.networks, self.bev, self.tracker, self.record = networks, bev, tracker, record
+                 patch_cache: PatchCache | None = None, record: bool = False) -> None:
+        self.networks, self.bev, self.tracker, self.patch_cache = networks, bev, tracker, patch_cache
+        self.record = record
         self._scene, self._prev = None, None
         self.last: FrameEnhancer | None = None  # the last frame's enhancer (its records with record=True)
 
     def __call__(self, frame) -> dict:
         if frame.scene_token != self._scene:
             self._scene, self._prev = frame.scene_token, None
-        self.last = frame_hooks(self.networks, self.bev, self.tracker, frame, self._prev, record=self.record)
+        self.last = frame_hooks(self.networks, self.bev, self.tracker, frame, self._prev, record=self.record,
+                                patch_cache=self.patch_cache)
         self._prev = frame.sample_token
         return self.last.hooks(self.tracker.trackers)
 
