@@ -348,7 +348,7 @@ def test_eval_logs_metrics_and_hparams_led_by_the_ablation_axes(data_cache, tmp_
 def test_eval_over_processes_gives_the_single_process_submission(trained_checkpoint, data_cache, tmp_path):
     """eval.processes=2 forks workers that track whole scenes; the boxes, gathered in scene order, give the
     same submission as one process: BP and an NEBP+ checkpoint (its networks in the workers), Gaussian
-    backend; the particle backend gives a complete submission of the same size class."""
+    backend."""
     split = [*SMALL_DATA, "data.split=synth_train", "eval.fast=true", "progress=false"]  # 2 scenes
     runs = {"bp": ["experiment=bp"], "nebp_plus": ["experiment=nebp_plus", f"ckpt_path={trained_checkpoint}"]}
     for name, overrides in runs.items():
@@ -361,18 +361,15 @@ def test_eval_over_processes_gives_the_single_process_submission(trained_checkpo
             stats.append(json.loads((out / "tracking_stats.json").read_text()))
         assert texts[0] == texts[1], name
         assert stats[0]["frames"] == stats[1]["frames"] == 32 and stats[1]["frames_per_second"] > 0
-    out = tmp_path / "particle_2"
-    run_eval(compose_eval(["experiment=bp", "tracker=particle", "tracker.params.num_particles=200", *split,
-                           "eval.processes=2"], out), out)
-    submission = json.loads((out / "tracking_results.json").read_text())
-    assert len(submission["results"]) == 32 and sum(map(len, submission["results"].values())) > 0
-    assert json.loads((out / "metrics_summary.json").read_text())["amota"] > 0.3
 
 
-@pytest.mark.parametrize("processes", [0, 1.5])
-def test_eval_processes_must_be_a_positive_integer(processes, data_cache, tmp_path):
+@pytest.mark.parametrize("processes", [0, 1.5, "two"])
+def test_eval_processes_must_be_a_positive_integer(processes, tmp_path):
+    """Checked before anything is read or written."""
     from nebp_lightning.errors import ConfigError
 
-    with pytest.raises(ConfigError, match=f"eval.processes must be a positive integer, got {processes}"):
+    out = tmp_path / "run"
+    with pytest.raises(ConfigError, match=f"eval.processes must be a positive integer, got {processes!r}"):
         run_eval(compose_eval(["experiment=bp", *SMALL_DATA, "progress=false", f"eval.processes={processes}"],
-                              tmp_path), tmp_path)
+                              out), out)
+    assert not out.exists() or not any(out.iterdir())

@@ -24,7 +24,7 @@ from nebp_lightning.eval.submission import TrackingSubmission
 from nebp_lightning.hparams import METRIC_KEYS, axes, features_label, flatten, log_run, run_label
 from nebp_lightning.progress import stage as progress_stage
 from nebp_lightning.tracking import (BACKEND_ONLY_PARAMS, TrackingStats, build_class_params, check_backend_params,
-                                     ignored_params, make_tracker, track_split)
+                                     check_processes, ignored_params, make_tracker, track_split)
 
 log = logging.getLogger(__name__)
 TUNING_KEY = "tuning"  # the section of a sweep's best_params.yaml naming the split it was tuned on
@@ -338,6 +338,7 @@ def run_eval(cfg: DictConfig, out_dir: Path, overrides: list[str] | None = None)
     the three files, print the metrics. `overrides`: the command line's (Hydra's task overrides); with
     ckpt_path they decide which settings come from the command line and which from the checkpoint."""
     apply_threads(cfg)
+    check_processes(OmegaConf.select(cfg, "eval.processes", default=1))
     paths = resolve_data(to_plain(cfg.data))
     progress = bool(cfg.get("progress", True))
     reuse = bool(OmegaConf.select(cfg, "eval.reuse_inputs", default=False))

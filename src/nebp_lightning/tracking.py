@@ -190,6 +190,13 @@ def _init_worker(threads: int) -> None:
     torch.set_num_threads(threads)
 
 
+def check_processes(processes) -> None:
+    """eval.processes must be a positive integer (a ConfigError naming it otherwise)."""
+    if isinstance(processes, bool) or not isinstance(processes, (int, float)) or int(processes) != processes \
+            or processes < 1:
+        raise ConfigError(f"eval.processes must be a positive integer, got {processes!r}")
+
+
 def track_split(source, tracker: MultiClassTracker, submission: TrackingSubmission, policy: OutputPolicy,
                 enhance_for: Callable[[Frame], Mapping] | None = None, progress: bool = True,
                 processes: int = 1) -> TrackingStats:
@@ -202,8 +209,7 @@ def track_split(source, tracker: MultiClassTracker, submission: TrackingSubmissi
     stats, tracking_seconds is the sum over the workers (frames_per_second stays a per-process figure) and
     peak_rss_mb the largest worker's. CPU only: a CUDA context does not survive fork.
     """
-    if int(processes) != processes or processes < 1:
-        raise ConfigError(f"eval.processes must be a positive integer, got {processes!r}")
+    check_processes(processes)
     tokens = list(source.scene_tokens)
     if processes == 1 or len(tokens) <= 1:
         scenes = [(token, source.frames(token)) for token in
