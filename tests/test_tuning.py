@@ -49,7 +49,7 @@ def test_a_three_trial_sweep_writes_a_parameter_file_that_reproduces_its_best_tr
     assert (out / "tracking_results.json").read_bytes() == (tmp_path / trial_dir / "tracking_results.json").read_bytes()
 
 
-@pytest.mark.parametrize("config, search", [("eval", "bp_optuna"), ("train", "nebp_optuna")])
+@pytest.mark.parametrize("config, search", [("eval", "bp_optuna"), ("eval", "bp_policy"), ("train", "nebp_optuna")])
 def test_every_searched_key_is_a_key_of_the_composed_config(config, search, tmp_path):
     """A sweeper override of a key the config lacks fails every trial: each searched key must exist."""
     from hydra import compose, initialize_config_dir
@@ -88,7 +88,7 @@ def test_a_broken_trials_line_is_skipped_with_a_warning_naming_it(tmp_path, capl
     assert any("trials.jsonl line 2" in w for w in warnings) and any("line 3" in w and "dir" in w for w in warnings)
 
 
-@pytest.mark.parametrize("config, search", [("eval", "bp_optuna"), ("train", "nebp_optuna")])
+@pytest.mark.parametrize("config, search", [("eval", "bp_optuna"), ("eval", "bp_policy"), ("train", "nebp_optuna")])
 def test_trial_0_of_a_search_is_the_configured_tracker(config, search, tmp_path):
     """The sampler's first trial is the estimate and the defaults: every searched key, at the composed value
     (the output policy at OutputPolicy's defaults), inside its search space; trials 1.. are TPE's."""
@@ -108,6 +108,7 @@ def test_trial_0_of_a_search_is_the_configured_tracker(config, search, tmp_path)
     parser = OverridesParser.create()
     space = {key: create_optuna_distribution_from_override(parser.parse_override(f"{key}={value}"))
              for key, value in cfg.hydra.sweeper.params.items()}
+    space = {key: d for key, d in space.items() if isinstance(d, optuna.distributions.BaseDistribution)}  # fixed
     study = optuna.create_study(sampler=sampler, direction="maximize")
     first, second = study.ask(space), study.ask(space)
     assert set(first.params) == set(space)
