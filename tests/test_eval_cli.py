@@ -74,17 +74,21 @@ def test_every_table_ii_row_is_an_experiment(row, tmp_path):
         assert cfg.model.networks[switch] == value, (name, switch)
 
 
-@pytest.mark.parametrize("scheduler", ["cosine", "step"])
-def test_optimizer_and_scheduler_come_from_the_config(scheduler, tmp_path):
+def training_module(tmp_path, *overrides):
+    """The NebpPlusModule train.py builds for experiment=nebp_plus and the overrides (no data read)."""
     import hydra
 
-    with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
-        cfg = compose("train", overrides=["experiment=nebp_plus", f"model/scheduler={scheduler}",
-                                          "model.optimizer.lr=0.005", f"paths.output_dir={tmp_path}",
-                                          f"paths.root_dir={ROOT}"])
     from nebp_lightning.cli import to_plain
 
-    module = hydra.utils.instantiate(cfg.model, tracker=to_plain(cfg.tracker), class_params={}, bev_available=True)
+    with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
+        cfg = compose("train", overrides=["experiment=nebp_plus", f"paths.output_dir={tmp_path}",
+                                          f"paths.root_dir={ROOT}", *overrides])
+    return hydra.utils.instantiate(cfg.model, tracker=to_plain(cfg.tracker), class_params={}, bev_available=True)
+
+
+@pytest.mark.parametrize("scheduler", ["cosine", "step"])
+def test_optimizer_and_scheduler_come_from_the_config(scheduler, tmp_path):
+    module = training_module(tmp_path, f"model/scheduler={scheduler}", "model.optimizer.lr=0.005")
     configured = module.configure_optimizers()
     assert configured["optimizer"].param_groups[0]["lr"] == 0.005
     expected = {"cosine": "CosineAnnealingLR", "step": "StepLR"}[scheduler]
@@ -94,16 +98,10 @@ def test_optimizer_and_scheduler_come_from_the_config(scheduler, tmp_path):
 def test_affinity_lr_scale_puts_the_affinity_network_in_its_own_group(tmp_path):
     """model.affinity_lr_scale: the affinity network's parameters train at lr x scale, D_Far and the shared
     encoder at lr; every parameter is in exactly one group, and a scheduler starts from the scaled rates."""
-    import hydra
-
-    from nebp_lightning.cli import to_plain
     from nebp_lightning.errors import ConfigError
 
     def build(*overrides):
-        with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
-            cfg = compose("train", overrides=["experiment=nebp_plus", "model.optimizer.lr=0.002",
-                                              f"paths.output_dir={tmp_path}", f"paths.root_dir={ROOT}", *overrides])
-        return hydra.utils.instantiate(cfg.model, tracker=to_plain(cfg.tracker), class_params={}, bev_available=True)
+        return training_module(tmp_path, "model.optimizer.lr=0.002", *overrides)
 
     module = build("model.affinity_lr_scale=0.25", "model/scheduler=cosine")
     configured = module.configure_optimizers()
@@ -118,6 +116,14 @@ def test_affinity_lr_scale_puts_the_affinity_network_in_its_own_group(tmp_path):
     with pytest.raises(Exception, match="model.affinity_lr_scale=0.5 applies to NEBP") as error:
         build("model=nebp", "model.affinity_lr_scale=0.5")
     assert isinstance(error.value.__cause__, ConfigError)  # Hydra's InstantiationException wraps it
+
+
+def test_only_validation_keeps_bev_patches_across_calls(tmp_path):
+    """Validation sees the same samples every epoch and caches their patches; a single pass (eval.py, the
+    held-out report) would only fill the cache, so its hooks render without one."""
+    module = training_module(tmp_path)
+    assert module.enhancer_factory(module.make_tracker()).patch_cache is None
+    assert module.enhancer_factory(module.make_tracker(), cache_patches=True).patch_cache is module.patch_cache
 
 
 @pytest.mark.parametrize("config,experiment", [("eval", "bp"), ("train", "nebp_plus"),

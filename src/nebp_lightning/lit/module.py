@@ -228,8 +228,12 @@ class NebpPlusModule(LightningModule):
         random.setstate(states["python"])
 
     # --- validation ---------------------------------------------------------------------------------
-    def enhancer_factory(self, tracker: MultiClassTracker, record: bool = False) -> "EnhancerFactory":
-        return EnhancerFactory(self.networks, self.bev, tracker, self.patch_cache, record=record)
+    def enhancer_factory(self, tracker: MultiClassTracker, record: bool = False,
+                         cache_patches: bool = False) -> "EnhancerFactory":
+        """The per-frame hooks of `tracker`; cache_patches: through the module's patch cache (validation, which
+        sees the same samples every epoch; a single pass such as eval.py would only fill it)."""
+        return EnhancerFactory(self.networks, self.bev, tracker, self.patch_cache if cache_patches else None,
+                               record=record)
 
     def on_validation_epoch_start(self) -> None:
         self._val_boxes, self._val_trace = [], None
@@ -239,7 +243,7 @@ class NebpPlusModule(LightningModule):
     def validation_step(self, window: SceneWindow, batch_idx: int) -> None:
         tracker = self._val_tracker
         labelled = all(d.gt_instance is not None for frame in window.frames for d in frame.detections.values())
-        factory = self.enhancer_factory(tracker, record=labelled)
+        factory = self.enhancer_factory(tracker, record=labelled, cache_patches=True)
         labels = SceneLabels(tracker.trackers) if labelled else None
         tracker.reset()
         trace = SceneTrace() if self._val_trace is None and self.global_rank == 0 else None
