@@ -28,7 +28,7 @@ def test_batched_precompute_matches_per_class_features(tmp_path):
     twin = copy.deepcopy(tracker)
     frame = frames[1]
 
-    batched = frame_hooks(networks, bev, tracker, frame, frames[0].sample_token, record=True)
+    batched = frame_hooks(networks, bev, frame, frames[0].sample_token, record=True)
     per_class = FrameEnhancer(networks, bev, frame.sample_token, frames[0].sample_token, record=True)
     with torch.no_grad():
         tracker.step(frame.detections, frame.timestamp, frame.ego_xy, batched.hooks(TRACKING_CLASSES))
@@ -48,7 +48,7 @@ def test_hook_gives_the_false_alarm_network_the_class_and_the_ego_distance(tmp_p
     torch.manual_seed(0)
     networks = NebpPlusNetworks(use_affinity=False, bev_available=False, use_class=True, use_range=True)
     tracker = MultiClassTracker({name: ClassParams() for name in TRACKING_CLASSES})
-    enhancer = frame_hooks(networks, make_bev_source(None, None), tracker, frame, None, record=True)
+    enhancer = frame_hooks(networks, make_bev_source(None, None), frame, None, record=True)
     with torch.no_grad():
         tracker.step(frame.detections, frame.timestamp, frame.ego_xy, enhancer.hooks(TRACKING_CLASSES))
     assert enhancer.records
@@ -66,7 +66,7 @@ def _frame_losses_and_gradients(networks, bev, frames, patch_cache):
     params = {name: ClassParams(num_particles=50) for name in TRACKING_CLASSES}
     tracker = MultiClassTracker(params)
     tracker.step(frames[0].detections, frames[0].timestamp, frames[0].ego_xy)
-    enhancer = frame_hooks(networks, bev, tracker, frames[1], frames[0].sample_token, record=True,
+    enhancer = frame_hooks(networks, bev, frames[1], frames[0].sample_token, record=True,
                            patch_cache=patch_cache)
     tracker.step(frames[1].detections, frames[1].timestamp, frames[1].ego_xy, enhancer.hooks(TRACKING_CLASSES))
     assert any(r.context.pair_mask.any() for r in enhancer.records)

@@ -151,9 +151,8 @@ def _rows(encoded: torch.Tensor | None, rows: torch.Tensor, size: int) -> torch.
     return encoded.new_zeros(size, encoded.shape[1]).index_copy(0, rows, encoded)
 
 
-def frame_hooks(networks: EnhancementNetworks, bev: BevSource, tracker, frame, prev_sample_token: str | None,
+def frame_hooks(networks: EnhancementNetworks, bev: BevSource, frame, prev_sample_token: str | None,
                 record: bool = False, patch_cache: PatchCache | None = None) -> FrameEnhancer:
-    """A FrameEnhancer for `frame` (its `hooks` encode the BEV features of all classes in one batch).
-    tracker: unused, kept for callers."""
+    """A FrameEnhancer for `frame` (its `hooks` encode the BEV features of all classes in one batch)."""
     return FrameEnhancer(networks, bev, frame.sample_token, prev_sample_token, record=record,
                          ego_xy=frame.ego_xy, patch_cache=patch_cache)

@@ -156,7 +156,7 @@ class NebpPlusModule(LightningModule):
         for k, frame in enumerate(window.frames):
             if k and self.hparams.detach_between_frames:
                 self.tracker.detach()
-            enhancer = frame_hooks(self.networks, self.bev, self.tracker, frame, self._prev_token, record=True,
+            enhancer = frame_hooks(self.networks, self.bev, frame, self._prev_token, record=True,
                                    patch_cache=self.patch_cache)
             tracks = self.tracker.step(frame.detections, frame.timestamp, frame.ego_xy,
                                        enhancer.hooks(self.class_params))
@@ -329,7 +329,7 @@ class EnhancerFactory:
     def __call__(self, frame) -> dict:
         if frame.scene_token != self._scene:
             self._scene, self._prev = frame.scene_token, None
-        self.last = frame_hooks(self.networks, self.bev, self.tracker, frame, self._prev, record=self.record,
+        self.last = frame_hooks(self.networks, self.bev, frame, self._prev, record=self.record,
                                 patch_cache=self.patch_cache)
         self._prev = frame.sample_token
         return self.last.hooks(self.tracker.trackers)
