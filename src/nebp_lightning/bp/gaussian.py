@@ -72,14 +72,17 @@ def kalman_messages(mean: torch.Tensor, cov: torch.Tensor, existence: torch.Tens
     num_legacy, num_meas = mean.shape[0], z.shape[0]
     pi, pj = pair_index[:, 0], pair_index[:, 1]
     rows, pair_row = torch.unique_consecutive(pi, return_inverse=True)
-    residual = z[pj] - mean[pi, :4]  # [K, 4]
-    prior_cov = cov[rows]
-    row_var = meas_var if meas_var.dim() == 1 else meas_var[rows]
+    residual = torch.index_select(z, 0, pj) - torch.index_select(mean[:, :4], 0, pi)  # [K, 4]
+    prior_cov = torch.index_select(cov, 0, rows)
+    row_var = meas_var if meas_var.dim() == 1 else torch.index_select(meas_var, 0, rows)
     innovation_cov = prior_cov[:, :4, :4] + torch.diag_embed(row_var.expand(len(rows), 4))  # S_i [I', 4, 4]
     chol = torch.linalg.cholesky_ex(innovation_cov)[0]
     if len(pair_index):
+        # chol[pair_row] and gain[row] below keep LAPACK's column-major layout (index_select would not), which
+        # keeps the solves' rounding, and so the submissions, bit for bit what they were
         whitened = torch.linalg.solve_triangular(chol[pair_row], residual[:, :, None], upper=False)[..., 0]
-        log_det_half = torch.log(torch.diagonal(chol, dim1=1, dim2=2)).sum(1)[pair_row]  # log |S_i|^(1/2)
+        log_det = torch.log(torch.diagonal(chol, dim1=1, dim2=2)).sum(1)
+        log_det_half = torch.index_select(log_det, 0, pair_row)  # log |S_i|^(1/2)
         log_mean_l = -0.5 * (whitened**2).sum(1) - log_det_half - 2.0 * math.log(2.0 * math.pi) + log_ratio_const
     else:
         log_mean_l = residual.new_zeros(0)
@@ -100,15 +103,16 @@ def moment_matched_update(legacy: GaussianPoSet, messages: GaussianMessages, p_l
         legacy.estimate = legacy.mean
         return
     total = w_missed.index_add(0, pi, w_pair).clamp_min(torch.finfo(w_missed.dtype).tiny)
-    w_missed, w_pair = w_missed / total, w_pair / total[pi]
+    w_missed, w_pair = w_missed / total, w_pair / torch.index_select(total, 0, pi)
     prior_mean, prior_cov = legacy.mean, legacy.covariance
     row = messages.pair_row
-    pair_mean = prior_mean[pi] + (messages.gain[row] @ messages.residual[:, :, None])[..., 0]  # [K, d]
+    pair_mean = (torch.index_select(prior_mean, 0, pi)
+                 + (messages.gain[row] @ messages.residual[:, :, None])[..., 0])  # [K, d]
     mean = (w_missed[:, None] * prior_mean).index_add(0, pi, w_pair[:, None] * pair_mean)
     dm0 = prior_mean - mean
-    dm = pair_mean - mean[pi]
+    dm = pair_mean - torch.index_select(mean, 0, pi)
     cov = w_missed[:, None, None] * (prior_cov + dm0[:, :, None] * dm0[:, None, :])
-    cov = cov.index_add(0, pi, w_pair[:, None, None] * (messages.posterior_covariance[row]
+    cov = cov.index_add(0, pi, w_pair[:, None, None] * (torch.index_select(messages.posterior_covariance, 0, row)
                                                         + dm[:, :, None] * dm[:, None, :]))
     legacy.mean, legacy.covariance = mean, 0.5 * (cov + cov.mT)
     legacy.estimate = mean
@@ -118,7 +122,7 @@ def new_gaussian_pos(detections: ClassDetections, existence: torch.Tensor, gain:
                      var: torch.Tensor) -> GaussianPoSet:
     """New POs at the measurements: gain [J], var [J, d] of their birth belief (`table.birth_belief`)."""
     mean, cov = birth_gaussian(detections.z, gain, var)
-    return GaussianPoSet(mean=mean, covariance=cov, **GaussianPoSet.new_fields(detections, existence, mean.clone()))
+    return GaussianPoSet(mean=mean, covariance=cov, **GaussianPoSet.new_fields(detections, existence, mean))
 
 
 class GaussianBeliefs:
@@ -157,15 +161,18 @@ class GaussianBeliefs:
     def predict(self, pos: GaussianPoSet, cls: torch.Tensor, dt: float, table: ClassTable) -> None:
         """m <- F m, P <- F P F^T + Q of the PO's class."""
         f, q = self.transition(dt, pos.mean.dtype, pos.mean.device)
-        pos.mean, pos.covariance = kalman_prediction(pos.mean, pos.covariance, f, q[cls])
+        pos.mean, pos.covariance = kalman_prediction(pos.mean, pos.covariance, f, torch.index_select(q, 0, cls))
 
     def legacy_messages(self, pos: GaussianPoSet, cls: torch.Tensor, z: torch.Tensor, zcls: torch.Tensor,
                         table: ClassTable) -> tuple[GaussianMessages, torch.Tensor]:
         """(beta and the Kalman gains of the gated pairs, the predicted estimate: the mean)."""
         pair_index = gate(pos.mean[:, :4], torch.diagonal(pos.covariance[:, :4, :4], dim1=1, dim2=2), cls, z, zcls,
                           table)
-        messages = kalman_messages(pos.mean, pos.covariance, pos.existence, z, pair_index, table.meas_var[cls],
-                                   table.ratio_const[cls[pair_index[:, 0]]], table.detection[cls])
+        pair_cls = torch.index_select(cls, 0, pair_index[:, 0])
+        messages = kalman_messages(pos.mean, pos.covariance, pos.existence, z, pair_index,
+                                   torch.index_select(table.meas_var, 0, cls),
+                                   torch.index_select(table.ratio_const, 0, pair_cls),
+                                   torch.index_select(table.detection, 0, cls))
         return messages, pos.mean
 
     def update(self, pos: GaussianPoSet, messages: GaussianMessages, p_legacy: torch.Tensor, cls: torch.Tensor,
@@ -174,7 +181,8 @@ class GaussianBeliefs:
 
     def birth(self, detections: ClassDetections, existence: torch.Tensor, zcls: torch.Tensor,
               table: ClassTable) -> GaussianPoSet:
-        return new_gaussian_pos(detections, existence, table.birth_gain[zcls], table.birth_var[zcls])
+        return new_gaussian_pos(detections, existence, torch.index_select(table.birth_gain, 0, zcls),
+                                torch.index_select(table.birth_var, 0, zcls))
 
 
 class GaussianClassTracker(BpClassTracker):

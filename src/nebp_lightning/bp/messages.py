@@ -63,8 +63,8 @@ def gate(predicted_mean: torch.Tensor, predicted_var: torch.Tensor, cls: torch.T
     """
     if not (len(cls) and len(z)):
         return torch.zeros(0, 2, dtype=torch.long, device=z.device)
-    total_var = predicted_var + table.meas_var[cls]
-    inside = gate_distance2(predicted_mean, total_var, z) < table.gate2[cls][:, None]
+    total_var = predicted_var + torch.index_select(table.meas_var, 0, cls)
+    inside = gate_distance2(predicted_mean, total_var, z) < torch.index_select(table.gate2, 0, cls)[:, None]
     return torch.nonzero(inside & (cls[:, None] == zcls[None, :]))
 
 
@@ -194,7 +194,7 @@ def beta_from_likelihoods(existence: torch.Tensor, log_mean_l: torch.Tensor, pai
     beta0 = missed + (1.0 - r)
     log_beta = torch.full((num_legacy, num_meas + 1), -math.inf, dtype=dtype, device=device)
     log_beta[:, 0] = beta0.clamp_min(tiny).log()
-    log_beta = log_beta.index_put((pi, pj + 1), r.clamp_min(tiny).log()[pi] + log_mean_l)
+    log_beta = log_beta.index_put((pi, pj + 1), torch.index_select(r.clamp_min(tiny).log(), 0, pi) + log_mean_l)
     beta = torch.softmax(log_beta, 1) if num_legacy else log_beta.exp()
     return beta, missed / beta0.clamp_min(tiny)
 
@@ -228,7 +228,8 @@ def new_po_messages(z: torch.Tensor, zcls: torch.Tensor, table: "ClassTable") ->
     With f_u uniform on the ROI in position and N(0, s_b^2 I) in velocity, the integral is
     N(z_v; 0, (s_b^2 + s_v^2) I) / |ROI| (position mass inside the ROI taken as 1): `new_po_log_evidence`.
     """
-    return xi_from_log_evidence(z, table.xi_const[zcls], table.xi_var[zcls])
+    const, var = torch.index_select(table.xi_const, 0, zcls), torch.index_select(table.xi_var, 0, zcls)
+    return xi_from_log_evidence(z, const, var)
 
 
 def xi_from_log_evidence(z: torch.Tensor, const: torch.Tensor, var: torch.Tensor) -> torch.Tensor:

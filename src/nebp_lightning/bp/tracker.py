@@ -71,11 +71,12 @@ class _PoFields:
     @staticmethod
     def new_fields(detections: ClassDetections, existence: torch.Tensor, estimate: torch.Tensor
                    ) -> dict[str, torch.Tensor]:
-        """These fields for POs born at `detections` (identity -1 until named)."""
+        """These fields for POs born at `detections` (identity -1 until named). The box fields are the
+        detections' tensors, not copies (birth_box and size one tensor): no step writes a PO field in place."""
         num, device = len(detections), detections.z.device
         return dict(existence=existence, ids=torch.full((num,), -1, dtype=torch.long, device=device),
-                    birth_box=detections.size.clone(), size=detections.size.clone(), height=detections.height.clone(),
-                    yaw=detections.yaw.clone(), score=detections.score.clone(), estimate=estimate,
+                    birth_box=detections.size, size=detections.size, height=detections.height,
+                    yaw=detections.yaw, score=detections.score, estimate=estimate,
                     misses=torch.zeros(num, dtype=torch.long, device=device))
 
     def __len__(self) -> int:
@@ -101,16 +102,22 @@ class _PoFields:
         return cls(*(torch.cat([getattr(p, f) for p in parts]) for f in parts[0].__dataclass_fields__))
 
     def select_cat(self, keep: torch.Tensor, new):
-        """self.select(keep) followed by cat with new, copying every field once (particles are large)."""
-        out = []
+        """self.select(keep) followed by cat with new, copying every field once (particles are large); fields
+        that are one tensor in both (the Gaussian backend's mean and estimate) stay one tensor."""
+        out, done = [], {}
         for f in self.__dataclass_fields__:
             a, b = getattr(self, f), getattr(new, f)
-            if a.requires_grad or b.requires_grad or a.numel() < 2**16:  # small: fewer operations win
-                out.append(torch.cat([torch.index_select(a, 0, keep), b]))
+            key = (id(a), id(b))
+            if key in done:
+                out.append(done[key])
                 continue
-            value = a.new_empty((len(keep) + b.shape[0], *a.shape[1:]))
-            torch.index_select(a, 0, keep, out=value[: len(keep)])
-            value[len(keep):] = b
+            if a.numel() < 2**16 or a.requires_grad or b.requires_grad:  # small: fewer operations win
+                value = torch.cat([torch.index_select(a, 0, keep), b])
+            else:
+                value = a.new_empty((len(keep) + b.shape[0], *a.shape[1:]))
+                torch.index_select(a, 0, keep, out=value[: len(keep)])
+                value[len(keep):] = b
+            done[key] = value
             out.append(value)
         return type(self)(*out)
 
@@ -253,7 +260,7 @@ def prediction(beliefs, pos, cls: torch.Tensor, dt: float, table: ClassTable) ->
     """Prediction (paper Sec. III-A, the message alpha): the beliefs through the motion model (the backend's
     `predict`) and the existence r_i <- p_s r_i, in place."""
     beliefs.predict(pos, cls, dt, table)
-    pos.existence = table.survival[cls] * pos.existence
+    pos.existence = torch.index_select(table.survival, 0, cls) * pos.existence
 
 
 def inside_roi(meas: ClassDetections, zcls: torch.Tensor, ego_xy, table: ClassTable
@@ -261,7 +268,7 @@ def inside_roi(meas: ClassDetections, zcls: torch.Tensor, ego_xy, table: ClassTa
     """The measurements inside their class's region of interest around ego_xy (all of them without ego_xy)."""
     if ego_xy is None or len(meas) == 0:
         return meas, zcls
-    inside = meas.roi_mask(ego_xy, table.roi[zcls])
+    inside = meas.roi_mask(ego_xy, torch.index_select(table.roi, 0, zcls))
     return (meas, zcls) if bool(inside.all()) else (meas.select(inside), zcls[inside])
 
 
@@ -300,7 +307,7 @@ def update_attributes(legacy, detections: ClassDetections, p_legacy: torch.Tenso
     legacy.misses = torch.where(updated, 0, legacy.misses + 1)
     if bool(updated.any()):
         for name in ("size", "height", "yaw", "score"):
-            value = getattr(detections, name)[best]
+            value = torch.index_select(getattr(detections, name), 0, best)
             current = getattr(legacy, name)
             mask = updated.view(-1, *([1] * (value.dim() - 1)))
             setattr(legacy, name, torch.where(mask, value, current))
@@ -349,8 +356,9 @@ class PendingStep:
 
 
 def step_messages(beliefs, table: ClassTable, pos, cls: torch.Tensor, meas: ClassDetections, zcls: torch.Tensor,
-                  dt: float | None) -> PendingStep:
-    """The first half of `bp_step`: prediction, the legacy messages beta and the new-PO messages xi."""
+                  dt: float | None, with_context: bool = True) -> PendingStep:
+    """The first half of `bp_step`: prediction, the legacy messages beta and the new-PO messages xi (and the
+    hook's context unless with_context is False: a step without enhancement needs none)."""
     if dt is not None and len(pos):
         prediction(beliefs, pos, cls, dt, table)
     messages, predicted_estimate = beliefs.legacy_messages(pos, cls, meas.z, zcls, table)
@@ -359,7 +367,7 @@ def step_messages(beliefs, table: ClassTable, pos, cls: torch.Tensor, meas: Clas
         messages.beta, xi = apply_score_likelihood(
             messages.beta, xi, batched_score_log_ratio(meas.score, zcls, table.score_log_ratio))
     return PendingStep(pos, cls, meas, zcls, messages, predicted_estimate, xi,
-                       hook_context(pos, predicted_estimate, meas, messages, xi))
+                       hook_context(pos, predicted_estimate, meas, messages, xi) if with_context else None)
 
 
 def step_update(beliefs, table: ClassTable, step: PendingStep, trackers: Sequence, enhance: Enhance | None = None):
@@ -373,15 +381,16 @@ def step_update(beliefs, table: ClassTable, step: PendingStep, trackers: Sequenc
     update_attributes(pos, meas, p_legacy)
 
     # New POs (one per measurement), pruned before their beliefs are drawn: a PO below T_pru never gets any.
-    keep = pruning(pos.existence, table.prune[cls])
+    keep = pruning(pos.existence, torch.index_select(table.prune, 0, cls))
     existence = new_po_existence(p_new, xi)
-    born = pruning(existence, table.prune[zcls])
+    born = pruning(existence, torch.index_select(table.prune, 0, zcls))
     if len(born):
-        new = beliefs.birth(meas.select(born), existence[born], zcls[born], table)
-        new.ids = new_identities(zcls[born], trackers)
-        pos, cls = pos.select_cat(keep, new), torch.cat([cls[keep], zcls[born]])
+        born_cls = torch.index_select(zcls, 0, born)
+        new = beliefs.birth(meas.select(born), torch.index_select(existence, 0, born), born_cls, table)
+        new.ids = new_identities(born_cls, trackers)
+        pos, cls = pos.select_cat(keep, new), torch.cat([torch.index_select(cls, 0, keep), born_cls])
     elif len(keep) < len(pos):
-        pos, cls = pos.select(keep, share=True), cls[keep]
+        pos, cls = pos.select(keep, share=True), torch.index_select(cls, 0, keep)
     return pos, cls, p_legacy
 
 
@@ -391,7 +400,8 @@ def bp_step(beliefs, table: ClassTable, pos, cls: torch.Tensor, meas: ClassDetec
     measurements `meas` of classes zcls [J] (sorted by class), dt seconds after the last step (None: the
     first). trackers: one per class (row of `table`), whose `next_id` names the new POs. Returns (the POs
     after the step, their classes, the association probabilities p_legacy [N, J+1])."""
-    return step_update(beliefs, table, step_messages(beliefs, table, pos, cls, meas, zcls, dt), trackers, enhance)
+    pending = step_messages(beliefs, table, pos, cls, meas, zcls, dt, with_context=enhance is not None)
+    return step_update(beliefs, table, pending, trackers, enhance)
 
 
 def as_detections(detections: ClassDetections | torch.Tensor, dtype: torch.dtype, device: torch.device,
@@ -872,7 +882,7 @@ class MultiClassTracker:
         """Tracks of every class from the joint state (each class's POs in their order)."""
         order = torch.argsort(cls, stable=True)
         counts = torch.bincount(cls, minlength=len(self.trackers)).tolist()
-        declared = declaration(pos.existence, self.table.declare[cls])
+        declared = declaration(pos.existence, torch.index_select(self.table.declare, 0, cls))
         columns = [torch.index_select(value, 0, order).split(counts) for value in (
             pos.ids, pos.estimate, pos.existence, declared, pos.size, pos.height, pos.yaw, pos.score, pos.misses)]
         return {name: Tracks(*(c[k] for c in columns)) for k, name in enumerate(self.trackers)}
