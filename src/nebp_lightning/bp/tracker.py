@@ -302,15 +302,14 @@ def update_attributes(legacy, detections: ClassDetections, p_legacy: torch.Tenso
     if not len(detections):
         legacy.misses = legacy.misses + 1
         return
-    best_prob, best = p_legacy[:, 1:].detach().max(1)
-    updated = best_prob > p_legacy[:, 0].detach()
+    best = p_legacy.detach().argmax(1)  # the first maximum: 0 (not detected) wins ties
+    updated = best > 0
     legacy.misses = torch.where(updated, 0, legacy.misses + 1)
     if bool(updated.any()):
-        for name in ("size", "height", "yaw", "score"):
+        best = (best - 1).clamp_min_(0)
+        for name, mask in (("size", updated[:, None]), ("height", updated), ("yaw", updated), ("score", updated)):
             value = torch.index_select(getattr(detections, name), 0, best)
-            current = getattr(legacy, name)
-            mask = updated.view(-1, *([1] * (value.dim() - 1)))
-            setattr(legacy, name, torch.where(mask, value, current))
+            setattr(legacy, name, torch.where(mask, value, getattr(legacy, name)))
 
 
 def new_po_existence(p_new: torch.Tensor, xi: torch.Tensor) -> torch.Tensor:
@@ -332,12 +331,11 @@ def declaration(existence: torch.Tensor, threshold: torch.Tensor) -> torch.Tenso
 def new_identities(born_cls: torch.Tensor, trackers: Sequence) -> torch.Tensor:
     """Identities of the POs born in a step (born_cls sorted by class): each class's next ones, in order;
     advances every tracker's `next_id`."""
-    counts = torch.bincount(born_cls, minlength=len(trackers))
-    first = torch.cumsum(counts, 0) - counts
-    next_ids = torch.tensor([t.next_id for t in trackers], dtype=torch.long, device=born_cls.device)
-    for tracker, count in zip(trackers, counts.tolist()):
+    ids = []
+    for tracker, count in zip(trackers, torch.bincount(born_cls, minlength=len(trackers)).tolist()):
+        ids.extend(range(tracker.next_id, tracker.next_id + count))
         tracker.next_id += count
-    return next_ids[born_cls] + torch.arange(len(born_cls), device=born_cls.device) - first[born_cls]
+    return torch.tensor(ids, dtype=torch.long, device=born_cls.device)
 
 
 @dataclass
