@@ -12,8 +12,6 @@ whenever the graph is a tree (I = 1 or J = 1), whatever L >= 1.
 
 from __future__ import annotations
 
-import math
-
 import torch
 
 
@@ -74,8 +72,7 @@ def association_marginals(
         nu_next = nu_from(mu)
         mu = mu_from(nu_next)
         # |nu_new / nu_old - 1| < tolerance, i.e. |log nu_new - log nu_old| < tolerance to first order.
-        converged = (tolerance > 0.0 and nu is not None
-                     and torch.linalg.vector_norm((nu_next / nu).sub_(1.0), math.inf).item() < tolerance)
+        converged = tolerance > 0.0 and nu is not None and (nu_next / nu).sub_(1.0).abs_().max().item() < tolerance
         nu = nu_next
         if converged:
             break
