@@ -207,3 +207,17 @@ def test_a_path_with_the_overrides_of_its_run_directory_is_quoted_for_hydra():
 
     parsed = OverridesParser.create().parse_overrides(quote_path_values([f"ckpt_path={run}"]))
     assert parsed[0].value() == run
+
+
+def test_the_crowded_world_differs_from_the_default_in_its_four_detector_and_density_fields(tmp_path):
+    from dataclasses import asdict
+
+    from nebp_lightning.data.synthetic.config import SyntheticConfig
+
+    worlds = {name: SyntheticConfig.from_dict(to_plain(composed("eval", [f"data={name}"], tmp_path).data.synthetic))
+              for name in ("synthetic", "synthetic_crowded")}
+    default, crowded = asdict(worlds["synthetic"]), asdict(worlds["synthetic_crowded"])
+    changed = {k: (default[k], crowded[k]) for k in default if default[k] != crowded[k]}
+    assert changed == {"objects_per_scene": (32.0, 96), "pos_noise_std_near": (0.12, 0.35),
+                       "pos_noise_std_per_m": (0.006, 0.01), "outlier_prob": (0.08, 0.15)}
+    assert worlds["synthetic"].short_hash() != worlds["synthetic_crowded"].short_hash()
