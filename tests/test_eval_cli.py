@@ -1,6 +1,7 @@
 """eval.py's task: the BP tracker on a small generated data set, and clear errors on bad configs."""
 
 import json
+import re
 from pathlib import Path
 
 import pytest
@@ -378,4 +379,57 @@ def test_eval_processes_must_be_a_positive_integer(processes, tmp_path):
     with pytest.raises(ConfigError, match=f"eval.processes must be a positive integer, got {processes!r}"):
         run_eval(compose_eval(["experiment=bp", *SMALL_DATA, "progress=false", f"eval.processes={processes}"],
                               out), out)
+    assert not out.exists() or not any(out.iterdir())
+
+
+def checkpoint_with_affinity_bias(tmp_path, bias: float):
+    """An NEBP+ checkpoint whose affinity network outputs f_rho = bias on every gated pair (the last layer's
+    weights zero), the other weights those of seed 0."""
+    import hydra
+    import lightning
+    import torch
+
+    from nebp_lightning.cli import to_plain
+
+    with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
+        cfg = compose("train", overrides=["experiment=nebp_plus", "tracker=gaussian", "seed=0",
+                                          f"paths.output_dir={tmp_path}", f"paths.root_dir={ROOT}"])
+    torch.manual_seed(0)
+    module = hydra.utils.instantiate(cfg.model, tracker=to_plain(cfg.tracker), bev_available=True, class_params={})
+    last = module.networks.output_layers()[0]
+    with torch.no_grad():
+        last.weight.zero_()
+        last.bias.fill_(bias)
+    path = tmp_path / f"affinity_{bias}.ckpt"
+    torch.save({"state_dict": module.state_dict(), "hyper_parameters": dict(module.hparams), "epoch": 0,
+                "pytorch-lightning_version": lightning.__version__}, path)
+    return path
+
+
+def test_eval_without_the_affinity_term_tracks_as_if_f_rho_were_zero(data_cache, tmp_path):
+    """eval.affinity=false: relu(f_rho) = 0 in the enhanced messages. A checkpoint with f_rho = +5 on every pair
+    tracks otherwise with its affinity network than without, and without it exactly as one with f_rho = -5 (the
+    same false-alarm network) tracks with it."""
+    split = [*SMALL_DATA, "data.split=synth_train", "eval.fast=true", "progress=false"]
+    submissions = {}
+    for bias, keep in ((-5.0, True), (5.0, True), (5.0, False)):
+        ckpt = checkpoint_with_affinity_bias(tmp_path, bias)
+        out = tmp_path / f"run_{bias}_{keep}"
+        command_line = ["experiment=nebp_plus", f"ckpt_path={ckpt}", *split, f"eval.affinity={str(keep).lower()}"]
+        run_eval(compose_eval(command_line, out), out, command_line)
+        submissions[bias, keep] = json.loads((out / "tracking_results.json").read_text())["results"]
+    assert submissions[-5.0, True] == submissions[5.0, False]
+    assert submissions[5.0, True] != submissions[5.0, False]
+
+
+@pytest.mark.parametrize("overrides,message", [
+    (["experiment=bp", "eval.affinity=false"], "eval.affinity=false removes the affinity term of a trained NEBP"),
+    (["experiment=bp", "eval.affinity=maybe"], "eval.affinity='maybe': must be true or false"),
+])
+def test_bad_affinity_switch_is_refused_before_anything_is_written(overrides, message, tmp_path):
+    from nebp_lightning.errors import ConfigError
+
+    out = tmp_path / "run"
+    with pytest.raises(ConfigError, match=re.escape(message)):
+        run_eval(compose_eval([*overrides, *SMALL_DATA, "progress=false"], out), out)
     assert not out.exists() or not any(out.iterdir())

@@ -351,17 +351,26 @@ def run_eval(cfg: DictConfig, out_dir: Path, overrides: list[str] | None = None)
     if oracle and (cfg.get("ckpt_path") or cfg.get("model") is not None):
         raise ConfigError("experiment=oracle replaces the networks by the ground truth: it takes no ckpt_path "
                           "and no model")
+    keep_affinity = OmegaConf.select(cfg, "eval.affinity", default=True)
+    if not isinstance(keep_affinity, bool):
+        raise ConfigError(f"eval.affinity={keep_affinity!r}: must be true or false")
+    if not keep_affinity and not cfg.get("ckpt_path"):
+        raise ConfigError("eval.affinity=false removes the affinity term of a trained NEBP+ checkpoint: it needs "
+                          "ckpt_path=CKPT")
     if cfg.get("ckpt_path"):
         from nebp_lightning.lit.module import load_module
 
         keys = override_keys(overrides or [])
         refuse_model_overrides(keys, cfg.ckpt_path)
         module = load_module(cfg.ckpt_path, paths.bev, paths.dataroot)
+        features = features_label(module.hparams["networks"], bev_available=module.hparams.get("bev_available", True))
+        if not keep_affinity:
+            drop_affinity_term(module, cfg.ckpt_path)
+            features += "-no_affinity_term"
         tracker, stage, policy, tracker_cfg = checkpoint_tracker(cfg, module.hparams, keys, paths, out_dir, progress)
         enhance_for = module.enhancer_factory(tracker)
-        run = axes(features_label(module.hparams["networks"], bev_available=module.hparams.get("bev_available", True)),
-                   (module.hparams.get("loss") or {}).get("u"), trained_lr(cfg.ckpt_path), tracker_cfg, tracker.seed,
-                   cfg.get("tags"))
+        run = axes(features, (module.hparams.get("loss") or {}).get("u"), trained_lr(cfg.ckpt_path), tracker_cfg,
+                   tracker.seed, cfg.get("tags"))
     elif cfg.get("model") is not None:
         raise ConfigError("eval.py with a trained model (experiment=nebp_plus or an ablation) needs "
                           "ckpt_path=CKPT, a checkpoint written by train.py")
@@ -401,6 +410,15 @@ def run_eval(cfg: DictConfig, out_dir: Path, overrides: list[str] | None = None)
           f"({stats['frames_per_second']:.1f} frames/s), peak RSS {stats['peak_rss_mb']:.0f} MB")
     print(f"results in {out_dir}")
     return metrics
+
+
+def drop_affinity_term(module, ckpt_path: str) -> None:
+    """eval.affinity=false: the checkpoint's NEBP+ networks without their affinity network, so f_rho = 0 and
+    the messages are enhanced by the false-alarm coefficient alone (paper Sec. III-C with relu(f_rho) = 0)."""
+    if getattr(module.networks, "affinity", None) is None:
+        raise ConfigError(f"eval.affinity=false: the networks of ckpt_path={ckpt_path} have no affinity network of "
+                          "NEBP+ to remove (an NEBP GNN, or a row trained without it)")
+    module.networks.affinity, module.networks.use_affinity = None, False
 
 
 def apply_threads(cfg: DictConfig) -> None:

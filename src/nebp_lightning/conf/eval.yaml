@@ -22,6 +22,7 @@ eval:
   fast: false        # true: the fast devkit-exact evaluator (eval/fast.py) instead of the devkit's TrackingEval
   processes: 1       # > 1: the split's scenes tracked in that many forked CPU processes, evaluated once
   reuse_inputs: false  # true: runs in one process with the same data and input stage share the estimate and frames
+  affinity: true     # false: an NEBP+ checkpoint tracks without its affinity term (f_rho = 0): what that term adds
 hydra:
   searchpath:
     - file://conf   # the working directory's conf/: conf/local/default.yaml, or a config of your own (e.g. conf/data/mine.yaml)
