@@ -42,22 +42,27 @@ def random_problem(num_legacy: int, num_meas: int, seed: int, sparsity: float = 
     return beta, xi
 
 
+LAYOUTS = ("dense", "pairs")
+
+
+@pytest.mark.parametrize("layout", LAYOUTS)
 @pytest.mark.parametrize("num_legacy,num_meas", [(1, 1), (1, 2), (1, 5), (2, 1), (4, 1), (6, 1)])
 @pytest.mark.parametrize("seed", range(4))
-def test_exact_on_trees(num_legacy, num_meas, seed):
+def test_exact_on_trees(num_legacy, num_meas, seed, layout):
     beta, xi = random_problem(num_legacy, num_meas, seed)
     for iterations in (1, 3):
-        p_legacy, p_new = association_marginals(beta, xi, num_iterations=iterations)
+        p_legacy, p_new = association_marginals(beta, xi, num_iterations=iterations, layout=layout)
         exact_legacy, exact_new = brute_force_marginals(beta, xi)
         torch.testing.assert_close(p_legacy, exact_legacy, atol=1e-6, rtol=0)
         torch.testing.assert_close(p_new, exact_new, atol=1e-6, rtol=0)
 
 
+@pytest.mark.parametrize("layout", LAYOUTS)
 @pytest.mark.parametrize("num_legacy,num_meas", [(2, 2), (3, 3), (4, 3), (3, 5)])
 @pytest.mark.parametrize("seed", range(5))
-def test_close_on_small_loopy_problems(num_legacy, num_meas, seed):
+def test_close_on_small_loopy_problems(num_legacy, num_meas, seed, layout):
     beta, xi = random_problem(num_legacy, num_meas, seed)
-    p_legacy, p_new = association_marginals(beta, xi, num_iterations=200, tolerance=1e-12)
+    p_legacy, p_new = association_marginals(beta, xi, num_iterations=200, tolerance=1e-12, layout=layout)
     exact_legacy, exact_new = brute_force_marginals(beta, xi)
     torch.testing.assert_close(p_legacy.sum(1), torch.ones(num_legacy, dtype=torch.float64))
     # Loopy BP is approximate; on these problems its marginals stay within a few hundredths.
@@ -118,10 +123,11 @@ def test_gradient_matches_finite_differences():
     )
 
 
-def test_zero_rows_from_gating_do_not_produce_nan():
+@pytest.mark.parametrize("layout", LAYOUTS)
+def test_zero_rows_from_gating_do_not_produce_nan(layout):
     beta = torch.tensor([[1.0, 0.0, 0.0], [0.2, 5.0, 0.0]], dtype=torch.float64)
     xi = torch.tensor([1.5, 4.0], dtype=torch.float64)
-    p_legacy, p_new = association_marginals(beta, xi)
+    p_legacy, p_new = association_marginals(beta, xi, layout=layout)
     assert torch.isfinite(p_legacy).all() and torch.isfinite(p_new).all()
     assert float(p_legacy[0, 0]) == 1.0 and float(p_new[1]) == 1.0
 
@@ -131,3 +137,40 @@ def test_bad_shapes_raise():
         association_marginals(torch.ones(2, 3), torch.ones(3))
     with pytest.raises(ValueError, match="num_iterations"):
         association_marginals(torch.ones(2, 3), torch.ones(2), num_iterations=0)
+
+
+def gated_problem(num_objects: int, seed: int):
+    """A frame of num_objects POs and as many measurements on a line, each PO gated with its few neighbours
+    (beta = 0 beyond 2 places), as the gate leaves it at hundreds of objects."""
+    g = torch.Generator().manual_seed(seed)
+    beta = torch.rand(num_objects, num_objects + 1, generator=g, dtype=torch.float64) * 5.0
+    far = (torch.arange(num_objects)[:, None] - torch.arange(num_objects)[None, :]).abs() > 2
+    beta[:, 1:][far] = 0.0
+    xi = 1.0 + torch.rand(num_objects, generator=g, dtype=torch.float64)
+    return beta, xi
+
+
+def test_the_pair_layout_equals_the_dense_one_with_its_gradients():
+    beta, xi = gated_problem(300, seed=4)  # 90,000 entries, 1,494 pairs: "auto" takes the pairs
+    results = {}
+    for layout in ("dense", "pairs", "auto"):
+        b, x = beta.clone().requires_grad_(True), xi.clone().requires_grad_(True)
+        p_legacy, p_new = association_marginals(b, x, num_iterations=30, layout=layout)
+        (p_legacy[:, 1:].diagonal().sum() + (p_new * torch.linspace(0, 1, len(p_new))).sum()).backward()
+        results[layout] = (p_legacy, p_new, b.grad * (beta > 0), x.grad)
+    for got, want in zip(results["pairs"], results["dense"]):
+        torch.testing.assert_close(got, want, atol=1e-12, rtol=1e-9)
+    for got, want in zip(results["auto"], results["pairs"]):
+        assert torch.equal(got, want)
+
+
+def test_the_pair_layout_without_pairs():
+    beta = torch.cat([torch.rand(4, 1, dtype=torch.float64) + 0.1, torch.zeros(4, 3, dtype=torch.float64)], 1)
+    p_legacy, p_new = association_marginals(beta, torch.full((3,), 2.0, dtype=torch.float64), layout="pairs")
+    assert torch.equal(p_legacy[:, 0], torch.ones(4, dtype=torch.float64)) and not p_legacy[:, 1:].any()
+    assert torch.equal(p_new, torch.ones(3, dtype=torch.float64))
+
+
+def test_an_unknown_layout_is_refused():
+    with pytest.raises(ValueError, match="layout must be 'auto', 'dense' or 'pairs', got 'sparse'"):
+        association_marginals(torch.ones(2, 3), torch.ones(2), layout="sparse")

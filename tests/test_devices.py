@@ -116,3 +116,16 @@ def test_module_to_moves_the_tracker_to_the_module_device(monkeypatch):
     module.to("cpu")
     module.cpu()
     assert moved == [torch.device("cpu")] * 2
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("layout", ["dense", "pairs"])
+def test_association_in_both_layouts_on_the_inputs_device(layout, device):
+    from nebp_lightning.bp import association_marginals
+
+    beta = torch.rand(30, 41, dtype=torch.float64, device=device) * (torch.rand(30, 41, device=device) > 0.8)
+    beta[:, 0] += 0.1
+    xi = 1.0 + torch.rand(40, dtype=torch.float64, device=device)
+    with no_bare_constructors():
+        p_legacy, p_new = association_marginals(beta, xi, num_iterations=5, tolerance=1e-9, layout=layout)
+    assert p_legacy.device == beta.device and p_new.device == beta.device

@@ -14,12 +14,16 @@ from __future__ import annotations
 
 import torch
 
+PAIRS_MIN_ENTRIES = 20000  # I * J above which the pair layout is used (below it, dense has fewer operations)
+TINY = torch.finfo(torch.float64).tiny
+
 
 def association_marginals(
     beta: torch.Tensor,
     xi: torch.Tensor,
     num_iterations: int = 20,
     tolerance: float = 0.0,
+    layout: str = "auto",
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Approximate association marginals by loopy BP on the data-association factor graph.
 
@@ -29,6 +33,10 @@ def association_marginals(
         xi: [J] new-PO message ratio xi^j(b^j = 0) / xi^j(b^j = i >= 1) (paper eq. DA_xi), positive.
         num_iterations: L, the number of message-passing iterations (at least 1).
         tolerance: stop before L iterations when max |nu_new / nu_old - 1| < tolerance (0: run all L).
+        layout: "dense" iterates on [I, J] matrices, "pairs" on the K pairs with beta_i(j) > 0 only (linear in
+            K: gating leaves a few pairs per PO, so at hundreds of POs and measurements the matrices are mostly
+            zeros); "auto" takes pairs above PAIRS_MIN_ENTRIES = I * J entries. Equal up to rounding, except
+            that the pair layout passes no gradient to the entries where beta is 0.
 
     Returns:
         p_legacy: [I, J+1], p(a^i = j), each row summing to 1.
@@ -43,6 +51,8 @@ def association_marginals(
         raise ValueError(f"xi must be [J] with J = beta.shape[1] - 1 = {beta.shape[1] - 1}, got {tuple(xi.shape)}")
     if num_iterations < 1:
         raise ValueError(f"num_iterations must be at least 1, got {num_iterations}")
+    if layout not in ("auto", "dense", "pairs"):
+        raise ValueError(f"layout must be 'auto', 'dense' or 'pairs', got {layout!r}")
     out_dtype = beta.dtype
     num_legacy, num_meas = beta.shape[0], beta.shape[1] - 1
     b = beta.to(torch.float64)
@@ -55,17 +65,82 @@ def association_marginals(
     # Rows up to scale: normalise so that every entry is in [0, 1] (robust to huge likelihood ratios).
     b = b / b.sum(1, keepdim=True).clamp_min(torch.finfo(torch.float64).tiny)
     b0, bj = b[:, :1], b[:, 1:]
-    tiny = torch.finfo(torch.float64).tiny
+    if layout == "auto":
+        layout = "pairs" if num_legacy * num_meas > PAIRS_MIN_ENTRIES else "dense"
+    if layout == "pairs":
+        pair = torch.nonzero(bj > 0)
+        pi, pj = pair[:, 0], pair[:, 1]
+        sums, b_pairs = _PairSums(pi, pj, num_legacy, num_meas), bj[pi, pj]
+        mu, nu = _messages(b_pairs, b0[:, 0], x, sums, num_iterations, tolerance)
+        weighted = b_pairs * nu
+        denominator = (b0[:, 0] + sums.per_po(weighted)).clamp_min(TINY)
+        p_legacy = torch.cat([b0, torch.zeros_like(bj)], 1).index_put((pi, pj + 1), weighted)
+        p_legacy = p_legacy / denominator[:, None]
+        p_new = x / (x + sums.per_measurement(mu))
+    else:
+        mu, nu = _messages(bj, b0, x, _DenseSums(), num_iterations, tolerance)
+        weighted = bj * nu
+        denominator = (b0 + weighted.sum(1, keepdim=True)).clamp_min(TINY)
+        p_legacy = torch.cat([b0, weighted], 1) / denominator
+        p_new = x / (x + mu.sum(0))
+    return p_legacy.to(out_dtype), p_new.to(out_dtype)
 
-    # Written as few tensor operations as possible: at the sizes of a frame (~100 x 20) the per-operation
-    # overhead, not the arithmetic, is the cost. nu needs no clamp (xi >= 1 dominates rounding).
+
+class _DenseSums:
+    """Messages as [I, J] matrices: the sums over measurements (rows) and over POs (columns), kept broadcastable
+    against the matrix."""
+
+    @staticmethod
+    def per_po(t: torch.Tensor) -> torch.Tensor:
+        return t.sum(1, keepdim=True)
+
+    @staticmethod
+    def per_measurement(t: torch.Tensor) -> torch.Tensor:
+        return t.sum(0)
+
+    @staticmethod
+    def at_po(t: torch.Tensor) -> torch.Tensor:
+        return t
+
+    at_measurement = at_po
+
+
+class _PairSums:
+    """Messages as one value per pair with beta_i(j) > 0 (pi [K], pj [K]): the sums by segment, and the per-PO
+    and per-measurement values read back at the pairs. Linear in K where the matrix is I x J."""
+
+    def __init__(self, pi: torch.Tensor, pj: torch.Tensor, num_legacy: int, num_meas: int) -> None:
+        self.pi, self.pj, self.num_legacy, self.num_meas = pi, pj, num_legacy, num_meas
+
+    def per_po(self, t: torch.Tensor) -> torch.Tensor:
+        return t.new_zeros(self.num_legacy).index_add(0, self.pi, t)
+
+    def per_measurement(self, t: torch.Tensor) -> torch.Tensor:
+        return t.new_zeros(self.num_meas).index_add(0, self.pj, t)
+
+    def at_po(self, t: torch.Tensor) -> torch.Tensor:
+        return torch.index_select(t, 0, self.pi)
+
+    def at_measurement(self, t: torch.Tensor) -> torch.Tensor:
+        return torch.index_select(t, 0, self.pj)
+
+
+def _messages(bj: torch.Tensor, b0: torch.Tensor, x: torch.Tensor, sums, num_iterations: int, tolerance: float
+              ) -> tuple[torch.Tensor, torch.Tensor]:
+    """The iterations of the module docstring, (mu, nu) after the final nu half-step, in the layout of `sums`
+    (`_DenseSums`: bj [I, J], b0 [I, 1]; `_PairSums`: bj [K], b0 [I]). Written as few tensor operations as
+    possible: at the sizes of a frame (~100 x 20) the per-operation overhead, not the arithmetic, is the cost.
+    nu needs no clamp (xi >= 1 dominates rounding)."""
+
     def nu_from(mu: torch.Tensor) -> torch.Tensor:
-        return torch.reciprocal((mu.sum(0) + x) - mu)
+        return torch.reciprocal(sums.at_measurement(sums.per_measurement(mu) + x) - mu)
 
     def mu_from(nu: torch.Tensor) -> torch.Tensor:
         weighted = bj * nu
-        return bj / ((weighted.sum(1, keepdim=True) + b0) - weighted).clamp_min_(tiny)
+        return bj / (sums.at_po(sums.per_po(weighted) + b0) - weighted).clamp_min_(TINY)
 
+    if bj.numel() == 0:  # no pair: nothing to pass
+        return bj, bj
     mu = torch.ones_like(bj)
     nu = None
     for _ in range(num_iterations):
@@ -76,10 +151,4 @@ def association_marginals(
         nu = nu_next
         if converged:
             break
-    nu = nu_from(mu)
-
-    weighted = bj * nu
-    denominator = (b0 + weighted.sum(1, keepdim=True)).clamp_min(tiny)
-    p_legacy = torch.cat([b0, weighted], 1) / denominator
-    p_new = x / (x + mu.sum(0))
-    return p_legacy.to(out_dtype), p_new.to(out_dtype)
+    return mu, nu_from(mu)
