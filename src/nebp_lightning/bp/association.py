@@ -63,7 +63,7 @@ def association_marginals(
         return torch.ones_like(beta, dtype=out_dtype), xi.new_zeros(0, dtype=out_dtype)
 
     # Rows up to scale: normalise so that every entry is in [0, 1] (robust to huge likelihood ratios).
-    b = b / b.sum(1, keepdim=True).clamp_min(torch.finfo(torch.float64).tiny)
+    b = b / b.sum(1, keepdim=True).clamp_min(TINY)
     b0, bj = b[:, :1], b[:, 1:]
     if layout == "auto":
         layout = "pairs" if num_legacy * num_meas > PAIRS_MIN_ENTRIES else "dense"
