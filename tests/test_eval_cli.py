@@ -75,7 +75,7 @@ def test_every_table_ii_row_is_an_experiment(row, tmp_path):
         assert cfg.model.networks[switch] == value, (name, switch)
 
 
-def training_module(tmp_path, *overrides):
+def training_module(tmp_path, *overrides, class_params=None):
     """The NebpPlusModule train.py builds for experiment=nebp_plus and the overrides (no data read)."""
     import hydra
 
@@ -84,7 +84,18 @@ def training_module(tmp_path, *overrides):
     with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
         cfg = compose("train", overrides=["experiment=nebp_plus", f"paths.output_dir={tmp_path}",
                                           f"paths.root_dir={ROOT}", *overrides])
-    return hydra.utils.instantiate(cfg.model, tracker=to_plain(cfg.tracker), class_params={}, bev_available=True)
+    return hydra.utils.instantiate(cfg.model, tracker=to_plain(cfg.tracker), class_params=class_params or {},
+                                   bev_available=True)
+
+
+def save_checkpoint(module, path: Path) -> Path:
+    """`module` saved as train.py's checkpoints hold it (weights, hyper-parameters, epoch, Lightning version)."""
+    import lightning
+    import torch
+
+    torch.save({"state_dict": module.state_dict(), "hyper_parameters": dict(module.hparams), "epoch": 0,
+                "pytorch-lightning_version": lightning.__version__}, path)
+    return path
 
 
 @pytest.mark.parametrize("scheduler", ["cosine", "step"])
@@ -204,21 +215,9 @@ def test_oracle_coefficients_from_the_identities():
 def trained_checkpoint(tmp_path):
     """A checkpoint as train.py writes it, of a model trained with the Gaussian backend, gate_sigma=4 and
     seed 7 (untrained weights: only the settings matter here)."""
-    import hydra
-    import lightning
-    import torch
-
-    from nebp_lightning.cli import to_plain
-
-    with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
-        cfg = compose("train", overrides=["experiment=nebp_plus", "tracker=gaussian", "tracker.params.gate_sigma=4.0",
-                                          "seed=7", f"paths.output_dir={tmp_path}", f"paths.root_dir={ROOT}"])
-    module = hydra.utils.instantiate(cfg.model, tracker=to_plain(cfg.tracker), bev_available=True,
-                                     class_params={"car": {"detection_prob": 0.8}})
-    path = tmp_path / "trained.ckpt"
-    torch.save({"state_dict": module.state_dict(), "hyper_parameters": dict(module.hparams), "epoch": 0,
-                "pytorch-lightning_version": lightning.__version__}, path)
-    return path
+    module = training_module(tmp_path, "tracker=gaussian", "tracker.params.gate_sigma=4.0", "seed=7",
+                             class_params={"car": {"detection_prob": 0.8}})
+    return save_checkpoint(module, tmp_path / "trained.ckpt")
 
 
 def eval_with_checkpoint(ckpt, overrides, out_dir, caplog):
@@ -385,25 +384,15 @@ def test_eval_processes_must_be_a_positive_integer(processes, tmp_path):
 def checkpoint_with_affinity_bias(tmp_path, bias: float):
     """An NEBP+ checkpoint whose affinity network outputs f_rho = bias on every gated pair (the last layer's
     weights zero), the other weights those of seed 0."""
-    import hydra
-    import lightning
     import torch
 
-    from nebp_lightning.cli import to_plain
-
-    with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
-        cfg = compose("train", overrides=["experiment=nebp_plus", "tracker=gaussian", "seed=0",
-                                          f"paths.output_dir={tmp_path}", f"paths.root_dir={ROOT}"])
     torch.manual_seed(0)
-    module = hydra.utils.instantiate(cfg.model, tracker=to_plain(cfg.tracker), bev_available=True, class_params={})
+    module = training_module(tmp_path, "tracker=gaussian", "seed=0")
     last = module.networks.output_layers()[0]
     with torch.no_grad():
         last.weight.zero_()
         last.bias.fill_(bias)
-    path = tmp_path / f"affinity_{bias}.ckpt"
-    torch.save({"state_dict": module.state_dict(), "hyper_parameters": dict(module.hparams), "epoch": 0,
-                "pytorch-lightning_version": lightning.__version__}, path)
-    return path
+    return save_checkpoint(module, tmp_path / f"affinity_{bias}.ckpt")
 
 
 def test_eval_without_the_affinity_term_tracks_as_if_f_rho_were_zero(data_cache, tmp_path):
