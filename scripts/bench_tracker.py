@@ -6,6 +6,7 @@
         --peers greedy stonesoup --scaling 10 50 100 200 500 --out outputs/bench
     python scripts/bench_tracker.py --dataroot DIR --version VERSION --split SPLIT --detections DET.json \\
         [--train-split SPLIT --train-detections DET.json]
+    python scripts/bench_tracker.py --raw --backends gaussian --scene-batch 1 4   # also 4 scenes per step
 
 Per configuration (each in a fresh process, so that peak memory is its own): frames per second of the
 tracking loop alone (all classes of a frame are one frame; loading, box building and evaluation excluded;
@@ -15,7 +16,9 @@ the official devkit evaluation. Peers, run in the same invocation on the same fr
 CenterPoint-style BASELINE, `nebp_lightning.baselines.greedy`) and `stonesoup` (Kalman filter + JPDA from
 Stone Soup, the optional `bench` extra; skipped with a note when it is not installed). The scaling run
 tracks 10..500 objects per frame at constant density (synthetic, one class) and reports ms per frame.
-Every tracker sees the detections after the input stage estimated from the train split (as `eval.py` does;
+With --scene-batch B, our trackers also track B scenes per step (`eval.scene_batch`, `bp.scene_batch`): frames/s
+is then the throughput, and ms per frame a frame's share of its batched step. Every tracker sees the
+detections after the input stage estimated from the train split (as `eval.py` does;
 `--no-input-stage`: every box of the file). Writes `bench.json` and `bench.md` into --out and prints the
 Markdown table.
 """
@@ -23,6 +26,7 @@ Markdown table.
 from __future__ import annotations
 
 import argparse
+import itertools
 import multiprocessing
 import os
 import platform
@@ -91,7 +95,7 @@ def track_once(config: dict, scenes: list, params: dict, submission: TrackingSub
         per_class = {name: p.replace(num_particles=config["particles"]) for name, p in params.items()}
         tracker = make_tracker({"backend": config["backend"], "motion_model": "constant_acceleration"}, per_class,
                                seed=config.get("seed", 0))
-        return track_scenes(scenes, tracker, submission, progress=False)
+        return track_scenes(scenes, tracker, submission, progress=False, scene_batch=config.get("scene_batch", 1))
     if kind == "greedy":
         from nebp_lightning.baselines.greedy import GreedyTracker
 
@@ -250,6 +254,9 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--scaling", type=int, nargs="*", default=[10, 50, 100, 200, 500],
                         help="objects per frame of the scaling run (none: skip it)")
     parser.add_argument("--scaling-particles", type=int, default=1000)
+    parser.add_argument("--scene-batch", type=int, nargs="*", default=[1],
+                        help="our trackers also with this many scenes stepping together (eval.scene_batch); "
+                             "one row per value")
     parser.add_argument("--in-process", action="store_true",
                         help="run every configuration in this process (faster start; peak memory is then cumulative)")
     parser.add_argument("--out", default="outputs/bench")
@@ -273,14 +280,17 @@ def main(argv: list[str] | None = None) -> dict:
 
     configs = []
     for backend in args.backends:
-        for particles in (args.particles if backend == "particle" else [None]):
-            name = f"{backend}-{particles}" if particles else backend
-            label = f"BP {backend}" + (f" {particles} particles" if particles else "")
+        for particles, batch in itertools.product(args.particles if backend == "particle" else [None],
+                                                  args.scene_batch):
+            name = (f"{backend}-{particles}" if particles else backend) + (f"-sb{batch}" if batch > 1 else "")
+            label = f"BP {backend}" + (f" {particles} particles" if particles else "") \
+                + (f", {batch} scenes per step" if batch > 1 else "")
             seeds = range(args.seeds) if backend == "particle" and args.seeds > 1 else [0]
             for seed in seeds:
                 configs.append({"name": f"{name}-seed{seed}" if len(seeds) > 1 else name, "group": name,
                                 "label": label, "tracker": "ours", "backend": backend, "particles": particles or 1,
-                                "seed": seed, "threads": args.threads, "repeats": args.repeats})
+                                "seed": seed, "threads": args.threads, "repeats": args.repeats,
+                                "scene_batch": batch})
     notes = []
     for peer in args.peers:
         if peer == "stonesoup":

@@ -24,7 +24,8 @@ from nebp_lightning.eval.submission import TrackingSubmission
 from nebp_lightning.hparams import METRIC_KEYS, axes, features_label, flatten, log_run, run_label
 from nebp_lightning.progress import stage as progress_stage
 from nebp_lightning.tracking import (BACKEND_ONLY_PARAMS, TrackingStats, build_class_params, check_backend_params,
-                                     check_processes, ignored_params, make_tracker, track_split)
+                                     check_processes, check_scene_batch, ignored_params, make_tracker,
+                                     track_split)
 
 log = logging.getLogger(__name__)
 TUNING_KEY = "tuning"  # the section of a sweep's best_params.yaml naming the split it was tuned on
@@ -183,8 +184,10 @@ def track_and_evaluate(cfg: DictConfig, out_dir: Path, tracker: MultiClassTracke
     submission = TrackingSubmission(source.sample_tokens())
     policy = policy or OutputPolicy.from_config(to_plain(cfg.tracker).get("output_policy"))
     processes = OmegaConf.select(cfg, "eval.processes", default=1)
+    scene_batch = check_scene_batch(OmegaConf.select(cfg, "eval.scene_batch", default=1), enhance_for is not None)
     start = time.perf_counter()
-    stats: TrackingStats = track_split(source, tracker, submission, policy, enhance_for, progress, processes)
+    stats: TrackingStats = track_split(source, tracker, submission, policy, enhance_for, progress, processes,
+                                       scene_batch)
     if progress:
         over = f" over {processes} processes" if processes != 1 else ""
         print(f"frames built and tracked in {time.perf_counter() - start:.1f} s{over}", file=sys.stderr, flush=True)
@@ -339,6 +342,8 @@ def run_eval(cfg: DictConfig, out_dir: Path, overrides: list[str] | None = None)
     ckpt_path they decide which settings come from the command line and which from the checkpoint."""
     apply_threads(cfg)
     check_processes(OmegaConf.select(cfg, "eval.processes", default=1))
+    check_scene_batch(OmegaConf.select(cfg, "eval.scene_batch", default=1),
+                      cfg.get("ckpt_path") is not None or cfg.get("oracle") is not None)
     paths = resolve_data(to_plain(cfg.data))
     progress = bool(cfg.get("progress", True))
     reuse = bool(OmegaConf.select(cfg, "eval.reuse_inputs", default=False))

@@ -17,6 +17,7 @@ from typing import Callable, Iterable, Mapping
 import torch
 
 from nebp_lightning.bp.params import ClassParams, scale_params
+from nebp_lightning.bp.scene_batch import SceneBatchTracker, track_in_slots
 from nebp_lightning.bp.tracker import MultiClassTracker
 from nebp_lightning.data.classes import TRACKING_CLASSES
 from nebp_lightning.data.frames import Frame
@@ -130,21 +131,36 @@ class TrackingStats:
                 "peak_rss_mb": self.peak_rss_mb}
 
 
+def check_scene_batch(scene_batch, networks: bool = False) -> int:
+    """eval.scene_batch must be a positive integer, and 1 with networks (NEBP+ steps class by class)."""
+    if isinstance(scene_batch, bool) or not isinstance(scene_batch, (int, float)) or int(scene_batch) != scene_batch \
+            or scene_batch < 1:
+        raise ConfigError(f"eval.scene_batch must be a positive integer, got {scene_batch!r}")
+    if networks and scene_batch > 1:
+        raise ConfigError(f"eval.scene_batch={scene_batch}: scenes step together only in BP without networks "
+                          "(the NEBP+ hooks step class by class); use eval.scene_batch=1 with a checkpoint")
+    return int(scene_batch)
+
+
 def track_scenes(scenes: Iterable[tuple[str, list[Frame]]], tracker: MultiClassTracker,
                  submission: TrackingSubmission, policy: OutputPolicy | None = None,
                  enhance_for: Callable[[Frame], Mapping] | None = None, progress: bool = True,
-                 stats: TrackingStats | None = None, first_index: int = 0) -> TrackingStats:
+                 stats: TrackingStats | None = None, first_index: int = 0, scene_batch: int = 1) -> TrackingStats:
     """Track every scene from scratch (tracker reset per scene) and add the boxes of `policy` (default:
     `OutputPolicy()`) to `submission`.
 
     `enhance_for(frame)` returns the per-class enhancement hooks of a frame (NEBP+), or None for plain BP.
     Only the tracker steps (with the networks' feature encoding for NEBP+) are timed, not loading and not
     building boxes. Track ids are prefixed by the scene's index in the split (first_index for the first scene).
+    scene_batch > 1 (BP only): that many scenes step together as one program (`bp.scene_batch`); the boxes
+    are the same up to rounding (Gaussian backend), and each frame's time is its share of its batched step.
     """
     stats = stats or TrackingStats()
     policy = policy or OutputPolicy()
     scenes = list(scenes)
     reset_peak_rss()
+    if check_scene_batch(scene_batch, enhance_for is not None) > 1 and tracker._batched:
+        return _track_scene_batches(scenes, tracker, submission, policy, progress, stats, first_index, scene_batch)
     scene_bar = bar(scenes, "tracking scenes", unit="scene", enabled=progress)
     for scene_index, (scene_token, frames) in enumerate(scene_bar, start=first_index):
         tracker.reset()
@@ -167,6 +183,41 @@ def track_scenes(scenes: Iterable[tuple[str, list[Frame]]], tracker: MultiClassT
     return stats
 
 
+def _track_scene_batches(scenes: list[tuple[str, list[Frame]]], tracker: MultiClassTracker,
+                         submission: TrackingSubmission, policy: OutputPolicy, progress: bool, stats: TrackingStats,
+                         first_index: int, slots: int) -> TrackingStats:
+    """`track_scenes` with `slots` scenes at a time in a `SceneBatchTracker`."""
+    batch = SceneBatchTracker(tracker, slots)
+    frames_of = [frames for _, frames in scenes]
+    scene_bar = bar(total=len(scenes), iterable=None, desc="tracking scenes", unit="scene", enabled=progress)
+    for schedule in track_in_slots(frames_of, slots):
+        frames = {slot: frames_of[scene][index] for slot, (scene, index) in schedule.items()}
+        start = time.perf_counter()
+        with torch.inference_mode():
+            for slot, (_, index) in schedule.items():
+                if index == 0:
+                    batch.start(slot)
+            out = batch.step(frames)
+        elapsed = time.perf_counter() - start
+        stats.frames += len(frames)
+        stats.tracking_seconds += elapsed
+        stats.frame_seconds.extend([elapsed / len(frames)] * len(frames))
+        for slot, (scene, index) in schedule.items():
+            for class_name, tracks in out[slot].items():
+                submission.add(policy.submit(tracks, class_name, frames[slot].sample_token,
+                                             id_prefix=f"{first_index + scene}-"))
+            if index == len(frames_of[scene]) - 1:
+                with torch.inference_mode():
+                    batch.release(slot)
+                scene_bar.update(1)
+        if progress:
+            scene_bar.set_postfix(fps=f"{stats.frames / max(stats.tracking_seconds, 1e-9):.1f}", refresh=False)
+    scene_bar.update(len(scenes) - scene_bar.n)  # scenes without frames
+    scene_bar.close()
+    stats.peak_rss_mb = max(stats.peak_rss_mb, current_peak_rss_mb())
+    return stats
+
+
 class _Boxes(list):
     """A submission stand-in for a worker process: the boxes in the order they were added."""
 
@@ -174,15 +225,15 @@ class _Boxes(list):
         self.extend(boxes)
 
 
-_WORKER_INPUTS: tuple | None = None  # (source, tracker, policy, enhance_for), set before the pool forks
+_WORKER_INPUTS: tuple | None = None  # (source, tracker, policy, enhance_for, scene_batch), set before the fork
 
 
-def _track_scene_in_worker(index: int) -> tuple[list, TrackingStats]:
-    source, tracker, policy, enhance_for = _WORKER_INPUTS
-    token = source.scene_tokens[index]
+def _track_scenes_in_worker(indices: range) -> tuple[list, TrackingStats]:
+    source, tracker, policy, enhance_for, scene_batch = _WORKER_INPUTS
     boxes = _Boxes()
-    stats = track_scenes([(token, source.frames(token))], tracker, boxes, policy, enhance_for, progress=False,
-                         first_index=index)
+    scenes = [(source.scene_tokens[index], source.frames(source.scene_tokens[index])) for index in indices]
+    stats = track_scenes(scenes, tracker, boxes, policy, enhance_for, progress=False, first_index=indices[0],
+                         scene_batch=scene_batch)
     return list(boxes), stats
 
 
@@ -199,8 +250,9 @@ def check_processes(processes) -> None:
 
 def track_split(source, tracker: MultiClassTracker, submission: TrackingSubmission, policy: OutputPolicy,
                 enhance_for: Callable[[Frame], Mapping] | None = None, progress: bool = True,
-                processes: int = 1) -> TrackingStats:
-    """Build the frames of every scene of `source` (a NuScenesSource) and track them (`track_scenes`).
+                processes: int = 1, scene_batch: int = 1) -> TrackingStats:
+    """Build the frames of every scene of `source` (a NuScenesSource) and track them (`track_scenes`, with
+    scene_batch scenes stepping together).
 
     processes > 1: the scenes are spread over that many forked worker processes, each tracking whole scenes
     with its copy of the tracker, networks and data; the boxes are gathered in scene order, so the submission
@@ -214,22 +266,25 @@ def track_split(source, tracker: MultiClassTracker, submission: TrackingSubmissi
     if processes == 1 or len(tokens) <= 1:
         scenes = [(token, source.frames(token)) for token in
                   bar(tokens, "building frames (ROI, input stage, labels)", unit="scene", enabled=progress)]
-        return track_scenes(scenes, tracker, submission, policy, enhance_for=enhance_for, progress=progress)
+        return track_scenes(scenes, tracker, submission, policy, enhance_for=enhance_for, progress=progress,
+                            scene_batch=scene_batch)
     if tracker.device.type != "cpu":
         raise ConfigError(f"eval.processes={processes} forks CPU worker processes; the tracker is on "
                           f"{tracker.device} (use eval.processes=1 on a GPU)")
     if "fork" not in multiprocessing.get_all_start_methods():
         raise ConfigError(f"eval.processes={processes} needs the 'fork' start method, which this platform lacks")
     global _WORKER_INPUTS
-    _WORKER_INPUTS = (source, tracker, policy, enhance_for)
+    _WORKER_INPUTS = (source, tracker, policy, enhance_for, scene_batch)
     stats = TrackingStats()
+    chunks = [range(start, min(start + scene_batch, len(tokens))) for start in range(0, len(tokens), scene_batch)]
     try:
         context = multiprocessing.get_context("fork")
-        with context.Pool(min(int(processes), len(tokens)), initializer=_init_worker,
+        with context.Pool(min(int(processes), len(chunks)), initializer=_init_worker,
                           initargs=(torch.get_num_threads(),)) as pool:
-            results = pool.imap(_track_scene_in_worker, range(len(tokens)))
-            for boxes, scene_stats in bar(results, f"tracking scenes ({processes} processes)", unit="scene",
-                                          enabled=progress, total=len(tokens)):
+            results = pool.imap(_track_scenes_in_worker, chunks)
+            for boxes, scene_stats in bar(results, f"tracking scenes ({processes} processes)",
+                                          unit=f"{scene_batch} scenes" if scene_batch > 1 else "scene",
+                                          enabled=progress, total=len(chunks)):
                 submission.add(boxes)
                 stats.frames += scene_stats.frames
                 stats.tracking_seconds += scene_stats.tracking_seconds

@@ -150,7 +150,7 @@ class GaussianBeliefs:
         pass
 
     def transition(self, dt: float, dtype: torch.dtype, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
-        """(F(dt), Q(dt) of every class [C, d, d]), cached for the last dt."""
+        """(F(dt), Q(dt) of every class [C, d, d]), cached for the last dt (a number)."""
         key = (dt, dtype, device)
         if self._transition is None or self._transition[0] != key:
             f = self.motions[0].transition_matrix(dt, dtype, device)
@@ -158,8 +158,16 @@ class GaussianBeliefs:
             self._transition = (key, f, q)
         return self._transition[1], self._transition[2]
 
-    def predict(self, pos: GaussianPoSet, cls: torch.Tensor, dt: float, table: ClassTable) -> None:
-        """m <- F m, P <- F P F^T + Q of the PO's class."""
+    def predict(self, pos: GaussianPoSet, cls: torch.Tensor, dt: float | torch.Tensor, table: ClassTable) -> None:
+        """m <- F m, P <- F P F^T + Q of the PO's class; dt a number or one per class row [C] (`bp.scene_batch`)."""
+        if isinstance(dt, torch.Tensor):
+            po_dt = torch.index_select(dt, 0, cls)
+            motion = self.motions[0]
+            f = motion.transition_matrix(po_dt, pos.mean.dtype, pos.mean.device)
+            q = motion.noise_covariance(po_dt, pos.mean.dtype, pos.mean.device,
+                                        torch.index_select(table.driving_std, 0, cls))
+            pos.mean, pos.covariance = kalman_prediction(pos.mean, pos.covariance, f, q)
+            return
         f, q = self.transition(dt, pos.mean.dtype, pos.mean.device)
         pos.mean, pos.covariance = kalman_prediction(pos.mean, pos.covariance, f, torch.index_select(q, 0, cls))
 

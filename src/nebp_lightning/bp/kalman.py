@@ -29,5 +29,8 @@ def predict_covariance(cov: torch.Tensor, f: torch.Tensor) -> torch.Tensor:
 def kalman_prediction(mean: torch.Tensor, cov: torch.Tensor, f: torch.Tensor, q: torch.Tensor
                       ) -> tuple[torch.Tensor, torch.Tensor]:
     """The prediction of Gaussian beliefs through x' = F x + w, w ~ N(0, Q): m <- F m, P <- F P F^T + Q.
-    mean [N, d], cov [N, d, d], f [d, d], q [d, d] or one per belief [N, d, d]."""
+    mean [N, d], cov [N, d, d], f [d, d] or one per belief [N, d, d] (the per-scene time steps of
+    `bp.scene_batch`), q [d, d] or one per belief [N, d, d]."""
+    if f.dim() == 3:
+        return (f @ mean[:, :, None])[:, :, 0], f @ cov @ f.mT + q
     return mean @ f.T, predict_covariance(cov, f) + q

@@ -26,38 +26,44 @@ class MotionModel:
             raise ConfigError(f"driving_noise_std must be positive, got {driving_noise_std!r}")
         self.driving_noise_std = float(driving_noise_std)
 
-    def _axis_transition(self, dt: float) -> list[list[float]]:
+    def _axis_transition(self, dt):
         """The transition of one axis (position, velocity, ...): unit upper-triangular, which
-        `predict_particles` relies on to propagate in place."""
+        `predict_particles` relies on to propagate in place. Its entries are numbers, or tensors [N] where
+        dt is one per PO [N] (entries that do not depend on dt stay numbers)."""
         raise NotImplementedError
 
-    def _axis_noise_gain(self, dt: float) -> list[float]:
+    def _axis_noise_gain(self, dt):
         raise NotImplementedError
 
-    def transition_matrix(self, dt: float, dtype=torch.float64, device: torch.device | str = "cpu") -> torch.Tensor:
-        """F(dt) on the full state (axis-interleaved layout [p_x, p_y, v_x, v_y, ...])."""
-        axis = torch.tensor(self._axis_transition(dt), dtype=dtype, device=device)
-        return torch.kron(axis, torch.eye(2, dtype=dtype, device=device))
+    def transition_matrix(self, dt: float | torch.Tensor, dtype=torch.float64,
+                          device: torch.device | str = "cpu") -> torch.Tensor:
+        """F(dt) on the full state (axis-interleaved layout [p_x, p_y, v_x, v_y, ...]): [d, d], or [N, d, d]
+        for dt [N] (one per PO: the scenes of a `bp.scene_batch` step have their own time steps)."""
+        dt = _as_dt(dt, dtype, device)
+        return _per_axis(self._axis_transition(dt), dt, dtype, device)
 
-    def noise_gain(self, dt: float, dtype=torch.float64, device: torch.device | str = "cpu") -> torch.Tensor:
-        """W(dt) [state_dim, 2]: how the 2-D driving noise enters the state."""
-        gain = torch.tensor(self._axis_noise_gain(dt), dtype=dtype, device=device)[:, None]
-        return torch.kron(gain, torch.eye(2, dtype=dtype, device=device))
+    def noise_gain(self, dt: float | torch.Tensor, dtype=torch.float64,
+                   device: torch.device | str = "cpu") -> torch.Tensor:
+        """W(dt) [state_dim, 2] (or [N, state_dim, 2] for dt [N]): how the 2-D driving noise enters the state."""
+        dt = _as_dt(dt, dtype, device)
+        return _per_axis([[g] for g in self._axis_noise_gain(dt)], dt, dtype, device)
 
-    def noise_covariance(self, dt: float, dtype=torch.float64, device: torch.device | str = "cpu",
+    def noise_covariance(self, dt: float | torch.Tensor, dtype=torch.float64, device: torch.device | str = "cpu",
                          noise_std: torch.Tensor | None = None) -> torch.Tensor:
-        """Q(dt) = sigma^2 W W^T; noise_std [N] replaces sigma per PO (as in `predict_particles`): [N, d, d]."""
+        """Q(dt) = sigma^2 W W^T; noise_std [N] replaces sigma per PO (as in `predict_particles`): [N, d, d]
+        (so does dt [N], one per PO)."""
         w = self.noise_gain(dt, dtype, device)
         if noise_std is None:
-            return self.driving_noise_std**2 * w @ w.T
-        return noise_std.to(dtype)[:, None, None] ** 2 * (w @ w.T)
+            return self.driving_noise_std**2 * w @ w.mT
+        return noise_std.to(dtype)[:, None, None] ** 2 * (w @ w.mT)
 
     def predict_particles(self, particles: torch.Tensor, dt: float,
                           noise: "FreshNormals | torch.Generator | None" = None,
                           noise_std: torch.Tensor | None = None) -> torch.Tensor:
         """Propagate particles [N, state_dim, P] (component-major) one step in place, with sampled driving
         noise (standard normals from `noise`: a `bp.noise` source or a generator), and return them;
-        noise_std [N] replaces the model's driving_noise_std per PO (the tracker's per-class table).
+        noise_std [N] replaces the model's driving_noise_std per PO (the tracker's per-class table), and dt
+        may be one per PO [N].
 
         The per-axis transition is unit upper-triangular (position += dt velocity + ..., velocity += dt
         acceleration), so F x is a few in-place scaled adds of contiguous [N, 2, P] blocks, top block first;
@@ -65,13 +71,21 @@ class MotionModel:
         faster than a matrix product into a new tensor)."""
         axis = self._axis_transition(dt)
         gains = self._axis_noise_gain(dt)
+        per_row = lambda value: value.to(particles.dtype)[:, None, None]  # noqa: E731
         for i in range(len(axis)):
             block = particles[:, 2 * i:2 * i + 2]
             for j in range(i + 1, len(axis)):
-                if axis[i][j] != 0.0:
+                if isinstance(axis[i][j], torch.Tensor):
+                    block.addcmul_(particles[:, 2 * j:2 * j + 2], per_row(axis[i][j]))
+                elif axis[i][j] != 0.0:
                     block.add_(particles[:, 2 * j:2 * j + 2], alpha=axis[i][j])
         num, _, num_particles = particles.shape
         u = normal_source(noise).draw((num, 2, num_particles), particles.dtype, particles.device)  # read-only
+        if isinstance(dt, torch.Tensor):
+            std = per_row(noise_std) if noise_std is not None else self.driving_noise_std
+            for i, gain in enumerate(gains):
+                particles[:, 2 * i:2 * i + 2].addcmul_(u, per_row(gain) * std)
+            return particles
         if noise_std is None:
             for i, gain in enumerate(gains):
                 particles[:, 2 * i:2 * i + 2].add_(u, alpha=self.driving_noise_std * gain)
@@ -88,10 +102,10 @@ class ConstantAcceleration(MotionModel):
     state_dim = 6
     name = "constant_acceleration"
 
-    def _axis_transition(self, dt: float) -> list[list[float]]:
+    def _axis_transition(self, dt):
         return [[1.0, dt, 0.5 * dt * dt], [0.0, 1.0, dt], [0.0, 0.0, 1.0]]
 
-    def _axis_noise_gain(self, dt: float) -> list[float]:
+    def _axis_noise_gain(self, dt):
         return [dt**3 / 6.0, 0.5 * dt * dt, dt]
 
 
@@ -101,11 +115,27 @@ class ConstantVelocity(MotionModel):
     state_dim = 4
     name = "constant_velocity"
 
-    def _axis_transition(self, dt: float) -> list[list[float]]:
+    def _axis_transition(self, dt):
         return [[1.0, dt], [0.0, 1.0]]
 
-    def _axis_noise_gain(self, dt: float) -> list[float]:
+    def _axis_noise_gain(self, dt):
         return [0.5 * dt * dt, dt]
+
+
+def _as_dt(dt: float | torch.Tensor, dtype, device) -> float | torch.Tensor:
+    return dt.to(dtype=dtype, device=device) if isinstance(dt, torch.Tensor) else dt
+
+
+def _per_axis(entries: list, dt: float | torch.Tensor, dtype, device) -> torch.Tensor:
+    """The per-axis matrix `entries` (numbers, or tensors [N] for dt [N]) on the axis-interleaved state:
+    kron(entries, I_2), [k * 2, m * 2], or [N, k * 2, m * 2] for dt [N]."""
+    eye = torch.eye(2, dtype=dtype, device=device)
+    if not isinstance(dt, torch.Tensor):
+        return torch.kron(torch.tensor(entries, dtype=dtype, device=device), eye)
+    axis = torch.stack([torch.stack([e if isinstance(e, torch.Tensor) else torch.full_like(dt, e) for e in row], 1)
+                        for row in entries], 1)  # [N, k, m]
+    num, k, m = axis.shape
+    return (axis[:, :, None, :, None] * eye[None, None, :, None, :]).reshape(num, 2 * k, 2 * m)
 
 
 MOTION_MODELS: dict[str, type[MotionModel]] = {

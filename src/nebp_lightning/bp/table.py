@@ -79,6 +79,11 @@ class ClassTable:
             num_iterations=max((p.num_iterations for p in params), default=1),
             tolerance=min((p.tolerance for p in params), default=0.0))
 
+    def repeat(self, times: int) -> "ClassTable":
+        """The table of `times` copies of these classes: row b * C + k is class k (`bp.scene_batch`)."""
+        return replace(self, **{f.name: torch.cat([getattr(self, f.name)] * times) for f in fields(self)
+                                if isinstance(getattr(self, f.name), torch.Tensor)})
+
     @property
     def device(self) -> torch.device:
         return self.survival.device

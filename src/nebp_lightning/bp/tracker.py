@@ -396,7 +396,7 @@ def bp_step(beliefs, table: ClassTable, pos, cls: torch.Tensor, meas: ClassDetec
             dt: float | None, trackers: Sequence, enhance: Enhance | None = None):
     """One time step (paper Sec. III-A; bp-mot.md "One time step") of the POs `pos` of classes cls [N] with the
     measurements `meas` of classes zcls [J] (sorted by class), dt seconds after the last step (None: the
-    first). trackers: one per class (row of `table`), whose `next_id` names the new POs. Returns (the POs
+    first; or one per class row [C], `bp.scene_batch`). trackers: one per class (row of `table`), whose `next_id` names the new POs. Returns (the POs
     after the step, their classes, the association probabilities p_legacy [N, J+1])."""
     pending = step_messages(beliefs, table, pos, cls, meas, zcls, dt, with_context=enhance is not None)
     return step_update(beliefs, table, pending, trackers, enhance)
@@ -414,6 +414,30 @@ def as_detections(detections: ClassDetections | torch.Tensor, dtype: torch.dtype
     if check_finite and not torch.isfinite(detections.z).all():
         raise ValueError("measurements contain NaN or inf")
     return detections
+
+
+def stack_detections(per_row: Sequence[ClassDetections | torch.Tensor | None], names: Sequence,
+                     dtype: torch.dtype, device: torch.device) -> tuple[ClassDetections, torch.Tensor]:
+    """The detections of every class row (None: none) stacked in row order, in dtype on device, and their
+    row [J]; names[k] names row k in the error on NaN or inf."""
+    dets = [ClassDetections.empty(dtype, device) if d is None else as_detections(d, dtype, device, False)
+            for d in per_row]
+    meas = ClassDetections(*(torch.cat([getattr(d, f) for d in dets]) for f in ("z", "size", "height", "yaw", "score")))
+    if not bool(torch.isfinite(meas.z).all()):
+        bad = [name for name, d in zip(names, dets) if not bool(torch.isfinite(d.z).all())]
+        raise ValueError(f"measurements of class(es) {bad} contain NaN or inf")
+    counts = torch.tensor([len(d) for d in dets], dtype=torch.long, device=device)
+    return meas, torch.repeat_interleave(torch.arange(len(dets), device=device), counts)
+
+
+def row_tracks(pos, cls: torch.Tensor, table: ClassTable) -> list[Tracks]:
+    """The Tracks of every class row of `table` from POs of rows cls [N] (each row's POs in their order)."""
+    order = torch.argsort(cls, stable=True)
+    counts = torch.bincount(cls, minlength=len(table.survival)).tolist()
+    declared = declaration(pos.existence, torch.index_select(table.declare, 0, cls))
+    columns = [torch.index_select(value, 0, order).split(counts) for value in (
+        pos.ids, pos.estimate, pos.existence, declared, pos.size, pos.height, pos.yaw, pos.score, pos.misses)]
+    return [Tracks(*(c[k] for c in columns)) for k in range(len(counts))]
 
 
 # --- the particle belief representation -----------------------------------------------------------------
@@ -458,21 +482,26 @@ class ParticleBeliefs:
     def to(self, device: torch.device) -> None:
         self.normals.to(generator_on(self.generator, device))
 
-    def predict(self, pos: PoSet, cls: torch.Tensor, dt: float, table: ClassTable) -> None:
+    def predict(self, pos: PoSet, cls: torch.Tensor, dt: float | torch.Tensor, table: ClassTable) -> None:
         """Every particle through the motion model with its class's driving noise, in place; the Gaussian of
-        every lazy PO by the Kalman prediction with the same model."""
+        every lazy PO by the Kalman prediction with the same model. dt: a number, or one per class row [C]
+        (`bp.scene_batch`)."""
+        per_class = isinstance(dt, torch.Tensor)
         has = torch.nonzero(~pos.lazy).squeeze(1)
         if len(has):
             rows = pos.rows_in_use()  # free rows among them are predicted too (no gather)
             row_cls = torch.zeros(rows, dtype=torch.long, device=cls.device)
             row_cls[pos.slot[has]] = cls[has]
-            self.motion.predict_particles(pos.particles[:rows], dt, self.normals, noise_std=table.driving_std[row_cls])
+            self.motion.predict_particles(pos.particles[:rows], dt[row_cls] if per_class else dt, self.normals,
+                                          noise_std=table.driving_std[row_cls])
         lazy = torch.nonzero(pos.lazy).squeeze(1)
         if len(lazy):
             dtype, device = pos.mean.dtype, pos.mean.device
+            lazy_dt = dt[cls[lazy]] if per_class else dt
             mean, cov = kalman_prediction(pos.mean[lazy], pos.covariance[lazy],
-                                          self.motion.transition_matrix(dt, dtype, device),
-                                          self.motion.noise_covariance(dt, dtype, device, table.driving_std[cls[lazy]]))
+                                          self.motion.transition_matrix(lazy_dt, dtype, device),
+                                          self.motion.noise_covariance(lazy_dt, dtype, device,
+                                                                       table.driving_std[cls[lazy]]))
             pos.mean, pos.covariance = pos.mean.index_copy(0, lazy, mean), pos.covariance.index_copy(0, lazy, cov)
 
     def materialise(self, pos: PoSet, index: torch.Tensor) -> None:
@@ -849,18 +878,8 @@ class MultiClassTracker:
 
     def _stacked_detections(self, detections: Mapping, ego_xy) -> tuple[ClassDetections, torch.Tensor]:
         """The detections of all classes inside their ROIs, stacked (classes in order), and their class [J]."""
-        device = self.device
-        dets = []
-        for name in self.trackers:
-            d = detections.get(name)
-            dets.append(ClassDetections.empty(self.dtype, device) if d is None
-                        else as_detections(d, self.dtype, device, False))
-        meas = ClassDetections(*(torch.cat([getattr(d, f) for d in dets]) for f in ("z", "size", "height", "yaw", "score")))
-        if not bool(torch.isfinite(meas.z).all()):
-            bad = [name for name, d in zip(self.trackers, dets) if not bool(torch.isfinite(d.z).all())]
-            raise ValueError(f"measurements of class(es) {bad} contain NaN or inf")
-        counts = torch.tensor([len(d) for d in dets], dtype=torch.long, device=device)
-        zcls = torch.repeat_interleave(torch.arange(len(dets), device=device), counts)
+        meas, zcls = stack_detections([detections.get(name) for name in self.trackers], list(self.trackers),
+                                      self.dtype, self.device)
         return inside_roi(meas, zcls, ego_xy, self.table)
 
     def _batched_step(self, detections: Mapping[str, ClassDetections | torch.Tensor], timestamp: float,
@@ -878,12 +897,7 @@ class MultiClassTracker:
 
     def _class_tracks(self, pos, cls: torch.Tensor) -> dict[str, Tracks]:
         """Tracks of every class from the joint state (each class's POs in their order)."""
-        order = torch.argsort(cls, stable=True)
-        counts = torch.bincount(cls, minlength=len(self.trackers)).tolist()
-        declared = declaration(pos.existence, torch.index_select(self.table.declare, 0, cls))
-        columns = [torch.index_select(value, 0, order).split(counts) for value in (
-            pos.ids, pos.estimate, pos.existence, declared, pos.size, pos.height, pos.yaw, pos.score, pos.misses)]
-        return {name: Tracks(*(c[k] for c in columns)) for k, name in enumerate(self.trackers)}
+        return dict(zip(self.trackers, row_tracks(pos, cls, self.table)))
 
     def run(self, frames: Iterable) -> Iterator[tuple[object, dict[str, Tracks]]]:
         """Stone Soup-style loop over `nebp_lightning.data.frames.Frame`s: `for frame, tracks in tracker.run(frames)`."""
