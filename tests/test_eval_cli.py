@@ -381,6 +381,43 @@ def test_eval_processes_must_be_a_positive_integer(processes, tmp_path):
     assert not out.exists() or not any(out.iterdir())
 
 
+def test_eval_scene_batch_gives_the_submission_of_one_scene_at_a_time(data_cache, tmp_path):
+    """eval.scene_batch (auto: the Gaussian BP steps its scenes together) submits the boxes of tracking each
+    scene alone, up to rounding: the same boxes and identities, the same AMOTA."""
+    split = [*SMALL_DATA, "data.split=synth_train", "eval.fast=true", "progress=false"]  # 2 scenes
+    results = {}
+    for scene_batch in (1, "auto"):
+        out = tmp_path / f"batch_{scene_batch}"
+        command_line = ["experiment=bp", *split, f"eval.scene_batch={scene_batch}"]
+        run_eval(compose_eval(command_line, out), out, command_line)
+        results[scene_batch] = (json.loads((out / "tracking_results.json").read_text())["results"],
+                                json.loads((out / "metrics_summary.json").read_text())["amota"])
+    (one, amota_one), (auto, amota_auto) = results[1], results["auto"]
+    assert amota_one == pytest.approx(amota_auto, abs=1e-9) and one.keys() == auto.keys()
+    for token in one:
+        assert [(b["tracking_id"], b["tracking_name"]) for b in one[token]] == \
+            [(b["tracking_id"], b["tracking_name"]) for b in auto[token]]
+        for a, b in zip(one[token], auto[token]):
+            assert a["translation"] == pytest.approx(b["translation"], abs=1e-6)
+    assert sum(len(boxes) for boxes in one.values()) > 100
+
+
+@pytest.mark.parametrize("scene_batch", [0, 1.5, "all"])
+def test_eval_scene_batch_must_be_a_positive_integer_or_auto(scene_batch, trained_checkpoint, tmp_path):
+    """Checked before anything is read or written; with a checkpoint only 1 (or auto) is accepted."""
+    from nebp_lightning.errors import ConfigError
+
+    out = tmp_path / "run"
+    with pytest.raises(ConfigError, match=f"eval.scene_batch must be a positive integer or auto, got {scene_batch!r}"):
+        run_eval(compose_eval(["experiment=bp", *SMALL_DATA, "progress=false", f"eval.scene_batch={scene_batch}"],
+                              out), out)
+    command_line = ["experiment=nebp_plus", f"ckpt_path={trained_checkpoint}", *SMALL_DATA, "progress=false",
+                    "eval.scene_batch=4"]
+    with pytest.raises(ConfigError, match="eval.scene_batch=4: scenes step together only in BP without networks"):
+        run_eval(compose_eval(command_line, out), out, command_line)
+    assert not out.exists() or not any(out.iterdir())
+
+
 def checkpoint_with_affinity_bias(tmp_path, bias: float):
     """An NEBP+ checkpoint whose affinity network outputs f_rho = bias on every gated pair (the last layer's
     weights zero), the other weights those of seed 0."""

@@ -8,14 +8,16 @@ import torch
 from devices import DEVICES, no_bare_constructors
 from nebp_lightning.bp import ClassParams
 from nebp_lightning.bp.gaussian import GaussianMultiClassTracker
-from nebp_lightning.bp.models import ConstantAcceleration, ConstantVelocity
 from nebp_lightning.bp.kalman import kalman_prediction
+from nebp_lightning.bp.messages import gate
+from nebp_lightning.bp.models import ConstantAcceleration, ConstantVelocity, PositionVelocityMeasurement
 from nebp_lightning.bp.scene_batch import SceneBatchTracker, track_in_slots
+from nebp_lightning.bp.table import ClassTable
 from nebp_lightning.bp.tracker import MultiClassTracker
 from nebp_lightning.data.frames import ClassDetections, Frame
 from nebp_lightning.errors import ConfigError
 from nebp_lightning.eval.output_policy import OutputPolicy
-from nebp_lightning.tracking import TrackingStats, check_scene_batch, track_scenes
+from nebp_lightning.tracking import AUTO_SCENE_BATCH, TrackingStats, check_scene_batch, track_scenes
 from test_tracker import simulate_scene
 
 D = torch.float64
@@ -192,9 +194,31 @@ def test_slot_misuse_and_bad_settings_are_refused():
         batch.step({0: split[0][0], 1: split[1][1]})
     with pytest.raises(ValueError, match="at least 1"):
         SceneBatchTracker(GaussianMultiClassTracker(PARAMS), 0)
-    for bad in (0, -1, 1.5, True, "2", None):
-        with pytest.raises(ConfigError, match="eval.scene_batch must be a positive integer"):
+    for bad in (0, -1, 1.5, True, "2", "automatic", None):
+        with pytest.raises(ConfigError, match="eval.scene_batch must be a positive integer or auto"):
             check_scene_batch(bad)
     with pytest.raises(ConfigError, match="only in BP without networks"):
         check_scene_batch(4, networks=True)
     assert check_scene_batch(4) == 4 and check_scene_batch(1, networks=True) == 1
+    assert check_scene_batch("auto", backend="gaussian") == AUTO_SCENE_BATCH > 1
+    assert check_scene_batch("auto", backend="particle") == 1 == check_scene_batch("auto", networks=True)
+
+
+def test_the_gate_over_same_class_pairs_gives_the_dense_gates_pairs():
+    """`gate(layout="classes")` (what a scene batch's many class rows take) visits sum_c I_c J_c pairs and
+    returns exactly the pairs, in the order, of the dense I x J gate."""
+    generator = torch.Generator().manual_seed(0)
+    params = [ClassParams(gate_sigma=2.0 + 0.3 * k, meas_std_pos=0.2 + 0.05 * k) for k in range(7)]
+    table = ClassTable.build(params, [ConstantAcceleration(1.0)] * 7,
+                             [PositionVelocityMeasurement(p.meas_std_pos, p.meas_std_vel) for p in params], D)
+    total = 0
+    for num_pos, num_meas in [(0, 5), (5, 0), (1, 1), (40, 3), (300, 120), (250, 90)]:
+        cls = torch.randint(0, 7, (num_pos,), generator=generator)
+        zcls = torch.sort(torch.randint(1, 7, (num_meas,), generator=generator)).values  # class 0: no measurement
+        mean = torch.rand(num_pos, 4, generator=generator, dtype=D) * 6
+        var = torch.rand(num_pos, 4, generator=generator, dtype=D)
+        z = torch.rand(num_meas, 4, generator=generator, dtype=D) * 6
+        dense = gate(mean, var, cls, z, zcls, table, "dense")
+        assert torch.equal(gate(mean, var, cls, z, zcls, table, "classes"), dense)
+        total += len(dense)
+    assert total > 1000

@@ -184,7 +184,8 @@ def track_and_evaluate(cfg: DictConfig, out_dir: Path, tracker: MultiClassTracke
     submission = TrackingSubmission(source.sample_tokens())
     policy = policy or OutputPolicy.from_config(to_plain(cfg.tracker).get("output_policy"))
     processes = OmegaConf.select(cfg, "eval.processes", default=1)
-    scene_batch = check_scene_batch(OmegaConf.select(cfg, "eval.scene_batch", default=1), enhance_for is not None)
+    scene_batch = check_scene_batch(OmegaConf.select(cfg, "eval.scene_batch", default=1), enhance_for is not None,
+                                    to_plain(cfg.tracker).get("backend"))
     start = time.perf_counter()
     stats: TrackingStats = track_split(source, tracker, submission, policy, enhance_for, progress, processes,
                                        scene_batch)
@@ -343,7 +344,8 @@ def run_eval(cfg: DictConfig, out_dir: Path, overrides: list[str] | None = None)
     apply_threads(cfg)
     check_processes(OmegaConf.select(cfg, "eval.processes", default=1))
     check_scene_batch(OmegaConf.select(cfg, "eval.scene_batch", default=1),
-                      cfg.get("ckpt_path") is not None or cfg.get("oracle") is not None)
+                      cfg.get("ckpt_path") is not None or cfg.get("oracle") is not None,
+                      OmegaConf.select(cfg, "tracker.backend"))
     paths = resolve_data(to_plain(cfg.data))
     progress = bool(cfg.get("progress", True))
     reuse = bool(OmegaConf.select(cfg, "eval.reuse_inputs", default=False))

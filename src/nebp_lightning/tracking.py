@@ -131,14 +131,21 @@ class TrackingStats:
                 "peak_rss_mb": self.peak_rss_mb}
 
 
-def check_scene_batch(scene_batch, networks: bool = False) -> int:
-    """eval.scene_batch must be a positive integer, and 1 with networks (NEBP+ steps class by class)."""
+AUTO_SCENE_BATCH = 16  # eval.scene_batch=auto with the Gaussian backend (scripts/bench_scale.py, README)
+
+
+def check_scene_batch(scene_batch, networks: bool = False, backend: str | None = "gaussian") -> int:
+    """The scenes per step of eval.scene_batch: a positive integer, 1 with networks (NEBP+ steps class by
+    class), or "auto": AUTO_SCENE_BATCH for the Gaussian BP (its tracks do not depend on the batch), else 1
+    (the particle backend's random stream would, so it batches only when asked)."""
+    if scene_batch == "auto":
+        return AUTO_SCENE_BATCH if backend == "gaussian" and not networks else 1
     if isinstance(scene_batch, bool) or not isinstance(scene_batch, (int, float)) or int(scene_batch) != scene_batch \
             or scene_batch < 1:
-        raise ConfigError(f"eval.scene_batch must be a positive integer, got {scene_batch!r}")
+        raise ConfigError(f"eval.scene_batch must be a positive integer or auto, got {scene_batch!r}")
     if networks and scene_batch > 1:
         raise ConfigError(f"eval.scene_batch={scene_batch}: scenes step together only in BP without networks "
-                          "(the NEBP+ hooks step class by class); use eval.scene_batch=1 with a checkpoint")
+                          "(the NEBP+ hooks step class by class); use eval.scene_batch=1 or auto with a checkpoint")
     return int(scene_batch)
 
 

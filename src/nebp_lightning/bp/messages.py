@@ -27,6 +27,7 @@ GATE_SAMPLES = 256  # particles per PO from which the gate's spread is estimated
 # exp(x - max) is floored at exp(EXP_FLOOR) (relative to a PO's best particle, negligible): below float32's
 # normal range exp and the products after it take a slow path, 30x slower (measured).
 EXP_FLOOR = -80.0
+GATE_DENSE_MAX_ENTRIES = 20000  # I * J above which the gate visits the pairs of the same class only
 
 
 @dataclass
@@ -54,18 +55,49 @@ def log_clutter_density(params: ClassParams) -> float:
 
 
 def gate(predicted_mean: torch.Tensor, predicted_var: torch.Tensor, cls: torch.Tensor, z: torch.Tensor,
-         zcls: torch.Tensor, table: "ClassTable") -> torch.Tensor:
-    """Indices [K, 2] of the (PO, measurement) pairs of the same class inside the gate, sorted by PO.
+         zcls: torch.Tensor, table: "ClassTable", layout: str = "auto") -> torch.Tensor:
+    """Indices [K, 2] of the (PO, measurement) pairs of the same class inside the gate, sorted by PO (then by
+    measurement).
 
     predicted_mean, predicted_var: [I, 4] per-component mean and variance of the predicted measurement H x;
-    cls [I] and zcls [J] the classes of the POs and measurements. The gate adds the measurement noise and
-    uses a diagonal Mahalanobis distance (cheap, [I, J, 4]) below the class's gate_sigma^2.
+    cls [I] and zcls [J] (sorted) the classes of the POs and measurements. The gate adds the measurement noise
+    and uses a diagonal Mahalanobis distance below the class's gate_sigma^2. layout "dense" computes it for
+    all I x J pairs, "classes" only for the sum_c I_c J_c pairs of the same class (`same_class_pairs`: the
+    classes of many scenes in one `bp.scene_batch` step); "auto" takes "classes" above GATE_DENSE_MAX_ENTRIES
+    = I * J entries. Both give the same pairs.
     """
     if not (len(cls) and len(z)):
         return torch.zeros(0, 2, dtype=torch.long, device=z.device)
     total_var = predicted_var + torch.index_select(table.meas_var, 0, cls)
-    inside = gate_distance2(predicted_mean, total_var, z) < torch.index_select(table.gate2, 0, cls)[:, None]
-    return torch.nonzero(inside & (cls[:, None] == zcls[None, :]))
+    gate2 = torch.index_select(table.gate2, 0, cls)
+    if layout == "auto":
+        layout = "classes" if len(cls) * len(z) > GATE_DENSE_MAX_ENTRIES else "dense"
+    if layout == "dense":
+        inside = gate_distance2(predicted_mean, total_var, z) < gate2[:, None]
+        return torch.nonzero(inside & (cls[:, None] == zcls[None, :]))
+    pi, pj = same_class_pairs(cls, zcls, len(table.gate2))
+    residual = torch.index_select(z, 0, pj) - torch.index_select(predicted_mean, 0, pi)
+    inside = torch.nonzero(((residual**2) / torch.index_select(total_var, 0, pi)).sum(-1)
+                           < torch.index_select(gate2, 0, pi)).squeeze(1)
+    pi, pj = torch.index_select(pi, 0, inside), torch.index_select(pj, 0, inside)
+    order = torch.argsort(pi * len(z) + pj)
+    return torch.stack([torch.index_select(pi, 0, order), torch.index_select(pj, 0, order)], 1)
+
+
+def same_class_pairs(cls: torch.Tensor, zcls: torch.Tensor, num_classes: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """(PO index [M], measurement index [M]) of every pair of the same class, M = sum_c I_c J_c; zcls sorted."""
+    device = cls.device
+    order = torch.argsort(cls, stable=True)
+    po_count, meas_count = torch.bincount(cls, minlength=num_classes), torch.bincount(zcls, minlength=num_classes)
+    per_class = po_count * meas_count
+    pair_class = torch.repeat_interleave(torch.arange(num_classes, device=device), per_class)
+    offset = torch.arange(len(pair_class), device=device) - torch.index_select(torch.cumsum(per_class, 0) - per_class,
+                                                                             0, pair_class)
+    width = torch.index_select(meas_count, 0, pair_class)
+    row = torch.div(offset, width, rounding_mode="floor")
+    pi = torch.index_select(order, 0, torch.index_select(torch.cumsum(po_count, 0) - po_count, 0, pair_class) + row)
+    pj = torch.index_select(torch.cumsum(meas_count, 0) - meas_count, 0, pair_class) + offset - row * width
+    return pi, pj
 
 
 def gate_distance2(predicted_mean: torch.Tensor, total_var: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
