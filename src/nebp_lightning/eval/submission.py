@@ -114,22 +114,28 @@ class TrackBox:
 
     def validate(self, where: str = "box") -> None:
         """Raise SubmissionError naming the field when the devkit would reject (or mis-evaluate) this box."""
+        problem = self.problem()
+        if problem is not None:
+            raise SubmissionError(f"{where}: {problem}")
+
+    def problem(self) -> str | None:
+        """What the devkit would reject (or mis-evaluate) in this box, naming the field; None when it is valid.
+        (`validate` raises it; `TrackingSubmission.add` formats the box's place only for a bad box.)"""
         if not isinstance(self.sample_token, str) or not self.sample_token:
-            raise SubmissionError(f"{where}: sample_token must be a non-empty string, got {self.sample_token!r}")
+            return f"sample_token must be a non-empty string, got {self.sample_token!r}"
         for name, length in _VECTOR_LENGTHS.items():
             values = getattr(self, name)
             if len(values) != length:
-                raise SubmissionError(f"{where}: {name} must have {length} values, got {len(values)}")
-            if not all(math.isfinite(v) for v in values):
-                raise SubmissionError(f"{where}: {name} must be finite, got {tuple(values)}")
+                return f"{name} must have {length} values, got {len(values)}"
+            if not all(map(math.isfinite, values)):
+                return f"{name} must be finite, got {tuple(values)}"
         if not isinstance(self.tracking_id, str) or not self.tracking_id:
-            raise SubmissionError(f"{where}: tracking_id must be a non-empty string, got {self.tracking_id!r}")
+            return f"tracking_id must be a non-empty string, got {self.tracking_id!r}"
         if self.tracking_name not in TRACKING_CLASSES:
-            raise SubmissionError(
-                f"{where}: tracking_name {self.tracking_name!r} is not a tracking class {TRACKING_CLASSES}"
-            )
+            return f"tracking_name {self.tracking_name!r} is not a tracking class {TRACKING_CLASSES}"
         if not (math.isfinite(self.tracking_score) and 0.0 <= self.tracking_score <= 1.0):
-            raise SubmissionError(f"{where}: tracking_score must be in [0, 1], got {self.tracking_score!r}")
+            return f"tracking_score must be in [0, 1], got {self.tracking_score!r}"
+        return None
 
 
 class TrackingSubmission:
@@ -150,7 +156,9 @@ class TrackingSubmission:
     def add(self, boxes: Iterable[TrackBox]) -> None:
         """Validate and add boxes (any samples of the split, in any order)."""
         for box in boxes:
-            box.validate(where=f"box {box.tracking_id!r} of sample {box.sample_token!r}")
+            problem = box.problem()
+            if problem is not None:
+                raise SubmissionError(f"box {box.tracking_id!r} of sample {box.sample_token!r}: {problem}")
             if box.sample_token not in self.results:
                 raise SubmissionError(f"sample_token {box.sample_token!r} of box {box.tracking_id!r} is not in the split")
             self.results[box.sample_token].append(box)
