@@ -6,6 +6,9 @@ import pytest
 import torch
 
 from nebp_lightning.bp import association_marginals
+from nebp_lightning.bp.association import PairMatrix
+from nebp_lightning.bp.messages import beta_from_likelihoods, mixture_weights
+from nebp_lightning.bp.score import apply_score_likelihood
 
 
 def brute_force_marginals(beta: torch.Tensor, xi: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -174,3 +177,61 @@ def test_the_pair_layout_without_pairs():
 def test_an_unknown_layout_is_refused():
     with pytest.raises(ValueError, match="layout must be 'auto', 'dense' or 'pairs', got 'sparse'"):
         association_marginals(torch.ones(2, 3), torch.ones(2), layout="sparse")
+
+
+def pair_matrix(beta: torch.Tensor) -> PairMatrix:
+    pair = torch.nonzero(beta[:, 1:] > 0)
+    return PairMatrix(beta[:, 0], beta[:, 1:][pair[:, 0], pair[:, 1]], pair, beta.shape[1] - 1)
+
+
+def test_beta_held_as_a_pair_matrix_gives_the_marginals_of_the_dense_one():
+    """beta as column 0 and its pairs (`PairMatrix`, what a large frame holds) in, p_legacy as one out: the
+    marginals and their gradients of the dense matrix."""
+    beta, xi = gated_problem(300, seed=5)
+    b = beta.clone().requires_grad_(True)
+    p_dense, p_new_dense = association_marginals(b, xi, num_iterations=30, layout="dense")
+    (p_dense[:, 0] * torch.linspace(0, 1, 300, dtype=torch.float64)).sum().backward()
+    held = pair_matrix(beta)
+    first = held.first.clone().requires_grad_(True)
+    p_pairs, p_new = association_marginals(PairMatrix(first, held.pairs, held.pair_index, 300), xi, num_iterations=30)
+    (p_pairs.first * torch.linspace(0, 1, 300, dtype=torch.float64)).sum().backward()
+    assert isinstance(p_pairs, PairMatrix) and p_pairs.shape == (300, 301)
+    torch.testing.assert_close(p_pairs.dense(), p_dense, atol=1e-12, rtol=1e-9)
+    torch.testing.assert_close(p_new, p_new_dense, atol=1e-12, rtol=1e-9)
+    torch.testing.assert_close(first.grad, b.grad[:, 0], atol=1e-12, rtol=1e-9)
+    empty, p_new = association_marginals(PairMatrix(held.first, held.pairs[:0], held.pair_index[:0], 0), xi[:0])
+    assert torch.equal(empty.first, torch.ones(300, dtype=torch.float64)) and len(p_new) == 0
+
+
+def test_pair_matrix_argmax_and_row_sums_are_the_dense_ones_with_ties():
+    beta, _ = gated_problem(60, seed=6)
+    beta = (beta * 2).round() / 2  # ties within rows and with column 0
+    beta[3, 1:] = 0.0  # a row without pairs
+    beta[4, 0] = beta[4, 1:].max()  # column 0 ties with the best pair: 0 wins
+    held = pair_matrix(beta)
+    assert torch.equal(held.argmax(), beta.argmax(1))
+    assert torch.equal(held.dense(), beta)
+    torch.testing.assert_close(held.per_po(held.pairs), beta[:, 1:].sum(1), atol=1e-12, rtol=0)
+
+
+def test_beta_from_likelihoods_in_pairs_is_the_dense_softmax():
+    generator = torch.Generator().manual_seed(7)
+    num_legacy, num_meas = 200, 150
+    pair = torch.nonzero(torch.rand(num_legacy, num_meas, generator=generator) < 0.02)
+    existence = torch.rand(num_legacy, generator=generator, dtype=torch.float64)
+    existence[:5] = 0.0  # rows of r = 0: column 0 alone
+    log_l = torch.randn(len(pair), generator=generator, dtype=torch.float64) * 30  # up to exp(+-100)
+    p_d = torch.rand(num_legacy, generator=generator, dtype=torch.float64)
+    dense, share = beta_from_likelihoods(existence, log_l, pair, num_legacy, num_meas, p_d, layout="dense")
+    held, share_pairs = beta_from_likelihoods(existence, log_l, pair, num_legacy, num_meas, p_d)  # auto: pairs
+    assert isinstance(held, PairMatrix) and torch.equal(share, share_pairs)
+    torch.testing.assert_close(held.dense(), dense, atol=1e-14, rtol=1e-12)
+    log_g = torch.randn(num_meas, generator=generator, dtype=torch.float64)
+    xi = 1.0 + torch.rand(num_meas, generator=generator, dtype=torch.float64)
+    (scaled, xi_dense), (scaled_held, xi_held) = apply_score_likelihood(dense, xi, log_g), \
+        apply_score_likelihood(held, xi, log_g)
+    torch.testing.assert_close(scaled_held.dense(), scaled, atol=1e-14, rtol=1e-12)
+    assert torch.equal(xi_dense, xi_held)
+    weights_dense = mixture_weights(dense, pair, share)
+    for got, want in zip(mixture_weights(held, pair, share), weights_dense):
+        torch.testing.assert_close(got, want, atol=1e-14, rtol=1e-12)

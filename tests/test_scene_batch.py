@@ -222,3 +222,21 @@ def test_the_gate_over_same_class_pairs_gives_the_dense_gates_pairs():
         assert torch.equal(gate(mean, var, cls, z, zcls, table, "classes"), dense)
         total += len(dense)
     assert total > 1000
+
+
+@pytest.mark.parametrize("make", [MultiClassTracker, GaussianMultiClassTracker], ids=["particle", "gaussian"])
+def test_frames_held_as_pairs_track_as_dense_ones(make, monkeypatch):
+    """Above 20,000 PO-measurement entries (a large frame, a scene batch) the gate visits the same-class
+    pairs and beta and p_legacy are held as column 0 and the pairs (`PairMatrix`): the same tracks as the
+    dense matrices of a small frame (thresholds forced here to 0 and to infinity)."""
+    import nebp_lightning.bp.association as association
+    import nebp_lightning.bp.messages as messages
+
+    split = scenes()
+    results = {}
+    for name, limit in (("pairs", 0), ("dense", 10**12)):
+        for module, constant in ((association, "PAIRS_MIN_ENTRIES"), (messages, "PAIRS_MIN_ENTRIES"),
+                                 (messages, "GATE_DENSE_MAX_ENTRIES")):
+            monkeypatch.setattr(module, constant, limit)
+        results[name] = batched(make, split, 3)
+    assert_same_tracks(results["pairs"], results["dense"], atol=1e-6)

@@ -12,10 +12,48 @@ whenever the graph is a tree (I = 1 or J = 1), whatever L >= 1.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
 
 PAIRS_MIN_ENTRIES = 20000  # I * J above which the pair layout is used (below it, dense has fewer operations)
 TINY = torch.finfo(torch.float64).tiny
+
+
+@dataclass
+class PairMatrix:
+    """An [I, J+1] matrix that is 0 outside column 0 and the gated pairs, held without its zeros: column 0
+    first [I] and the entries pairs [K] at pair_index [K, 2] (PO i, measurement j: column j + 1; sorted by PO).
+    What beta (`messages.beta_from_likelihoods`) and p_legacy (`association_marginals`) are when I * J is
+    above PAIRS_MIN_ENTRIES and no enhancement hook reads the matrix: every step is then linear in K."""
+
+    first: torch.Tensor
+    pairs: torch.Tensor
+    pair_index: torch.Tensor
+    num_meas: int
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return (self.first.shape[0], self.num_meas + 1)
+
+    def per_po(self, values: torch.Tensor) -> torch.Tensor:
+        """[I] sums of per-pair values [K] over each PO's pairs."""
+        return values.new_zeros(self.first.shape[0]).index_add(0, self.pair_index[:, 0], values)
+
+    def dense(self) -> torch.Tensor:
+        """The [I, J+1] matrix."""
+        out = torch.cat([self.first[:, None], self.first.new_zeros(self.first.shape[0], self.num_meas)], 1)
+        return out.index_put((self.pair_index[:, 0], self.pair_index[:, 1] + 1), self.pairs)
+
+    def argmax(self) -> torch.Tensor:
+        """[I] the first column holding each row's maximum, as `dense().argmax(1)` (ties: the lowest column)."""
+        pi, first, pairs = self.pair_index[:, 0], self.first.detach(), self.pairs.detach()
+        top = first.clone().scatter_reduce_(0, pi, pairs, "amax")
+        best = torch.where((pairs == torch.index_select(top, 0, pi)) & (pairs > torch.index_select(first, 0, pi)),
+                           self.pair_index[:, 1] + 1, self.num_meas + 1)
+        column = torch.full((self.first.shape[0],), self.num_meas + 1, dtype=torch.long, device=pi.device)
+        column = column.scatter_reduce_(0, pi, best, "amin")
+        return torch.where(column > self.num_meas, 0, column)
 
 
 def association_marginals(
@@ -45,6 +83,8 @@ def association_marginals(
     Differentiable (autograd) in beta and xi. Computed in float64 and returned in beta's dtype.
     Handles I = 0 (p_new = 1) and J = 0 (p_legacy = 1 in column 0).
     """
+    if isinstance(beta, PairMatrix):
+        return _pair_matrix_marginals(beta, xi, num_iterations, tolerance)
     if beta.dim() != 2:
         raise ValueError(f"beta must be [I, J+1], got shape {tuple(beta.shape)}")
     if xi.dim() != 1 or xi.shape[0] != beta.shape[1] - 1:
@@ -69,14 +109,8 @@ def association_marginals(
         layout = "pairs" if num_legacy * num_meas > PAIRS_MIN_ENTRIES else "dense"
     if layout == "pairs":
         pair = torch.nonzero(bj > 0)
-        pi, pj = pair[:, 0], pair[:, 1]
-        sums, b_pairs = _PairSums(pi, pj, num_legacy, num_meas), bj[pi, pj]
-        mu, nu = _messages(b_pairs, b0[:, 0], x, sums, num_iterations, tolerance)
-        weighted = b_pairs * nu
-        denominator = (b0[:, 0] + sums.per_po(weighted)).clamp_min(TINY)
-        p_legacy = torch.cat([b0, torch.zeros_like(bj)], 1).index_put((pi, pj + 1), weighted)
-        p_legacy = p_legacy / denominator[:, None]
-        p_new = x / (x + sums.per_measurement(mu))
+        p_legacy, p_new = _pair_marginals(b0[:, 0], bj[pair[:, 0], pair[:, 1]], pair, x, num_iterations, tolerance)
+        p_legacy = p_legacy.dense()
     else:
         mu, nu = _messages(bj, b0, x, _DenseSums(), num_iterations, tolerance)
         weighted = bj * nu
@@ -84,6 +118,34 @@ def association_marginals(
         p_legacy = torch.cat([b0, weighted], 1) / denominator
         p_new = x / (x + mu.sum(0))
     return p_legacy.to(out_dtype), p_new.to(out_dtype)
+
+
+def _pair_matrix_marginals(beta: PairMatrix, xi: torch.Tensor, num_iterations: int, tolerance: float
+                           ) -> tuple[PairMatrix, torch.Tensor]:
+    """`association_marginals` of beta held as a `PairMatrix` (p_legacy as one too), in beta's dtype."""
+    out_dtype, (num_legacy, num_meas) = beta.first.dtype, (beta.first.shape[0], beta.num_meas)
+    if num_legacy == 0 or num_meas == 0:
+        return (PairMatrix(torch.ones_like(beta.first), beta.pairs.new_zeros(0), beta.pair_index, num_meas),
+                torch.ones_like(xi, dtype=out_dtype))
+    b0, b_pairs = beta.first.to(torch.float64), beta.pairs.to(torch.float64)
+    total = (b0 + beta.per_po(b_pairs)).clamp_min(TINY)
+    b0, b_pairs = b0 / total, b_pairs / torch.index_select(total, 0, beta.pair_index[:, 0])
+    p_legacy, p_new = _pair_marginals(b0, b_pairs, beta.pair_index, xi.to(torch.float64), num_iterations, tolerance)
+    return (PairMatrix(p_legacy.first.to(out_dtype), p_legacy.pairs.to(out_dtype), p_legacy.pair_index, num_meas),
+            p_new.to(out_dtype))
+
+
+def _pair_marginals(b0: torch.Tensor, b_pairs: torch.Tensor, pair_index: torch.Tensor, x: torch.Tensor,
+                    num_iterations: int, tolerance: float) -> tuple[PairMatrix, torch.Tensor]:
+    """The marginals of row-normalised beta held as column 0 b0 [I] and the pairs' entries b_pairs [K] (> 0)
+    at pair_index [K, 2], in the pair layout (float64)."""
+    pi, pj = pair_index[:, 0], pair_index[:, 1]
+    sums = _PairSums(pi, pj, b0.shape[0], x.shape[0])
+    mu, nu = _messages(b_pairs, b0, x, sums, num_iterations, tolerance)
+    weighted = b_pairs * nu
+    denominator = (b0 + sums.per_po(weighted)).clamp_min(TINY)
+    p_pairs = weighted / torch.index_select(denominator, 0, pi)
+    return PairMatrix(b0 / denominator, p_pairs, pair_index, x.shape[0]), x / (x + sums.per_measurement(mu))
 
 
 class _DenseSums:

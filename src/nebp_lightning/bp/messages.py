@@ -17,6 +17,7 @@ import torch
 
 from typing import TYPE_CHECKING
 
+from nebp_lightning.bp.association import PAIRS_MIN_ENTRIES, PairMatrix
 from nebp_lightning.bp.params import ClassParams
 
 if TYPE_CHECKING:
@@ -211,12 +212,15 @@ def particle_pair_messages(offset: torch.Tensor, term: torch.Tensor, ratio_const
 
 
 def beta_from_likelihoods(existence: torch.Tensor, log_mean_l: torch.Tensor, pair_index: torch.Tensor,
-                          num_legacy: int, num_meas: int, detection_prob: float | torch.Tensor
-                          ) -> tuple[torch.Tensor, torch.Tensor]:
+                          num_legacy: int, num_meas: int, detection_prob: float | torch.Tensor, layout: str = "auto"
+                          ) -> tuple["torch.Tensor | PairMatrix", torch.Tensor]:
     """Row-normalised beta [I, J+1] from log mean_p l_ij of the gated pairs, and the missed-detection share.
 
     Shared by the particle and the Gaussian backends (for the latter log_mean_l is the closed-form
     log of p_d N(z_j; H m_i, S_i) / (mu_FA f_FA)). detection_prob: p_d, a number or one per PO [I].
+    layout "pairs" returns beta as an `association.PairMatrix` (column 0 and the pairs), so that a large frame
+    (or a `bp.scene_batch` step) never holds an I x J matrix; "dense" as the matrix; "auto" takes pairs above
+    PAIRS_MIN_ENTRIES = I * J entries.
     """
     dtype, device = existence.dtype, existence.device
     tiny = torch.finfo(dtype).tiny
@@ -224,15 +228,25 @@ def beta_from_likelihoods(existence: torch.Tensor, log_mean_l: torch.Tensor, pai
     r = existence.clamp(0.0, 1.0)
     missed = r * (1.0 - detection_prob)
     beta0 = missed + (1.0 - r)
+    share = missed / beta0.clamp_min(tiny)
+    log_pairs = torch.index_select(r.clamp_min(tiny).log(), 0, pi) + log_mean_l
+    if layout == "auto":
+        layout = "pairs" if num_legacy * num_meas > PAIRS_MIN_ENTRIES else "dense"
+    if layout == "pairs":  # a row softmax over column 0 and the pairs only
+        log0 = beta0.clamp_min(tiny).log()
+        top = log0.detach().clone().scatter_reduce_(0, pi, log_pairs.detach(), "amax")  # a shift: no gradient
+        first, pairs = (log0 - top).exp(), (log_pairs - torch.index_select(top, 0, pi)).exp()
+        total = first.index_add(0, pi, pairs)
+        return PairMatrix(first / total, pairs / torch.index_select(total, 0, pi), pair_index, num_meas), share
     log_beta = torch.full((num_legacy, num_meas + 1), -math.inf, dtype=dtype, device=device)
     log_beta[:, 0] = beta0.clamp_min(tiny).log()
-    log_beta = log_beta.index_put((pi, pj + 1), torch.index_select(r.clamp_min(tiny).log(), 0, pi) + log_mean_l)
+    log_beta = log_beta.index_put((pi, pj + 1), log_pairs)
     beta = torch.softmax(log_beta, 1) if num_legacy else log_beta.exp()
-    return beta, missed / beta0.clamp_min(tiny)
+    return beta, share
 
 
-def mixture_weights(p_legacy: torch.Tensor, pair_index: torch.Tensor, missed_detection_share: torch.Tensor
-                    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def mixture_weights(p_legacy: "torch.Tensor | PairMatrix", pair_index: torch.Tensor,
+                    missed_detection_share: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """The belief update of the legacy POs (paper Sec. III-A, belief f~(y_i, a_i) marginalised over a_i),
     shared by both belief backends: the belief of PO i for r = 1 is the mixture over its association a_i of
     the predicted belief, weight p(a_i = 0) s_i with s_i = r_i (1 - p_d) / beta_i(0) (the missed-detection
@@ -240,6 +254,9 @@ def mixture_weights(p_legacy: torch.Tensor, pair_index: torch.Tensor, missed_det
         r_i' = p(a_i = 0) s_i + sum_{j >= 1} p(a_i = j).
     Returns (existence [I], with gradients; missed weights [I] and pair weights [K] of the gated pairs,
     detached: the beliefs are outside the gradient path)."""
+    if isinstance(p_legacy, PairMatrix):
+        missed = p_legacy.first * missed_detection_share
+        return missed + p_legacy.per_po(p_legacy.pairs), missed.detach(), p_legacy.pairs.detach()
     missed = p_legacy[:, 0] * missed_detection_share
     existence = missed + p_legacy[:, 1:].sum(1)
     return existence, missed.detach(), p_legacy[pair_index[:, 0], pair_index[:, 1] + 1].detach()

@@ -27,6 +27,8 @@ from typing import Sequence
 import numpy as np
 import torch
 
+from nebp_lightning.bp.association import PairMatrix
+
 SCORE_BINS = 10
 LOG_RATIO_LIMIT = 6.0  # |log g| is clipped: a bin seen a few times should not veto or force an association
 
@@ -55,14 +57,19 @@ def _bin_index(score: torch.Tensor, bins: int) -> torch.Tensor:
     return (score * bins).floor().long().clamp_(0, bins - 1)
 
 
-def apply_score_likelihood(beta: torch.Tensor, xi: torch.Tensor, log_g: torch.Tensor
-                           ) -> tuple[torch.Tensor, torch.Tensor]:
+def apply_score_likelihood(beta: "torch.Tensor | PairMatrix", xi: torch.Tensor, log_g: torch.Tensor
+                           ) -> tuple["torch.Tensor | PairMatrix", torch.Tensor]:
     """(beta, xi) with the score factor g_j (module docstring). beta [I, J+1] row-normalised in, row-normalised
-    out (only ratios within a row matter); xi [J]."""
+    out (only ratios within a row matter; a `PairMatrix` stays one); xi [J]."""
     g = log_g.exp()
     xi = 1.0 + (xi - 1.0) * g
     if beta.shape[0] == 0 or beta.shape[1] <= 1:
         return beta, xi
+    if isinstance(beta, PairMatrix):
+        pairs = beta.pairs * torch.index_select(g, 0, beta.pair_index[:, 1])
+        total = (beta.first + beta.per_po(pairs)).clamp_min(torch.finfo(beta.first.dtype).tiny)
+        return PairMatrix(beta.first / total, pairs / torch.index_select(total, 0, beta.pair_index[:, 0]),
+                          beta.pair_index, beta.num_meas), xi
     scaled = torch.cat([beta[:, :1], beta[:, 1:] * g[None, :]], dim=1)
     return scaled / scaled.sum(1, keepdim=True).clamp_min(torch.finfo(beta.dtype).tiny), xi
 

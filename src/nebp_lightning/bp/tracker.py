@@ -27,7 +27,7 @@ from typing import Callable, Iterable, Iterator, Mapping, Sequence
 
 import torch
 
-from nebp_lightning.bp.association import association_marginals
+from nebp_lightning.bp.association import PairMatrix, association_marginals
 from nebp_lightning.bp.memory import reuse_freed_memory
 from nebp_lightning.bp.kalman import birth_gaussian, kalman_prediction
 from nebp_lightning.bp.messages import LegacyMessages, gate, gated_messages, new_po_messages, predicted_moments
@@ -278,6 +278,8 @@ def hook_context(legacy, predicted_estimate: torch.Tensor, meas: ClassDetections
     without measurements (the hook is not called)."""
     if not len(meas):
         return None
+    if isinstance(messages.beta, PairMatrix):  # the networks read beta as a matrix
+        messages.beta = messages.beta.dense()
     pair_mask = torch.zeros(len(legacy), len(meas), dtype=torch.bool, device=xi.device)
     if len(legacy):
         pair_mask[messages.pair_index[:, 0], messages.pair_index[:, 1]] = True
@@ -302,7 +304,8 @@ def update_attributes(legacy, detections: ClassDetections, p_legacy: torch.Tenso
     if not len(detections):
         legacy.misses = legacy.misses + 1
         return
-    best = p_legacy.detach().argmax(1)  # the first maximum: 0 (not detected) wins ties
+    # the first maximum: 0 (not detected) wins ties
+    best = p_legacy.argmax() if isinstance(p_legacy, PairMatrix) else p_legacy.detach().argmax(1)
     updated = best > 0
     legacy.misses = torch.where(updated, 0, legacy.misses + 1)
     if bool(updated.any()):
@@ -683,7 +686,8 @@ class BpClassTracker:
         return step_messages(self.beliefs, self.table, pos, cls, meas, zcls, dt)
 
     def finish_step(self, step: PendingStep, enhance: Enhance | None = None) -> Tracks:
-        self.pos, _, self.last_association = step_update(self.beliefs, self.table, step, [self], enhance)
+        self.pos, _, association = step_update(self.beliefs, self.table, step, [self], enhance)
+        self.last_association = association.dense() if isinstance(association, PairMatrix) else association
         return self.tracks()
 
     def tracks(self) -> Tracks:

@@ -21,7 +21,7 @@ verbose_devkit: false
 eval:
   fast: false        # true: the fast devkit-exact evaluator (eval/fast.py) instead of the devkit's TrackingEval
   processes: 1       # > 1: the split's scenes tracked in that many forked CPU processes, evaluated once
-  scene_batch: auto  # scenes stepping together as one BP program (throughput, the same tracks): auto = 8 for the
+  scene_batch: auto  # scenes stepping together as one BP program (throughput, the same tracks): auto = 32 for the
                      # Gaussian BP, 1 for the particle backend (its random stream) and with networks; or a number
   reuse_inputs: false  # true: runs in one process with the same data and input stage share the estimate and frames
   affinity: true     # false: an NEBP+ checkpoint tracks without its affinity term (f_rho = 0): what that term adds
