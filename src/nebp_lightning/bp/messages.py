@@ -65,18 +65,23 @@ def gate(predicted_mean: torch.Tensor, predicted_var: torch.Tensor, cls: torch.T
     and uses a diagonal Mahalanobis distance below the class's gate_sigma^2. layout "dense" computes it for
     all I x J pairs, "classes" only for the sum_c I_c J_c pairs of the same class (`same_class_pairs`: the
     classes of many scenes in one `bp.scene_batch` step); "auto" takes "classes" above GATE_DENSE_MAX_ENTRIES
-    = I * J entries. Both give the same pairs.
+    = I * J entries when fewer than half of them are of the same class. Both give the same pairs.
     """
     if not (len(cls) and len(z)):
         return torch.zeros(0, 2, dtype=torch.long, device=z.device)
     total_var = predicted_var + torch.index_select(table.meas_var, 0, cls)
     gate2 = torch.index_select(table.gate2, 0, cls)
+    num_classes, counts = len(table.gate2), None
     if layout == "auto":
-        layout = "classes" if len(cls) * len(z) > GATE_DENSE_MAX_ENTRIES else "dense"
+        layout = "dense"
+        if len(cls) * len(z) > GATE_DENSE_MAX_ENTRIES:
+            counts = torch.bincount(cls, minlength=num_classes), torch.bincount(zcls, minlength=num_classes)
+            if 2 * int((counts[0] * counts[1]).sum()) < len(cls) * len(z):  # most pairs are of other classes
+                layout = "classes"
     if layout == "dense":
         inside = gate_distance2(predicted_mean, total_var, z) < gate2[:, None]
         return torch.nonzero(inside & (cls[:, None] == zcls[None, :]))
-    pi, pj = same_class_pairs(cls, zcls, len(table.gate2))
+    pi, pj = same_class_pairs(cls, zcls, num_classes, counts)
     residual = torch.index_select(z, 0, pj) - torch.index_select(predicted_mean, 0, pi)
     inside = torch.nonzero(((residual**2) / torch.index_select(total_var, 0, pi)).sum(-1)
                            < torch.index_select(gate2, 0, pi)).squeeze(1)
@@ -85,11 +90,14 @@ def gate(predicted_mean: torch.Tensor, predicted_var: torch.Tensor, cls: torch.T
     return torch.stack([torch.index_select(pi, 0, order), torch.index_select(pj, 0, order)], 1)
 
 
-def same_class_pairs(cls: torch.Tensor, zcls: torch.Tensor, num_classes: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """(PO index [M], measurement index [M]) of every pair of the same class, M = sum_c I_c J_c; zcls sorted."""
+def same_class_pairs(cls: torch.Tensor, zcls: torch.Tensor, num_classes: int, counts=None
+                     ) -> tuple[torch.Tensor, torch.Tensor]:
+    """(PO index [M], measurement index [M]) of every pair of the same class, M = sum_c I_c J_c; zcls sorted;
+    counts: (POs, measurements) per class when known."""
     device = cls.device
     order = torch.argsort(cls, stable=True)
-    po_count, meas_count = torch.bincount(cls, minlength=num_classes), torch.bincount(zcls, minlength=num_classes)
+    po_count, meas_count = counts or (torch.bincount(cls, minlength=num_classes),
+                                      torch.bincount(zcls, minlength=num_classes))
     per_class = po_count * meas_count
     pair_class = torch.repeat_interleave(torch.arange(num_classes, device=device), per_class)
     offset = torch.arange(len(pair_class), device=device) - torch.index_select(torch.cumsum(per_class, 0) - per_class,

@@ -1,11 +1,13 @@
-"""Several scenes tracked as one BP program (`eval.scene_batch`): throughput at the cost of nothing.
+"""Several scenes tracked as one BP program (`eval.scene_batch`): more frames per second, the same tracks.
 
 At a frame's sizes (a hundred POs, twenty measurements) a BP step is a few hundred small tensor operations,
 and their per-operation overhead, not the arithmetic, is its cost (README, Benchmark). Scenes are
 independent, so B scenes can step together: scene slot b and class k are row b * C + k of one `ClassTable`
 (the classes' rows repeated B times). The gate never pairs different rows, so the one data association runs
-on a block-diagonal beta: BP on disconnected factor graphs is BP on each, and every scene's tracks are those
-of tracking it alone, up to rounding (the same argument as the batched classes of `MultiClassTracker`). Each
+on a block-diagonal beta (held as its pairs, `association.PairMatrix`, and gated over the same-row pairs
+only: the cost stays linear in B): BP on disconnected factor graphs is BP on each, and every scene's tracks
+are those of tracking it alone, up to rounding and the association's early stop, which is tested over the
+whole batch (the same argument as the batched classes of `MultiClassTracker`). Each
 scene keeps its own time steps (dt one per row when they differ), region of interest and identities.
 
 Runs the program of a `MultiClassTracker` without enhancement hooks (BP; NEBP+ steps class by class).

@@ -44,6 +44,7 @@ _BOX_FIELDS = (
     "tracking_score",
 )
 _VECTOR_LENGTHS = {"translation": 3, "size": 3, "rotation": 4, "velocity": 2}
+_CLASS_SET = frozenset(TRACKING_CLASSES)
 
 
 class SubmissionError(UserError, ValueError):
@@ -121,6 +122,8 @@ class TrackBox:
     def problem(self) -> str | None:
         """What the devkit would reject (or mis-evaluate) in this box, naming the field; None when it is valid.
         (`validate` raises it; `TrackingSubmission.add` formats the box's place only for a bad box.)"""
+        if self._plainly_valid():
+            return None
         if not isinstance(self.sample_token, str) or not self.sample_token:
             return f"sample_token must be a non-empty string, got {self.sample_token!r}"
         for name, length in _VECTOR_LENGTHS.items():
@@ -136,6 +139,20 @@ class TrackBox:
         if not (math.isfinite(self.tracking_score) and 0.0 <= self.tracking_score <= 1.0):
             return f"tracking_score must be in [0, 1], got {self.tracking_score!r}"
         return None
+
+    def _plainly_valid(self) -> bool:
+        """The common case in one expression (430,000 boxes at nuScenes scale): the right lengths, a finite sum
+        of every number (NaN and inf propagate; a sum that overflows goes to the field-by-field check), a
+        known class and a score in [0, 1]."""
+        t, s, r, v = self.translation, self.size, self.rotation, self.velocity
+        try:
+            return (type(self.sample_token) is str and self.sample_token != "" and type(self.tracking_id) is str
+                    and self.tracking_id != "" and self.tracking_name in _CLASS_SET
+                    and len(t) == 3 and len(s) == 3 and len(r) == 4 and len(v) == 2
+                    and math.isfinite(sum(t) + sum(s) + sum(r) + sum(v) + self.tracking_score)
+                    and 0.0 <= self.tracking_score <= 1.0)
+        except TypeError:  # a value that is not a number: the field-by-field check names it
+            return False
 
 
 class TrackingSubmission:
