@@ -423,8 +423,8 @@ def stack_detections(per_row: Sequence[ClassDetections | torch.Tensor | None], n
                      dtype: torch.dtype, device: torch.device) -> tuple[ClassDetections, torch.Tensor]:
     """The detections of every class row (None: none) stacked in row order, in dtype on device, and their
     row [J]; names[k] names row k in the error on NaN or inf."""
-    dets = [ClassDetections.empty(dtype, device) if d is None else as_detections(d, dtype, device, False)
-            for d in per_row]
+    empty = ClassDetections.empty(dtype, device)
+    dets = [empty if d is None else as_detections(d, dtype, device, False) for d in per_row]
     meas = ClassDetections(*(torch.cat([getattr(d, f) for d in dets]) for f in ("z", "size", "height", "yaw", "score")))
     if not bool(torch.isfinite(meas.z).all()):
         bad = [name for name, d in zip(names, dets) if not bool(torch.isfinite(d.z).all())]
