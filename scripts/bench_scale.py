@@ -78,7 +78,8 @@ def run_size(num_scenes: int, raw: bool, evaluator: str, out_dir: str, scene_bat
             result, paths.dataroot, paths.version, paths.split, out, fast=evaluator == "fast", nusc=source.nusc))
     frames = sum(len(f) for _, f in scenes)
     boxes = sum(len(d) for _, fs in scenes for f in fs for d in f.detections.values())
-    return {"scenes": num_scenes, "raw": raw, "scene_batch": scene_batch, "frames": frames, "boxes_after_stage_per_frame": boxes / max(frames, 1),
+    return {"scenes": num_scenes, "raw": raw, "scene_batch": scene_batch, "frames": frames,
+            "boxes_after_stage_per_frame": boxes / max(frames, 1),
             "detections_mb": paths.detections.stat().st_size / 1e6, "stages": stages,
             "tracking_frames_per_second": stats.as_dict()["frames_per_second"],
             "amota": metrics.get("amota"), "amotp": metrics.get("amotp")}
@@ -86,7 +87,8 @@ def run_size(num_scenes: int, raw: bool, evaluator: str, out_dir: str, scene_bat
 
 def markdown(rows: list[dict]) -> str:
     names = list(dict.fromkeys(n for r in rows for n in r["stages"]))
-    head = "| scenes | input | scenes per step | file MB | " + " | ".join(f"{n} s" for n in names) + " | peak MB | frames/s | AMOTA |"
+    head = ("| scenes | input | scenes per step | file MB | " + " | ".join(f"{n} s" for n in names)
+            + " | peak MB | frames/s | AMOTA |")
     lines = [head, "|" + "---|" * (head.count("|") - 1)]
     for r in rows:
         cells = [f"{r['stages'][n]['seconds']:.1f}" if n in r["stages"] else "" for n in names]

@@ -399,8 +399,9 @@ def bp_step(beliefs, table: ClassTable, pos, cls: torch.Tensor, meas: ClassDetec
             dt: float | None, trackers: Sequence, enhance: Enhance | None = None):
     """One time step (paper Sec. III-A; bp-mot.md "One time step") of the POs `pos` of classes cls [N] with the
     measurements `meas` of classes zcls [J] (sorted by class), dt seconds after the last step (None: the
-    first; or one per class row [C], `bp.scene_batch`). trackers: one per class (row of `table`), whose `next_id` names the new POs. Returns (the POs
-    after the step, their classes, the association probabilities p_legacy [N, J+1])."""
+    first; or one per class row [C], `bp.scene_batch`). trackers: one per class (row of `table`), whose
+    `next_id` names the new POs. Returns (the POs after the step, their classes, the association
+    probabilities p_legacy [N, J+1], an `association.PairMatrix` for a large frame without hooks)."""
     pending = step_messages(beliefs, table, pos, cls, meas, zcls, dt, with_context=enhance is not None)
     return step_update(beliefs, table, pending, trackers, enhance)
 
