@@ -192,6 +192,10 @@ def test_slot_misuse_and_bad_settings_are_refused():
     batch.step({0: split[0][1], 1: split[1][0]})
     with pytest.raises(ValueError, match="timestamps must increase.*scene-0"):
         batch.step({0: split[0][0], 1: split[1][1]})
+    bad = split[1][1].detections["pedestrian"]
+    bad.z[0, 0] = float("nan")
+    with pytest.raises(ValueError, match=r"measurements of class\(es\) \['pedestrian \(scene scene-1\)'\] contain NaN"):
+        batch.step({0: split[0][2], 1: split[1][1]})
     with pytest.raises(ValueError, match="at least 1"):
         SceneBatchTracker(GaussianMultiClassTracker(PARAMS), 0)
     for bad in (0, -1, 1.5, True, "2", "automatic", None):

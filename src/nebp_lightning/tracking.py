@@ -140,8 +140,7 @@ def check_scene_batch(scene_batch, networks: bool = False, backend: str | None =
     (the particle backend's random stream would, so it batches only when asked)."""
     if scene_batch == "auto":
         return AUTO_SCENE_BATCH if backend == "gaussian" and not networks else 1
-    if isinstance(scene_batch, bool) or not isinstance(scene_batch, (int, float)) or int(scene_batch) != scene_batch \
-            or scene_batch < 1:
+    if not is_positive_integer(scene_batch):
         raise ConfigError(f"eval.scene_batch must be a positive integer or auto, got {scene_batch!r}")
     if networks and scene_batch > 1:
         raise ConfigError(f"eval.scene_batch={scene_batch}: scenes step together only in BP without networks "
@@ -248,10 +247,14 @@ def _init_worker(threads: int) -> None:
     torch.set_num_threads(threads)
 
 
+def is_positive_integer(value) -> bool:
+    """A config value that is a whole number >= 1 (1.0 too; not a boolean, not a string)."""
+    return not isinstance(value, bool) and isinstance(value, (int, float)) and int(value) == value and value >= 1
+
+
 def check_processes(processes) -> None:
     """eval.processes must be a positive integer (a ConfigError naming it otherwise)."""
-    if isinstance(processes, bool) or not isinstance(processes, (int, float)) or int(processes) != processes \
-            or processes < 1:
+    if not is_positive_integer(processes):
         raise ConfigError(f"eval.processes must be a positive integer, got {processes!r}")
 
 

@@ -40,6 +40,12 @@ class PairMatrix:
         """[I] sums of per-pair values [K] over each PO's pairs."""
         return values.new_zeros(self.first.shape[0]).index_add(0, self.pair_index[:, 0], values)
 
+    def normalised(self) -> "PairMatrix":
+        """Every row divided by its sum (an all-zero row stays zero)."""
+        total = (self.first + self.per_po(self.pairs)).clamp_min(torch.finfo(self.first.dtype).tiny)
+        return PairMatrix(self.first / total, self.pairs / torch.index_select(total, 0, self.pair_index[:, 0]),
+                          self.pair_index, self.num_meas)
+
     def dense(self) -> torch.Tensor:
         """The [I, J+1] matrix."""
         out = torch.cat([self.first[:, None], self.first.new_zeros(self.first.shape[0], self.num_meas)], 1)
@@ -127,10 +133,8 @@ def _pair_matrix_marginals(beta: PairMatrix, xi: torch.Tensor, num_iterations: i
     if num_legacy == 0 or num_meas == 0:
         return (PairMatrix(torch.ones_like(beta.first), beta.pairs.new_zeros(0), beta.pair_index, num_meas),
                 torch.ones_like(xi, dtype=out_dtype))
-    b0, b_pairs = beta.first.to(torch.float64), beta.pairs.to(torch.float64)
-    total = (b0 + beta.per_po(b_pairs)).clamp_min(TINY)
-    b0, b_pairs = b0 / total, b_pairs / torch.index_select(total, 0, beta.pair_index[:, 0])
-    p_legacy, p_new = _pair_marginals(b0, b_pairs, beta.pair_index, xi.to(torch.float64), num_iterations, tolerance)
+    b = PairMatrix(beta.first.to(torch.float64), beta.pairs.to(torch.float64), beta.pair_index, num_meas).normalised()
+    p_legacy, p_new = _pair_marginals(b.first, b.pairs, b.pair_index, xi.to(torch.float64), num_iterations, tolerance)
     return (PairMatrix(p_legacy.first.to(out_dtype), p_legacy.pairs.to(out_dtype), p_legacy.pair_index, num_meas),
             p_new.to(out_dtype))
 

@@ -88,16 +88,18 @@ class SceneBatchTracker:
             return {}
         num_classes = len(self.classes)
         per_row: list = [None] * len(self.table.survival)
-        names: list = [None] * len(per_row)
         for slot in slots:
             unknown = sorted(set(frames[slot].detections) - set(self.classes))
             if unknown:
                 raise ValueError(f"detections of unknown class(es) {unknown}; tracked: {sorted(self.classes)}")
             for k, name in enumerate(self.classes):
                 per_row[slot * num_classes + k] = frames[slot].detections.get(name)
-                names[slot * num_classes + k] = f"{name} (scene {frames[slot].scene_token})"
         dt = self._elapsed(frames)
-        meas, zcls = stack_detections(per_row, names, self.dtype, self.device)
+
+        def name_of(row: int) -> str:
+            return f"{self.classes[row % num_classes]} (scene {frames[row // num_classes].scene_token})"
+
+        meas, zcls = stack_detections(per_row, name_of, self.dtype, self.device)
         ego = torch.tensor([frames.get(slot, frames[slots[0]]).ego_xy for slot in range(self.slots)],
                            dtype=self.dtype, device=self.device)  # [B, 2]; a waiting slot has no measurements
         slot_of = torch.div(zcls, num_classes, rounding_mode="floor")

@@ -67,9 +67,7 @@ def apply_score_likelihood(beta: "torch.Tensor | PairMatrix", xi: torch.Tensor, 
         return beta, xi
     if isinstance(beta, PairMatrix):
         pairs = beta.pairs * torch.index_select(g, 0, beta.pair_index[:, 1])
-        total = (beta.first + beta.per_po(pairs)).clamp_min(torch.finfo(beta.first.dtype).tiny)
-        return PairMatrix(beta.first / total, pairs / torch.index_select(total, 0, beta.pair_index[:, 0]),
-                          beta.pair_index, beta.num_meas), xi
+        return PairMatrix(beta.first, pairs, beta.pair_index, beta.num_meas).normalised(), xi
     scaled = torch.cat([beta[:, :1], beta[:, 1:] * g[None, :]], dim=1)
     return scaled / scaled.sum(1, keepdim=True).clamp_min(torch.finfo(beta.dtype).tiny), xi
 

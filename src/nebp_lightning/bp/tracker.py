@@ -420,15 +420,15 @@ def as_detections(detections: ClassDetections | torch.Tensor, dtype: torch.dtype
     return detections
 
 
-def stack_detections(per_row: Sequence[ClassDetections | torch.Tensor | None], names: Sequence,
+def stack_detections(per_row: Sequence[ClassDetections | torch.Tensor | None], name_of: Callable[[int], str],
                      dtype: torch.dtype, device: torch.device) -> tuple[ClassDetections, torch.Tensor]:
     """The detections of every class row (None: none) stacked in row order, in dtype on device, and their
-    row [J]; names[k] names row k in the error on NaN or inf."""
+    row [J]; name_of(k) names row k in the error on NaN or inf."""
     empty = ClassDetections.empty(dtype, device)
     dets = [empty if d is None else as_detections(d, dtype, device, False) for d in per_row]
     meas = ClassDetections(*(torch.cat([getattr(d, f) for d in dets]) for f in ("z", "size", "height", "yaw", "score")))
     if not bool(torch.isfinite(meas.z).all()):
-        bad = [name for name, d in zip(names, dets) if not bool(torch.isfinite(d.z).all())]
+        bad = [name_of(k) for k, d in enumerate(dets) if not bool(torch.isfinite(d.z).all())]
         raise ValueError(f"measurements of class(es) {bad} contain NaN or inf")
     counts = torch.tensor([len(d) for d in dets], dtype=torch.long, device=device)
     return meas, torch.repeat_interleave(torch.arange(len(dets), device=device), counts)
@@ -883,7 +883,7 @@ class MultiClassTracker:
 
     def _stacked_detections(self, detections: Mapping, ego_xy) -> tuple[ClassDetections, torch.Tensor]:
         """The detections of all classes inside their ROIs, stacked (classes in order), and their class [J]."""
-        meas, zcls = stack_detections([detections.get(name) for name in self.trackers], list(self.trackers),
+        meas, zcls = stack_detections([detections.get(name) for name in self.trackers], list(self.trackers).__getitem__,
                                       self.dtype, self.device)
         return inside_roi(meas, zcls, ego_xy, self.table)
 
