@@ -30,7 +30,7 @@ import torch
 
 from typing import Sequence
 
-from nebp_lightning.bp.kalman import birth_gaussian, kalman_prediction
+from nebp_lightning.bp.kalman import birth_gaussian, class_kalman_prediction, kalman_prediction
 from nebp_lightning.bp.messages import beta_from_likelihoods, gate, mixture_weights
 from nebp_lightning.bp.models import MotionModel
 from nebp_lightning.bp.params import ClassParams
@@ -161,12 +161,8 @@ class GaussianBeliefs:
     def predict(self, pos: GaussianPoSet, cls: torch.Tensor, dt: float | torch.Tensor, table: ClassTable) -> None:
         """m <- F m, P <- F P F^T + Q of the PO's class; dt a number or one per class row [C] (`bp.scene_batch`)."""
         if isinstance(dt, torch.Tensor):
-            po_dt = torch.index_select(dt, 0, cls)
-            motion = self.motions[0]
-            f = motion.transition_matrix(po_dt, pos.mean.dtype, pos.mean.device)
-            q = motion.noise_covariance(po_dt, pos.mean.dtype, pos.mean.device,
-                                        torch.index_select(table.driving_std, 0, cls))
-            pos.mean, pos.covariance = kalman_prediction(pos.mean, pos.covariance, f, q)
+            pos.mean, pos.covariance = class_kalman_prediction(pos.mean, pos.covariance, self.motions[0], dt, cls,
+                                                               table.driving_std)
             return
         f, q = self.transition(dt, pos.mean.dtype, pos.mean.device)
         pos.mean, pos.covariance = kalman_prediction(pos.mean, pos.covariance, f, torch.index_select(q, 0, cls))

@@ -34,3 +34,13 @@ def kalman_prediction(mean: torch.Tensor, cov: torch.Tensor, f: torch.Tensor, q:
     if f.dim() == 3:
         return (f @ mean[:, :, None])[:, :, 0], f @ cov @ f.mT + q
     return mean @ f.T, predict_covariance(cov, f) + q
+
+
+def class_kalman_prediction(mean: torch.Tensor, cov: torch.Tensor, motion, dt: float | torch.Tensor,
+                            cls: torch.Tensor, driving_std: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """`kalman_prediction` of beliefs of classes cls [N] through `motion` (a `bp.models.MotionModel`) with each
+    class's driving noise std (driving_std [C]); dt a number, or one per class row [C] (`bp.scene_batch`)."""
+    po_dt = torch.index_select(dt, 0, cls) if isinstance(dt, torch.Tensor) else dt
+    f = motion.transition_matrix(po_dt, mean.dtype, mean.device)
+    q = motion.noise_covariance(po_dt, mean.dtype, mean.device, torch.index_select(driving_std, 0, cls))
+    return kalman_prediction(mean, cov, f, q)

@@ -29,7 +29,7 @@ import torch
 
 from nebp_lightning.bp.association import PairMatrix, association_marginals
 from nebp_lightning.bp.memory import reuse_freed_memory
-from nebp_lightning.bp.kalman import birth_gaussian, kalman_prediction
+from nebp_lightning.bp.kalman import birth_gaussian, class_kalman_prediction
 from nebp_lightning.bp.messages import LegacyMessages, gate, gated_messages, new_po_messages, predicted_moments
 from nebp_lightning.bp.noise import FreshNormals, NormalPool
 from nebp_lightning.bp.models import MotionModel, PositionVelocityMeasurement, make_motion_model
@@ -500,12 +500,8 @@ class ParticleBeliefs:
                                           noise_std=table.driving_std[row_cls])
         lazy = torch.nonzero(pos.lazy).squeeze(1)
         if len(lazy):
-            dtype, device = pos.mean.dtype, pos.mean.device
-            lazy_dt = dt[cls[lazy]] if per_class else dt
-            mean, cov = kalman_prediction(pos.mean[lazy], pos.covariance[lazy],
-                                          self.motion.transition_matrix(lazy_dt, dtype, device),
-                                          self.motion.noise_covariance(lazy_dt, dtype, device,
-                                                                       table.driving_std[cls[lazy]]))
+            mean, cov = class_kalman_prediction(pos.mean[lazy], pos.covariance[lazy], self.motion, dt, cls[lazy],
+                                                table.driving_std)
             pos.mean, pos.covariance = pos.mean.index_copy(0, lazy, mean), pos.covariance.index_copy(0, lazy, cov)
 
     def materialise(self, pos: PoSet, index: torch.Tensor) -> None:
