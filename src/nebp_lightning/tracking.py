@@ -193,7 +193,8 @@ def _track_scene_batches(scenes: list[tuple[str, list[Frame]]], tracker: MultiCl
                          submission: TrackingSubmission, policy: OutputPolicy, progress: bool, stats: TrackingStats,
                          first_index: int, slots: int) -> TrackingStats:
     """`track_scenes` with `slots` scenes at a time in a `SceneBatchTracker`."""
-    batch = SceneBatchTracker(tracker, max(1, min(slots, len(scenes))))
+    slots = max(1, min(slots, len(scenes)))  # no slot that no scene would fill
+    batch = SceneBatchTracker(tracker, slots)
     frames_of = [frames for _, frames in scenes]
     scene_bar = bar(total=len(scenes), iterable=None, desc="tracking scenes", unit="scene", enabled=progress)
     for schedule in track_in_slots(frames_of, slots):
