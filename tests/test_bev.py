@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from nebp_lightning.data.bev import BevMapError, MapBev, NoBev, SyntheticBev, write_map
+from nebp_lightning.data.bev import BevMapError, MapBev, NoBev, SyntheticBev, class_aligned_heat, write_map
 from nebp_lightning.data.classes import TRACKING_CLASSES, tracking_class_of_category
 from nebp_lightning.data.synthetic import VAL_SPLIT, SyntheticConfig, detections_path, generate
 
@@ -100,6 +100,30 @@ def test_false_alarms_carry_weak_signatures_and_heat_carries_the_class(root, bev
         groups = heat[0, :28, 3:5, 3:5].mean(dim=(1, 2)).reshape(7, 4).mean(dim=1)
         hits.append(TRACKING_CLASSES[int(groups.argmax())] == det["detection_name"])
     assert np.mean(hits) > 0.8
+
+
+def test_class_aligned_heat_puts_the_claimed_class_group_first(root, bev, tables):
+    """Row n's own class group moves to channels 0..3, the other classes keep their order, objectness stays
+    last; on the synthetic world the aligned group 0 then carries a true detection's class evidence."""
+    heat = torch.arange(32.0).repeat(3, 1)[:, :, None, None].expand(3, 32, 2, 2).clone()
+    aligned = class_aligned_heat(heat, torch.tensor([0, 3, 6]))
+    expected = [list(range(32)),
+                [12, 13, 14, 15, *range(0, 12), *range(16, 28), 28, 29, 30, 31],
+                [24, 25, 26, 27, *range(0, 24), 28, 29, 30, 31]]
+    assert aligned[:, :, 1, 0].tolist() == expected
+    assert class_aligned_heat(heat[:0], torch.zeros(0, dtype=torch.long)).shape == (0, 32, 2, 2)
+    with pytest.raises(ValueError, match="class indices must lie in"):
+        class_aligned_heat(heat, torch.tensor([0, 7, 1]))
+    with pytest.raises(ValueError, match="one class index per patch"):
+        class_aligned_heat(heat, torch.tensor([0, 1]))
+    pairs, _, _ = true_detections(root, tables)
+    own = []
+    for det, _ in pairs[:40]:
+        _, patch = bev.patches(det["sample_token"], torch.tensor([det["translation"][:2]]))
+        c = torch.tensor([TRACKING_CLASSES.index(det["detection_name"])])
+        groups = class_aligned_heat(patch, c)[0, :28, 3:5, 3:5].mean(dim=(1, 2)).reshape(7, 4).mean(dim=1)
+        own.append(int(groups.argmax()) == 0)
+    assert np.mean(own) > 0.8
 
 
 def test_synthetic_patches_are_a_function_of_position(bev):

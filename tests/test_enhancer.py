@@ -3,6 +3,7 @@ measurements' BEV patches kept across epochs give the losses and gradients of fr
 
 import copy
 
+import pytest
 import torch
 
 from nebp_lightning.bp import ClassParams, MultiClassTracker
@@ -14,14 +15,15 @@ from nebp_lightning.lit.enhancer import FrameEnhancer, frame_hooks, make_bev_sou
 from nebp_lightning.nn.nebp_plus import NebpPlusNetworks
 
 
-def test_batched_precompute_matches_per_class_features(tmp_path):
+@pytest.mark.parametrize("heat_class_aligned", [False, True])
+def test_batched_precompute_matches_per_class_features(tmp_path, heat_class_aligned):
     config = SyntheticConfig(num_train_scenes=0, num_val_scenes=1, num_test_scenes=0, scene_seconds=3.0)
     root = ensure_dataset(config, tmp_path / "data")
     source = NuScenesSource(root, config.version, VAL_SPLIT, detections_path(root, VAL_SPLIT))
     frames = source.frames(source.scene_tokens[0])
     bev = make_bev_source("synthetic", root)
     torch.manual_seed(0)
-    networks = NebpPlusNetworks(patch_size=bev.patch_size)
+    networks = NebpPlusNetworks(patch_size=bev.patch_size, heat_class_aligned=heat_class_aligned)
     params = {name: ClassParams(num_particles=50) for name in TRACKING_CLASSES}
     tracker = MultiClassTracker(params)
     tracker.step(frames[0].detections, frames[0].timestamp, frames[0].ego_xy)

@@ -5,6 +5,7 @@ import warnings
 import pytest
 import torch
 
+from nebp_lightning.data.classes import TRACKING_CLASSES
 from nebp_lightning.data.frames import ClassDetections
 from nebp_lightning.errors import ConfigError
 from nebp_lightning.nn import (TABLE_II_ROWS, AffinityNetwork, BevEncoder, FalseAlarmNetwork, MeasurementFeatures,
@@ -71,6 +72,33 @@ def test_encoder_statistics_hand_each_channel_max_and_mean_to_the_mlp():
     nets = NebpPlusNetworks(encoder_statistics=True, **SMALL)
     assert nets.encoder.shape.statistics and nets.encoder.heat.statistics
     assert not NebpPlusNetworks(**SMALL).encoder.heat.statistics  # the paper
+
+
+def test_heat_class_aligned_encodes_the_reordered_heat_patch():
+    """heat_class_aligned: the heat feature of a class-c patch is the encoder's output on class_aligned_heat of
+    it (the POs' and the measurements' alike); without the class the encoder refuses."""
+    from nebp_lightning.data.bev import class_aligned_heat
+
+    torch.manual_seed(0)
+    data = inputs()
+    nets = NebpPlusNetworks(heat_class_aligned=True, **SMALL)
+    plain = NebpPlusNetworks(heat_class_aligned=False, **SMALL)
+    plain.load_state_dict(nets.state_dict())
+    truck = torch.full((4,), TRACKING_CLASSES.index("truck"), dtype=torch.long)
+    meas = nets.measurement_features(data["det"], *data["meas_patches"], class_name="truck")
+    shape, heat = data["meas_patches"]
+    expected = plain.measurement_features(data["det"], shape, class_aligned_heat(heat, truck), class_name="truck")
+    torch.testing.assert_close(meas.heat, expected.heat)
+    torch.testing.assert_close(meas.shape, expected.shape)
+    unaligned = plain.measurement_features(data["det"], *data["meas_patches"], class_name="truck")
+    assert not torch.allclose(meas.heat, unaligned.heat)
+    po = nets.po_features(data["po_motion"], data["po_box"], *data["po_patches"], class_name="truck")
+    po_expected = plain.po_features(data["po_motion"], data["po_box"], data["po_patches"][0],
+                                    class_aligned_heat(data["po_patches"][1], truck[:3]))
+    torch.testing.assert_close(po.heat, po_expected.heat)
+    with pytest.raises(ValueError, match="needs the class index of every heat patch"):
+        nets.measurement_features(data["det"], *data["meas_patches"])
+    assert not NebpPlusNetworks(heat_class_aligned=True, bev_available=False, **SMALL).heat_class_aligned
 
 
 def test_bev_encoder_rejects_wrong_patches():

@@ -67,6 +67,8 @@ def features_label(networks: Mapping | None, oracle: Mapping | None = None, bev_
     if networks.get("encoder_statistics") and bev_available and (networks.get("use_shape", True)
                                                                  or networks.get("use_heat", True)):
         parts.append("encoder_statistics")
+    if networks.get("heat_class_aligned") and bev_available and networks.get("use_heat", True):
+        parts.append("heat_class_aligned")
     return "+".join(parts) or "none"
 
 

@@ -59,6 +59,28 @@ class BevMapError(UserError, ValueError):
     """A BEV map file that does not follow the format of this module."""
 
 
+def class_aligned_heat(heat: torch.Tensor, class_index: torch.Tensor) -> torch.Tensor:
+    """heat [N, 32, S, S] with each row's channel groups reordered for its class c = class_index[n]: group c
+    (channels 4c..4c+3) first, then the other tracking classes' groups in TRACKING_CLASSES order, then the
+    objectness channels 28..31 (the layout of the module docstring). A network then reads "the evidence for
+    the class this box claims" at fixed channels, whatever the class (not in the paper; the NEBP+ switch
+    `model.networks.heat_class_aligned`)."""
+    num_classes = len(TRACKING_CLASSES)
+    if heat.dim() != 4 or heat.shape[1] != HEAT_CHANNELS:
+        raise ValueError(f"class_aligned_heat needs heat patches [N, {HEAT_CHANNELS}, S, S], got {list(heat.shape)}")
+    if class_index.shape != heat.shape[:1]:
+        raise ValueError(f"class_aligned_heat needs one class index per patch ({heat.shape[0]}), got "
+                         f"{list(class_index.shape)}")
+    if len(class_index) and not (0 <= int(class_index.min()) and int(class_index.max()) < num_classes):
+        raise ValueError(f"class_aligned_heat: class indices must lie in [0, {num_classes}), got "
+                         f"{class_index.min().item()}..{class_index.max().item()}")
+    order = torch.tensor([[c] + [g for g in range(num_classes) if g != c] + [num_classes]
+                          for c in range(num_classes)], device=heat.device)  # [classes, groups]
+    channels = (order[:, :, None] * HEAT_GROUP + torch.arange(HEAT_GROUP, device=heat.device)).flatten(1)
+    index = channels[class_index.to(heat.device).long()]  # [N, 32]
+    return heat.gather(1, index[:, :, None, None].expand_as(heat))
+
+
 # The maps are numpy arrays: patches are computed on the CPU (the enhancer moves them to the networks' device).
 CPU = torch.device("cpu")
 

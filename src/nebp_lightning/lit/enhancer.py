@@ -25,6 +25,7 @@ from nebp_lightning.data.bev import (HEAT_CHANNELS, SHAPE_CHANNELS, BevSource, M
 from nebp_lightning.data.frames import ClassDetections
 from nebp_lightning.errors import ConfigError
 from nebp_lightning.nn.base import Enhanced, EnhancementNetworks
+from nebp_lightning.nn.features import class_indices
 
 
 def make_bev_source(bev: str | None, dataroot: str | Path | None) -> BevSource:
@@ -103,8 +104,10 @@ class FrameEnhancer:
         po_shape, po_heat = self._patches(self.prev_sample_token, po_xy)
         meas_shape, meas_heat = self._patches(self.sample_token,
                                               torch.cat([contexts[n].detections.z[:, :2] for n in names]), cached=True)
-        shape, heat = self.networks.encode(torch.cat([po_shape, meas_shape]), torch.cat([po_heat, meas_heat]))
         counts = [len(rows[n]) for n in names] + [len(contexts[n].detections) for n in names]
+        classes = torch.cat([class_indices(name, count, self.device) for name, count in zip(names + names, counts)])
+        shape, heat = self.networks.encode(torch.cat([po_shape, meas_shape]), torch.cat([po_heat, meas_heat]),
+                                           classes)
         split = lambda t: t.split(counts) if t is not None else [None] * len(counts)  # noqa: E731
         shapes, heats = split(shape), split(heat)
         k = len(names)
@@ -119,8 +122,10 @@ class FrameEnhancer:
             return None, None, None, None
         if class_name in self._encoded:
             return self._encoded[class_name]
-        po = self.networks.encode(*self._patches(self.prev_sample_token, ctx.legacy.estimate[:, :2]))
-        meas = self.networks.encode(*self._patches(self.sample_token, ctx.detections.z[:, :2], cached=True))
+        po = self.networks.encode(*self._patches(self.prev_sample_token, ctx.legacy.estimate[:, :2]),
+                                  class_indices(class_name, len(ctx.legacy), self.device))
+        meas = self.networks.encode(*self._patches(self.sample_token, ctx.detections.z[:, :2], cached=True),
+                                    class_indices(class_name, len(ctx.detections), self.device))
         return (*po, *meas)
 
     def hook(self, class_name: str):

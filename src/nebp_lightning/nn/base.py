@@ -15,10 +15,11 @@ from typing import Any, Mapping, NamedTuple, Sequence
 import torch
 from torch import nn
 
+from nebp_lightning.data.bev import class_aligned_heat
 from nebp_lightning.data.frames import ClassDetections
 from nebp_lightning.errors import ConfigError
 from nebp_lightning.nn.encoder import BevEncoder
-from nebp_lightning.nn.features import MeasurementFeatures, PoFeatures
+from nebp_lightning.nn.features import MeasurementFeatures, PoFeatures, class_indices
 
 
 class Enhanced(NamedTuple):
@@ -68,23 +69,33 @@ class EnhancementNetworks(nn.Module):
 
     def _build_encoder(self, use_shape: bool, use_heat: bool, shape_channels: int, heat_channels: int,
                        patch_size: int, shape_dim: int, heat_dim: int, conv_channels: Sequence[int],
-                       hidden: Sequence[int], negative_slope: float, statistics: bool = False) -> None:
+                       hidden: Sequence[int], negative_slope: float, statistics: bool = False,
+                       heat_class_aligned: bool = False) -> None:
         self.use_shape, self.use_heat = use_shape, use_heat
+        self.heat_class_aligned = bool(heat_class_aligned) and use_heat
         self.encoder = (BevEncoder(use_shape, use_heat, shape_channels, heat_channels, patch_size, shape_dim,
                                    heat_dim, conv_channels, hidden, negative_slope, statistics)
                         if use_shape or use_heat else None)
 
-    def encode(self, shape_patch: torch.Tensor | None, heat_patch: torch.Tensor | None
-               ) -> tuple[torch.Tensor | None, torch.Tensor | None]:
-        """Shape and heat features from BEV patches (eqs. D1, D2); None for a feature that is off."""
+    def encode(self, shape_patch: torch.Tensor | None, heat_patch: torch.Tensor | None,
+               class_index: torch.Tensor | None = None) -> tuple[torch.Tensor | None, torch.Tensor | None]:
+        """Shape and heat features from BEV patches (eqs. D1, D2); None for a feature that is off.
+
+        class_index [N]: each patch's tracking class (index into TRACKING_CLASSES), needed with
+        heat_class_aligned, whose heat patches are reordered by `data.bev.class_aligned_heat` first."""
         if self.encoder is None:
             return None, None
+        if self.heat_class_aligned and heat_patch is not None:
+            if class_index is None:
+                raise ValueError("heat_class_aligned: encode needs the class index of every heat patch")
+            heat_patch = class_aligned_heat(heat_patch, class_index)
         return self.encoder(shape_patch if self.use_shape else None, heat_patch if self.use_heat else None)
 
     def po_features(self, motion: torch.Tensor, box: torch.Tensor, shape_patch: torch.Tensor | None = None,
-                    heat_patch: torch.Tensor | None = None) -> PoFeatures:
-        """PO features from the MMSE estimates [I, 4], the birth boxes [I, 3] and the patches of frame k-1."""
-        shape, heat = self.encode(shape_patch, heat_patch)
+                    heat_patch: torch.Tensor | None = None, class_name: str | None = None) -> PoFeatures:
+        """PO features from the MMSE estimates [I, 4], the birth boxes [I, 3] and the patches of frame k-1
+        (class_name: the POs' class, needed with heat_class_aligned)."""
+        shape, heat = self.encode(shape_patch, heat_patch, class_indices(class_name, len(motion), motion.device))
         return PoFeatures(motion=motion, box=box, shape=shape, heat=heat)
 
     def measurement_features(self, detections: ClassDetections, shape_patch: torch.Tensor | None = None,
@@ -92,7 +103,8 @@ class EnhancementNetworks(nn.Module):
                              ego_xy=None) -> MeasurementFeatures:
         """Measurement features from one class's detections and the patches of frame k at z_j (class_name and
         ego_xy fill the class and the distance to ego, inputs of D_Far only when switched on)."""
-        shape, heat = self.encode(shape_patch, heat_patch)
+        shape, heat = self.encode(shape_patch, heat_patch,
+                                  class_indices(class_name, len(detections), detections.z.device))
         return MeasurementFeatures.from_detections(detections, shape=shape, heat=heat, class_name=class_name,
                                                    ego_xy=ego_xy)
 

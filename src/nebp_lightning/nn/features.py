@@ -50,6 +50,15 @@ def _check(container: object, name: str, columns: dict[str, int | None], optiona
     return int(n or 0)
 
 
+
+def class_indices(class_name: str | None, count: int, device) -> torch.Tensor | None:
+    """[count] long, the index of class_name in TRACKING_CLASSES (None without a class)."""
+    if class_name is None:
+        return None
+    if class_name not in TRACKING_CLASSES:
+        raise ValueError(f"unknown tracking class {class_name!r}; known: {list(TRACKING_CLASSES)}")
+    return torch.full((count,), TRACKING_CLASSES.index(class_name), dtype=torch.long, device=device)
+
 @dataclass
 class PoFeatures:
     """Features of the I legacy POs of one class at time k.
@@ -106,11 +115,7 @@ class MeasurementFeatures:
         """The features of one class's detections; class_name and ego_xy (x, y) fill class_index and
         ego_distance (None: left empty)."""
         z = detections.z
-        class_index = ego_distance = None
-        if class_name is not None:
-            if class_name not in TRACKING_CLASSES:
-                raise ValueError(f"unknown tracking class {class_name!r}; known: {list(TRACKING_CLASSES)}")
-            class_index = torch.full((len(z),), TRACKING_CLASSES.index(class_name), dtype=torch.long, device=z.device)
+        class_index, ego_distance = class_indices(class_name, len(z), z.device), None
         if ego_xy is not None:
             ego = torch.as_tensor(ego_xy, dtype=z.dtype, device=z.device)
             ego_distance = (z[:, :2] - ego).norm(dim=1)

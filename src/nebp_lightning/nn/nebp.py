@@ -119,7 +119,7 @@ class NebpNetworks(EnhancementNetworks):
                  node_dim: int = 64, edge_dim: int = 32, gnn_hidden: Sequence[int] = (64,), gnn_iterations: int = 3,
                  bp_iterations: int = 10, motion_scale: float | Sequence[float] = 1.0,
                  box_scale: float | Sequence[float] = 1.0, negative_slope: float = 0.01,
-                 encoder_statistics: bool = False):
+                 encoder_statistics: bool = False, heat_class_aligned: bool = False):
         super().__init__()
         use_shape, use_heat = bev_switches(bev_available, use_shape, use_heat, "NEBP")
         self.use_affinity, self.use_false_alarm = bool(use_affinity), bool(use_false_alarm)
@@ -131,7 +131,8 @@ class NebpNetworks(EnhancementNetworks):
             if int(value) != value or value < 1:
                 raise ConfigError(f"model.networks.{key} must be a positive integer, got {value!r}")
         self._build_encoder(use_shape and on, use_heat and on, shape_channels, heat_channels, patch_size, shape_dim,
-                            heat_dim, encoder_conv_channels, encoder_hidden, negative_slope, encoder_statistics)
+                            heat_dim, encoder_conv_channels, encoder_hidden, negative_slope, encoder_statistics,
+                            heat_class_aligned)
         self.use_motion, self.use_box, self.use_bp = bool(use_motion), bool(use_box), bool(use_bp)
         self.use_score = bool(use_score) and self.use_false_alarm
         self.gnn_iterations, self.bp_iterations = int(gnn_iterations), int(bp_iterations)

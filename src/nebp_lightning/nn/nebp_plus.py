@@ -59,13 +59,16 @@ class NebpPlusNetworks(EnhancementNetworks):
     loss, large while f_rho is still near 0, moves the heat features D_Far relies on.
     encoder_statistics=True (not in the paper) gives the encoder's MLP each patch channel's max and mean
     (see PatchEncoder).
+    heat_class_aligned=True (not in the paper) reorders every heat patch's channel groups so that the group of
+    the patch's class comes first (`data.bev.class_aligned_heat`): the encoder reads the evidence for the
+    class a box claims at the same channels for every class (the BEV format's layout of 4 channels per class).
     bev_available=False (a data set without BEV maps) switches shape and heat off with a warning.
     Coefficients are computed in the networks' dtype (float32 by default) and returned in beta's dtype.
 
     As the enhancement hook of `ClassTracker.step` (a `StepContext` in, (beta, xi) out):
-        po = nets.po_features(ctx.predicted_estimate[:, :4], ctx.legacy.birth_box, *po_patches)
-        out = nets(ctx.messages.beta, ctx.xi, po, nets.measurement_features(ctx.detections, *meas_patches),
-                   ctx.pair_mask)
+        po = nets.po_features(ctx.predicted_estimate[:, :4], ctx.legacy.birth_box, *po_patches, class_name=name)
+        out = nets(ctx.messages.beta, ctx.xi, po,
+                   nets.measurement_features(ctx.detections, *meas_patches, class_name=name), ctx.pair_mask)
         return out.beta_enh, out.xi_enh
     and the losses take out.f_rho[ctx.pair_mask] and out.f_omega with out.f_omega_logit.
     """
@@ -81,7 +84,7 @@ class NebpPlusNetworks(EnhancementNetworks):
                  negative_slope: float = 0.01, use_class: bool = False, use_range: bool = False,
                  range_scale: float = 54.0, false_alarm_form: str = "coefficient", false_alarm_u: float = 0.5,
                  false_alarm_shape: bool = True, encoder_statistics: bool = False, use_speed: bool = False,
-                 speed_scale: float = 10.0, affinity_trains_encoder: bool = True):
+                 speed_scale: float = 10.0, affinity_trains_encoder: bool = True, heat_class_aligned: bool = False):
         super().__init__()
         if false_alarm_form not in FALSE_ALARM_FORMS:
             raise ConfigError(f"model.networks.false_alarm_form must be one of {list(FALSE_ALARM_FORMS)}, got "
@@ -95,7 +98,8 @@ class NebpPlusNetworks(EnhancementNetworks):
         self.use_affinity, self.use_false_alarm = bool(use_affinity), bool(use_false_alarm)
         on = self.use_affinity or self.use_false_alarm
         self._build_encoder(use_shape and on, use_heat and on, shape_channels, heat_channels, patch_size, shape_dim,
-                            heat_dim, encoder_conv_channels, encoder_hidden, negative_slope, encoder_statistics)
+                            heat_dim, encoder_conv_channels, encoder_hidden, negative_slope, encoder_statistics,
+                            heat_class_aligned)
         self.affinity = (AffinityNetwork(use_motion, use_box, self.use_shape, self.use_heat, use_bp, shape_dim,
                                          heat_dim, similarity_hidden, weight_hidden, affinity_hidden, motion_scale,
                                          box_scale, negative_slope) if use_affinity else None)

@@ -26,6 +26,7 @@ networks:
   encoder_hidden: [128]
   affinity_trains_encoder: true # the paper: L_A and L_F both train the shared BEV encoder; false: L_F only
   encoder_statistics: false # not in the paper: the encoder's MLP also takes each patch channel's max and mean
+  heat_class_aligned: false # not in the paper: each heat patch's channel groups reordered so its class's group comes first
   similarity_hidden: [64, 32]
   weight_hidden: [128, 64]
   affinity_hidden: [16, 16]
