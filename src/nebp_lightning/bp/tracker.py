@@ -239,6 +239,15 @@ class Tracks:
 
 
 @dataclass
+class PairMessages:
+    """What `StepContext.view` keeps of the messages: beta [I, J+1] (row-normalised) and the gated pairs
+    pair_index [K, 2] (the belief update's own fields stay with the whole step)."""
+
+    beta: torch.Tensor
+    pair_index: torch.Tensor
+
+
+@dataclass
 class StepContext:
     """What an enhancement hook sees: the predicted legacy POs, the measurements inside the ROI, the BP
     messages beta (row-normalised, the paper's beta_hat) with their gated pairs, and xi."""
@@ -246,12 +255,33 @@ class StepContext:
     legacy: _PoFields
     predicted_estimate: torch.Tensor
     detections: ClassDetections
-    messages: LegacyMessages
+    messages: LegacyMessages | PairMessages
     xi: torch.Tensor
     pair_mask: torch.Tensor
 
+    def view(self, rows: torch.Tensor, cols: torch.Tensor) -> "StepContext":
+        """The context of the POs `rows` and the measurements `cols` alone (index tensors, e.g. one class of a
+        step of all classes); the pairs between them keep their messages."""
+        device = self.xi.device
+        po_map = torch.full((len(self.legacy),), -1, dtype=torch.long, device=device)
+        po_map[rows] = torch.arange(len(rows), device=device)
+        meas_map = torch.full((len(self.detections),), -1, dtype=torch.long, device=device)
+        meas_map[cols] = torch.arange(len(cols), device=device)
+        pairs = self.messages.pair_index
+        i, j = po_map[pairs[:, 0]], meas_map[pairs[:, 1]]
+        keep = torch.nonzero((i >= 0) & (j >= 0)).squeeze(1)
+        beta = torch.index_select(self.messages.beta, 0, rows)
+        messages = PairMessages(torch.index_select(beta, 1, torch.cat([cols.new_zeros(1), cols + 1])),
+                                torch.stack([torch.index_select(i, 0, keep), torch.index_select(j, 0, keep)], dim=1))
+        pair_mask = torch.index_select(torch.index_select(self.pair_mask, 0, rows), 1, cols)
+        return StepContext(self.legacy.select(rows), torch.index_select(self.predicted_estimate, 0, rows),
+                           self.detections.select(cols), messages, torch.index_select(self.xi, 0, cols), pair_mask)
+
 
 Enhance = Callable[[StepContext], "tuple[torch.Tensor, torch.Tensor]"]
+# The hook of all classes at once (`MultiClassTracker.step` with hooks that have `.joint`): the context of the
+# stacked POs and measurements, the class row of each PO [N] and of each measurement [J], the rows' names.
+JointEnhance = Callable[[StepContext, torch.Tensor, torch.Tensor, Sequence[str]], "tuple[torch.Tensor, torch.Tensor]"]
 
 
 # --- the steps of the paper, each one function, for POs and measurements of any classes ----------------
@@ -427,6 +457,9 @@ def stack_detections(per_row: Sequence[ClassDetections | torch.Tensor | None], n
     empty = ClassDetections.empty(dtype, device)
     dets = [empty if d is None else as_detections(d, dtype, device, False) for d in per_row]
     meas = ClassDetections(*(torch.cat([getattr(d, f) for d in dets]) for f in ("z", "size", "height", "yaw", "score")))
+    labelled = [d for d in dets if len(d)]
+    if labelled and all(d.gt_instance is not None for d in labelled):  # the labels travel along (training)
+        meas.gt_instance = torch.cat([d.gt_instance for d in labelled])
     if not bool(torch.isfinite(meas.z).all()):
         bad = [name_of(k) for k, d in enumerate(dets) if not bool(torch.isfinite(d.z).all())]
         raise ValueError(f"measurements of class(es) {bad} contain NaN or inf")
@@ -730,8 +763,10 @@ class MultiClassTracker:
 
     Without enhancement hooks, `step` runs all classes as one `bp_step` (a `ClassTable` of all classes, one
     data association on the block-diagonal beta). Between batched steps the stacked state is kept (see "the
-    batched step" below); a class tracker's `pos` is copied out of it when read, so both paths can be mixed;
-    with hooks (NEBP+) every class's tracker steps on its own (the same program with one class): every class
+    batched step" below); a class tracker's `pos` is copied out of it when read, so both paths can be mixed.
+    Hooks whose mapping has a `joint` hook (`JointEnhance`, NEBP+: `lit.enhancer.FrameHooks`) and cover every
+    class keep the batched step: one hook call on the stacked classes. With other hooks (NEBP's GNN, the
+    oracle) every class's tracker steps on its own (the same program with one class): every class
     up to its hook first (`begin_step`), then, when the hooks' mapping has a `prepare` method, one call
     `prepare({class: StepContext})` with the contexts of the classes whose hook will be called (e.g. to
     encode what all of them need in one batch), then each class's hook and the rest of its step (each class
@@ -836,8 +871,10 @@ class MultiClassTracker:
     def step(self, detections: Mapping[str, ClassDetections | torch.Tensor], timestamp: float,
              ego_xy=None, enhance: Mapping[str, Enhance] | None = None) -> dict[str, Tracks]:
         self.check_classes(detections)
-        if enhance is None and self._batched and len({t.last_timestamp for t in self.trackers.values()}) == 1:
-            return self._batched_step(detections, timestamp, ego_xy)
+        joint = None if enhance is None or not set(self.trackers) <= set(enhance) else getattr(enhance, "joint", None)
+        if ((enhance is None or joint is not None) and self._batched
+                and len({t.last_timestamp for t in self.trackers.values()}) == 1):
+            return self._batched_step(detections, timestamp, ego_xy, joint)
         steps = {}
         for name, tracker in self.trackers.items():
             dets = detections.get(name)
@@ -884,15 +921,18 @@ class MultiClassTracker:
         return inside_roi(meas, zcls, ego_xy, self.table)
 
     def _batched_step(self, detections: Mapping[str, ClassDetections | torch.Tensor], timestamp: float,
-                      ego_xy) -> dict[str, Tracks]:
-        """`step` of all classes at once: `bp_step` with the table of all classes."""
+                      ego_xy, joint: JointEnhance | None = None) -> dict[str, Tracks]:
+        """`step` of all classes at once: `bp_step` with the table of all classes (and the hook of all
+        classes, `joint`, when given)."""
         trackers = list(self.trackers.values())
         meas, zcls = self._stacked_detections(detections, ego_xy)
         dt = trackers[0].elapsed(timestamp)
         pos, cls = self._joint_state()
         for t in trackers:
             t.last_timestamp = float(timestamp)
-        pos, cls, _ = bp_step(self.beliefs, self.table, pos, cls, meas, zcls, dt, trackers)
+        names = list(self.trackers)
+        enhance = None if joint is None else (lambda ctx, cls=cls: joint(ctx, cls, zcls, names))
+        pos, cls, _ = bp_step(self.beliefs, self.table, pos, cls, meas, zcls, dt, trackers, enhance)
         self._set_joint(pos, cls)
         return self._class_tracks(pos, cls)
 

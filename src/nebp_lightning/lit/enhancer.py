@@ -10,6 +10,11 @@ The shape and heat features of every class of a frame are encoded in one batch b
 is much cheaper than one per class. Only the POs inside the gate of some measurement get a patch: the
 networks read a PO's shape and heat in its gated pairs only, so the others' rows are left at zero. The
 measurements' patches of a sample (fixed detections) are kept across epochs in a `PatchCache`.
+
+Networks that treat every pair and measurement on its own (`all_classes_at_once`, NEBP+) get the `joint`
+hook as well: `MultiClassTracker` then steps all classes as one `bp_step` and calls the networks once per
+frame on the stacked classes; the records are each class's view of that step, as the per-class hooks leave
+them (equal up to float rounding, `tests/test_enhancer.py`).
 """
 
 from __future__ import annotations
@@ -25,7 +30,8 @@ from nebp_lightning.data.bev import (HEAT_CHANNELS, SHAPE_CHANNELS, BevSource, M
 from nebp_lightning.data.frames import ClassDetections
 from nebp_lightning.errors import ConfigError
 from nebp_lightning.nn.base import Enhanced, EnhancementNetworks
-from nebp_lightning.nn.features import class_indices
+from nebp_lightning.data.classes import TRACKING_CLASSES
+from nebp_lightning.nn.features import MeasurementFeatures, PoFeatures, class_indices
 
 
 def make_bev_source(bev: str | None, dataroot: str | Path | None) -> BevSource:
@@ -55,11 +61,12 @@ def _as_dtype(detections: ClassDetections, dtype: torch.dtype) -> ClassDetection
 
 
 class FrameHooks(dict):
-    """{class: hook} of one frame, with the frame's `prepare` (`MultiClassTracker.step` calls it first)."""
+    """{class: hook} of one frame, with the frame's `prepare` (`MultiClassTracker.step` calls it first) and,
+    for networks that see every class at once, `joint`: the hook of a step of all classes."""
 
-    def __init__(self, hooks: dict, prepare) -> None:
+    def __init__(self, hooks: dict, prepare, joint=None) -> None:
         super().__init__(hooks)
-        self.prepare = prepare
+        self.prepare, self.joint = prepare, joint
 
 
 class FrameEnhancer:
@@ -130,8 +137,6 @@ class FrameEnhancer:
 
     def hook(self, class_name: str):
         def enhance(ctx: StepContext) -> tuple[torch.Tensor, torch.Tensor]:
-            from nebp_lightning.nn.features import MeasurementFeatures, PoFeatures
-
             po_shape, po_heat, meas_shape, meas_heat = self._features(class_name, ctx)
             po = PoFeatures(motion=ctx.predicted_estimate[:, :4].detach().to(self.dtype),
                             box=ctx.legacy.birth_box.to(self.dtype), shape=po_shape, heat=po_heat)
@@ -144,9 +149,52 @@ class FrameEnhancer:
 
         return enhance
 
+    def joint_hook(self, ctx: StepContext, cls: torch.Tensor, zcls: torch.Tensor, names) -> tuple[torch.Tensor,
+                                                                                                  torch.Tensor]:
+        """The hook of a step of all classes (`JointEnhance`): the networks on the stacked POs and measurements
+        (the gate pairs only POs and measurements of one class); with record=True one Record per class with
+        measurements, each class's view of the step, as the per-class hooks would have left."""
+        classes = torch.tensor([TRACKING_CLASSES.index(name) for name in names], dtype=torch.long,
+                               device=self.device)
+        po_class, meas_class = torch.index_select(classes, 0, cls), torch.index_select(classes, 0, zcls)
+        po_shape = po_heat = meas_shape = meas_heat = None
+        if self.uses_bev:
+            rows = torch.nonzero(ctx.pair_mask.any(1)).squeeze(1)
+            po_patches = self._patches(self.prev_sample_token, torch.index_select(ctx.legacy.estimate, 0, rows)[:, :2])
+            meas_patches = self._patches(self.sample_token, ctx.detections.z[:, :2], cached=True)
+            shape, heat = self.networks.encode(torch.cat([po_patches[0], meas_patches[0]]),
+                                               torch.cat([po_patches[1], meas_patches[1]]),
+                                               torch.cat([torch.index_select(po_class, 0, rows), meas_class]))
+            split = lambda t: (None, None) if t is None else t.split([len(rows), len(ctx.detections)])  # noqa: E731
+            (po_shape, meas_shape), (po_heat, meas_heat) = split(shape), split(heat)
+            po_shape, po_heat = _rows(po_shape, rows, len(ctx.legacy)), _rows(po_heat, rows, len(ctx.legacy))
+        po = PoFeatures(motion=ctx.predicted_estimate[:, :4].detach().to(self.dtype),
+                        box=ctx.legacy.birth_box.to(self.dtype), shape=po_shape, heat=po_heat)
+        meas = MeasurementFeatures.from_detections(_as_dtype(ctx.detections, self.dtype), shape=meas_shape,
+                                                   heat=meas_heat, ego_xy=self.ego_xy)
+        meas.class_index = meas_class
+        out = self.networks(ctx.messages.beta, ctx.xi, po, meas, ctx.pair_mask)
+        if self.records is not None:
+            for k, name in enumerate(names):
+                cols = torch.nonzero(zcls == k).squeeze(1)
+                if not len(cols):  # a class without measurements: its hook is never called
+                    continue
+                rows = torch.nonzero(cls == k).squeeze(1)
+                view = ctx.view(rows, cols)
+                pick = lambda t: None if t is None else torch.index_select(t, 0, cols)  # noqa: E731
+                self.records.append(Record(name, view, Enhanced(
+                    torch.index_select(torch.index_select(out.beta_enh, 0, rows), 1,
+                                       torch.cat([cols.new_zeros(1), cols + 1])),
+                    pick(out.xi_enh), torch.index_select(torch.index_select(out.f_rho, 0, rows), 1, cols),
+                    pick(out.f_omega), pick(out.f_omega_logit))))
+        return out.beta_enh, out.xi_enh
+
     def hooks(self, class_names) -> FrameHooks:
-        """The hooks of the classes, with `prepare` (which encodes the BEV features of all classes in one batch)."""
-        return FrameHooks({name: self.hook(name) for name in class_names}, self.prepare)
+        """The hooks of the classes, with `prepare` (which encodes the BEV features of all classes in one batch)
+        and, for networks that take every class at once (`EnhancementNetworks.all_classes_at_once`), the
+        joint hook."""
+        joint = self.joint_hook if self.networks.all_classes_at_once else None
+        return FrameHooks({name: self.hook(name) for name in class_names}, self.prepare, joint)
 
 
 def _rows(encoded: torch.Tensor | None, rows: torch.Tensor, size: int) -> torch.Tensor | None:

@@ -66,6 +66,9 @@ class EnhancementNetworks(nn.Module):
 
     use_affinity: bool
     use_false_alarm: bool
+    # True: the networks treat every PO-measurement pair and every measurement on its own, so one call on the
+    # stacked classes of a frame equals one call per class (`MultiClassTracker` then steps all classes at once)
+    all_classes_at_once: bool = False
 
     def _build_encoder(self, use_shape: bool, use_heat: bool, shape_channels: int, heat_channels: int,
                        patch_size: int, shape_dim: int, heat_dim: int, conv_channels: Sequence[int],

@@ -73,6 +73,8 @@ class NebpPlusNetworks(EnhancementNetworks):
     and the losses take out.f_rho[ctx.pair_mask] and out.f_omega with out.f_omega_logit.
     """
 
+    all_classes_at_once = True  # per pair (affinity) and per measurement (D_Far, with its class as an input)
+
     def __init__(self, use_affinity: bool = True, use_false_alarm: bool = True, use_motion: bool = True,
                  use_box: bool = True, use_shape: bool = True, use_heat: bool = True, use_bp: bool = True,
                  use_score: bool = False, bev_available: bool = True, shape_channels: int = 64,
