@@ -144,7 +144,8 @@ def check_scene_batch(scene_batch, networks: bool = False, backend: str | None =
         raise ConfigError(f"eval.scene_batch must be a positive integer or auto, got {scene_batch!r}")
     if networks and scene_batch > 1:
         raise ConfigError(f"eval.scene_batch={scene_batch}: scenes step together only in BP without networks "
-                          "(the NEBP+ hooks step class by class); use eval.scene_batch=1 or auto with a checkpoint")
+                          "(the networks' hooks see one scene at a time); use eval.scene_batch=1 or auto with a "
+                          "checkpoint")
     return int(scene_batch)
 
 

@@ -10,7 +10,7 @@ are those of tracking it alone, up to rounding and the association's early stop,
 whole batch (the same argument as the batched classes of `MultiClassTracker`). Each
 scene keeps its own time steps (dt one per row when they differ), region of interest and identities.
 
-Runs the program of a `MultiClassTracker` without enhancement hooks (BP; NEBP+ steps class by class).
+Runs the program of a `MultiClassTracker` without enhancement hooks (BP; the networks' hooks see one scene at a time).
 """
 
 from __future__ import annotations
