@@ -190,3 +190,25 @@ def test_switching_between_batched_and_per_class_steps_keeps_the_state():
             torch.testing.assert_close(a[name].state, b[name].state, rtol=1e-7, atol=1e-7)
             torch.testing.assert_close(a[name].existence, b[name].existence, rtol=1e-6, atol=1e-9)
     assert len(a["car"]) > 3 and mixed.trackers["pedestrian"].next_id == single.trackers["pedestrian"].next_id
+
+
+def test_a_deep_copy_after_a_batched_step_tracks_on_its_own():
+    """copy.deepcopy of a tracker whose classes live in the joint state: the copy reads its own joint state, so
+    stepping the original does not move the copy's POs."""
+    import copy
+
+    params = {"car": ClassParams(clutter_mean=2.0, meas_std_pos=0.3, meas_std_vel=0.5, birth_mean=0.05),
+              "pedestrian": ClassParams(clutter_mean=1.0, meas_std_pos=0.2, meas_std_vel=0.5)}
+    frames = list(zip(simulate_scene(seed=5, num_frames=6), simulate_scene(seed=6, num_frames=6)))
+    dets = [{"car": torch.tensor(c, dtype=D), "pedestrian": torch.tensor(p, dtype=D)} for (c, _), (p, _) in frames]
+    original, twin = GaussianMultiClassTracker(params), GaussianMultiClassTracker(params)
+    for k in range(3):
+        original.step(dets[k], k * DT, (0.0, 0.0))
+        twin.step(dets[k], k * DT, (0.0, 0.0))
+    copied = copy.deepcopy(original)
+    original.step(dets[3], 3 * DT, (0.0, 0.0))  # moves the original's joint state only
+    for k in range(3, 6):
+        a, b = copied.step(dets[k], k * DT, (0.0, 0.0), enhance={}), twin.step(dets[k], k * DT, (0.0, 0.0))
+        for name in params:
+            assert torch.equal(a[name].ids, b[name].ids), (k, name)
+            torch.testing.assert_close(a[name].state, b[name].state, rtol=1e-7, atol=1e-7)

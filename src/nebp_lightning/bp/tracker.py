@@ -22,6 +22,7 @@ Every tensor follows the device of the tracker (`.to(device)`; the detections ar
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 from typing import Callable, Iterable, Iterator, Mapping, Sequence
 
@@ -908,7 +909,8 @@ class MultiClassTracker:
     def _set_joint(self, pos, cls: torch.Tensor) -> None:
         self._joint = (pos, cls)
         for k, tracker in enumerate(self.trackers.values()):
-            tracker._pos, tracker._from_joint = None, (lambda k=k: self._class_pos(k))
+            # a bound method, not a lambda: copy.deepcopy of the tracker then reads the copy's joint state
+            tracker._pos, tracker._from_joint = None, functools.partial(self._class_pos, k)
 
     def _class_pos(self, k: int):
         pos, cls = self._joint
