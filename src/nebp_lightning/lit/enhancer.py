@@ -27,10 +27,10 @@ import torch
 from nebp_lightning.bp.tracker import StepContext
 from nebp_lightning.data.bev import (HEAT_CHANNELS, SHAPE_CHANNELS, BevSource, MapBev, NoBev, PatchCache,
                                      SyntheticBev)
+from nebp_lightning.data.classes import TRACKING_CLASSES
 from nebp_lightning.data.frames import ClassDetections
 from nebp_lightning.errors import ConfigError
 from nebp_lightning.nn.base import Enhanced, EnhancementNetworks
-from nebp_lightning.data.classes import TRACKING_CLASSES
 from nebp_lightning.nn.features import MeasurementFeatures, PoFeatures, class_indices
 
 
@@ -100,6 +100,13 @@ class FrameEnhancer:
         shape, heat = source.patches(sample_token, xy)
         return shape.to(self.device), heat.to(self.device)
 
+    def _encode_at(self, po_xy: torch.Tensor, meas_xy: torch.Tensor, classes: torch.Tensor):
+        """(shape, heat) features of POs at po_xy (previous frame) followed by measurements at meas_xy (this
+        frame, through the patch cache), encoded in one batch; classes: the tracking class of each row."""
+        po_shape, po_heat = self._patches(self.prev_sample_token, po_xy)
+        meas_shape, meas_heat = self._patches(self.sample_token, meas_xy, cached=True)
+        return self.networks.encode(torch.cat([po_shape, meas_shape]), torch.cat([po_heat, meas_heat]), classes)
+
     def prepare(self, contexts: dict[str, StepContext]) -> None:
         """Encode the BEV patches of every class's gated POs (previous frame, at their estimate there) and
         measurements (this frame) at once."""
@@ -108,13 +115,10 @@ class FrameEnhancer:
         names = list(contexts)
         rows = {n: torch.nonzero(contexts[n].pair_mask.any(1)).squeeze(1) for n in names}
         po_xy = torch.cat([contexts[n].legacy.estimate[rows[n], :2] for n in names])
-        po_shape, po_heat = self._patches(self.prev_sample_token, po_xy)
-        meas_shape, meas_heat = self._patches(self.sample_token,
-                                              torch.cat([contexts[n].detections.z[:, :2] for n in names]), cached=True)
+        meas_xy = torch.cat([contexts[n].detections.z[:, :2] for n in names])
         counts = [len(rows[n]) for n in names] + [len(contexts[n].detections) for n in names]
         classes = torch.cat([class_indices(name, count, self.device) for name, count in zip(names + names, counts)])
-        shape, heat = self.networks.encode(torch.cat([po_shape, meas_shape]), torch.cat([po_heat, meas_heat]),
-                                           classes)
+        shape, heat = self._encode_at(po_xy, meas_xy, classes)
         split = lambda t: t.split(counts) if t is not None else [None] * len(counts)  # noqa: E731
         shapes, heats = split(shape), split(heat)
         k = len(names)
@@ -160,11 +164,9 @@ class FrameEnhancer:
         po_shape = po_heat = meas_shape = meas_heat = None
         if self.uses_bev:
             rows = torch.nonzero(ctx.pair_mask.any(1)).squeeze(1)
-            po_patches = self._patches(self.prev_sample_token, torch.index_select(ctx.legacy.estimate, 0, rows)[:, :2])
-            meas_patches = self._patches(self.sample_token, ctx.detections.z[:, :2], cached=True)
-            shape, heat = self.networks.encode(torch.cat([po_patches[0], meas_patches[0]]),
-                                               torch.cat([po_patches[1], meas_patches[1]]),
-                                               torch.cat([torch.index_select(po_class, 0, rows), meas_class]))
+            shape, heat = self._encode_at(torch.index_select(ctx.legacy.estimate, 0, rows)[:, :2],
+                                          ctx.detections.z[:, :2],
+                                          torch.cat([torch.index_select(po_class, 0, rows), meas_class]))
             split = lambda t: (None, None) if t is None else t.split([len(rows), len(ctx.detections)])  # noqa: E731
             (po_shape, meas_shape), (po_heat, meas_heat) = split(shape), split(heat)
             po_shape, po_heat = _rows(po_shape, rows, len(ctx.legacy)), _rows(po_heat, rows, len(ctx.legacy))
