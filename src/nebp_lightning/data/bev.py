@@ -59,6 +59,13 @@ class BevMapError(UserError, ValueError):
     """A BEV map file that does not follow the format of this module."""
 
 
+# Row c: the heat channels in the order class_aligned_heat gives a patch of class c, [classes, 32], built once.
+_ALIGNED_CHANNELS = torch.tensor([[HEAT_GROUP * g + k
+                                   for g in [c] + [g for g in range(len(TRACKING_CLASSES)) if g != c]
+                                   + [len(TRACKING_CLASSES)] for k in range(HEAT_GROUP)]
+                                  for c in range(len(TRACKING_CLASSES))], dtype=torch.long)
+
+
 def class_aligned_heat(heat: torch.Tensor, class_index: torch.Tensor) -> torch.Tensor:
     """heat [N, 32, S, S] with each row's channel groups reordered for its class c = class_index[n]: group c
     (channels 4c..4c+3) first, then the other tracking classes' groups in TRACKING_CLASSES order, then the
@@ -74,10 +81,7 @@ def class_aligned_heat(heat: torch.Tensor, class_index: torch.Tensor) -> torch.T
     if len(class_index) and not (0 <= int(class_index.min()) and int(class_index.max()) < num_classes):
         raise ValueError(f"class_aligned_heat: class indices must lie in [0, {num_classes}), got "
                          f"{class_index.min().item()}..{class_index.max().item()}")
-    order = torch.tensor([[c] + [g for g in range(num_classes) if g != c] + [num_classes]
-                          for c in range(num_classes)], device=heat.device)  # [classes, groups]
-    channels = (order[:, :, None] * HEAT_GROUP + torch.arange(HEAT_GROUP, device=heat.device)).flatten(1)
-    index = channels[class_index.to(heat.device).long()]  # [N, 32]
+    index = torch.index_select(_ALIGNED_CHANNELS.to(heat.device), 0, class_index.to(heat.device).long())  # [N, 32]
     return heat.gather(1, index[:, :, None, None].expand_as(heat))
 
 

@@ -50,7 +50,6 @@ def _check(container: object, name: str, columns: dict[str, int | None], optiona
     return int(n or 0)
 
 
-
 def class_indices(class_name: str | None, count: int, device) -> torch.Tensor | None:
     """[count] long, the index of class_name in TRACKING_CLASSES (None without a class)."""
     if class_name is None:
@@ -58,6 +57,7 @@ def class_indices(class_name: str | None, count: int, device) -> torch.Tensor | 
     if class_name not in TRACKING_CLASSES:
         raise ValueError(f"unknown tracking class {class_name!r}; known: {list(TRACKING_CLASSES)}")
     return torch.full((count,), TRACKING_CLASSES.index(class_name), dtype=torch.long, device=device)
+
 
 @dataclass
 class PoFeatures:
