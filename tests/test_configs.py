@@ -167,8 +167,8 @@ def test_features_label_names_the_false_alarm_inputs_and_form():
     assert features_label({"use_affinity": False}) == "false_alarm"
     assert features_label({"use_affinity": False, "use_class": True, "use_range": True,
                            "false_alarm_form": "likelihood_ratio"}) == "false_alarm[class,range,likelihood_ratio]"
-    assert features_label({"use_affinity": False, "use_speed": True, "encoder_statistics": True}) \
-        == "false_alarm[speed]+encoder_statistics"
+    assert features_label({"use_affinity": False, "use_speed": True, "use_support": True, "encoder_statistics": True}) \
+        == "false_alarm[speed,support]+encoder_statistics"
     assert features_label({"use_affinity": False, "encoder_statistics": True}, bev_available=False) == "false_alarm"
     assert features_label({"use_affinity": False, "heat_class_aligned": True}) == "false_alarm+heat_class_aligned"
     assert features_label({"use_affinity": False, "heat_class_aligned": True}, bev_available=False) == "false_alarm"

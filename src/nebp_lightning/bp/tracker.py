@@ -458,9 +458,10 @@ def stack_detections(per_row: Sequence[ClassDetections | torch.Tensor | None], n
     empty = ClassDetections.empty(dtype, device)
     dets = [empty if d is None else as_detections(d, dtype, device, False) for d in per_row]
     meas = ClassDetections(*(torch.cat([getattr(d, f) for d in dets]) for f in ("z", "size", "height", "yaw", "score")))
-    labelled = [d for d in dets if len(d)]
-    if labelled and all(d.gt_instance is not None for d in labelled):  # the labels travel along (training)
-        meas.gt_instance = torch.cat([d.gt_instance for d in labelled])
+    present = [d for d in dets if len(d)]
+    for name in ("gt_instance", "support"):  # the labels (training) and the temporal support travel along
+        if present and all(getattr(d, name) is not None for d in present):
+            setattr(meas, name, torch.cat([getattr(d, name) for d in present]))
     if not bool(torch.isfinite(meas.z).all()):
         bad = [name_of(k) for k, d in enumerate(dets) if not bool(torch.isfinite(d.z).all())]
         raise ValueError(f"measurements of class(es) {bad} contain NaN or inf")

@@ -18,6 +18,7 @@ class ClassDetections:
     yaw: [J] heading in radians; score: [J] detection score in (0, 1].
     is_true: [J] bool, training label (matched to an annotation), or None when no ground truth is known.
     gt_instance: [J] long, the matched annotation's instance index (-1 for false alarms), or None.
+    support: [J, 2] the temporal support (distance in m, score) of `data.support`, or None.
     """
 
     z: torch.Tensor
@@ -27,6 +28,7 @@ class ClassDetections:
     score: torch.Tensor
     is_true: torch.Tensor | None = None
     gt_instance: torch.Tensor | None = None
+    support: torch.Tensor | None = None
 
     def __len__(self) -> int:
         return int(self.z.shape[0])
@@ -37,8 +39,7 @@ class ClassDetections:
             pick = lambda t: None if t is None else t[index]  # noqa: E731
         else:  # index_select: a third of the overhead of advanced indexing on small tensors (measured)
             pick = lambda t: None if t is None else torch.index_select(t, 0, index)  # noqa: E731
-        return ClassDetections(z=pick(self.z), size=pick(self.size), height=pick(self.height), yaw=pick(self.yaw),
-                               score=pick(self.score), is_true=pick(self.is_true), gt_instance=pick(self.gt_instance))
+        return ClassDetections(**{k: pick(v) for k, v in vars(self).items()})
 
     def roi_mask(self, ego_xy, half_width: float | torch.Tensor) -> torch.Tensor:
         """[J] bool: inside the square region of interest of half side half_width (a number or one per

@@ -18,6 +18,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import torch
 from scipy.optimize import linear_sum_assignment
@@ -187,5 +189,4 @@ def label_detections(dets: ClassDetections, ground_truth: list, name: str) -> Cl
         gt_instance = torch.where(index >= 0, instances[index.clamp(min=0)], index)
     else:  # nothing to match: every detection is a false alarm
         gt_instance = torch.full((len(dets),), -1, dtype=torch.long, device=dets.z.device)
-    return ClassDetections(z=dets.z, size=dets.size, height=dets.height, yaw=dets.yaw, score=dets.score,
-                           is_true=gt_instance >= 0, gt_instance=gt_instance)
+    return dataclasses.replace(dets, is_true=gt_instance >= 0, gt_instance=gt_instance)

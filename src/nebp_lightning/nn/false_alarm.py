@@ -9,12 +9,13 @@ import torch.nn.functional as F
 from torch import nn
 
 from nebp_lightning.data.classes import TRACKING_CLASSES
+from nebp_lightning.data.support import SUPPORT_MAX_DISTANCE
 from nebp_lightning.errors import ConfigError
 from nebp_lightning.nn.features import MeasurementFeatures, feature_scale
 from nebp_lightning.nn.mlp import mlp
 
 
-_INPUTS = ("box", "shape", "heat", "score", "class_index", "ego_distance", "speed")  # in order; speed from motion
+_INPUTS = ("box", "shape", "heat", "score", "class_index", "ego_distance", "speed", "support")  # in order; speed from motion
 
 
 class FalseAlarmNetwork(nn.Module):
@@ -26,28 +27,30 @@ class FalseAlarmNetwork(nn.Module):
     every class, and which heat channel group should respond depends on the class the detection claims),
     use_range the distance to the ego vehicle divided by range_scale (far detections have few points),
     use_speed the detection's speed |(vx, vy)| divided by speed_scale (a detector's velocity head is
-    regressed from the object's points over sweeps; a false alarm's velocity is whatever the head returns).
+    regressed from the object's points over sweeps; a false alarm's velocity is whatever the head returns),
+    use_support the temporal support (d_j / SUPPORT_MAX_DISTANCE, s_j) of `data.support`: whether the previous
+    frame had a box of the class where this one is now.
     """
 
     def __init__(self, use_box: bool = True, use_shape: bool = True, use_heat: bool = True, use_score: bool = False,
                  shape_dim: int = 64, heat_dim: int = 32, hidden: Sequence[int] = (128, 64),
                  box_scale: float | Sequence[float] = 1.0, negative_slope: float = 0.01, use_class: bool = False,
                  use_range: bool = False, range_scale: float = 54.0, use_speed: bool = False,
-                 speed_scale: float = 10.0):
+                 speed_scale: float = 10.0, use_support: bool = False):
         super().__init__()
         switches = dict(box=use_box, shape=use_shape, heat=use_heat, score=use_score, class_index=use_class,
-                        ego_distance=use_range, speed=use_speed)
+                        ego_distance=use_range, speed=use_speed, support=use_support)
         self.inputs = tuple(name for name in _INPUTS if switches[name])
         if not self.inputs:
             raise ConfigError("FalseAlarmNetwork: at least one of use_box, use_shape, use_heat, use_score, use_class, "
-                              "use_range, use_speed must be on")
+                              "use_range, use_speed, use_support must be on")
         if not float(range_scale) > 0:
             raise ConfigError(f"FalseAlarmNetwork: range_scale must be positive, got {range_scale!r}")
         if not float(speed_scale) > 0:
             raise ConfigError(f"FalseAlarmNetwork: speed_scale must be positive, got {speed_scale!r}")
         self.range_scale, self.speed_scale = float(range_scale), float(speed_scale)
         widths = dict(box=3, shape=int(shape_dim), heat=int(heat_dim), score=1, class_index=len(TRACKING_CLASSES),
-                      ego_distance=1, speed=1)
+                      ego_distance=1, speed=1, support=2)
         self.dims = {name: d for name, d in widths.items() if name in self.inputs}
         self.net = mlp(sum(self.dims.values()), hidden, 1, negative_slope)
         self.register_buffer("box_scale", feature_scale(box_scale, 3, "box_scale"), persistent=False)
@@ -68,6 +71,8 @@ class FalseAlarmNetwork(nn.Module):
                 value = (value / self.range_scale).unsqueeze(1)
             elif name == "box":
                 value = value / self.box_scale.to(value.dtype)
+            elif name == "support":
+                value = value / value.new_tensor([SUPPORT_MAX_DISTANCE, 1.0])
             if value.shape[1] != self.dims[name]:
                 raise ValueError(f"MeasurementFeatures.{name} has {value.shape[1]} columns, FalseAlarmNetwork "
                                  f"expects {self.dims[name]}")

@@ -88,8 +88,9 @@ class MeasurementFeatures:
     motion: [J, 4] the measurement z_j = (x, y, vx, vy) itself; box: [J, 3] (width, length, height) from
     the detector; shape: [J, D_s], heat: [J, D_h] from `BevEncoder` on patches of frame k at z_j (eq. D2)
     or None; score: [J] detection score; class_index: [J] long, the detection's class (index into
-    TRACKING_CLASSES); ego_distance: [J] centre distance to the ego vehicle in metres. The last three are
-    inputs of `FalseAlarmNetwork` only with use_score / use_class / use_range.
+    TRACKING_CLASSES); ego_distance: [J] centre distance to the ego vehicle in metres; support: [J, 2] the
+    temporal support (distance in m, score; `data.support`). The last four are inputs of `FalseAlarmNetwork`
+    only with use_score / use_class / use_range / use_support.
     """
 
     motion: torch.Tensor
@@ -99,11 +100,12 @@ class MeasurementFeatures:
     score: torch.Tensor | None = None
     class_index: torch.Tensor | None = None
     ego_distance: torch.Tensor | None = None
+    support: torch.Tensor | None = None
 
     def __post_init__(self) -> None:
         self._n = _check(self, "MeasurementFeatures", {"motion": 4, "box": 3, "shape": 0, "heat": 0, "score": None,
-                                                       "class_index": None, "ego_distance": None},
-                         ("shape", "heat", "score", "class_index", "ego_distance"))
+                                                       "class_index": None, "ego_distance": None, "support": 2},
+                         ("shape", "heat", "score", "class_index", "ego_distance", "support"))
 
     def __len__(self) -> int:
         return self._n
@@ -120,4 +122,4 @@ class MeasurementFeatures:
             ego = torch.as_tensor(ego_xy, dtype=z.dtype, device=z.device)
             ego_distance = (z[:, :2] - ego).norm(dim=1)
         return cls(motion=z, box=detections.size, shape=shape, heat=heat, score=detections.score,
-                   class_index=class_index, ego_distance=ego_distance)
+                   class_index=class_index, ego_distance=ego_distance, support=detections.support)

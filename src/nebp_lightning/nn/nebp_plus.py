@@ -46,7 +46,8 @@ class NebpPlusNetworks(EnhancementNetworks):
 
     use_affinity / use_false_alarm switch the two coefficients; use_motion, use_box, use_shape, use_heat,
     use_bp select the features (motion and BP enter the affinity network only; box, shape and heat both);
-    use_score, use_class, use_range, use_speed add inputs of D_Far that are not in the paper (see FalseAlarmNetwork);
+    use_score, use_class, use_range, use_speed, use_support add inputs of D_Far that are not in the paper (see
+    FalseAlarmNetwork);
     false_alarm_shape=False (not in the paper) keeps the shape feature out of D_Far and in the affinity network
     only: a shape signature identifies an object, so a per-measurement classifier fed with it can learn the
     training split's objects (on the embedded data its held-out AUC is lower with shape, its held-out AMOTA
@@ -86,7 +87,8 @@ class NebpPlusNetworks(EnhancementNetworks):
                  negative_slope: float = 0.01, use_class: bool = False, use_range: bool = False,
                  range_scale: float = 54.0, false_alarm_form: str = "coefficient", false_alarm_u: float = 0.5,
                  false_alarm_shape: bool = True, encoder_statistics: bool = False, use_speed: bool = False,
-                 speed_scale: float = 10.0, affinity_trains_encoder: bool = True, heat_class_aligned: bool = False):
+                 speed_scale: float = 10.0, affinity_trains_encoder: bool = True, heat_class_aligned: bool = False,
+                 use_support: bool = False):
         super().__init__()
         if false_alarm_form not in FALSE_ALARM_FORMS:
             raise ConfigError(f"model.networks.false_alarm_form must be one of {list(FALSE_ALARM_FORMS)}, got "
@@ -108,7 +110,7 @@ class NebpPlusNetworks(EnhancementNetworks):
         self.false_alarm = (FalseAlarmNetwork(use_box, self.use_shape and bool(false_alarm_shape), self.use_heat,
                                               use_score, shape_dim, heat_dim, false_alarm_hidden, box_scale,
                                               negative_slope, use_class, use_range, range_scale, use_speed,
-                                              speed_scale)
+                                              speed_scale, use_support)
                             if use_false_alarm else None)
 
     @classmethod

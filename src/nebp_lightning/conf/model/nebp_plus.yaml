@@ -19,6 +19,7 @@ networks:
   range_scale: 54.0
   use_speed: false          # not in the paper: the detection's speed |(vx, vy)| (/ speed_scale m/s) as an input of D_Far
   speed_scale: 10.0
+  use_support: false        # not in the paper: the temporal support (data/support.py: the previous frame's nearest box of the class, moved by its velocity: distance, score) as an input of D_Far
   false_alarm_shape: true   # D_Far takes the shape feature (the paper); false (not in the paper): the affinity network only
   false_alarm_form: coefficient  # the paper; likelihood_ratio (not in the paper): u f_omega / (1 - f_omega) scales the messages
   patch_size: 8             # BEV patch side in cells (the synthetic BEV renders 8 x 8 at 0.5 m)
