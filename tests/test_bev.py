@@ -143,6 +143,23 @@ def test_synthetic_patches_are_a_function_of_position(bev):
         bev.patches(token, torch.zeros(3))
 
 
+def test_synthetic_patches_equal_the_renderer_at_their_cells(bev):
+    """`patches` renders only the emitters within reach of each patch; `values_at` renders every emitter at
+    each point: the two agree at the patch cells, on and between emitters and far from all of them."""
+    g = torch.Generator().manual_seed(0)
+    for k in (0, 5, 17):
+        token = str(bev.world["sample_token"][k])
+        lo, hi = bev.world["emitter_offsets"][k], bev.world["emitter_offsets"][k + 1]
+        emitters = torch.from_numpy(bev.world["emitter_xy"][lo:hi])
+        xy = torch.cat([emitters, emitters[:5] + 3.0 * torch.randn(5, 2, generator=g, dtype=torch.float64),
+                        emitters[:1] + 1e3])
+        shape, heat = bev.patches(token, xy)
+        direct_shape, direct_heat = bev.values_at(token, bev.patch_points(xy).reshape(-1, 2))
+        assert torch.allclose(shape.permute(0, 2, 3, 1).reshape(-1, 64), direct_shape, rtol=0, atol=1e-6)
+        assert torch.allclose(heat.permute(0, 2, 3, 1).reshape(-1, 32), direct_heat, rtol=0, atol=1e-6)
+        assert shape[:len(emitters)].abs().amax() > 0.5  # an emitter's patch carries its signature
+
+
 @pytest.mark.parametrize("yaw, dtype", [(0.0, np.float32), (0.4, np.float16)])
 def test_map_bev_round_trip_of_exported_synthetic_maps(bev, tmp_path, yaw, dtype):
     token = list(bev.index)[3]

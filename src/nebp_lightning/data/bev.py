@@ -40,6 +40,7 @@ from __future__ import annotations
 
 import math
 from collections import OrderedDict
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -53,6 +54,8 @@ SHAPE_CHANNELS = 64
 HEAT_CHANNELS = 32
 HEAT_GROUP = 4  # heat channels per tracking class; the last 4 channels are objectness
 _BACKGROUND_WAVES = 16
+_SAMPLE_CACHE = 1024  # SyntheticBev keeps the emitters and background of this many samples (~25 kB each)
+_REACH_SIGMAS = 9.0  # beyond this many standard deviations an emitter's footprint is below 3e-18 of its amplitude
 
 
 class BevMapError(UserError, ValueError):
@@ -239,6 +242,44 @@ class MapBev(BevSource):
         return sampled[:, :SHAPE_CHANNELS], sampled[:, SHAPE_CHANNELS:]
 
 
+@dataclass
+class _SampleField:
+    """The emitters of one synthetic sample (xy float64, the rest float32 as stored) and its background waves."""
+
+    xy: torch.Tensor
+    cos_yaw: torch.Tensor
+    sin_yaw: torch.Tensor
+    sigma_w: torch.Tensor
+    sigma_l: torch.Tensor
+    amplitude: torch.Tensor
+    shape_vec: torch.Tensor
+    heat_vec: torch.Tensor
+    reference: torch.Tensor
+    shape_background: tuple
+    heat_background: tuple
+
+    def footprint(self, delta: torch.Tensor, emitter: torch.Tensor | None = None) -> torch.Tensor:
+        """amplitude * the Gaussian footprint at offsets delta from the emitters: [M, E, 2] from every emitter,
+        or [P, K, 2] from emitter[p] each (emitter [P])."""
+        pick = (lambda t: t) if emitter is None else (lambda t: t[emitter][:, None])  # noqa: E731
+        delta = delta.to(torch.float32)
+        cos_yaw, sin_yaw = pick(self.cos_yaw), pick(self.sin_yaw)
+        along = delta[..., 0] * cos_yaw + delta[..., 1] * sin_yaw
+        across = -delta[..., 0] * sin_yaw + delta[..., 1] * cos_yaw
+        return pick(self.amplitude) * torch.exp(-0.5 * ((along / pick(self.sigma_l)) ** 2
+                                                        + (across / pick(self.sigma_w)) ** 2))
+
+    def reach(self) -> torch.Tensor:
+        """[E] metres beyond which an emitter's footprint is negligible (`_REACH_SIGMAS` of its larger sigma)."""
+        return _REACH_SIGMAS * torch.maximum(self.sigma_w, self.sigma_l).double()
+
+
+def _background(local: torch.Tensor, k: torch.Tensor, a_cos: torch.Tensor, a_sin: torch.Tensor) -> torch.Tensor:
+    """The background field at offsets local [M, 2] (float64) from the sample's reference point."""
+    arg = (local @ k.T).float()
+    return torch.cos(arg) @ a_cos - torch.sin(arg) @ a_sin
+
+
 class SyntheticBev(BevSource):
     """Renders patches of the synthetic world from `root/bev/world.npz` (model in the module docstring)."""
 
@@ -250,6 +291,7 @@ class SyntheticBev(BevSource):
             self.world = {key: data[key] for key in data.files}
         super().__init__(patch_size or int(self.world["patch_size"]), resolution or float(self.world["resolution"]))
         self.index = {str(t): i for i, t in enumerate(self.world["sample_token"])}
+        self._fields: OrderedDict[int, _SampleField] = OrderedDict()
 
     def _sample_index(self, sample_token: str) -> int:
         if sample_token not in self.index:
@@ -280,33 +322,48 @@ class SyntheticBev(BevSource):
         heat *= 1.0 + rng.normal(0.0, float(w["heat_noise"]), size=heat.shape)
         return shape, heat, rng
 
-    def values_at(self, sample_token: str, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """shape [M, 64] and heat [M, 32] (float32) of the rendered maps at global points [M, 2]."""
-        k = self._sample_index(sample_token)
-        points = torch.as_tensor(points, dtype=torch.float64, device=CPU).reshape(-1, 2)
-        shape_vec, heat_vec, rng = self.emitter_features(k)
+    def _field(self, sample_index: int) -> "_SampleField":
+        """The emitters and background of a sample as tensors (drawn once, `_SAMPLE_CACHE` samples kept)."""
+        field = self._fields.get(sample_index)
+        if field is not None:
+            self._fields.move_to_end(sample_index)
+            return field
         w = self.world
-        lo, hi = w["emitter_offsets"][k], w["emitter_offsets"][k + 1]
-        delta = (points[:, None, :] - torch.from_numpy(w["emitter_xy"][lo:hi])[None]).to(torch.float32)  # [M, E, 2]
-        yaw = torch.from_numpy(w["emitter_yaw"][lo:hi])
-        along = delta[..., 0] * torch.cos(yaw) + delta[..., 1] * torch.sin(yaw)
-        across = -delta[..., 0] * torch.sin(yaw) + delta[..., 1] * torch.cos(yaw)
+        lo, hi = w["emitter_offsets"][sample_index], w["emitter_offsets"][sample_index + 1]
+        shape_vec, heat_vec, rng = self.emitter_features(sample_index)
         wl = torch.from_numpy(w["emitter_wl"][lo:hi])
-        sigma_w, sigma_l = wl[:, 0] / 4 + 0.25, wl[:, 1] / 4 + 0.25
-        amplitude = torch.from_numpy(w["emitter_amplitude"][lo:hi])
-        weight = amplitude * torch.exp(-0.5 * ((along / sigma_l) ** 2 + (across / sigma_w) ** 2))
+        yaw = torch.from_numpy(w["emitter_yaw"][lo:hi])
         # Background phases: float64 at a fixed reference point of the sample plus float32 offsets from it.
         reference = torch.from_numpy(w["emitter_xy"][lo:hi].mean(0) if hi > lo else np.zeros(2))
-        local = points - reference
-        shape = weight @ torch.from_numpy(shape_vec).float() + self._background(rng, local, reference, SHAPE_CHANNELS)
-        heat = weight @ torch.from_numpy(heat_vec).float() + self._background(rng, local, reference, HEAT_CHANNELS)
-        return shape, heat
+        field = _SampleField(
+            xy=torch.from_numpy(w["emitter_xy"][lo:hi]), cos_yaw=torch.cos(yaw), sin_yaw=torch.sin(yaw),
+            sigma_w=wl[:, 0] / 4 + 0.25, sigma_l=wl[:, 1] / 4 + 0.25,
+            amplitude=torch.from_numpy(w["emitter_amplitude"][lo:hi]),
+            shape_vec=torch.from_numpy(shape_vec).float(), heat_vec=torch.from_numpy(heat_vec).float(),
+            reference=reference, shape_background=self._background_waves(rng, reference, SHAPE_CHANNELS),
+            heat_background=self._background_waves(rng, reference, HEAT_CHANNELS))
+        self._fields[sample_index] = field
+        if len(self._fields) > _SAMPLE_CACHE:
+            self._fields.popitem(last=False)
+        return field
 
-    def _background(self, rng: np.random.Generator, local: torch.Tensor, reference: torch.Tensor,
-                    channels: int) -> torch.Tensor:
-        """Smooth random field at reference + local, std background_noise per channel (random Fourier features).
+    def values_at(self, sample_token: str, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """shape [M, 64] and heat [M, 32] (float32) of the rendered maps at global points [M, 2]."""
+        field = self._field(self._sample_index(sample_token))
+        points = torch.as_tensor(points, dtype=torch.float64, device=CPU).reshape(-1, 2)
+        return self._render(field, field.footprint(points[:, None, :] - field.xy[None]), points)
 
-        The phase k . p is split into k . reference (float64) and k . local (float32, small offsets).
+    def _render(self, field: "_SampleField", weight: torch.Tensor, points: torch.Tensor):
+        """shape and heat at points [M, 2] from the emitters' footprint weights [M, E] there."""
+        local = points - field.reference
+        return (weight @ field.shape_vec + _background(local, *field.shape_background),
+                weight @ field.heat_vec + _background(local, *field.heat_background))
+
+    def _background_waves(self, rng: np.random.Generator, reference: torch.Tensor, channels: int):
+        """(k [m, 2], a_cos [m, C], a_sin [m, C]) of a smooth random field at reference + local, std
+        background_noise per channel (random Fourier features, `_background`).
+
+        The phase k . p is split into k . reference (float64, folded into a_cos, a_sin here) and k . local.
         """
         m = _BACKGROUND_WAVES
         direction = rng.uniform(0.0, 2 * np.pi, size=m)
@@ -314,15 +371,23 @@ class SyntheticBev(BevSource):
         k = torch.from_numpy(wavenumber[:, None] * np.stack([np.cos(direction), np.sin(direction)], axis=1))
         amplitude = rng.normal(size=(m, channels)) * math.sqrt(2.0 / m) * float(self.world["background_noise"])
         shift = torch.from_numpy(rng.uniform(0.0, 2 * np.pi, size=(m, channels))) + (k @ reference)[:, None]
-        arg = (local @ k.T).float()
-        a_cos = torch.from_numpy(amplitude) * torch.cos(shift)
-        a_sin = torch.from_numpy(amplitude) * torch.sin(shift)
-        return torch.cos(arg) @ a_cos.float() - torch.sin(arg) @ a_sin.float()
+        return k, (torch.from_numpy(amplitude) * torch.cos(shift)).float(), \
+            (torch.from_numpy(amplitude) * torch.sin(shift)).float()
 
     def patches(self, sample_token: str, xy: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The patches at xy [N, 2]; each patch's footprint weights are computed for the emitters within
+        reach of it only (`_SampleField.reach`), the others' are below 3e-18 of their amplitude there."""
         points = self.patch_points(xy)
         n, s = points.shape[0], self.patch_size
-        shape, heat = self.values_at(sample_token, points.reshape(-1, 2))
+        field = self._field(self._sample_index(sample_token))
+        points = points.reshape(n, s * s, 2)
+        centre = points.mean(1)
+        half_diagonal = (s - 1) / 2 * self.resolution * math.sqrt(2.0)
+        near = torch.nonzero((centre[:, None, :] - field.xy[None]).norm(dim=2) <= field.reach()[None] + half_diagonal)
+        patch, emitter = near[:, 0], near[:, 1]
+        weight = torch.zeros(n, s * s, len(field.xy), dtype=field.amplitude.dtype)
+        weight[patch, :, emitter] = field.footprint(points[patch] - field.xy[emitter][:, None, :], emitter)
+        shape, heat = self._render(field, weight.reshape(n * s * s, len(field.xy)), points.reshape(-1, 2))
         shape = shape.reshape(n, s, s, SHAPE_CHANNELS).permute(0, 3, 1, 2).contiguous()
         heat = heat.reshape(n, s, s, HEAT_CHANNELS).permute(0, 3, 1, 2).contiguous()
         return shape, heat
