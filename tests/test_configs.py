@@ -172,6 +172,9 @@ def test_features_label_names_the_false_alarm_inputs_and_form():
     assert features_label({"use_affinity": False, "encoder_statistics": True}, bev_available=False) == "false_alarm"
     assert features_label({"use_affinity": False, "heat_class_aligned": True}) == "false_alarm+heat_class_aligned"
     assert features_label({"use_affinity": False, "heat_class_aligned": True}, bev_available=False) == "false_alarm"
+    assert features_label(None, {"false_alarm": True, "affinity": True}) == "oracle[false_alarm,affinity]"
+    assert features_label(None, {"false_alarm": True, "affinity": False, "false_alarm_auc": 0.95}) \
+        == "oracle[false_alarm_auc=0.95]"
 
 
 def test_train_without_a_logger_drops_the_learning_rate_monitor(tmp_path):

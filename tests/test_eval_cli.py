@@ -211,6 +211,34 @@ def test_oracle_coefficients_from_the_identities():
     assert not f_rho.any() and f_omega.tolist() == [1.0, 0.0, 1.0, 1.0]
 
 
+@pytest.mark.parametrize("auc", [0.9, 0.967])
+def test_oracle_of_a_given_auc_is_a_calibrated_likelihood_ratio(auc):
+    """oracle.false_alarm_auc: the likelihood ratios rank true detections above false alarms with that ROC AUC
+    (Mann-Whitney estimate), and they are likelihood ratios: a Gaussian log LR is one exactly when its mean
+    is +- half its variance (+ for objects, - for false alarms; E[LR | false alarm] = 1)."""
+    import torch
+
+    from nebp_lightning.errors import ConfigError
+    from nebp_lightning.oracle import OracleEnhancer, evidence_likelihood_ratio
+
+    n = 20000
+    is_true = (torch.arange(2 * n) < n).double()
+    lr = evidence_likelihood_ratio(is_true, auc, torch.Generator().manual_seed(3))
+    true, false = lr[:n].log(), lr[n:].log()
+    ranks = torch.cat([true, false]).argsort().argsort().double() + 1.0
+    mann_whitney = (ranks[:n].sum() - n * (n + 1) / 2) / (n * n)
+    assert abs(mann_whitney.item() - auc) < 0.006
+    for log_lr, sign in ((true, 1.0), (false, -1.0)):
+        assert abs(log_lr.mean().item() - sign * log_lr.var().item() / 2) < 0.1
+    again = evidence_likelihood_ratio(is_true, auc, torch.Generator().manual_seed(3))
+    assert torch.equal(lr, again)
+    for bad in (0.5, 1.0, 1.2, "high"):
+        with pytest.raises(ConfigError, match="oracle.false_alarm_auc must be a number in"):
+            OracleEnhancer(None, false_alarm_auc=bad)
+    with pytest.raises(ConfigError, match="needs oracle.false_alarm=true"):
+        OracleEnhancer(None, false_alarm=False, false_alarm_auc=0.9)
+
+
 @pytest.fixture()
 def trained_checkpoint(tmp_path):
     """A checkpoint as train.py writes it, of a model trained with the Gaussian backend, gate_sigma=4 and

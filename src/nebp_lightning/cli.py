@@ -398,7 +398,7 @@ def run_eval(cfg: DictConfig, out_dir: Path, overrides: list[str] | None = None)
         if oracle:
             from nebp_lightning.oracle import OracleEnhancer
 
-            enhance_for = OracleEnhancer(tracker, **oracle)
+            enhance_for = OracleEnhancer(tracker, **oracle, seed=int(cfg.seed))
         run = axes(features_label(None, oracle), None, None, tracker_cfg, int(cfg.seed), cfg.get("tags"))
     source.set_input_stage(stage)
     if oracle and not source.has_annotations:

@@ -51,7 +51,10 @@ def features_label(networks: Mapping | None, oracle: Mapping | None = None, bev_
     """The NEBP+ coefficients and affinity features of a run, e.g. `affinity[motion,box,shape,heat,bp]+false_alarm`
     (the proposed NEBP+), `false_alarm` (an ablation), `none` (BP), `oracle[false_alarm,affinity]`."""
     if oracle:
-        return f"oracle[{','.join(name for name in ('false_alarm', 'affinity') if oracle.get(name))}]"
+        names = [name for name in ("false_alarm", "affinity") if oracle.get(name)]
+        if oracle.get("false_alarm_auc") is not None and "false_alarm" in names:
+            names[0] = f"false_alarm_auc={oracle['false_alarm_auc']}"
+        return f"oracle[{','.join(names)}]"
     if not networks:
         return "none"
     parts = []

@@ -7,9 +7,17 @@ With the labels training uses (data/labels.py: detections matched to annotations
                 identity, 0 (off: relu(f_rho) = 0) otherwise;
 and enter the BP messages through the same enhancement as the networks' (nn/enhancement.py). Either
 coefficient can be left to BP (f_omega = 1, f_rho = 0) to see where the gain comes from.
+
+An imperfect false-alarm oracle (false_alarm_auc = A in (0.5, 1), not in the paper): how good must D_Far be
+for a gain? Each detection j gets an evidence x_j ~ N(+m, 1) when object-originated and N(-m, 1) when a false
+alarm, drawn independently for every detection and frame, with m = Phi^-1(A) / sqrt(2) so that x ranks the
+detections with ROC AUC A; f_omega^j is its likelihood ratio p_1(x_j) / p_0(x_j) = exp(2 m x_j), the value a
+calibrated D_Far of that AUC would give in the likelihood-ratio form (`false_alarm_likelihood_ratio`).
 """
 
 from __future__ import annotations
+
+import math
 
 import torch
 
@@ -21,15 +29,34 @@ from nebp_lightning.nn.enhancement import enhance_messages
 
 def oracle_coefficients(po_instance: torch.Tensor, meas_instance: torch.Tensor, pair_mask: torch.Tensor,
                         false_alarm: bool = True, affinity: bool = True, affinity_value: float = 10.0,
-                        dtype: torch.dtype = torch.float64) -> tuple[torch.Tensor, torch.Tensor]:
+                        dtype: torch.dtype = torch.float64, false_alarm_auc: float | None = None,
+                        generator: torch.Generator | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """(f_rho [I, J], f_omega [J]) from the identities of the legacy POs [I] and the measurements [J] (-1: none);
-    f_rho is affinity_value on the true pairs inside pair_mask [I, J]."""
+    f_rho is affinity_value on the true pairs inside pair_mask [I, J]; with false_alarm_auc, f_omega is the
+    likelihood ratio of an evidence of that AUC drawn from `generator` (module docstring)."""
     num_meas = len(meas_instance)
-    f_omega = false_alarm_targets(meas_instance, dtype) if false_alarm else torch.ones(num_meas, dtype=dtype)
+    if not false_alarm:
+        f_omega = torch.ones(num_meas, dtype=dtype)
+    elif false_alarm_auc is None:
+        f_omega = false_alarm_targets(meas_instance, dtype)
+    else:
+        f_omega = evidence_likelihood_ratio(false_alarm_targets(meas_instance, dtype), false_alarm_auc, generator)
     f_rho = torch.zeros(len(po_instance), num_meas, dtype=dtype)
     if affinity:
         f_rho = affinity_value * association_targets(po_instance, meas_instance, dtype) * pair_mask
     return f_rho, f_omega
+
+
+def evidence_likelihood_ratio(is_true: torch.Tensor, auc: float, generator: torch.Generator | None = None
+                              ) -> torch.Tensor:
+    """exp(2 m x) with x ~ N(+-m, 1) by is_true [J] (1 / 0) and m = Phi^-1(auc) / sqrt(2): the likelihood
+    ratio of an evidence that separates the two with ROC AUC auc; log LR clamped to +-20 as the networks'."""
+    m = math.sqrt(2.0) * torch.special.ndtri(torch.tensor(float(auc), dtype=torch.float64)).item() / 2.0
+    # drawn on the generator's device (the CPU for OracleEnhancer's), then moved: the stream does not depend on it
+    device = generator.device if generator is not None else is_true.device
+    noise = torch.randn(is_true.shape, generator=generator, dtype=is_true.dtype, device=device).to(is_true.device)
+    x = m * (2.0 * is_true - 1.0) + noise
+    return torch.exp((2.0 * m * x).clamp(-20.0, 20.0))
 
 
 class OracleEnhancer:
@@ -40,14 +67,22 @@ class OracleEnhancer:
     """
 
     def __init__(self, tracker: MultiClassTracker, false_alarm: bool = True, affinity: bool = True,
-                 affinity_value: float = 10.0) -> None:
+                 affinity_value: float = 10.0, false_alarm_auc: float | None = None, seed: int = 0) -> None:
         if not (false_alarm or affinity):
             raise ConfigError("oracle.false_alarm and oracle.affinity are both false: that is plain BP "
                               "(experiment=bp)")
         if not affinity_value > 0:
             raise ConfigError(f"oracle.affinity_value must be positive, got {affinity_value!r}")
+        if false_alarm_auc is not None and not (isinstance(false_alarm_auc, (int, float))
+                                                and 0.5 < false_alarm_auc < 1.0):
+            raise ConfigError(f"oracle.false_alarm_auc must be a number in (0.5, 1) or null (the exact oracle), "
+                              f"got {false_alarm_auc!r}")
+        if false_alarm_auc is not None and not false_alarm:
+            raise ConfigError("oracle.false_alarm_auc needs oracle.false_alarm=true")
         self.tracker = tracker
         self.false_alarm, self.affinity, self.affinity_value = bool(false_alarm), bool(affinity), float(affinity_value)
+        self.false_alarm_auc = None if false_alarm_auc is None else float(false_alarm_auc)
+        self.generator = torch.Generator().manual_seed(int(seed))
         self._scene, self._prev, self._labels = None, None, None
 
     def __call__(self, frame) -> dict:
@@ -67,7 +102,8 @@ class OracleEnhancer:
                                   f"{class_name} has gt_instance None")
             po_instance = self._labels.po_instance(class_name, ctx.legacy.ids.tolist())
             f_rho, f_omega = oracle_coefficients(po_instance, meas_instance, ctx.pair_mask, self.false_alarm,
-                                                 self.affinity, self.affinity_value, ctx.messages.beta.dtype)
+                                                 self.affinity, self.affinity_value, ctx.messages.beta.dtype,
+                                                 self.false_alarm_auc, self.generator)
             return enhance_messages(ctx.messages.beta, ctx.xi, f_rho, f_omega, ctx.pair_mask)
 
         return enhance
