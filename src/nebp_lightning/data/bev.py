@@ -385,7 +385,7 @@ class SyntheticBev(BevSource):
         half_diagonal = (s - 1) / 2 * self.resolution * math.sqrt(2.0)
         near = torch.nonzero((centre[:, None, :] - field.xy[None]).norm(dim=2) <= field.reach()[None] + half_diagonal)
         patch, emitter = near[:, 0], near[:, 1]
-        weight = torch.zeros(n, s * s, len(field.xy), dtype=field.amplitude.dtype)
+        weight = torch.zeros(n, s * s, len(field.xy), dtype=field.amplitude.dtype, device=CPU)
         weight[patch, :, emitter] = field.footprint(points[patch] - field.xy[emitter][:, None, :], emitter)
         shape, heat = self._render(field, weight.reshape(n * s * s, len(field.xy)), points.reshape(-1, 2))
         shape = shape.reshape(n, s, s, SHAPE_CHANNELS).permute(0, 3, 1, 2).contiguous()
