@@ -67,6 +67,7 @@ _ALIGNED_CHANNELS = torch.tensor([[HEAT_GROUP * g + k
                                    for g in [c] + [g for g in range(len(TRACKING_CLASSES)) if g != c]
                                    + [len(TRACKING_CLASSES)] for k in range(HEAT_GROUP)]
                                   for c in range(len(TRACKING_CLASSES))], dtype=torch.long)
+_ALIGNED_CHANNELS_ON: dict[torch.device, torch.Tensor] = {}  # its copy on each device used
 
 
 def class_aligned_heat(heat: torch.Tensor, class_index: torch.Tensor) -> torch.Tensor:
@@ -81,10 +82,16 @@ def class_aligned_heat(heat: torch.Tensor, class_index: torch.Tensor) -> torch.T
     if class_index.shape != heat.shape[:1]:
         raise ValueError(f"class_aligned_heat needs one class index per patch ({heat.shape[0]}), got "
                          f"{list(class_index.shape)}")
-    if len(class_index) and not (0 <= int(class_index.min()) and int(class_index.max()) < num_classes):
+    # checked on the CPU only: on a GPU the check would wait for the device at every encode (the indices come
+    # from `nn.features.class_indices` there)
+    if len(class_index) and class_index.device.type == "cpu" and not (
+            0 <= int(class_index.min()) and int(class_index.max()) < num_classes):
         raise ValueError(f"class_aligned_heat: class indices must lie in [0, {num_classes}), got "
                          f"{class_index.min().item()}..{class_index.max().item()}")
-    index = torch.index_select(_ALIGNED_CHANNELS.to(heat.device), 0, class_index.to(heat.device).long())  # [N, 32]
+    channels = _ALIGNED_CHANNELS_ON.get(heat.device)
+    if channels is None:
+        channels = _ALIGNED_CHANNELS_ON[heat.device] = _ALIGNED_CHANNELS.to(heat.device)
+    index = torch.index_select(channels, 0, class_index.to(heat.device).long())  # [N, 32]
     return heat.gather(1, index[:, :, None, None].expand_as(heat))
 
 
