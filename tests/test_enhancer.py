@@ -54,7 +54,7 @@ def test_step_of_all_classes_with_the_networks_equals_the_per_class_steps(tmp_pa
     frames = source.frames(source.scene_tokens[0])[:4]
     bev = make_bev_source(bev_name, root if bev_name else None)
     torch.manual_seed(0)
-    networks = NebpPlusNetworks(patch_size=bev.patch_size, use_class=True, use_range=True,
+    networks = NebpPlusNetworks(patch_size=bev.patch_size, use_class=True, use_range=True, use_support=True,
                                 heat_class_aligned=heat_class_aligned, bev_available=bev.has_features)
     networks.init_near_bp(1.0, 0.0)  # f_rho > 0 on many pairs: the affinity term moves the association
     # converged associations: 20 iterations leave crowded car frames sensitive to rounding (~1e-6 m apart)
@@ -83,6 +83,7 @@ def test_step_of_all_classes_with_the_networks_equals_the_per_class_steps(tmp_pa
         assert torch.equal(a.context.legacy.ids, b.context.legacy.ids)
         assert torch.equal(a.context.pair_mask, b.context.pair_mask)
         assert torch.equal(a.context.detections.gt_instance, b.context.detections.gt_instance)
+        assert torch.equal(a.context.detections.support, b.context.detections.support)  # stacked in class order
         for field in ("beta_enh", "xi_enh", "f_rho", "f_omega", "f_omega_logit"):
             torch.testing.assert_close(getattr(a.out, field), getattr(b.out, field), rtol=1e-5, atol=1e-6)
     grads = {}
