@@ -24,7 +24,7 @@ import torch
 from nebp_lightning.bp.tracker import MultiClassTracker, StepContext
 from nebp_lightning.data.labels import SceneLabels, association_targets, false_alarm_targets
 from nebp_lightning.errors import ConfigError
-from nebp_lightning.nn.enhancement import enhance_messages
+from nebp_lightning.nn.enhancement import enhance_messages, false_alarm_likelihood_ratio
 
 
 def oracle_coefficients(po_instance: torch.Tensor, meas_instance: torch.Tensor, pair_mask: torch.Tensor,
@@ -50,13 +50,14 @@ def oracle_coefficients(po_instance: torch.Tensor, meas_instance: torch.Tensor, 
 def evidence_likelihood_ratio(is_true: torch.Tensor, auc: float, generator: torch.Generator | None = None
                               ) -> torch.Tensor:
     """exp(2 m x) with x ~ N(+-m, 1) by is_true [J] (1 / 0) and m = Phi^-1(auc) / sqrt(2): the likelihood
-    ratio of an evidence that separates the two with ROC AUC auc; log LR clamped to +-20 as the networks'."""
+    ratio of an evidence that separates the two with ROC AUC auc; |log LR| clamped as the networks' LR
+    (`false_alarm_likelihood_ratio` with u = 1)."""
     m = math.sqrt(2.0) * torch.special.ndtri(torch.tensor(float(auc), dtype=torch.float64)).item() / 2.0
     # drawn on the generator's device (the CPU for OracleEnhancer's), then moved: the stream does not depend on it
     device = generator.device if generator is not None else is_true.device
     noise = torch.randn(is_true.shape, generator=generator, dtype=is_true.dtype, device=device).to(is_true.device)
     x = m * (2.0 * is_true - 1.0) + noise
-    return torch.exp((2.0 * m * x).clamp(-20.0, 20.0))
+    return false_alarm_likelihood_ratio(2.0 * m * x, 1.0)
 
 
 class OracleEnhancer:
