@@ -169,6 +169,9 @@ def test_features_label_names_the_false_alarm_inputs_and_form():
                            "false_alarm_form": "likelihood_ratio"}) == "false_alarm[class,range,likelihood_ratio]"
     assert features_label({"use_affinity": False, "use_speed": True, "use_support": True, "encoder_statistics": True}) \
         == "false_alarm[speed,support]+encoder_statistics"
+    assert features_label({"use_affinity": False, "use_support": True, "use_cross_support": True,
+                           "false_alarm_form": "likelihood_ratio", "birth_false_alarm": True}) \
+        == "false_alarm[support,cross_support,likelihood_ratio,birth]"
     assert features_label({"use_affinity": False, "encoder_statistics": True}, bev_available=False) == "false_alarm"
     assert features_label({"use_affinity": False, "heat_class_aligned": True}) == "false_alarm+heat_class_aligned"
     assert features_label({"use_affinity": False, "heat_class_aligned": True}, bev_available=False) == "false_alarm"

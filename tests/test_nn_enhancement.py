@@ -219,3 +219,84 @@ def test_a_new_likelihood_ratio_model_starts_as_plain_bp():
         out = module.networks(BETA, XI, po, module.networks.measurement_features(det), MASK)
     torch.testing.assert_close(out.xi_enh, XI, rtol=1e-6, atol=0)  # LR = u e^bias = 1
     torch.testing.assert_close(out.beta_enh, normalise_beta(BETA), rtol=1e-6, atol=0)
+
+
+def _constant_output(network, bias: float) -> None:
+    last = [m for m in network.net.modules() if isinstance(m, torch.nn.Linear)][-1]
+    torch.nn.init.zeros_(last.weight)
+    torch.nn.init.constant_(last.bias, bias)
+
+
+def test_the_birth_head_scales_the_new_po_side_and_d_far_the_legacy_side():
+    u = 0.5
+    nets = NebpPlusNetworks(use_affinity=False, use_shape=False, use_heat=False, bev_available=False,
+                            false_alarm_form="likelihood_ratio", false_alarm_u=u, birth_false_alarm=True).double()
+    _constant_output(nets.false_alarm, math.log(4.0 / u))  # LR 4 on the legacy side
+    _constant_output(nets.birth_false_alarm, math.log(0.25 / u))  # LR 1/4 on the new-PO side
+    det = ClassDetections(z=torch.zeros(3, 4, dtype=D), size=torch.ones(3, 3, dtype=D), height=torch.zeros(3),
+                          yaw=torch.zeros(3), score=torch.ones(3))
+    po = PoFeatures(motion=torch.zeros(2, 4, dtype=D), box=torch.ones(2, 3, dtype=D))
+    out = nets(BETA, XI, po, nets.measurement_features(det), MASK)
+    torch.testing.assert_close(out.beta_enh[:, 1:], 4.0 * normalise_beta(BETA)[:, 1:], rtol=1e-12, atol=0)
+    torch.testing.assert_close(out.xi_enh, 1 + 0.25 * (XI - 1), rtol=1e-12, atol=0)
+    assert out.birth_logit.shape == (3,) and out.f_omega_logit.shape == (3,)
+    # both heads learn: the new-PO side's gradient reaches the birth head, the legacy side's D_Far
+    out.xi_enh.sum().backward()
+    last = lambda network: [m for m in network.net.modules() if isinstance(m, torch.nn.Linear)][-1]  # noqa: E731
+    assert last(nets.birth_false_alarm).bias.grad.abs().sum() > 0 and last(nets.false_alarm).bias.grad is None
+    # the same messages from enhance_messages given both ratios
+    beta_enh, xi_enh = enhance_messages(BETA, XI, torch.zeros(2, 3, dtype=D), torch.full((3,), 4.0, dtype=D), MASK,
+                                        torch.full((3,), 0.25, dtype=D))
+    torch.testing.assert_close(beta_enh, out.beta_enh.detach(), rtol=1e-12, atol=0)
+    torch.testing.assert_close(xi_enh, out.xi_enh.detach(), rtol=1e-12, atol=0)
+    with pytest.raises(ValueError, match="f_omega_new must have the shape"):
+        enhance_messages(BETA, XI, F_RHO, F_OMEGA, MASK, torch.ones(2, dtype=D))
+
+
+def test_the_birth_head_needs_the_likelihood_ratio_form_and_starts_as_plain_bp():
+    with pytest.raises(ValueError, match="birth_false_alarm=true needs"):
+        NebpPlusNetworks(bev_available=False, use_shape=False, use_heat=False, birth_false_alarm=True)
+    with pytest.raises(ValueError, match="birth_false_alarm=true needs"):
+        NebpPlusNetworks(bev_available=False, use_shape=False, use_heat=False, use_false_alarm=False,
+                         false_alarm_form="likelihood_ratio", birth_false_alarm=True)
+    nets = NebpPlusNetworks(use_affinity=False, use_shape=False, use_heat=False, bev_available=False,
+                            false_alarm_form="likelihood_ratio", false_alarm_u=0.25, birth_false_alarm=True).double()
+    nets.init_near_bp(0.0, 3.0)
+    for network in (nets.false_alarm, nets.birth_false_alarm):
+        torch.nn.init.zeros_([m for m in network.net.modules() if isinstance(m, torch.nn.Linear)][-1].weight)
+    det = ClassDetections(z=torch.zeros(3, 4, dtype=D), size=torch.ones(3, 3, dtype=D), height=torch.zeros(3),
+                          yaw=torch.zeros(3), score=torch.ones(3))
+    out = nets(BETA, XI, PoFeatures(motion=torch.zeros(2, 4, dtype=D), box=torch.ones(2, 3, dtype=D)),
+               nets.measurement_features(det), MASK)
+    torch.testing.assert_close(out.xi_enh, XI, rtol=1e-12, atol=0)
+    torch.testing.assert_close(out.beta_enh, normalise_beta(BETA), rtol=1e-12, atol=0)
+
+
+def test_false_alarm_gated_trains_d_far_on_the_gated_measurements_and_the_birth_head_on_the_rest():
+    """model.loss.false_alarm_gated: L_F over the measurements inside some PO's gate only; L_B over the false
+    alarms and the untracked objects' detections (`birth_targets`)."""
+    from types import SimpleNamespace
+
+    from nebp_lightning.lit.module import NebpPlusModule
+
+    networks = {"use_affinity": False, "use_shape": False, "use_heat": False, "false_alarm_form": "likelihood_ratio",
+                "birth_false_alarm": True}
+    meas_instance = torch.tensor([5, -1, 3, 4, -1])
+    pair_mask = torch.tensor([[True, True, False, False, False], [False, False, True, False, False]])
+    logit, birth_logit = torch.tensor([0.3, -1.0, 2.0, 0.5, -0.2]), torch.tensor([-0.4, 0.1, 1.0, 1.5, -2.0])
+    detections = ClassDetections(z=torch.zeros(5, 4), size=torch.ones(5, 3), height=torch.zeros(5),
+                                 yaw=torch.zeros(5), score=torch.ones(5), gt_instance=meas_instance)
+    record = SimpleNamespace(class_name="car", context=SimpleNamespace(detections=detections, pair_mask=pair_mask),
+                             out=SimpleNamespace(f_rho=torch.zeros(2, 5), f_omega=torch.sigmoid(logit),
+                                                 f_omega_logit=logit, birth_logit=birth_logit))
+    po_instance = torch.tensor([5, 3])
+    for gated, cols in ((False, [0, 1, 2, 3, 4]), (True, [0, 1, 2])):
+        module = NebpPlusModule(networks=networks, tracker={"params": {}, "backend": "gaussian"},
+                                loss={"u": 0.5, "false_alarm_gated": gated}, bev_available=False)
+        terms = module._losses(record, po_instance)
+        target = (meas_instance >= 0).float()
+        expected = false_alarm_loss(torch.sigmoid(logit[cols]), target[cols], 0.5, logit=logit[cols]).total
+        torch.testing.assert_close(terms["L_F"], expected)
+        birth = [1, 3, 4]  # the false alarms and the detection of object 4, which no PO carries
+        torch.testing.assert_close(terms["L_B"], false_alarm_loss(torch.sigmoid(birth_logit[birth]), target[birth], 0.5,
+                                                                  logit=birth_logit[birth]).total)

@@ -91,6 +91,30 @@ def test_gradients_reach_every_network_parameter_through_the_unrolled_associatio
         assert parameter.grad.abs().sum() > 0, f"{name}: zero gradient"
 
 
+def test_the_birth_head_learns_from_its_own_loss_and_the_unroll(data_cache, tmp_path):
+    """model.networks.birth_false_alarm: the window's loss has L_B, and both D_Far and the birth head get
+    gradients through the unrolled association (the birth head through the new-PO side only)."""
+    import hydra
+
+    cfg = compose_train(["experiment=nebp_plus_heldout", "data.bev=none", "model.networks.use_support=true",
+                         "model.networks.use_affinity=false", "model.networks.birth_false_alarm=true"], tmp_path)
+    datamodule = make_datamodule(cfg)
+    datamodule.setup("fit")
+    module = hydra.utils.instantiate(cfg.model, tracker=to_plain(cfg.tracker), class_params={},
+                                     bev_available=False, init_bias={"affinity": 0.5, "false_alarm": 0.0})
+    window = next(iter(datamodule.train_dataloader()))
+    terms = module.unroll(window)
+    assert {"L_F", "L_B", "loss"} <= set(terms) and float(terms["L_B"].detach()) > 0
+    torch.testing.assert_close(terms["loss"], terms["L_F"] + terms["L_B"])
+    for loss in (terms["loss"], sum(t.pos.existence.sum() for t in module.tracker.trackers.values())):
+        module.zero_grad()
+        loss.backward(retain_graph=True)
+        for name, network in (("D_Far", module.networks.false_alarm), ("birth", module.networks.birth_false_alarm)):
+            grads = [p.grad for p in network.parameters()]
+            assert all(g is not None and torch.isfinite(g).all() for g in grads), name
+            assert sum(float(g.abs().sum()) for g in grads) > 0, name
+
+
 def test_multirun_trains_checkpoints_reports_held_out_and_eval_and_resume_reproduce(data_cache, tmp_path):
     """train.py -m over two loss weights (one process), then eval.py of run 0's best checkpoint and a resume of
     its last one. train.py's single-run mode as users start it is test_ddp_two_processes."""

@@ -63,9 +63,11 @@ def features_label(networks: Mapping | None, oracle: Mapping | None = None, bev_
                   and (bev_available or name not in ("shape", "heat"))]
         parts.append(f"affinity[{','.join(inputs)}]")
     if networks.get("use_false_alarm", True):
-        extra = [name for name in ("score", "class", "range", "speed", "support") if networks.get(f"use_{name}")]
+        extra = [name for name in ("score", "class", "range", "speed", "support", "cross_support") if networks.get(f"use_{name}")]
         if networks.get("false_alarm_form", "coefficient") == "likelihood_ratio":
             extra.append("likelihood_ratio")
+        if networks.get("birth_false_alarm"):
+            extra.append("birth")
         parts.append(f"false_alarm[{','.join(extra)}]" if extra else "false_alarm")
     if networks.get("encoder_statistics") and bev_available and (networks.get("use_shape", True)
                                                                  or networks.get("use_heat", True)):

@@ -18,7 +18,8 @@ class ClassDetections:
     yaw: [J] heading in radians; score: [J] detection score in (0, 1].
     is_true: [J] bool, training label (matched to an annotation), or None when no ground truth is known.
     gt_instance: [J] long, the matched annotation's instance index (-1 for false alarms), or None.
-    support: [J, 2] the temporal support (distance in m, score) of `data.support`, or None.
+    support: [J, 4] the temporal support (distance in m, score) of `data.support`, against the previous frame's
+    boxes of the class (columns 0, 1) and of the other classes (2, 3), or None.
     """
 
     z: torch.Tensor

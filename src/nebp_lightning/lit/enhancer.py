@@ -188,7 +188,7 @@ class FrameEnhancer:
                     torch.index_select(torch.index_select(out.beta_enh, 0, rows), 1,
                                        torch.cat([cols.new_zeros(1), cols + 1])),
                     pick(out.xi_enh), torch.index_select(torch.index_select(out.f_rho, 0, rows), 1, cols),
-                    pick(out.f_omega), pick(out.f_omega_logit))))
+                    pick(out.f_omega), pick(out.f_omega_logit), pick(out.birth_logit))))
         return out.beta_enh, out.xi_enh
 
     def hooks(self, class_names) -> FrameHooks:

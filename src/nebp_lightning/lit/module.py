@@ -26,7 +26,7 @@ from nebp_lightning.bp.tracker import MultiClassTracker
 from nebp_lightning.data.bev import BevSource, NoBev, PatchCache
 from nebp_lightning.data.classes import TRACKING_CLASSES
 from nebp_lightning.data.datamodule import SceneWindow
-from nebp_lightning.data.labels import SceneLabels, association_targets, false_alarm_targets
+from nebp_lightning.data.labels import SceneLabels, association_targets, birth_targets, false_alarm_targets
 from nebp_lightning.errors import CheckpointError, ConfigError, MissingFileError
 from nebp_lightning.eval.classification import roc_auc
 from nebp_lightning.eval.devkit import evaluate_tracking
@@ -72,7 +72,8 @@ class NebpPlusModule(LightningModule):
             raise ConfigError(f"model.affinity_lr_scale must be >= 0, got {affinity_lr_scale!r}")
         self.save_hyperparameters(ignore=["optimizer", "scheduler"])
         self.optimizer_factory, self.scheduler_factory = optimizer, scheduler
-        self.loss_cfg = {"u": 0.5, "affinity_weight": 1.0, "false_alarm_weight": 1.0, **dict(loss or {})}
+        self.loss_cfg = {"u": 0.5, "affinity_weight": 1.0, "false_alarm_weight": 1.0, "false_alarm_gated": False,
+                         **dict(loss or {})}
         if not 0.0 <= float(self.loss_cfg["u"]) <= 1.0:
             raise ConfigError(f"model.loss.u must lie in [0, 1] (paper Sec. III-D), got {self.loss_cfg['u']!r}")
         self.networks = build_networks(architecture, {"false_alarm_u": float(self.loss_cfg["u"]), **dict(networks)},
@@ -142,8 +143,18 @@ class NebpPlusModule(LightningModule):
             terms["L_A"], terms["L_A1"], terms["L_A2"] = affinity_loss(out.f_rho[ctx.pair_mask], target)
         if self.networks.use_false_alarm and len(ctx.detections):
             target = false_alarm_targets(meas_instance, dtype=out.f_omega.dtype)
+            f_omega, logit = out.f_omega, out.f_omega_logit
+            if self.loss_cfg["false_alarm_gated"]:  # the measurements whose legacy messages f_omega scales
+                gated = ctx.pair_mask.any(0)
+                f_omega, target = f_omega[gated], target[gated]
+                logit = None if logit is None else logit[gated]
             terms["L_F"], terms["L_F1"], terms["L_F2"] = false_alarm_loss(
-                out.f_omega, target, float(self.loss_cfg["u"]), logit=out.f_omega_logit)
+                f_omega, target, float(self.loss_cfg["u"]), logit=logit)
+        if out.birth_logit is not None and len(ctx.detections):
+            mask, target = birth_targets(po_instance, meas_instance, dtype=out.birth_logit.dtype)
+            logit = out.birth_logit[mask]
+            terms["L_B"] = false_alarm_loss(torch.sigmoid(logit), target[mask], float(self.loss_cfg["u"]),
+                                            logit=logit).total
         return terms
 
     def unroll(self, window: SceneWindow) -> dict[str, torch.Tensor]:
@@ -171,7 +182,7 @@ class NebpPlusModule(LightningModule):
         # A zero-valued term on every parameter keeps the graph (and DDP's reducer) whole on empty windows.
         total = sum(0.0 * p.sum() for p in self.parameters())
         total = total + float(self.loss_cfg["affinity_weight"]) * means.get("L_A", 0.0) \
-            + float(self.loss_cfg["false_alarm_weight"]) * means.get("L_F", 0.0)
+            + float(self.loss_cfg["false_alarm_weight"]) * (means.get("L_F", 0.0) + means.get("L_B", 0.0))
         means["loss"] = total
         return means
 
@@ -338,7 +349,8 @@ class EnhancerFactory:
 class CoefficientDiagnostics:
     """What validation says about the networks beside the devkit: the loss terms (L_A, L_F, ...: means over
     the (class, frame) pairs, as in training) and how well each coefficient separates its classes, as ROC AUC:
-    f_omega_auc (true detections vs false alarms), score_auc (the detection score on the same detections, the
+    f_omega_auc (true detections vs false alarms), birth_auc (the birth head's, new objects' detections vs false
+    alarms), score_auc (the detection score on the same detections, the
     separation D_Far has to beat), f_rho_auc (true vs other gated PO-measurement pairs)."""
 
     def __init__(self) -> None:
@@ -361,6 +373,9 @@ class CoefficientDiagnostics:
         self._add("score_auc", ctx.detections.score, fa_target)
         if out.f_omega_logit is not None:
             self._add("f_omega_auc", out.f_omega_logit, fa_target)
+        if out.birth_logit is not None:
+            mask, target = birth_targets(po_instance, meas_instance)
+            self._add("birth_auc", out.birth_logit[mask], target[mask])
         if affinity and bool(ctx.pair_mask.any()):
             self._add("f_rho_auc", out.f_rho[ctx.pair_mask], association_targets(po_instance, meas_instance)[ctx.pair_mask])
 

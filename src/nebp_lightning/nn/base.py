@@ -28,6 +28,7 @@ class Enhanced(NamedTuple):
     f_rho: torch.Tensor  # [I, J], 0 outside pair_mask or with the affinity coefficient off
     f_omega: torch.Tensor  # [J], 1 with the false-alarm coefficient off
     f_omega_logit: torch.Tensor | None  # [J] pre-sigmoid f_omega, None when it is off
+    birth_logit: torch.Tensor | None = None  # [J] pre-sigmoid output of the birth head (new-PO side), or None
 
 
 def bev_switches(bev_available: bool, use_shape: bool, use_heat: bool, name: str) -> tuple[bool, bool]:

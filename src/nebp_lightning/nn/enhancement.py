@@ -28,6 +28,15 @@ object-originated to false-alarm likelihood of measurement j by LR_j: q(x, 1, a 
 legacy side and C_j on the new-PO side, i.e. exactly the formulas above with LR_j in place of f_omega^j
 (as `bp/score.py` does with the detection score's density ratio). LR_j > 1 also strengthens a detection the
 features vouch for, where f_omega <= 1 can only weaken.
+
+The new-PO side's own likelihood ratio (model.networks.birth_false_alarm, not in the paper). The ratio that
+Bayes' rule puts into C_j is p(y_j | j is a new object's detection) / p_0(y_j), while D_Far learns the ratio
+for any object-originated detection, mostly of objects already tracked. Where y_j carries history (the
+temporal support: data/support.py) the two differ by an order of magnitude: a new object has no box before
+it, as a false alarm has not, while almost every tracked object has. A second network of D_Far's inputs,
+trained by `birth_targets` on the new objects' detections against the false alarms, gives LR^new_j, and
+    xi_enh = 1 + LR^new_j (xi - 1),
+the legacy side keeping LR_j.
 """
 
 from __future__ import annotations
@@ -65,20 +74,26 @@ def _check(beta: torch.Tensor, xi: torch.Tensor | None, f_rho: torch.Tensor, f_o
 
 
 def enhance_messages(beta: torch.Tensor, xi: torch.Tensor, f_rho: torch.Tensor, f_omega: torch.Tensor,
-                     pair_mask: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+                     pair_mask: torch.Tensor | None = None, f_omega_new: torch.Tensor | None = None
+                     ) -> tuple[torch.Tensor, torch.Tensor]:
     """The enhanced messages (beta_enh [I, J+1], xi_enh [J]) of Sec. III-C (derivation in the module doc).
 
     beta [I, J+1] (column 0: a^i = 0), xi [J] (ratio >= 1), f_rho [I, J], f_omega [J]; pair_mask [I, J]
     bool marks the pairs inside the gate (default all): outside it relu(f_rho) does not contribute, so a
-    gated-out pair (beta = 0) keeps beta_enh = 0. Results have beta's dtype; differentiable in every input.
+    gated-out pair (beta = 0) keeps beta_enh = 0. f_omega_new [J] scales the new-PO side instead of f_omega
+    (the birth head, module doc; None: f_omega). Results have beta's dtype; differentiable in every input.
     """
     mask = _check(beta, xi, f_rho, f_omega, pair_mask)
+    if f_omega_new is not None and f_omega_new.shape != f_omega.shape:
+        raise ValueError(f"f_omega_new must have the shape of f_omega {list(f_omega.shape)}, got "
+                         f"{list(f_omega_new.shape)}")
     f_rho, f_omega = f_rho.to(beta.dtype), f_omega.to(beta.dtype)
     beta_hat = normalise_beta(beta)
     legacy = f_omega * beta_hat[:, 1:] + torch.relu(f_rho) * mask
     beta_enh = torch.cat([beta_hat[:, :1], legacy], dim=1)
     xi = xi.to(beta.dtype)
-    xi_enh = xi + (f_omega - 1.0) * (xi - 1.0)
+    f_omega_new = f_omega if f_omega_new is None else f_omega_new.to(beta.dtype)
+    xi_enh = xi + (f_omega_new - 1.0) * (xi - 1.0)
     return beta_enh, xi_enh
 
 

@@ -15,7 +15,7 @@ from nebp_lightning.nn.features import MeasurementFeatures, feature_scale
 from nebp_lightning.nn.mlp import mlp
 
 
-_INPUTS = ("box", "shape", "heat", "score", "class_index", "ego_distance", "speed", "support")  # in order; speed from motion
+_INPUTS = ("box", "shape", "heat", "score", "class_index", "ego_distance", "speed", "support", "cross_support")  # in order; speed from motion
 
 
 class FalseAlarmNetwork(nn.Module):
@@ -29,28 +29,30 @@ class FalseAlarmNetwork(nn.Module):
     use_speed the detection's speed |(vx, vy)| divided by speed_scale (a detector's velocity head is
     regressed from the object's points over sweeps; a false alarm's velocity is whatever the head returns),
     use_support the temporal support (d_j / SUPPORT_MAX_DISTANCE, s_j) of `data.support`: whether the previous
-    frame had a box of the class where this one is now.
+    frame had a box of the class where this one is now; use_cross_support the same against the previous frame's
+    boxes of the other classes (a box of the wrong class continues an object's boxes of another class).
     """
 
     def __init__(self, use_box: bool = True, use_shape: bool = True, use_heat: bool = True, use_score: bool = False,
                  shape_dim: int = 64, heat_dim: int = 32, hidden: Sequence[int] = (128, 64),
                  box_scale: float | Sequence[float] = 1.0, negative_slope: float = 0.01, use_class: bool = False,
                  use_range: bool = False, range_scale: float = 54.0, use_speed: bool = False,
-                 speed_scale: float = 10.0, use_support: bool = False):
+                 speed_scale: float = 10.0, use_support: bool = False, use_cross_support: bool = False):
         super().__init__()
         switches = dict(box=use_box, shape=use_shape, heat=use_heat, score=use_score, class_index=use_class,
-                        ego_distance=use_range, speed=use_speed, support=use_support)
+                        ego_distance=use_range, speed=use_speed, support=use_support,
+                        cross_support=use_cross_support)
         self.inputs = tuple(name for name in _INPUTS if switches[name])
         if not self.inputs:
             raise ConfigError("FalseAlarmNetwork: at least one of use_box, use_shape, use_heat, use_score, use_class, "
-                              "use_range, use_speed, use_support must be on")
+                              "use_range, use_speed, use_support, use_cross_support must be on")
         if not float(range_scale) > 0:
             raise ConfigError(f"FalseAlarmNetwork: range_scale must be positive, got {range_scale!r}")
         if not float(speed_scale) > 0:
             raise ConfigError(f"FalseAlarmNetwork: speed_scale must be positive, got {speed_scale!r}")
         self.range_scale, self.speed_scale = float(range_scale), float(speed_scale)
         widths = dict(box=3, shape=int(shape_dim), heat=int(heat_dim), score=1, class_index=len(TRACKING_CLASSES),
-                      ego_distance=1, speed=1, support=2)
+                      ego_distance=1, speed=1, support=2, cross_support=2)
         self.dims = {name: d for name, d in widths.items() if name in self.inputs}
         self.net = mlp(sum(self.dims.values()), hidden, 1, negative_slope)
         self.register_buffer("box_scale", feature_scale(box_scale, 3, "box_scale"), persistent=False)
@@ -60,7 +62,8 @@ class FalseAlarmNetwork(nn.Module):
         dtype = self.net[0].weight.dtype
         parts = []
         for name in self.inputs:
-            value = meas.motion[:, 2:4].norm(dim=1) / self.speed_scale if name == "speed" else getattr(meas, name)
+            value = getattr(meas, "support" if name == "cross_support" else name) if name != "speed" else \
+                meas.motion[:, 2:4].norm(dim=1) / self.speed_scale
             if value is None:
                 raise ValueError(f"FalseAlarmNetwork uses the {name} feature, but MeasurementFeatures.{name} is None")
             if name in ("score", "speed"):
@@ -71,7 +74,8 @@ class FalseAlarmNetwork(nn.Module):
                 value = (value / self.range_scale).unsqueeze(1)
             elif name == "box":
                 value = value / self.box_scale.to(value.dtype)
-            elif name == "support":
+            elif name in ("support", "cross_support"):
+                value = value[:, :2] if name == "support" else value[:, 2:4]
                 value = value / value.new_tensor([SUPPORT_MAX_DISTANCE, 1.0])
             if value.shape[1] != self.dims[name]:
                 raise ValueError(f"MeasurementFeatures.{name} has {value.shape[1]} columns, FalseAlarmNetwork "

@@ -88,8 +88,8 @@ class MeasurementFeatures:
     motion: [J, 4] the measurement z_j = (x, y, vx, vy) itself; box: [J, 3] (width, length, height) from
     the detector; shape: [J, D_s], heat: [J, D_h] from `BevEncoder` on patches of frame k at z_j (eq. D2)
     or None; score: [J] detection score; class_index: [J] long, the detection's class (index into
-    TRACKING_CLASSES); ego_distance: [J] centre distance to the ego vehicle in metres; support: [J, 2] the
-    temporal support (distance in m, score; `data.support`). The last four are inputs of `FalseAlarmNetwork`
+    TRACKING_CLASSES); ego_distance: [J] centre distance to the ego vehicle in metres; support: [J, 4] the
+    temporal support (distance in m, score, against the class and the other classes; `data.support`). The last four are inputs of `FalseAlarmNetwork`
     only with use_score / use_class / use_range / use_support.
     """
 
@@ -104,7 +104,7 @@ class MeasurementFeatures:
 
     def __post_init__(self) -> None:
         self._n = _check(self, "MeasurementFeatures", {"motion": 4, "box": 3, "shape": 0, "heat": 0, "score": None,
-                                                       "class_index": None, "ego_distance": None, "support": 2},
+                                                       "class_index": None, "ego_distance": None, "support": 4},
                          ("shape", "heat", "score", "class_index", "ego_distance", "support"))
 
     def __len__(self) -> int:

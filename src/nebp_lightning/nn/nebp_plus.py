@@ -46,7 +46,7 @@ class NebpPlusNetworks(EnhancementNetworks):
 
     use_affinity / use_false_alarm switch the two coefficients; use_motion, use_box, use_shape, use_heat,
     use_bp select the features (motion and BP enter the affinity network only; box, shape and heat both);
-    use_score, use_class, use_range, use_speed, use_support add inputs of D_Far that are not in the paper (see
+    use_score, use_class, use_range, use_speed, use_support, use_cross_support add inputs of D_Far that are not in the paper (see
     FalseAlarmNetwork);
     false_alarm_shape=False (not in the paper) keeps the shape feature out of D_Far and in the affinity network
     only: a shape signature identifies an object, so a per-measurement classifier fed with it can learn the
@@ -63,6 +63,8 @@ class NebpPlusNetworks(EnhancementNetworks):
     heat_class_aligned=True (not in the paper) reorders every heat patch's channel groups so that the group of
     the patch's class comes first (`data.bev.class_aligned_heat`): the encoder reads the evidence for the
     class a box claims at the same channels for every class (the BEV format's layout of 4 channels per class).
+    birth_false_alarm=True (not in the paper; needs the likelihood-ratio form) adds a second network of D_Far's
+    inputs whose likelihood ratio scales the new-PO side (nn/enhancement.py; trained by `birth_targets`).
     bev_available=False (a data set without BEV maps) switches shape and heat off with a warning.
     Coefficients are computed in the networks' dtype (float32 by default) and returned in beta's dtype.
 
@@ -88,7 +90,7 @@ class NebpPlusNetworks(EnhancementNetworks):
                  range_scale: float = 54.0, false_alarm_form: str = "coefficient", false_alarm_u: float = 0.5,
                  false_alarm_shape: bool = True, encoder_statistics: bool = False, use_speed: bool = False,
                  speed_scale: float = 10.0, affinity_trains_encoder: bool = True, heat_class_aligned: bool = False,
-                 use_support: bool = False):
+                 use_support: bool = False, use_cross_support: bool = False, birth_false_alarm: bool = False):
         super().__init__()
         if false_alarm_form not in FALSE_ALARM_FORMS:
             raise ConfigError(f"model.networks.false_alarm_form must be one of {list(FALSE_ALARM_FORMS)}, got "
@@ -107,11 +109,15 @@ class NebpPlusNetworks(EnhancementNetworks):
         self.affinity = (AffinityNetwork(use_motion, use_box, self.use_shape, self.use_heat, use_bp, shape_dim,
                                          heat_dim, similarity_hidden, weight_hidden, affinity_hidden, motion_scale,
                                          box_scale, negative_slope) if use_affinity else None)
-        self.false_alarm = (FalseAlarmNetwork(use_box, self.use_shape and bool(false_alarm_shape), self.use_heat,
-                                              use_score, shape_dim, heat_dim, false_alarm_hidden, box_scale,
-                                              negative_slope, use_class, use_range, range_scale, use_speed,
-                                              speed_scale, use_support)
-                            if use_false_alarm else None)
+        if birth_false_alarm and not (use_false_alarm and false_alarm_form == "likelihood_ratio"):
+            raise ConfigError("model.networks.birth_false_alarm=true needs use_false_alarm=true and "
+                              "false_alarm_form=likelihood_ratio")
+        make_false_alarm = lambda: FalseAlarmNetwork(  # noqa: E731
+            use_box, self.use_shape and bool(false_alarm_shape), self.use_heat, use_score, shape_dim, heat_dim,
+            false_alarm_hidden, box_scale, negative_slope, use_class, use_range, range_scale, use_speed, speed_scale,
+            use_support, use_cross_support)
+        self.false_alarm = make_false_alarm() if use_false_alarm else None
+        self.birth_false_alarm = make_false_alarm() if birth_false_alarm else None
 
     @classmethod
     def from_table_row(cls, row: str, **kwargs) -> "NebpPlusNetworks":
@@ -144,8 +150,12 @@ class NebpPlusNetworks(EnhancementNetworks):
             f_omega = weight = torch.sigmoid(logit.to(beta.dtype))
             if self.false_alarm_form == "likelihood_ratio":
                 weight = false_alarm_likelihood_ratio(logit.to(beta.dtype), self.false_alarm_u)
-        beta_enh, xi_enh = enhance_messages(beta, xi, f_rho, weight, pair_mask)
-        return Enhanced(beta_enh, xi_enh, f_rho, f_omega, logit)
+        birth_logit = weight_new = None
+        if self.birth_false_alarm is not None:
+            birth_logit = self.birth_false_alarm.logit(meas)
+            weight_new = false_alarm_likelihood_ratio(birth_logit.to(beta.dtype), self.false_alarm_u)
+        beta_enh, xi_enh = enhance_messages(beta, xi, f_rho, weight, pair_mask, weight_new)
+        return Enhanced(beta_enh, xi_enh, f_rho, f_omega, logit, birth_logit)
 
     def init_near_bp(self, affinity_bias: float, false_alarm_bias: float) -> None:
         """As EnhancementNetworks.init_near_bp; the likelihood-ratio form starts at LR = u e^bias = 1 (plain
@@ -153,6 +163,8 @@ class NebpPlusNetworks(EnhancementNetworks):
         if self.false_alarm_form == "likelihood_ratio":
             false_alarm_bias = -math.log(self.false_alarm_u)
         super().init_near_bp(affinity_bias, false_alarm_bias)
+        if self.birth_false_alarm is not None:
+            nn.init.constant_(last_linear(self.birth_false_alarm.net).bias, false_alarm_bias)
 
     def output_layers(self) -> tuple[nn.Linear | None, nn.Linear | None]:
         return (last_linear(self.affinity.affinity_net) if self.affinity is not None else None,

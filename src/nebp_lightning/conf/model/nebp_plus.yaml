@@ -20,6 +20,8 @@ networks:
   use_speed: false          # not in the paper: the detection's speed |(vx, vy)| (/ speed_scale m/s) as an input of D_Far
   speed_scale: 10.0
   use_support: false        # not in the paper: the temporal support (data/support.py: the previous frame's nearest box of the class, moved by its velocity: distance, score) as an input of D_Far
+  use_cross_support: false  # not in the paper: the same against the previous frame's boxes of the other classes (a box of the wrong class continues another class's boxes)
+  birth_false_alarm: false  # not in the paper: a second D_Far, trained on new objects' detections against false alarms, scales the new-PO side (likelihood_ratio form only; nn/enhancement.py)
   false_alarm_shape: true   # D_Far takes the shape feature (the paper); false (not in the paper): the affinity network only
   false_alarm_form: coefficient  # the paper; likelihood_ratio (not in the paper): u f_omega / (1 - f_omega) scales the messages
   patch_size: 8             # BEV patch side in cells (the synthetic BEV renders 8 x 8 at 0.5 m)
@@ -38,6 +40,7 @@ loss:
   u: 0.5                    # weight of L_F2 (false alarms), u in [0, 1]
   affinity_weight: 1.0
   false_alarm_weight: 1.0
+  false_alarm_gated: false  # not in the paper: L_F only on the measurements inside some legacy PO's gate (those whose legacy messages f_omega scales; with networks.birth_false_alarm the birth head serves the rest)
 affinity_lr_scale: 1.0      # not in the paper: the affinity network trains at optimizer.lr x this (D_Far and the encoder at lr)
 detach_between_frames: false  # true: no gradient from a frame's losses into the earlier frames of its window
 init_bias:                  # start near plain BP: relu(f_rho) ~ 0, f_omega ~ 1 (likelihood_ratio form: LR = 1)
