@@ -1,8 +1,8 @@
 """Temporal support of a detection (not in the paper): what the detection file said at this place in the frames
 before.
 
-For detection j of class c at frame k, the boxes of frames k-H..k-1 (after the input stage; H = SUPPORT_FRAMES)
-are moved to frame k with their own velocity, x + dt v, dt their time before frame k. Against a set of such
+For detection j of class c at frame k, the boxes of frames k-H..k-1 (after the input stage; H = SUPPORT_FRAMES,
+1 by default: the frame before) are moved to frame k with their own velocity, x + dt v, dt their time before frame k. Against a set of such
 boxes, the support of j is (d_j, s_j): d_j the distance from z_j to the nearest of them, capped at
 SUPPORT_MAX_DISTANCE, and s_j that box's score (0 when none lies within the cap, at a scene's first frame, or
 when the set is empty). `ClassDetections.support` [J, 4] holds it twice:
@@ -16,22 +16,24 @@ reported as a truck in one frame) has no support of its class but the cross-clas
 boxes of the right class, which an object entering the scene has not. Computed from the detection file alone,
 the same way for training and evaluation.
 
-H = 3 rather than 1 because an object is often missing from the frame before: on the embedded synth_test
-after the input stage, 28 % of the true detections have no box of their object in frame k-1 (a miss, or a
-score under the stage's threshold) and 12 % none in k-3..k-1 (mostly objects entering the scene), while the
-false alarms away from any object with a box of their class within 2 m go from 9 % to 12 %.
+An object is often missing from the frame before: on the embedded synth_test after the input stage, 28 % of
+the true detections have no box of their object in frame k-1 (a miss, or a score under the stage's threshold)
+and 12 % none in k-3..k-1 (mostly objects entering the scene), while the false alarms away from any object
+with a box of their class within 2 m go from 9 % to 12 %. Yet H = 3 tracked no better than H = 1 without BEV
+maps (README, "Results on the embedded data", session 13), so H = 1 stays the default.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import torch
 
 from nebp_lightning.data.frames import ClassDetections, Frame
 
 SUPPORT_MAX_DISTANCE = 10.0  # metres; further boxes give no support (and D_Far reads d_j / this)
-SUPPORT_FRAMES = 3  # the frames before a detection that its support looks at
+SUPPORT_FRAMES = 1  # the frames before a detection that its support looks at (README: 3 did not track better)
 
 
 def nearest_support(z: torch.Tensor, boxes: tuple[torch.Tensor, torch.Tensor] | None) -> torch.Tensor:
@@ -55,50 +57,44 @@ def temporal_support(detections: ClassDetections, previous: ClassDetections | No
     return nearest_support(detections.z, boxes)
 
 
-def with_temporal_support(frames: list[Frame], history: int = None) -> list[Frame]:
+def with_temporal_support(frames: list[Frame], history: int | None = None) -> list[Frame]:
     """The frames of one scene (in time order) with `ClassDetections.support` [J, 4] filled for every class
     against the boxes of the `history` frames before each (default SUPPORT_FRAMES; module docstring)."""
     history = SUPPORT_FRAMES if history is None else int(history)
     if history < 1:
         raise ValueError(f"the temporal support needs history >= 1 frame, got {history!r}")
-    out = []
-    for k, frame in enumerate(frames):
-        boxes = _PreviousBoxes([(f, frame.timestamp - f.timestamp) for f in frames[max(0, k - history):k]])
-        detections = {name: dataclasses.replace(dets, support=torch.cat(
-                          [nearest_support(dets.z, boxes.of(name)), nearest_support(dets.z, boxes.other_than(name))], 1))
-                      for name, dets in frame.detections.items()}
-        out.append(dataclasses.replace(frame, detections=detections))
-    return out
+    return [_with_support(frame, frames[max(0, k - history):k]) for k, frame in enumerate(frames)]
 
 
-class _PreviousBoxes:
-    """The boxes of earlier frames [(frame, seconds before now)], every class at once, each moved to now."""
+def _with_support(frame: Frame, earlier: list[Frame]) -> Frame:
+    """The frame with the support of all its classes' detections against the frames `earlier`, computed for
+    every class at once (one distance matrix: a frame's ~7 classes cost one set of tensor calls, not seven)."""
+    names = [name for name, d in frame.detections.items() if len(d)]
+    moved = [(d.z[:, :2] + (frame.timestamp - f.timestamp) * d.z[:, 2:4], d.score, name)
+             for f in earlier for name, d in f.detections.items() if len(d)]
+    detections = dict(frame.detections)
+    for name, dets in frame.detections.items():
+        if not len(dets) or not moved:
+            detections[name] = dataclasses.replace(dets, support=torch.cat([nearest_support(dets.z, None)] * 2, 1))
+    if names and moved:
+        z = torch.cat([frame.detections[n].z[:, :2] for n in names])
+        owner = torch.cat([torch.full((len(frame.detections[n]),), i) for i, n in enumerate(names)])
+        xy, score = torch.cat([m[0] for m in moved]), torch.cat([m[1] for m in moved])
+        index = {n: i for i, n in enumerate(names)}
+        prev_owner = torch.repeat_interleave(torch.tensor([index.get(m[2], -1) for m in moved]),
+                                             torch.tensor([len(m[1]) for m in moved]))
+        same = (owner[:, None] == prev_owner[None, :]).to(z.device)
+        distance = (z[:, None] - xy[None]).norm(dim=2)
+        support = torch.cat([_nearest(distance, same, score), _nearest(distance, ~same, score)], dim=1)
+        for name, part in zip(names, support.split([len(frame.detections[n]) for n in names])):
+            detections[name] = dataclasses.replace(frame.detections[name], support=part)
+    return dataclasses.replace(frame, detections=detections)
 
-    def __init__(self, earlier: list[tuple[Frame, float]]) -> None:
-        moved, scores, owners = [], [], []
-        self.names: list[str] = []
-        for frame, dt in earlier:
-            for name, d in frame.detections.items():
-                if not len(d):
-                    continue
-                if name not in self.names:
-                    self.names.append(name)
-                moved.append(d.z[:, :2] + dt * d.z[:, 2:4])
-                scores.append(d.score)
-                owners.append(torch.full((len(d),), self.names.index(name), device=d.z.device))
-        if self.names:
-            self.xy, self.score, self.owner = torch.cat(moved), torch.cat(scores), torch.cat(owners)
 
-    def _pick(self, name: str, same: bool) -> tuple[torch.Tensor, torch.Tensor] | None:
-        if not self.names:
-            return None
-        if name not in self.names:
-            return None if same else (self.xy, self.score)
-        keep = (self.owner == self.names.index(name)) == same
-        return self.xy[keep], self.score[keep]
-
-    def of(self, name: str) -> tuple[torch.Tensor, torch.Tensor] | None:
-        return self._pick(name, True)
-
-    def other_than(self, name: str) -> tuple[torch.Tensor, torch.Tensor] | None:
-        return self._pick(name, False)
+def _nearest(distance: torch.Tensor, allowed: torch.Tensor, score: torch.Tensor) -> torch.Tensor:
+    """[J, 2] (d_j, s_j) from distances [J, P] to the boxes `allowed` [J, P] (bool) with scores [P]."""
+    distance = torch.where(allowed, distance, torch.full_like(distance, math.inf))
+    nearest_distance, nearest = distance.min(dim=1)
+    within = nearest_distance <= SUPPORT_MAX_DISTANCE
+    return torch.stack([nearest_distance.clamp(max=SUPPORT_MAX_DISTANCE),
+                        torch.where(within, torch.index_select(score, 0, nearest), torch.zeros_like(nearest_distance))], 1)
