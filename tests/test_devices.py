@@ -77,11 +77,20 @@ def test_class_tracker_with_an_enhancement_hook_on_the_inputs_device(device):
     assert tracker.pos.particles.device.type == device
 
 
+NO_BEV_BIRTH = ["experiment=nebp_plus_heldout", "data.bev=none", "model.networks.use_support=true",
+                "model.networks.use_cross_support=true", "model.networks.birth_false_alarm=true",
+                "model.loss.false_alarm_gated=true"]
+
+
 @pytest.mark.parametrize("device", DEVICES)
-@pytest.mark.parametrize("backend", ["gaussian", "particle"])
-def test_module_moves_its_tracker_and_trains_a_window_on_its_device(backend, device, tmp_path, monkeypatch):
+@pytest.mark.parametrize("backend, overrides", [("gaussian", ["experiment=nebp_plus"]),
+                                                ("particle", ["experiment=nebp_plus"]), ("gaussian", NO_BEV_BIRTH)],
+                         ids=["gaussian", "particle", "gaussian-no-bev-birth-head"])
+def test_module_moves_its_tracker_and_trains_a_window_on_its_device(backend, overrides, device, tmp_path,
+                                                                    monkeypatch):
     """`LightningModule.to(device)` moves the tracker's state; a training window (tracker, hooks, networks,
-    labels, losses) then creates no tensor off that device, and the loss has gradients."""
+    labels, losses; also without BEV maps, with the support and the birth head) then creates no tensor off
+    that device, and the loss has gradients."""
     import hydra
 
     from test_train import compose_train
@@ -89,11 +98,12 @@ def test_module_moves_its_tracker_and_trains_a_window_on_its_device(backend, dev
     from nebp_lightning.lit.enhancer import make_bev_source
 
     monkeypatch.setenv("NEBP_DATA_CACHE", str(tmp_path / "cache"))
-    cfg = compose_train(["experiment=nebp_plus", f"tracker={backend}", "tracker.params.num_particles=50"], tmp_path)
+    cfg = compose_train([*overrides, f"tracker={backend}", "tracker.params.num_particles=50"], tmp_path)
     datamodule = make_datamodule(cfg)
     datamodule.setup("fit")
-    module = hydra.utils.instantiate(cfg.model, tracker=to_plain(cfg.tracker), class_params={}, bev_available=True,
-                                     init_bias={"affinity": 0.5, "false_alarm": 0.0})
+    bev_available = cfg.data.bev != "none"
+    module = hydra.utils.instantiate(cfg.model, tracker=to_plain(cfg.tracker), class_params={},
+                                     bev_available=bev_available, init_bias={"affinity": 0.5, "false_alarm": 0.0})
     module.bev = make_bev_source(datamodule.bev, datamodule.dataroot)
     module.to(device)
     assert module.tracker.device.type == device
@@ -101,7 +111,7 @@ def test_module_moves_its_tracker_and_trains_a_window_on_its_device(backend, dev
     with no_bare_constructors():
         terms = module.unroll(window)
         terms["loss"].backward()
-    assert terms["loss"].device.type == device and "L_A" in terms
+    assert terms["loss"].device.type == device and "L_A" in terms and ("L_B" in terms) == (not bev_available)
     assert all(t.pos.existence.device.type == device for t in module.tracker.trackers.values())
     assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in module.parameters())
 

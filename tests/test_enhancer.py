@@ -55,7 +55,8 @@ def test_step_of_all_classes_with_the_networks_equals_the_per_class_steps(tmp_pa
     bev = make_bev_source(bev_name, root if bev_name else None)
     torch.manual_seed(0)
     networks = NebpPlusNetworks(patch_size=bev.patch_size, use_class=True, use_range=True, use_support=True,
-                                use_cross_support=True, heat_class_aligned=heat_class_aligned, bev_available=bev.has_features)
+                                use_cross_support=True, heat_class_aligned=heat_class_aligned,
+                                bev_available=bev.has_features)
     networks.init_near_bp(1.0, 0.0)  # f_rho > 0 on many pairs: the affinity term moves the association
     # converged associations: 20 iterations leave crowded car frames sensitive to rounding (~1e-6 m apart)
     params = {name: ClassParams(tolerance=0.0, num_iterations=200) for name in TRACKING_CLASSES}

@@ -16,6 +16,7 @@ from nebp_lightning.data.support import SUPPORT_FRAMES, SUPPORT_MAX_DISTANCE, te
 from nebp_lightning.nn.false_alarm import FalseAlarmNetwork
 from nebp_lightning.data.synthetic import VAL_SPLIT, detections_path
 from nebp_lightning.nn.features import MeasurementFeatures
+from devices import DEVICES, no_bare_constructors
 from test_nuscenes_loader import SMALL, synthetic_root  # noqa: F401 (shared generated data root)
 
 D = torch.float64
@@ -51,7 +52,8 @@ def test_temporal_support_matches_brute_force(num, num_prev, dt):
 
 
 def union(*parts: ClassDetections) -> ClassDetections:
-    return ClassDetections(**{k: torch.cat([getattr(p, k) for p in parts]) for k in ("z", "size", "height", "yaw", "score")})
+    fields = ("z", "size", "height", "yaw", "score")
+    return ClassDetections(**{k: torch.cat([getattr(p, k) for p in parts]) for k in fields})
 
 
 def brute_force_both(dets: ClassDetections, same: ClassDetections | None, other: ClassDetections | None,
@@ -82,7 +84,8 @@ def test_support_looks_back_history_frames():
     """history = 3: the boxes of the three frames before, each moved by its own time to the frame."""
     a, b, c, e, g = (detections(n, seed) for n, seed in ((4, 0), (5, 1), (3, 2), (6, 3), (5, 4)))
     times = (0.0, 0.5, 1.0, 1.5, 2.5)
-    frames = [Frame("s", f"t{k}", t, (0.0, 0.0), {"car": dets}) for k, (t, dets) in enumerate(zip(times, (a, b, c, e, g)))]
+    frames = [Frame("s", f"t{k}", t, (0.0, 0.0), {"car": dets})
+              for k, (t, dets) in enumerate(zip(times, (a, b, c, e, g)))]
     out = with_temporal_support(frames, history=3)
     np.testing.assert_allclose(out[2].detections["car"].support[:, :2].numpy(), brute_force(c, b, 0.5, [(a, 1.0)]))
     # frame 4 sees frames 1 to 3 (not frame 0), 1.0, 1.5 and 2.0 s before it
@@ -146,3 +149,16 @@ def test_false_alarm_network_support_input():
         net.logit(MeasurementFeatures.from_detections(detections(3, 0)))
     with pytest.raises(ValueError, match=r"support must have shape \[N, 4\]"):
         MeasurementFeatures(motion=dets.z, box=dets.size, support=dets.support[:, :1])
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_support_is_computed_on_the_detections_device(device):
+    frames = [Frame("s", f"t{k}", 0.5 * k, (0.0, 0.0), {"car": detections(4 + k, k).to(device),
+                                                         "bus": detections(k, 9 + k).to(device)}) for k in range(3)]
+    with no_bare_constructors():
+        out = with_temporal_support(frames)
+    for frame, cpu in zip(out, with_temporal_support([dataclasses.replace(f, detections={
+            n: d.to("cpu") for n, d in f.detections.items()}) for f in frames])):
+        for name, dets in frame.detections.items():
+            assert dets.support.device.type == device
+            torch.testing.assert_close(dets.support.cpu(), cpu.detections[name].support)

@@ -63,7 +63,8 @@ def features_label(networks: Mapping | None, oracle: Mapping | None = None, bev_
                   and (bev_available or name not in ("shape", "heat"))]
         parts.append(f"affinity[{','.join(inputs)}]")
     if networks.get("use_false_alarm", True):
-        extra = [name for name in ("score", "class", "range", "speed", "support", "cross_support") if networks.get(f"use_{name}")]
+        extra = [name for name in ("score", "class", "range", "speed", "support", "cross_support")
+                 if networks.get(f"use_{name}")]
         if networks.get("false_alarm_form", "coefficient") == "likelihood_ratio":
             extra.append("likelihood_ratio")
         if networks.get("birth_false_alarm"):

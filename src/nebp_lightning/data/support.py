@@ -1,11 +1,11 @@
 """Temporal support of a detection (not in the paper): what the detection file said at this place in the frames
 before.
 
-For detection j of class c at frame k, the boxes of frames k-H..k-1 (after the input stage; H = SUPPORT_FRAMES,
-1 by default: the frame before) are moved to frame k with their own velocity, x + dt v, dt their time before frame k. Against a set of such
-boxes, the support of j is (d_j, s_j): d_j the distance from z_j to the nearest of them, capped at
-SUPPORT_MAX_DISTANCE, and s_j that box's score (0 when none lies within the cap, at a scene's first frame, or
-when the set is empty). `ClassDetections.support` [J, 4] holds it twice:
+For detection j of class c at frame k, the boxes of frames k-H..k-1 (after the input stage; H = SUPPORT_FRAMES, 1
+by default: the frame before) are moved to frame k with their own velocity, x + dt v, dt their time before frame
+k. Against a set of such boxes, the support of j is (d_j, s_j): d_j the distance from z_j to the nearest of them,
+capped at SUPPORT_MAX_DISTANCE, and s_j that box's score (0 when none lies within the cap, at a scene's first
+frame, or when the set is empty). `ClassDetections.support` [J, 4] holds it twice:
     columns 0, 1: against the boxes of class c (the temporal support; D_Far reads it with
                   model.networks.use_support);
     columns 2, 3: against the boxes of every other tracking class (the cross-class support; D_Far reads it
@@ -78,12 +78,13 @@ def _with_support(frame: Frame, earlier: list[Frame]) -> Frame:
             detections[name] = dataclasses.replace(dets, support=torch.cat([nearest_support(dets.z, None)] * 2, 1))
     if names and moved:
         z = torch.cat([frame.detections[n].z[:, :2] for n in names])
-        owner = torch.cat([torch.full((len(frame.detections[n]),), i) for i, n in enumerate(names)])
+        device, index = z.device, {n: i for i, n in enumerate(names)}
+        owner = torch.repeat_interleave(torch.arange(len(names), device=device),
+                                        torch.tensor([len(frame.detections[n]) for n in names], device=device))
         xy, score = torch.cat([m[0] for m in moved]), torch.cat([m[1] for m in moved])
-        index = {n: i for i, n in enumerate(names)}
-        prev_owner = torch.repeat_interleave(torch.tensor([index.get(m[2], -1) for m in moved]),
-                                             torch.tensor([len(m[1]) for m in moved]))
-        same = (owner[:, None] == prev_owner[None, :]).to(z.device)
+        prev_owner = torch.repeat_interleave(torch.tensor([index.get(m[2], -1) for m in moved], device=device),
+                                             torch.tensor([len(m[1]) for m in moved], device=device))
+        same = owner[:, None] == prev_owner[None, :]
         distance = (z[:, None] - xy[None]).norm(dim=2)
         support = torch.cat([_nearest(distance, same, score), _nearest(distance, ~same, score)], dim=1)
         for name, part in zip(names, support.split([len(frame.detections[n]) for n in names])):
@@ -96,5 +97,5 @@ def _nearest(distance: torch.Tensor, allowed: torch.Tensor, score: torch.Tensor)
     distance = torch.where(allowed, distance, torch.full_like(distance, math.inf))
     nearest_distance, nearest = distance.min(dim=1)
     within = nearest_distance <= SUPPORT_MAX_DISTANCE
-    return torch.stack([nearest_distance.clamp(max=SUPPORT_MAX_DISTANCE),
-                        torch.where(within, torch.index_select(score, 0, nearest), torch.zeros_like(nearest_distance))], 1)
+    nearest_score = torch.where(within, torch.index_select(score, 0, nearest), torch.zeros_like(nearest_distance))
+    return torch.stack([nearest_distance.clamp(max=SUPPORT_MAX_DISTANCE), nearest_score], 1)

@@ -15,7 +15,8 @@ from nebp_lightning.nn.features import MeasurementFeatures, feature_scale
 from nebp_lightning.nn.mlp import mlp
 
 
-_INPUTS = ("box", "shape", "heat", "score", "class_index", "ego_distance", "speed", "support", "cross_support")  # in order; speed from motion
+# in order; speed from motion, cross_support from support's columns 2, 3
+_INPUTS = ("box", "shape", "heat", "score", "class_index", "ego_distance", "speed", "support", "cross_support")
 
 
 class FalseAlarmNetwork(nn.Module):

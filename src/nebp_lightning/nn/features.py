@@ -89,8 +89,8 @@ class MeasurementFeatures:
     the detector; shape: [J, D_s], heat: [J, D_h] from `BevEncoder` on patches of frame k at z_j (eq. D2)
     or None; score: [J] detection score; class_index: [J] long, the detection's class (index into
     TRACKING_CLASSES); ego_distance: [J] centre distance to the ego vehicle in metres; support: [J, 4] the
-    temporal support (distance in m, score, against the class and the other classes; `data.support`). The last four are inputs of `FalseAlarmNetwork`
-    only with use_score / use_class / use_range / use_support.
+    temporal support (distance in m, score, against the class and the other classes; `data.support`). The
+    last four are inputs of `FalseAlarmNetwork` only with use_score / use_class / use_range / use_support.
     """
 
     motion: torch.Tensor

@@ -46,8 +46,8 @@ class NebpPlusNetworks(EnhancementNetworks):
 
     use_affinity / use_false_alarm switch the two coefficients; use_motion, use_box, use_shape, use_heat,
     use_bp select the features (motion and BP enter the affinity network only; box, shape and heat both);
-    use_score, use_class, use_range, use_speed, use_support, use_cross_support add inputs of D_Far that are not in the paper (see
-    FalseAlarmNetwork);
+    use_score, use_class, use_range, use_speed, use_support, use_cross_support add inputs of D_Far that are not in
+    the paper (see FalseAlarmNetwork);
     false_alarm_shape=False (not in the paper) keeps the shape feature out of D_Far and in the affinity network
     only: a shape signature identifies an object, so a per-measurement classifier fed with it can learn the
     training split's objects (on the embedded data its held-out AUC is lower with shape, its held-out AMOTA
