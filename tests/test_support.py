@@ -12,7 +12,7 @@ from nebp_lightning.bp.tracker import stack_detections
 from nebp_lightning.data.frames import ClassDetections, Frame
 from nebp_lightning.data.labels import label_detections
 from nebp_lightning.data.nuscenes import NuScenesSource
-from nebp_lightning.data.support import SUPPORT_FRAMES, SUPPORT_MAX_DISTANCE, temporal_support, with_temporal_support
+from nebp_lightning.data.support import SUPPORT_FRAMES, SUPPORT_MAX_DISTANCE, with_temporal_support
 from nebp_lightning.nn.false_alarm import FalseAlarmNetwork
 from nebp_lightning.data.synthetic import VAL_SPLIT, detections_path
 from nebp_lightning.nn.features import MeasurementFeatures
@@ -47,8 +47,12 @@ def brute_force(dets: ClassDetections, previous: ClassDetections | None, dt: flo
 @pytest.mark.parametrize("num, num_prev, dt", [(12, 9, 0.5), (5, 1, 0.5), (7, 0, 0.5), (0, 4, 0.5), (6, 6, 1.5)])
 def test_temporal_support_matches_brute_force(num, num_prev, dt):
     dets, previous = detections(num, 0), detections(num_prev, 1)
-    np.testing.assert_allclose(temporal_support(dets, previous, dt).numpy(), brute_force(dets, previous, dt))
-    assert temporal_support(dets, previous, dt).shape == (num, 2)
+    frames = [Frame("s", "t0", 1.0, (0.0, 0.0), {"car": previous}),
+              Frame("s", "t1", 1.0 + dt, (0.0, 0.0), {"car": dets})]
+    support = with_temporal_support(frames)[1].detections["car"].support
+    assert support.shape == (num, 4)
+    np.testing.assert_allclose(support[:, :2].numpy(), brute_force(dets, previous, dt))
+    np.testing.assert_allclose(support[:, 2:].numpy(), brute_force(dets, None, dt))  # no other class before
 
 
 def union(*parts: ClassDetections) -> ClassDetections:

@@ -30,31 +30,10 @@ import math
 
 import torch
 
-from nebp_lightning.data.frames import ClassDetections, Frame
+from nebp_lightning.data.frames import Frame
 
 SUPPORT_MAX_DISTANCE = 10.0  # metres; further boxes give no support (and D_Far reads d_j / this)
 SUPPORT_FRAMES = 1  # the frames before a detection that its support looks at (README: 3 did not track better)
-
-
-def nearest_support(z: torch.Tensor, boxes: tuple[torch.Tensor, torch.Tensor] | None) -> torch.Tensor:
-    """[J, 2] (d_j, s_j) of measurements z [J, >=2] against boxes (moved xy [P, 2], scores [P]) already moved
-    to z's time (None or P = 0: no box)."""
-    support = torch.zeros(len(z), 2, dtype=z.dtype, device=z.device)
-    support[:, 0] = SUPPORT_MAX_DISTANCE
-    if boxes is None or len(boxes[0]) == 0 or len(z) == 0:
-        return support
-    moved_xy, score = boxes
-    distance, nearest = (z[:, None, :2] - moved_xy[None]).norm(dim=2).min(dim=1)
-    support[:, 0] = distance.clamp(max=SUPPORT_MAX_DISTANCE)
-    support[:, 1] = torch.where(distance <= SUPPORT_MAX_DISTANCE, torch.index_select(score, 0, nearest), support[:, 1])
-    return support
-
-
-def temporal_support(detections: ClassDetections, previous: ClassDetections | None, dt: float) -> torch.Tensor:
-    """[J, 2] (d_j, s_j) of `detections` given the detections `previous` dt seconds earlier (None: no previous
-    frame)."""
-    boxes = None if previous is None else (previous.z[:, :2] + dt * previous.z[:, 2:4], previous.score)
-    return nearest_support(detections.z, boxes)
 
 
 def with_temporal_support(frames: list[Frame], history: int | None = None) -> list[Frame]:
@@ -75,7 +54,7 @@ def _with_support(frame: Frame, earlier: list[Frame]) -> Frame:
     detections = dict(frame.detections)
     for name, dets in frame.detections.items():
         if not len(dets) or not moved:
-            detections[name] = dataclasses.replace(dets, support=torch.cat([nearest_support(dets.z, None)] * 2, 1))
+            detections[name] = dataclasses.replace(dets, support=_no_support(dets.z))
     if names and moved:
         z = torch.cat([frame.detections[n].z[:, :2] for n in names])
         device, index = z.device, {n: i for i, n in enumerate(names)}
@@ -99,3 +78,8 @@ def _nearest(distance: torch.Tensor, allowed: torch.Tensor, score: torch.Tensor)
     within = nearest_distance <= SUPPORT_MAX_DISTANCE
     nearest_score = torch.where(within, torch.index_select(score, 0, nearest), torch.zeros_like(nearest_distance))
     return torch.stack([nearest_distance.clamp(max=SUPPORT_MAX_DISTANCE), nearest_score], 1)
+
+
+def _no_support(z: torch.Tensor) -> torch.Tensor:
+    """[J, 4]: no box within SUPPORT_MAX_DISTANCE of either kind."""
+    return z.new_tensor([SUPPORT_MAX_DISTANCE, 0.0] * 2).expand(len(z), 4).clone()
