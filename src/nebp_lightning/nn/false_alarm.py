@@ -15,8 +15,10 @@ from nebp_lightning.nn.features import MeasurementFeatures, feature_scale
 from nebp_lightning.nn.mlp import mlp
 
 
-# in order; speed from motion, cross_support from support's columns 2, 3
+# D_Far's inputs in order, the MeasurementFeatures field of those not named like it, and the support's columns
 _INPUTS = ("box", "shape", "heat", "score", "class_index", "ego_distance", "speed", "support", "cross_support")
+_FIELD = {"speed": "motion", "cross_support": "support"}
+_SUPPORT_COLUMNS = {"support": slice(0, 2), "cross_support": slice(2, 4)}
 
 
 class FalseAlarmNetwork(nn.Module):
@@ -63,10 +65,12 @@ class FalseAlarmNetwork(nn.Module):
         dtype = self.net[0].weight.dtype
         parts = []
         for name in self.inputs:
-            value = getattr(meas, "support" if name == "cross_support" else name) if name != "speed" else \
-                meas.motion[:, 2:4].norm(dim=1) / self.speed_scale
+            field = _FIELD.get(name, name)
+            value = getattr(meas, field)
             if value is None:
-                raise ValueError(f"FalseAlarmNetwork uses the {name} feature, but MeasurementFeatures.{name} is None")
+                raise ValueError(f"FalseAlarmNetwork uses the {name} feature, but MeasurementFeatures.{field} is None")
+            if name == "speed":
+                value = value[:, 2:4].norm(dim=1) / self.speed_scale
             if name in ("score", "speed"):
                 value = value.unsqueeze(1)
             elif name == "class_index":
@@ -75,9 +79,8 @@ class FalseAlarmNetwork(nn.Module):
                 value = (value / self.range_scale).unsqueeze(1)
             elif name == "box":
                 value = value / self.box_scale.to(value.dtype)
-            elif name in ("support", "cross_support"):
-                value = value[:, :2] if name == "support" else value[:, 2:4]
-                value = value / value.new_tensor([SUPPORT_MAX_DISTANCE, 1.0])
+            elif name in _SUPPORT_COLUMNS:
+                value = value[:, _SUPPORT_COLUMNS[name]] / value.new_tensor([SUPPORT_MAX_DISTANCE, 1.0])
             if value.shape[1] != self.dims[name]:
                 raise ValueError(f"MeasurementFeatures.{name} has {value.shape[1]} columns, FalseAlarmNetwork "
                                  f"expects {self.dims[name]}")
