@@ -300,3 +300,31 @@ def test_false_alarm_gated_trains_d_far_on_the_gated_measurements_and_the_birth_
         birth = [1, 3, 4]  # the false alarms and the detection of object 4, which no PO carries
         torch.testing.assert_close(terms["L_B"], false_alarm_loss(torch.sigmoid(birth_logit[birth]), target[birth], 0.5,
                                                                   logit=birth_logit[birth]).total)
+
+
+def test_the_capped_ratio_only_weakens_measurements_on_both_sides():
+    u = 0.5
+    nets = NebpPlusNetworks(use_affinity=False, use_shape=False, use_heat=False, bev_available=False,
+                            false_alarm_form="likelihood_ratio", false_alarm_u=u, birth_false_alarm=True,
+                            false_alarm_max_ratio=1.0).double()
+    det = ClassDetections(z=torch.zeros(3, 4, dtype=D), size=torch.ones(3, 3, dtype=D), height=torch.zeros(3),
+                          yaw=torch.zeros(3), score=torch.ones(3))
+    po = PoFeatures(motion=torch.zeros(2, 4, dtype=D), box=torch.ones(2, 3, dtype=D))
+    for legacy, new in ((4.0, 0.25), (0.25, 4.0)):  # a ratio above the cap is 1, one below it is kept
+        _constant_output(nets.false_alarm, math.log(legacy / u))
+        _constant_output(nets.birth_false_alarm, math.log(new / u))
+        out = nets(BETA, XI, po, nets.measurement_features(det), MASK)
+        torch.testing.assert_close(out.beta_enh[:, 1:], min(legacy, 1.0) * normalise_beta(BETA)[:, 1:],
+                                   rtol=1e-12, atol=0)
+        torch.testing.assert_close(out.xi_enh, 1 + min(new, 1.0) * (XI - 1), rtol=1e-12, atol=0)
+        assert float(out.f_omega[0]) == pytest.approx(legacy / (legacy + u), rel=1e-12)  # L_F sees the uncapped D_Far
+    logit = torch.tensor([3.0, -2.0], dtype=D)
+    torch.testing.assert_close(false_alarm_likelihood_ratio(logit, u, 2.0),
+                               torch.minimum(u * logit.exp(), torch.tensor(2.0, dtype=D)), rtol=1e-12, atol=0)
+    with pytest.raises(ValueError, match="cap must be positive"):
+        false_alarm_likelihood_ratio(logit, u, 0.0)
+    with pytest.raises(ValueError, match="false_alarm_max_ratio caps the likelihood ratio"):
+        NebpPlusNetworks(bev_available=False, use_shape=False, use_heat=False, false_alarm_max_ratio=1.0)
+    with pytest.raises(ValueError, match="false_alarm_max_ratio must be a positive number"):
+        NebpPlusNetworks(bev_available=False, use_shape=False, use_heat=False, false_alarm_form="likelihood_ratio",
+                         false_alarm_max_ratio=-1.0)

@@ -67,6 +67,8 @@ def features_label(networks: Mapping | None, oracle: Mapping | None = None, bev_
                  if networks.get(f"use_{name}")]
         if networks.get("false_alarm_form", "coefficient") == "likelihood_ratio":
             extra.append("likelihood_ratio")
+        if networks.get("false_alarm_max_ratio") is not None:
+            extra.append(f"max_ratio={networks['false_alarm_max_ratio']}")
         if networks.get("birth_false_alarm"):
             extra.append("birth")
         parts.append(f"false_alarm[{','.join(extra)}]" if extra else "false_alarm")

@@ -37,6 +37,14 @@ it, as a false alarm has not, while almost every tracked object has. A second ne
 trained by `birth_targets` on the new objects' detections against the false alarms, gives LR^new_j, and
     xi_enh = 1 + LR^new_j (xi - 1),
 the legacy side keeping LR_j.
+
+A capped ratio (model.networks.false_alarm_max_ratio = c, not in the paper): min(LR_j, c) in place of LR_j
+on both sides. With c = 1 the networks can only weaken a measurement, as the paper's f_omega in (0, 1) does,
+at the calibrated strength of the ratio. Bayes' rule above needs y_j independent of z_j given the origin, and
+the temporal support (data/support.py) is not: it reports the previous frame's box that the legacy PO's
+prediction f(z_j | x) already stands for, so LR_j > 1 counts that box twice and makes persistent false alarms
+(phantoms, which have support) as confident as objects. Measured without BEV maps on the 32-scene held-out
+split, the same checkpoints gain +0.003 AMOTA with c = 1 (README, "Results on the embedded data", session 14).
 """
 
 from __future__ import annotations
@@ -97,11 +105,17 @@ def enhance_messages(beta: torch.Tensor, xi: torch.Tensor, f_rho: torch.Tensor, 
     return beta_enh, xi_enh
 
 
-def false_alarm_likelihood_ratio(logit: torch.Tensor, u: float) -> torch.Tensor:
-    """LR_j = u exp(logit_j) (module docstring) from D_Far's pre-sigmoid output, |log LR| clamped at 20."""
+def false_alarm_likelihood_ratio(logit: torch.Tensor, u: float, max_ratio: float | None = None) -> torch.Tensor:
+    """LR_j = u exp(logit_j) (module docstring) from D_Far's pre-sigmoid output, |log LR| clamped at 20;
+    with max_ratio = c, min(LR_j, c) (the capped ratio, module docstring)."""
     if not 0.0 < float(u) <= 1.0:
         raise ValueError(f"the likelihood-ratio form of f_omega needs u in (0, 1], got {u!r}")
-    return torch.exp((logit + math.log(float(u))).clamp(-_MAX_LOG_RATIO, _MAX_LOG_RATIO))
+    upper = _MAX_LOG_RATIO
+    if max_ratio is not None:
+        if not float(max_ratio) > 0.0:
+            raise ValueError(f"the likelihood ratio's cap must be positive, got {max_ratio!r}")
+        upper = min(upper, math.log(float(max_ratio)))
+    return torch.exp((logit + math.log(float(u))).clamp(-_MAX_LOG_RATIO, upper))
 
 
 def enhancement_factor(beta: torch.Tensor, f_rho: torch.Tensor, f_omega: torch.Tensor,

@@ -65,6 +65,8 @@ class NebpPlusNetworks(EnhancementNetworks):
     class a box claims at the same channels for every class (the BEV format's layout of 4 channels per class).
     birth_false_alarm=True (not in the paper; needs the likelihood-ratio form) adds a second network of D_Far's
     inputs whose likelihood ratio scales the new-PO side (nn/enhancement.py; trained by `birth_targets`).
+    false_alarm_max_ratio=c (not in the paper; likelihood-ratio form only) caps both ratios at c: with c = 1 the
+    networks only weaken measurements, as the paper's f_omega does (nn/enhancement.py, "A capped ratio").
     bev_available=False (a data set without BEV maps) switches shape and heat off with a warning.
     Coefficients are computed in the networks' dtype (float32 by default) and returned in beta's dtype.
 
@@ -90,7 +92,8 @@ class NebpPlusNetworks(EnhancementNetworks):
                  range_scale: float = 54.0, false_alarm_form: str = "coefficient", false_alarm_u: float = 0.5,
                  false_alarm_shape: bool = True, encoder_statistics: bool = False, use_speed: bool = False,
                  speed_scale: float = 10.0, affinity_trains_encoder: bool = True, heat_class_aligned: bool = False,
-                 use_support: bool = False, use_cross_support: bool = False, birth_false_alarm: bool = False):
+                 use_support: bool = False, use_cross_support: bool = False, birth_false_alarm: bool = False,
+                 false_alarm_max_ratio: float | None = None):
         super().__init__()
         if false_alarm_form not in FALSE_ALARM_FORMS:
             raise ConfigError(f"model.networks.false_alarm_form must be one of {list(FALSE_ALARM_FORMS)}, got "
@@ -99,6 +102,15 @@ class NebpPlusNetworks(EnhancementNetworks):
             raise ConfigError(f"model.networks.false_alarm_form=likelihood_ratio needs model.loss.u in (0, 1], got "
                               f"{false_alarm_u!r}")
         self.false_alarm_form, self.false_alarm_u = false_alarm_form, float(false_alarm_u)
+        if false_alarm_max_ratio is not None:
+            if false_alarm_form != "likelihood_ratio" or not use_false_alarm:
+                raise ConfigError("model.networks.false_alarm_max_ratio caps the likelihood ratio: it needs "
+                                  "use_false_alarm=true and false_alarm_form=likelihood_ratio (or set it to null)")
+            if isinstance(false_alarm_max_ratio, bool) or not (isinstance(false_alarm_max_ratio, (int, float))
+                                                                and 0.0 < false_alarm_max_ratio < math.inf):
+                raise ConfigError(f"model.networks.false_alarm_max_ratio must be a positive number or null, got "
+                                  f"{false_alarm_max_ratio!r}")
+        self.false_alarm_max_ratio = None if false_alarm_max_ratio is None else float(false_alarm_max_ratio)
         self.affinity_trains_encoder = bool(affinity_trains_encoder)
         use_shape, use_heat = bev_switches(bev_available, use_shape, use_heat, "NEBP+")
         self.use_affinity, self.use_false_alarm = bool(use_affinity), bool(use_false_alarm)
@@ -149,11 +161,13 @@ class NebpPlusNetworks(EnhancementNetworks):
             logit = self.false_alarm.logit(meas)
             f_omega = weight = torch.sigmoid(logit.to(beta.dtype))
             if self.false_alarm_form == "likelihood_ratio":
-                weight = false_alarm_likelihood_ratio(logit.to(beta.dtype), self.false_alarm_u)
+                weight = false_alarm_likelihood_ratio(logit.to(beta.dtype), self.false_alarm_u,
+                                                      self.false_alarm_max_ratio)
         birth_logit = weight_new = None
         if self.birth_false_alarm is not None:
             birth_logit = self.birth_false_alarm.logit(meas)
-            weight_new = false_alarm_likelihood_ratio(birth_logit.to(beta.dtype), self.false_alarm_u)
+            weight_new = false_alarm_likelihood_ratio(birth_logit.to(beta.dtype), self.false_alarm_u,
+                                                      self.false_alarm_max_ratio)
         beta_enh, xi_enh = enhance_messages(beta, xi, f_rho, weight, pair_mask, weight_new)
         return Enhanced(beta_enh, xi_enh, f_rho, f_omega, logit, birth_logit)
 

@@ -24,6 +24,7 @@ networks:
   birth_false_alarm: false  # not in the paper: a second D_Far, trained on new objects' detections against false alarms, scales the new-PO side (likelihood_ratio form only; nn/enhancement.py)
   false_alarm_shape: true   # D_Far takes the shape feature (the paper); false (not in the paper): the affinity network only
   false_alarm_form: coefficient  # the paper; likelihood_ratio (not in the paper): u f_omega / (1 - f_omega) scales the messages
+  false_alarm_max_ratio: null    # not in the paper: cap c of that ratio (likelihood_ratio only); 1: the networks only weaken measurements, as f_omega <= 1 in the paper (nn/enhancement.py)
   patch_size: 8             # BEV patch side in cells (the synthetic BEV renders 8 x 8 at 0.5 m)
   encoder_conv_channels: [32, 32]
   encoder_hidden: [128]
