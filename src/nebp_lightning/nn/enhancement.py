@@ -42,8 +42,9 @@ A capped ratio (model.networks.false_alarm_max_ratio = c, not in the paper): min
 on both sides. With c = 1 the networks can only weaken a measurement, as the paper's f_omega in (0, 1) does,
 at the calibrated strength of the ratio. Bayes' rule above needs y_j independent of z_j given the origin, and
 the temporal support (data/support.py) is not: it reports the previous frame's box that the legacy PO's
-prediction f(z_j | x) already stands for, so LR_j > 1 counts that box twice and makes persistent false alarms
-(phantoms, which have support) as confident as objects. Measured (README, "Results on the embedded data",
+prediction f(z_j | x) already stands for, so LR_j > 1 can count that box twice and make persistent false
+alarms (phantoms, which have support) as confident as objects. That is why the cap was tried, not a measured
+cause. Measured (README, "Results on the embedded data",
 session 14): without BEV maps, c = 1 at inference moved five checkpoints by -0.0009 to +0.0027 AMOTA on the
 32-scene held-out split, and rows trained with it are at BP there; with BEV maps it costs. Default: no cap.
 """
