@@ -44,9 +44,9 @@ at the calibrated strength of the ratio. Bayes' rule above needs y_j independent
 the temporal support (data/support.py) is not: it reports the previous frame's box that the legacy PO's
 prediction f(z_j | x) already stands for, so LR_j > 1 can count that box twice and make persistent false
 alarms (phantoms, which have support) as confident as objects. That is why the cap was tried, not a measured
-cause. Measured (README, "Results on the embedded data",
-session 14): without BEV maps, c = 1 at inference moved five checkpoints by -0.0009 to +0.0027 AMOTA on the
-32-scene held-out split, and rows trained with it are at BP there; with BEV maps it costs. Default: no cap.
+cause. Measured (README, "Results on the embedded data", session 14): without BEV maps, c = 1 at inference
+moved five checkpoints by -0.0009 to +0.0027 AMOTA on the 32-scene held-out split, and rows trained with it
+are at BP there; with BEV maps it costs. Default: no cap.
 """
 
 from __future__ import annotations
