@@ -47,7 +47,8 @@ def test_batched_precompute_matches_per_class_features(tmp_path, heat_class_alig
 @pytest.mark.parametrize("bev_name, heat_class_aligned", [("synthetic", False), ("synthetic", True), (None, False)])
 def test_step_of_all_classes_with_the_networks_equals_the_per_class_steps(tmp_path, bev_name, heat_class_aligned):
     """NEBP+ sees every class at once (`FrameHooks.joint`): the tracks, each class's record (coefficients,
-    enhanced messages, pairs, POs) and the gradients of the losses equal those of stepping class by class."""
+    enhanced messages, pairs, POs) and the gradients of the losses equal those of stepping class by class
+    (the legacy-PO proximity of D_Far too: the stacked POs of other classes do not count)."""
     config = SyntheticConfig(num_train_scenes=0, num_val_scenes=1, num_test_scenes=0, scene_seconds=3.0)
     root = ensure_dataset(config, tmp_path / "data")
     source = NuScenesSource(root, config.version, VAL_SPLIT, detections_path(root, VAL_SPLIT))
@@ -55,7 +56,7 @@ def test_step_of_all_classes_with_the_networks_equals_the_per_class_steps(tmp_pa
     bev = make_bev_source(bev_name, root if bev_name else None)
     torch.manual_seed(0)
     networks = NebpPlusNetworks(patch_size=bev.patch_size, use_class=True, use_range=True, use_support=True,
-                                use_cross_support=True, heat_class_aligned=heat_class_aligned,
+                                use_cross_support=True, use_proximity=True, heat_class_aligned=heat_class_aligned,
                                 bev_available=bev.has_features)
     networks.init_near_bp(1.0, 0.0)  # f_rho > 0 on many pairs: the affinity term moves the association
     # converged associations: 20 iterations leave crowded car frames sensitive to rounding (~1e-6 m apart)

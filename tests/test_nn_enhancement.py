@@ -328,3 +328,25 @@ def test_the_capped_ratio_only_weakens_measurements_on_both_sides():
     with pytest.raises(ValueError, match="false_alarm_max_ratio must be a positive number"):
         NebpPlusNetworks(bev_available=False, use_shape=False, use_heat=False, false_alarm_form="likelihood_ratio",
                          false_alarm_max_ratio=-1.0)
+
+
+def test_affinity_attenuation_scales_the_pairs_with_negative_f_rho():
+    """affinity_attenuation: beta_enh_i(j) = f_omega^j exp(min(f_rho^ij, 0)) beta_hat_i(j) + relu(f_rho^ij) inside
+    the gate, the paper's form where f_rho >= 0; xi is untouched; the exact marginals follow the attenuated pair."""
+    beta_enh, xi_enh = enhance_messages(BETA, XI, F_RHO, F_OMEGA, MASK, attenuation=True)
+    # beta_hat rows: [0.2, 0.6, 0.2, 0] and [0.5, 0.25, 0, 0.25]; pair (0, 1) has f_rho = -2 inside the gate,
+    # pair (1, 1) has f_rho = 0.4 outside it (ignored, as is its attenuation).
+    expected = torch.tensor([[0.2, 0.5 * 0.6 + 1.0, 0.8 * 0.2 * math.exp(-2.0), 0.0],
+                             [0.5, 0.5 * 0.25, 0.0, 0.1 * 0.25 + 0.2]], dtype=D)
+    torch.testing.assert_close(beta_enh, expected, rtol=0, atol=1e-15)
+    torch.testing.assert_close(xi_enh, enhance_messages(BETA, XI, F_RHO, F_OMEGA, MASK)[1], rtol=0, atol=0)
+    p_plain, _ = brute_force_marginals(*enhance_messages(BETA, XI, F_RHO, F_OMEGA, MASK))
+    p_attenuated, _ = brute_force_marginals(beta_enh, xi_enh)
+    assert p_attenuated[0, 2] < p_plain[0, 2] and p_attenuated[0, 0] > p_plain[0, 0]  # the miss gains
+    nets = NebpPlusNetworks(use_false_alarm=False, use_shape=False, use_heat=False, bev_available=False,
+                            affinity_attenuation=True).double()
+    nets.init_near_bp(-3.0, 3.0)  # the paper's start would attenuate every pair by e^-3: f_rho starts at 0
+    assert float(nets.output_layers()[0].bias) == 0.0
+    with pytest.raises(ValueError, match="affinity_attenuation=true needs use_affinity=true"):
+        NebpPlusNetworks(use_affinity=False, bev_available=False, use_shape=False, use_heat=False,
+                         affinity_attenuation=True)

@@ -1,5 +1,6 @@
 """The NEBP+ networks: output shapes and ranges, feature switches (Table II), wiring, gradients."""
 
+import math
 import warnings
 
 import pytest
@@ -8,6 +9,7 @@ import torch
 from nebp_lightning.data.classes import TRACKING_CLASSES
 from nebp_lightning.data.frames import ClassDetections
 from nebp_lightning.errors import ConfigError
+from nebp_lightning.nn.features import PROXIMITY_EXISTENCE, PROXIMITY_MAX_DISTANCE, legacy_proximity
 from nebp_lightning.nn import (TABLE_II_ROWS, AffinityNetwork, BevEncoder, FalseAlarmNetwork, MeasurementFeatures,
                                NebpPlusNetworks, PoFeatures, affinity_loss, false_alarm_loss, normalise_beta)
 
@@ -256,6 +258,73 @@ def test_false_alarm_network_speed_input():
     with pytest.raises(ConfigError, match="speed_scale"):
         FalseAlarmNetwork(use_speed=True, speed_scale=-1.0)
     assert NebpPlusNetworks(use_speed=True, **SMALL).false_alarm.inputs[-1] == "speed"
+
+
+def brute_force_proximity(po_xy, po_r, po_cls, meas_xy, meas_cls) -> list[list[float]]:
+    """(d_est, d_any, r_any) of each measurement by loops over the POs (legacy_proximity's docstring)."""
+    out = []
+    for (x, y), c in zip(meas_xy, meas_cls):
+        d_est, d_any, r_any = math.inf, math.inf, 0.0
+        for (px, py), r, pc in zip(po_xy, po_r, po_cls):
+            if pc != c:
+                continue
+            d = math.hypot(x - px, y - py)
+            if r >= PROXIMITY_EXISTENCE:
+                d_est = min(d_est, d)
+            if d < d_any:
+                d_any, r_any = d, r
+        if d_any > PROXIMITY_MAX_DISTANCE:
+            r_any = 0.0
+        out.append([min(d_est, PROXIMITY_MAX_DISTANCE), min(d_any, PROXIMITY_MAX_DISTANCE), r_any])
+    return out
+
+
+@pytest.mark.parametrize("num_po, num_meas", [(6, 9), (0, 3), (4, 0), (1, 1)])
+def test_legacy_proximity_matches_brute_force(num_po, num_meas):
+    """d_est, d_any, r_any of every measurement against the POs of its class; and D_Far's input columns."""
+    gen = torch.Generator().manual_seed(num_po + 10 * num_meas)
+    po_xy = torch.rand(num_po, 2, generator=gen, dtype=D) * 16.0
+    po_r = torch.rand(num_po, generator=gen, dtype=D)
+    po_cls = torch.randint(0, 2, (num_po,), generator=gen)
+    meas_xy = torch.rand(num_meas, 2, generator=gen, dtype=D) * 16.0
+    meas_cls = torch.randint(0, 2, (num_meas,), generator=gen)
+    po = PoFeatures(motion=torch.cat([po_xy, torch.randn(num_po, 2, generator=gen, dtype=D)], 1),
+                    box=torch.ones(num_po, 3, dtype=D), existence=po_r, class_index=po_cls)
+    meas = MeasurementFeatures(motion=torch.cat([meas_xy, torch.zeros(num_meas, 2, dtype=D)], 1),
+                               box=torch.ones(num_meas, 3, dtype=D), class_index=meas_cls)
+    got = legacy_proximity(po, meas)
+    assert got.shape == (num_meas, 3)
+    expected = brute_force_proximity(po_xy.tolist(), po_r.tolist(), po_cls.tolist(), meas_xy.tolist(),
+                                     meas_cls.tolist())
+    torch.testing.assert_close(got, torch.tensor(expected, dtype=D).reshape(num_meas, 3))
+    net = FalseAlarmNetwork(use_shape=False, use_heat=False, use_proximity=True, hidden=(8,)).double()
+    assert net.inputs == ("box", "proximity") and net.net[0].in_features == 3 + 3
+    meas.proximity = got
+    scale = got.new_tensor([PROXIMITY_MAX_DISTANCE, PROXIMITY_MAX_DISTANCE, 1.0])
+    torch.testing.assert_close(net.logit(meas), net.net(torch.cat([meas.box, got / scale], 1)).squeeze(1))
+
+
+def test_nebp_plus_gives_d_far_the_proximity_of_its_legacy_pos():
+    """With use_proximity, NEBP+'s f_omega is D_Far on the legacy POs' proximity: moving the established PO
+    next to a measurement changes that measurement's coefficient only; without existence, a clear error."""
+    torch.manual_seed(0)
+    nets = NebpPlusNetworks(use_affinity=False, bev_available=False, use_shape=False, use_heat=False,
+                            use_proximity=True, **SMALL).double()
+    data = inputs(num_po=2, num_meas=3)
+    data["det"].z[:, 0] += torch.tensor([0.0, 100.0, 200.0], dtype=D)  # 100 m apart
+    meas = nets.measurement_features(data["det"])
+    far = data["po_motion"].clone()
+    far[:, :2] = -1000.0
+    near = far.clone()
+    near[0, :2] = data["det"].z[1, :2] + 3.0  # 4.2 m from measurement 1, far from the others
+    f = {}
+    for name, motion in (("far", far), ("near", near)):
+        po = PoFeatures(motion=motion, box=data["po_box"], existence=torch.tensor([0.9, 0.1], dtype=D))
+        f[name] = nets(data["beta"][:2], data["xi"], po, meas).f_omega
+    assert not torch.isclose(f["far"][1], f["near"][1])
+    torch.testing.assert_close(f["far"][[0, 2]], f["near"][[0, 2]])
+    with pytest.raises(ValueError, match="PoFeatures.existence"):
+        nets(data["beta"][:2], data["xi"], PoFeatures(motion=far, box=data["po_box"]), meas)
 
 
 def test_data_without_bev_runs_with_a_warning():

@@ -61,9 +61,12 @@ def features_label(networks: Mapping | None, oracle: Mapping | None = None, bev_
     if networks.get("use_affinity", True):
         inputs = [name for name in ("motion", "box", "shape", "heat", "bp") if networks.get(f"use_{name}", True)
                   and (bev_available or name not in ("shape", "heat"))]
+        if networks.get("affinity_attenuation"):
+            inputs.append("attenuation")
         parts.append(f"affinity[{','.join(inputs)}]")
     if networks.get("use_false_alarm", True):
-        extra = [name for name in ("score", "class", "range", "speed", "support", "cross_support")
+        extra = [name for name in ("score", "class", "range", "speed", "support", "cross_support",
+                                                   "proximity")
                  if networks.get(f"use_{name}")]
         if networks.get("false_alarm_form", "coefficient") == "likelihood_ratio":
             extra.append("likelihood_ratio")

@@ -143,7 +143,9 @@ class FrameEnhancer:
         def enhance(ctx: StepContext) -> tuple[torch.Tensor, torch.Tensor]:
             po_shape, po_heat, meas_shape, meas_heat = self._features(class_name, ctx)
             po = PoFeatures(motion=ctx.predicted_estimate[:, :4].detach().to(self.dtype),
-                            box=ctx.legacy.birth_box.to(self.dtype), shape=po_shape, heat=po_heat)
+                            box=ctx.legacy.birth_box.to(self.dtype), shape=po_shape, heat=po_heat,
+                            existence=ctx.legacy.existence.detach(),
+                            class_index=class_indices(class_name, len(ctx.legacy), self.device))
             meas = MeasurementFeatures.from_detections(_as_dtype(ctx.detections, self.dtype), shape=meas_shape,
                                                        heat=meas_heat, class_name=class_name, ego_xy=self.ego_xy)
             out = self.networks(ctx.messages.beta, ctx.xi, po, meas, ctx.pair_mask)
@@ -171,7 +173,8 @@ class FrameEnhancer:
             (po_shape, meas_shape), (po_heat, meas_heat) = split(shape), split(heat)
             po_shape, po_heat = _rows(po_shape, rows, len(ctx.legacy)), _rows(po_heat, rows, len(ctx.legacy))
         po = PoFeatures(motion=ctx.predicted_estimate[:, :4].detach().to(self.dtype),
-                        box=ctx.legacy.birth_box.to(self.dtype), shape=po_shape, heat=po_heat)
+                        box=ctx.legacy.birth_box.to(self.dtype), shape=po_shape, heat=po_heat,
+                        existence=ctx.legacy.existence.detach(), class_index=po_class)
         meas = MeasurementFeatures.from_detections(_as_dtype(ctx.detections, self.dtype), shape=meas_shape,
                                                    heat=meas_heat, ego_xy=self.ego_xy)
         meas.class_index = meas_class

@@ -38,6 +38,17 @@ trained by `birth_targets` on the new objects' detections against the false alar
     xi_enh = 1 + LR^new_j (xi - 1),
 the legacy side keeping LR_j.
 
+The affinity's negative part as an attenuation (model.networks.affinity_attenuation, not in the paper). The
+paper's C^{ij} can only raise a pair above f_omega^j beta_hat^{ij}: relu drops f_rho < 0, so no network can
+tell BP that a gated pair is not the PO's object. With the attenuation,
+    beta_enh_i(j) = f_omega^j exp(min(f_rho^{ij}, 0)) beta_hat_i(j) + relu(f_rho^{ij}),   j >= 1,
+i.e. C^{ij} = f_omega^j exp(min(f_rho^{ij}, 0)) + relu(f_rho^{ij}) / beta_hat^{ij}: f_rho >= 0 gives the paper's
+enhancement, f_rho < 0 scales the pair's message by e^{f_rho} in (0, 1). L_A drives f_rho of the false gated
+pairs negative, so the pairs the affinity network rules out lose their weight against the miss a^i = 0 and the
+other measurements. Why it matters: the clutter intensity mu_FA f_FA(z) of a whole region is so small that
+BP's likelihood ratio prefers a measurement metres from a PO's prediction to a miss, while the data's
+detections there are mostly another object's, a duplicate or a displaced detection (README, session 15).
+
 A capped ratio (model.networks.false_alarm_max_ratio = c, not in the paper): min(LR_j, c) in place of LR_j
 on both sides. With c = 1 the networks can only weaken a measurement, as the paper's f_omega in (0, 1) does,
 at the calibrated strength of the ratio. Bayes' rule above needs y_j independent of z_j given the origin, and
@@ -84,14 +95,15 @@ def _check(beta: torch.Tensor, xi: torch.Tensor | None, f_rho: torch.Tensor, f_o
 
 
 def enhance_messages(beta: torch.Tensor, xi: torch.Tensor, f_rho: torch.Tensor, f_omega: torch.Tensor,
-                     pair_mask: torch.Tensor | None = None, f_omega_new: torch.Tensor | None = None
-                     ) -> tuple[torch.Tensor, torch.Tensor]:
+                     pair_mask: torch.Tensor | None = None, f_omega_new: torch.Tensor | None = None,
+                     attenuation: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
     """The enhanced messages (beta_enh [I, J+1], xi_enh [J]) of Sec. III-C (derivation in the module doc).
 
     beta [I, J+1] (column 0: a^i = 0), xi [J] (ratio >= 1), f_rho [I, J], f_omega [J]; pair_mask [I, J]
     bool marks the pairs inside the gate (default all): outside it relu(f_rho) does not contribute, so a
     gated-out pair (beta = 0) keeps beta_enh = 0. f_omega_new [J] scales the new-PO side instead of f_omega
-    (the birth head, module doc; None: f_omega). Results have beta's dtype; differentiable in every input.
+    (the birth head, module doc; None: f_omega). attenuation: f_rho < 0 scales the pair by e^{f_rho} (the
+    affinity's negative part, module doc). Results have beta's dtype; differentiable in every input.
     """
     mask = _check(beta, xi, f_rho, f_omega, pair_mask)
     if f_omega_new is not None and f_omega_new.shape != f_omega.shape:
@@ -99,7 +111,8 @@ def enhance_messages(beta: torch.Tensor, xi: torch.Tensor, f_rho: torch.Tensor, 
                          f"{list(f_omega_new.shape)}")
     f_rho, f_omega = f_rho.to(beta.dtype), f_omega.to(beta.dtype)
     beta_hat = normalise_beta(beta)
-    legacy = f_omega * beta_hat[:, 1:] + torch.relu(f_rho) * mask
+    scale = f_omega * torch.exp(torch.clamp(f_rho * mask, max=0.0)) if attenuation else f_omega
+    legacy = scale * beta_hat[:, 1:] + torch.relu(f_rho) * mask
     beta_enh = torch.cat([beta_hat[:, :1], legacy], dim=1)
     xi = xi.to(beta.dtype)
     f_omega_new = f_omega if f_omega_new is None else f_omega_new.to(beta.dtype)

@@ -6,6 +6,7 @@ differences first and cast afterwards, so that positions of hundreds of metres l
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Sequence
 
@@ -67,15 +68,20 @@ class PoFeatures:
     box: [I, 3] (width, length, height) stored at the PO's birth from the measurement that initiated it.
     shape: [I, D_s] and heat: [I, D_h] from `BevEncoder` on the BEV patches of frame k-1 taken at the PO's
         estimate at k-1 (eq. D1); None when the data set has no BEV maps or the features are switched off.
+    existence: [I] the predicted existence probability r (detached) and class_index: [I] long, the POs'
+        class; needed only for D_Far's legacy-PO proximity (`legacy_proximity`).
     """
 
     motion: torch.Tensor
     box: torch.Tensor
     shape: torch.Tensor | None = None
     heat: torch.Tensor | None = None
+    existence: torch.Tensor | None = None
+    class_index: torch.Tensor | None = None
 
     def __post_init__(self) -> None:
-        self._n = _check(self, "PoFeatures", {"motion": 4, "box": 3, "shape": 0, "heat": 0}, ("shape", "heat"))
+        self._n = _check(self, "PoFeatures", {"motion": 4, "box": 3, "shape": 0, "heat": 0, "existence": None,
+                                              "class_index": None}, ("shape", "heat", "existence", "class_index"))
 
     def __len__(self) -> int:
         return self._n
@@ -89,8 +95,9 @@ class MeasurementFeatures:
     the detector; shape: [J, D_s], heat: [J, D_h] from `BevEncoder` on patches of frame k at z_j (eq. D2)
     or None; score: [J] detection score; class_index: [J] long, the detection's class (index into
     TRACKING_CLASSES); ego_distance: [J] centre distance to the ego vehicle in metres; support: [J, 4] the
-    temporal support (distance in m, score, against the class and the other classes; `data.support`). The
-    last four are inputs of `FalseAlarmNetwork` only with use_score / use_class / use_range / use_support.
+    temporal support (distance in m, score, against the class and the other classes; `data.support`);
+    proximity: [J, 3] the legacy-PO proximity (`legacy_proximity`). The last five are inputs of
+    `FalseAlarmNetwork` only with use_score / use_class / use_range / use_support / use_proximity.
     """
 
     motion: torch.Tensor
@@ -101,11 +108,13 @@ class MeasurementFeatures:
     class_index: torch.Tensor | None = None
     ego_distance: torch.Tensor | None = None
     support: torch.Tensor | None = None
+    proximity: torch.Tensor | None = None
 
     def __post_init__(self) -> None:
         self._n = _check(self, "MeasurementFeatures", {"motion": 4, "box": 3, "shape": 0, "heat": 0, "score": None,
-                                                       "class_index": None, "ego_distance": None, "support": 4},
-                         ("shape", "heat", "score", "class_index", "ego_distance", "support"))
+                                                       "class_index": None, "ego_distance": None, "support": 4,
+                                                       "proximity": 3},
+                         ("shape", "heat", "score", "class_index", "ego_distance", "support", "proximity"))
 
     def __len__(self) -> int:
         return self._n
@@ -123,3 +132,36 @@ class MeasurementFeatures:
             ego_distance = (z[:, :2] - ego).norm(dim=1)
         return cls(motion=z, box=detections.size, shape=shape, heat=heat, score=detections.score,
                    class_index=class_index, ego_distance=ego_distance, support=detections.support)
+
+
+PROXIMITY_MAX_DISTANCE = 10.0  # metres; further POs count as none (and D_Far reads d / this)
+PROXIMITY_EXISTENCE = 0.5  # a PO at least this likely to exist counts as established (the declaration threshold)
+
+
+def legacy_proximity(po: PoFeatures, meas: MeasurementFeatures) -> torch.Tensor:
+    """[J, 3] (d_est, d_any, r_any) of each measurement against the legacy POs of its class (not in the paper).
+
+    d_est: distance from z_j to the nearest predicted position of a PO with existence >= PROXIMITY_EXISTENCE,
+    d_any: to the nearest PO of any existence, r_any: that PO's existence; distances capped at
+    PROXIMITY_MAX_DISTANCE (also the value without such a PO, with r_any = 0). A detection a few metres from
+    an established PO whose object has no closer one is mostly that object's detection displaced beyond the
+    devkit's 2 m (a heavy-tailed position error): a false alarm for the labels and for the PO, whose Gaussian
+    likelihood still prefers it to a miss. Classes are compared when both sides carry class_index.
+    """
+    if po.existence is None:
+        raise ValueError("legacy_proximity needs PoFeatures.existence")
+    z, x = meas.motion[:, :2], po.motion[:, :2].to(meas.motion.dtype)
+    cap = torch.full((len(z),), PROXIMITY_MAX_DISTANCE, dtype=z.dtype, device=z.device)
+    if not len(x) or not len(z):
+        return torch.stack([cap, cap, torch.zeros_like(cap)], 1)
+    distance = (z[:, None] - x[None]).norm(dim=2)  # [J, I]
+    if po.class_index is not None and meas.class_index is not None:
+        distance = torch.where(meas.class_index[:, None] == po.class_index[None], distance,
+                               torch.full_like(distance, math.inf))
+    existence = po.existence.detach().to(z.dtype)
+    established = torch.where(existence[None] >= PROXIMITY_EXISTENCE, distance, torch.full_like(distance, math.inf))
+    d_est = established.min(dim=1).values
+    d_any, nearest = distance.min(dim=1)
+    r_any = torch.where(d_any <= PROXIMITY_MAX_DISTANCE, torch.index_select(existence, 0, nearest),
+                        torch.zeros_like(d_any))
+    return torch.stack([d_est.clamp(max=PROXIMITY_MAX_DISTANCE), d_any.clamp(max=PROXIMITY_MAX_DISTANCE), r_any], 1)

@@ -15,7 +15,7 @@ from nebp_lightning.nn.base import EnhancementNetworks, Enhanced, bev_switches, 
 from nebp_lightning.nn.enhancement import (FALSE_ALARM_FORMS, enhance_messages, false_alarm_likelihood_ratio,
                                           normalise_beta)
 from nebp_lightning.nn.false_alarm import FalseAlarmNetwork
-from nebp_lightning.nn.features import MeasurementFeatures, PoFeatures
+from nebp_lightning.nn.features import MeasurementFeatures, PoFeatures, legacy_proximity
 
 __all__ = ["TABLE_II_ROWS", "Enhanced", "NebpPlusNetworks"]
 
@@ -46,8 +46,8 @@ class NebpPlusNetworks(EnhancementNetworks):
 
     use_affinity / use_false_alarm switch the two coefficients; use_motion, use_box, use_shape, use_heat,
     use_bp select the features (motion and BP enter the affinity network only; box, shape and heat both);
-    use_score, use_class, use_range, use_speed, use_support, use_cross_support add inputs of D_Far that are not in
-    the paper (see FalseAlarmNetwork);
+    use_score, use_class, use_range, use_speed, use_support, use_cross_support, use_proximity add inputs of D_Far
+    that are not in the paper (see FalseAlarmNetwork; use_proximity needs PoFeatures.existence);
     false_alarm_shape=False (not in the paper) keeps the shape feature out of D_Far and in the affinity network
     only: a shape signature identifies an object, so a per-measurement classifier fed with it can learn the
     training split's objects (on the embedded data its held-out AUC is lower with shape, its held-out AMOTA
@@ -67,6 +67,8 @@ class NebpPlusNetworks(EnhancementNetworks):
     inputs whose likelihood ratio scales the new-PO side (nn/enhancement.py; trained by `birth_targets`).
     false_alarm_max_ratio=c (not in the paper; likelihood-ratio form only) caps both ratios at c: with c = 1 the
     networks only weaken measurements, as the paper's f_omega does (nn/enhancement.py, "A capped ratio").
+    affinity_attenuation=True (not in the paper) lets f_rho < 0 scale its pair's message by e^{f_rho}
+    (nn/enhancement.py): the paper's relu keeps only the boost.
     bev_available=False (a data set without BEV maps) switches shape and heat off with a warning.
     Coefficients are computed in the networks' dtype (float32 by default) and returned in beta's dtype.
 
@@ -93,7 +95,8 @@ class NebpPlusNetworks(EnhancementNetworks):
                  false_alarm_shape: bool = True, encoder_statistics: bool = False, use_speed: bool = False,
                  speed_scale: float = 10.0, affinity_trains_encoder: bool = True, heat_class_aligned: bool = False,
                  use_support: bool = False, use_cross_support: bool = False, birth_false_alarm: bool = False,
-                 false_alarm_max_ratio: float | None = None):
+                 false_alarm_max_ratio: float | None = None, use_proximity: bool = False,
+                 affinity_attenuation: bool = False):
         super().__init__()
         if false_alarm_form not in FALSE_ALARM_FORMS:
             raise ConfigError(f"model.networks.false_alarm_form must be one of {list(FALSE_ALARM_FORMS)}, got "
@@ -118,6 +121,10 @@ class NebpPlusNetworks(EnhancementNetworks):
         self._build_encoder(use_shape and on, use_heat and on, shape_channels, heat_channels, patch_size, shape_dim,
                             heat_dim, encoder_conv_channels, encoder_hidden, negative_slope, encoder_statistics,
                             heat_class_aligned)
+        if affinity_attenuation and not use_affinity:
+            raise ConfigError("model.networks.affinity_attenuation=true needs use_affinity=true (it is the affinity "
+                              "coefficient's negative part)")
+        self.affinity_attenuation = bool(affinity_attenuation)
         self.affinity = (AffinityNetwork(use_motion, use_box, self.use_shape, self.use_heat, use_bp, shape_dim,
                                          heat_dim, similarity_hidden, weight_hidden, affinity_hidden, motion_scale,
                                          box_scale, negative_slope) if use_affinity else None)
@@ -127,7 +134,8 @@ class NebpPlusNetworks(EnhancementNetworks):
         make_false_alarm = lambda: FalseAlarmNetwork(  # noqa: E731
             use_box, self.use_shape and bool(false_alarm_shape), self.use_heat, use_score, shape_dim, heat_dim,
             false_alarm_hidden, box_scale, negative_slope, use_class, use_range, range_scale, use_speed, speed_scale,
-            use_support, use_cross_support)
+            use_support, use_cross_support, use_proximity)
+        self.use_proximity = bool(use_proximity) and bool(use_false_alarm)
         self.false_alarm = make_false_alarm() if use_false_alarm else None
         self.birth_false_alarm = make_false_alarm() if birth_false_alarm else None
 
@@ -155,6 +163,8 @@ class NebpPlusNetworks(EnhancementNetworks):
             po_in, meas_in = (po, meas) if self.affinity_trains_encoder else (detached_bev(po), detached_bev(meas))
             values = self.affinity(po_in, meas_in, beta_hat_pairs, pair_index).to(beta.dtype)
             f_rho = f_rho.index_put((pair_index[:, 0], pair_index[:, 1]), values)
+        if self.use_proximity:
+            meas = dataclasses.replace(meas, proximity=legacy_proximity(po, meas))
         f_omega, logit = beta.new_ones(num_meas), None
         weight = f_omega
         if self.false_alarm is not None:
@@ -168,14 +178,17 @@ class NebpPlusNetworks(EnhancementNetworks):
             birth_logit = self.birth_false_alarm.logit(meas)
             weight_new = false_alarm_likelihood_ratio(birth_logit.to(beta.dtype), self.false_alarm_u,
                                                       self.false_alarm_max_ratio)
-        beta_enh, xi_enh = enhance_messages(beta, xi, f_rho, weight, pair_mask, weight_new)
+        beta_enh, xi_enh = enhance_messages(beta, xi, f_rho, weight, pair_mask, weight_new, self.affinity_attenuation)
         return Enhanced(beta_enh, xi_enh, f_rho, f_omega, logit, birth_logit)
 
     def init_near_bp(self, affinity_bias: float, false_alarm_bias: float) -> None:
         """As EnhancementNetworks.init_near_bp; the likelihood-ratio form starts at LR = u e^bias = 1 (plain
-        BP) whatever false_alarm_bias says, since that bias is meant for the coefficient form."""
+        BP) whatever false_alarm_bias says, since that bias is meant for the coefficient form; with
+        affinity_attenuation the affinity starts at f_rho = 0 (plain BP) whatever affinity_bias says."""
         if self.false_alarm_form == "likelihood_ratio":
             false_alarm_bias = -math.log(self.false_alarm_u)
+        if self.affinity_attenuation:  # f_rho = 0 is plain BP; a negative bias would attenuate every pair
+            affinity_bias = 0.0
         super().init_near_bp(affinity_bias, false_alarm_bias)
         if self.birth_false_alarm is not None:
             nn.init.constant_(last_linear(self.birth_false_alarm.net).bias, false_alarm_bias)
