@@ -187,6 +187,30 @@ def test_affinity_network_matches_its_equations_pair_by_pair():
         torch.testing.assert_close(net(po, meas, beta_hat[k:k + 1], pairs[k:k + 1])[0], f_rho[k])
 
 
+def test_affinity_existence_joins_the_motion_difference():
+    """use_existence: D_m and D_w read (L_m, r_i); without PoFeatures.existence, a clear error."""
+    torch.manual_seed(3)
+    net = AffinityNetwork(use_box=False, use_shape=False, use_heat=False, use_existence=True, similarity_hidden=(8,),
+                          weight_hidden=(16,), affinity_hidden=(4,))
+    assert net.similarity_nets["motion"][0].in_features == 5 and net.weight_net[0].in_features == 5
+    gen = torch.Generator().manual_seed(4)
+    po = PoFeatures(torch.randn(2, 4, dtype=D, generator=gen), torch.ones(2, 3, dtype=D),
+                    existence=torch.tensor([0.2, 0.9], dtype=D))
+    meas = MeasurementFeatures(torch.randn(3, 4, dtype=D, generator=gen), torch.ones(3, 3, dtype=D))
+    pairs = torch.tensor([[1, 2], [0, 0], [1, 0]])
+    beta_hat = torch.tensor([0.7, 0.1, 0.25])
+    f_rho = net(po, meas, beta_hat, pairs)
+    for k, (i, j) in enumerate(pairs.tolist()):
+        l_m = torch.cat([po.motion[i] - meas.motion[j], po.existence[i:i + 1]]).float()
+        r = torch.cat([net.similarity_nets["motion"](l_m), beta_hat[k:k + 1]])
+        omega = torch.sigmoid(net.weight_net(l_m))
+        torch.testing.assert_close(f_rho[k], net.affinity_net((omega * r).sum().unsqueeze(0))[0])
+    with pytest.raises(ValueError, match="PoFeatures.existence is None"):
+        net(PoFeatures(po.motion, po.box), meas, beta_hat, pairs)
+    with pytest.raises(ConfigError, match="use_existence extends the motion difference"):
+        AffinityNetwork(use_motion=False, use_existence=True)
+
+
 def test_false_alarm_network_inputs_follow_the_switches():
     gen = torch.Generator().manual_seed(3)
     meas = MeasurementFeatures(*(torch.randn(5, d, dtype=D, generator=gen) for d in (4, 3, 64, 32)),

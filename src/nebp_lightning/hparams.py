@@ -61,6 +61,8 @@ def features_label(networks: Mapping | None, oracle: Mapping | None = None, bev_
     if networks.get("use_affinity", True):
         inputs = [name for name in ("motion", "box", "shape", "heat", "bp") if networks.get(f"use_{name}", True)
                   and (bev_available or name not in ("shape", "heat"))]
+        if networks.get("affinity_existence") and networks.get("use_motion", True):
+            inputs.append("existence")
         if networks.get("affinity_attenuation"):
             inputs.append("attenuation")
         parts.append(f"affinity[{','.join(inputs)}]")

@@ -68,7 +68,8 @@ class NebpPlusNetworks(EnhancementNetworks):
     false_alarm_max_ratio=c (not in the paper; likelihood-ratio form only) caps both ratios at c: with c = 1 the
     networks only weaken measurements, as the paper's f_omega does (nn/enhancement.py, "A capped ratio").
     affinity_attenuation=True (not in the paper) lets f_rho < 0 scale its pair's message by e^{f_rho}
-    (nn/enhancement.py): the paper's relu keeps only the boost.
+    (nn/enhancement.py): the paper's relu keeps only the boost; affinity_existence=True (not in the paper) gives
+    the affinity network the PO's existence beside the motion difference (AffinityNetwork, use_existence).
     bev_available=False (a data set without BEV maps) switches shape and heat off with a warning.
     Coefficients are computed in the networks' dtype (float32 by default) and returned in beta's dtype.
 
@@ -96,7 +97,7 @@ class NebpPlusNetworks(EnhancementNetworks):
                  speed_scale: float = 10.0, affinity_trains_encoder: bool = True, heat_class_aligned: bool = False,
                  use_support: bool = False, use_cross_support: bool = False, birth_false_alarm: bool = False,
                  false_alarm_max_ratio: float | None = None, use_proximity: bool = False,
-                 affinity_attenuation: bool = False):
+                 affinity_attenuation: bool = False, affinity_existence: bool = False):
         super().__init__()
         if false_alarm_form not in FALSE_ALARM_FORMS:
             raise ConfigError(f"model.networks.false_alarm_form must be one of {list(FALSE_ALARM_FORMS)}, got "
@@ -127,7 +128,7 @@ class NebpPlusNetworks(EnhancementNetworks):
         self.affinity_attenuation = bool(affinity_attenuation)
         self.affinity = (AffinityNetwork(use_motion, use_box, self.use_shape, self.use_heat, use_bp, shape_dim,
                                          heat_dim, similarity_hidden, weight_hidden, affinity_hidden, motion_scale,
-                                         box_scale, negative_slope) if use_affinity else None)
+                                         box_scale, negative_slope, affinity_existence) if use_affinity else None)
         if birth_false_alarm and not (use_false_alarm and false_alarm_form == "likelihood_ratio"):
             raise ConfigError("model.networks.birth_false_alarm=true needs use_false_alarm=true and "
                               "false_alarm_form=likelihood_ratio")

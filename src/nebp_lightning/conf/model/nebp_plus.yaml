@@ -22,6 +22,7 @@ networks:
   use_support: false        # not in the paper: the temporal support (data/support.py: the previous frame's nearest box of the class, moved by its velocity: distance, score) as an input of D_Far
   use_cross_support: false  # not in the paper: the same against the previous frame's boxes of the other classes (a box of the wrong class continues another class's boxes)
   affinity_attenuation: false  # not in the paper: f_rho < 0 scales its pair's legacy message by exp(f_rho) (the paper's relu keeps only the boost; nn/enhancement.py)
+  affinity_existence: false    # not in the paper: the PO's existence joins the motion difference in the affinity network (nn/affinity.py)
   use_proximity: false      # not in the paper: the legacy-PO proximity (nn/features.py legacy_proximity: the distance to the nearest established and to the nearest PO of the class, its existence) as an input of D_Far
   birth_false_alarm: false  # not in the paper: a second D_Far, trained on new objects' detections against false alarms, scales the new-PO side (likelihood_ratio form only; nn/enhancement.py)
   false_alarm_shape: true   # D_Far takes the shape feature (the paper); false (not in the paper): the affinity network only
