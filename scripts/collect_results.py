@@ -3,6 +3,7 @@ deviation over its seeds, and the paired difference to BP.
 
     python scripts/collect_results.py outputs/*/runs/* outputs/multiruns/*/*              # held-out test split
     python scripts/collect_results.py --split val outputs/*/runs/* outputs/multiruns/*/*  # validation split
+    python scripts/collect_results.py --classes outputs/*/runs/* outputs/multiruns/*/*     # with each class's AMOTA
 
 A run directory holds `.hydra/config.yaml`, `.hydra/overrides.yaml` and its metrics. A training run: the
 validation split's `metrics_summary.json` (data.split, where its checkpoint was selected) and the held-out
@@ -27,7 +28,7 @@ import argparse
 import json
 import math
 import sys
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import yaml
@@ -51,6 +52,7 @@ class Run:
     ids: float
     recall: float
     minutes: float
+    class_amota: dict[str, float] = field(default_factory=dict)  # the devkit's per-class AMOTA (label_metrics)
 
 
 def load_run(run: Path, split: str) -> Run | None:
@@ -77,7 +79,9 @@ def load_run(run: Path, split: str) -> Run | None:
                seed=int(config.get("seed", 0)), split=str(split_name),
                tracker=json.dumps(config.get("tracker"), sort_keys=True), amota=float(summary["amota"]),
                amotp=float(summary["amotp"]), ids=float(summary["ids"]), recall=float(summary["recall"]),
-               minutes=(max(files) - min(files)) / 60.0 if files else 0.0)
+               minutes=(max(files) - min(files)) / 60.0 if files else 0.0,
+               class_amota={name: float(value) for name, value in
+                            ((summary.get("label_metrics") or {}).get("amota") or {}).items() if value is not None})
 
 
 def mean_std(values: list[float]) -> tuple[float, float]:
@@ -134,6 +138,7 @@ class Row:
     recall: float
     minutes: float
     delta: list[float]  # paired AMOTA differences to the baseline
+    class_amota: dict[str, float] = field(default_factory=dict)  # per class, the mean over the row's runs
 
 
 def table_rows(runs: list[Run], baseline_task: str = "bp") -> list[Row]:
@@ -149,8 +154,15 @@ def table_rows(runs: list[Run], baseline_task: str = "bp") -> list[Row]:
                         amota=mean_std([r.amota for r in members]),
                         amotp=mean_std([r.amotp for r in members])[0], ids=mean_std([r.ids for r in members])[0],
                         recall=mean_std([r.recall for r in members])[0],
-                        minutes=mean_std([r.minutes for r in members])[0], delta=delta))
+                        minutes=mean_std([r.minutes for r in members])[0], delta=delta,
+                        class_amota=_class_means(members)))
     return sorted(rows, key=lambda r: (r.label != baseline_task, r.label, r.split))
+
+
+def _class_means(members: list[Run]) -> dict[str, float]:
+    """Per class, the mean AMOTA over the runs that report the class."""
+    names = sorted({name for run in members for name in run.class_amota})
+    return {name: mean_std([r.class_amota[name] for r in members if name in r.class_amota])[0] for name in names}
 
 
 def _pm(mean: float, std: float, sign: bool = False) -> str:
@@ -167,13 +179,19 @@ def format_delta(delta: list[float]) -> str:
     return f"{_pm(mean, std, sign=True)}{interval} (n={len(delta)})"
 
 
-def format_table(rows: list[Row], times: bool = False) -> str:
-    head = "| row | split | seeds | AMOTA | dAMOTA to BP [95 % CI] | AMOTP | IDS | recall |" + (" minutes |" if times else "")
+def format_table(rows: list[Row], times: bool = False, classes: bool = False) -> str:
+    """The Markdown table; times adds the minutes column, classes one AMOTA column per class (the mean over the
+    row's seeds; "-" where a row's runs do not report the class)."""
+    names = sorted({name for row in rows for name in row.class_amota}) if classes else []
+    head = ("| row | split | seeds | AMOTA | dAMOTA to BP [95 % CI] | AMOTP | IDS | recall |" + (" minutes |" if times else "")
+            + "".join(f" {name} |" for name in names))
     lines = [head, "|" + "---|" * (head.count("|") - 1)]
     for row in rows:
         line = (f"| {row.label} | {row.split} | {','.join(map(str, row.seeds))} | {_pm(*row.amota)} | "
                 f"{format_delta(row.delta)} | {row.amotp:.3f} | {row.ids:.1f} | {row.recall:.3f} |")
-        lines.append(line + (f" {row.minutes:.1f} |" if times else ""))
+        line += f" {row.minutes:.1f} |" if times else ""
+        line += "".join(f" {row.class_amota[n]:.3f} |" if n in row.class_amota else " - |" for n in names)
+        lines.append(line)
     return "\n".join(lines)
 
 
@@ -184,6 +202,9 @@ def main(argv: list[str] | None = None) -> str:
                         help="the held-out test split (default) or the validation split (checkpoint selection)")
     parser.add_argument("--baseline", default="bp", help="task name of the baseline runs (default: bp)")
     parser.add_argument("--times", action="store_true", help="add the mean wall time of a row's runs (file times)")
+    parser.add_argument("--classes", action="store_true",
+                        help="add each class's AMOTA (mean over seeds): on a small split a row's difference to BP "
+                             "can sit in the few tracks of one rare class")
     args = parser.parse_args(argv)
     runs, skipped = [], []
     for path in args.runs:
@@ -193,7 +214,7 @@ def main(argv: list[str] | None = None) -> str:
         print(f"no {args.split} metrics in: {' '.join(skipped)}", file=sys.stderr)
     if not runs:
         raise SystemExit(f"no run directory with metrics of the {args.split} split among the arguments")
-    table = format_table(table_rows(runs, args.baseline), args.times)
+    table = format_table(table_rows(runs, args.baseline), args.times, args.classes)
     print(table)
     return table
 

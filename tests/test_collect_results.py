@@ -133,3 +133,28 @@ def test_a_key_added_to_the_tracker_config_between_runs_does_not_break_the_pairi
     assert collect.same_tracker(json.dumps(older), json.dumps(newer))
     assert not collect.same_tracker(json.dumps(older), json.dumps(gate4))
     assert not collect.same_tracker(json.dumps(older), json.dumps({**older, "backend": "particle"}))
+
+
+def test_classes_adds_each_class_mean_amota(tmp_path):
+    """--classes: one column per class, the mean over a row's seeds of the devkit's label_metrics AMOTA; a class
+    a row's runs do not report shows "-"."""
+    collect = load_script()
+    runs = []
+    for seed, (bus, car) in enumerate([(0.80, 0.90), (0.90, 0.94)]):
+        run = make_run(tmp_path / f"n{seed}", "nebp_plus", seed, ["experiment=nebp_plus", f"seed={seed}"],
+                       val=(0.9,), test=(0.85,))
+        metrics = json.loads((run / "test" / "metrics_summary.json").read_text())
+        metrics["label_metrics"] = {"amota": {"bus": bus, "car": car}}
+        (run / "test" / "metrics_summary.json").write_text(json.dumps(metrics))
+        runs.append(run)
+    bp = make_run(tmp_path / "bp", "bp", 0, ["experiment=bp", "data.split=synth_test"], val=(0.84,),
+                  split="synth_test")
+    metrics = json.loads((bp / "metrics_summary.json").read_text())
+    metrics["label_metrics"] = {"amota": {"car": 0.91}}
+    (bp / "metrics_summary.json").write_text(json.dumps(metrics))
+    table = collect.main([*map(str, runs), str(bp), "--classes"])
+    lines = table.splitlines()
+    assert lines[0].endswith("| recall | bus | car |")
+    assert lines[2].startswith("| bp |") and lines[2].endswith("| - | 0.910 |")
+    assert lines[3].startswith("| nebp_plus |") and lines[3].endswith("| 0.850 | 0.920 |")
+    assert "| bus |" not in collect.main([*map(str, runs), str(bp)]).splitlines()[0]

@@ -45,9 +45,11 @@ tell BP that a gated pair is not the PO's object. With the attenuation,
 i.e. C^{ij} = f_omega^j exp(min(f_rho^{ij}, 0)) + relu(f_rho^{ij}) / beta_hat^{ij}: f_rho >= 0 gives the paper's
 enhancement, f_rho < 0 scales the pair's message by e^{f_rho} in (0, 1). L_A drives f_rho of the false gated
 pairs negative, so the pairs the affinity network rules out lose their weight against the miss a^i = 0 and the
-other measurements. Why it matters: the clutter intensity mu_FA f_FA(z) of a whole region is so small that
-BP's likelihood ratio prefers a measurement metres from a PO's prediction to a miss, while the data's
-detections there are mostly another object's, a duplicate or a displaced detection (README, session 15).
+other measurements. Why it was tried: the clutter intensity mu_FA f_FA(z) of a whole region is so small that
+BP's likelihood ratio prefers a measurement metres from a PO's prediction to a miss, and on the embedded data
+the largest part of the oracle's headroom is such detections displaced from their object. Measured (README,
+"Results on the embedded data", session 15): without BEV maps the affinity row with it gains +0.011 on
+synth_test with every seed, and nothing on 32 and 64 held-out scenes. Default: off.
 
 A capped ratio (model.networks.false_alarm_max_ratio = c, not in the paper): min(LR_j, c) in place of LR_j
 on both sides. With c = 1 the networks can only weaken a measurement, as the paper's f_omega in (0, 1) does,

@@ -143,10 +143,11 @@ def legacy_proximity(po: PoFeatures, meas: MeasurementFeatures) -> torch.Tensor:
 
     d_est: distance from z_j to the nearest predicted position of a PO with existence >= PROXIMITY_EXISTENCE,
     d_any: to the nearest PO of any existence, r_any: that PO's existence; distances capped at
-    PROXIMITY_MAX_DISTANCE (also the value without such a PO, with r_any = 0). A detection a few metres from
-    an established PO whose object has no closer one is mostly that object's detection displaced beyond the
-    devkit's 2 m (a heavy-tailed position error): a false alarm for the labels and for the PO, whose Gaussian
-    likelihood still prefers it to a miss. Classes are compared when both sides carry class_index.
+    PROXIMITY_MAX_DISTANCE (also the value without such a PO, with r_any = 0). Why: a detection displaced from its
+    object beyond the devkit's 2 m is a false alarm for the labels, and only its place against the object's PO
+    shows it (BP's Gaussian likelihood still prefers it to a miss). Measured (README, session 15): on the
+    embedded data the detections 2 to 6 m from an established PO are half true, and NEBP+ without BEV maps with
+    this input is below BP. Classes are compared when both sides carry class_index.
     """
     if po.existence is None:
         raise ValueError("legacy_proximity needs PoFeatures.existence")
