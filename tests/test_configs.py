@@ -172,6 +172,10 @@ def test_features_label_names_the_false_alarm_inputs_and_form():
     assert features_label({"use_affinity": False, "use_support": True, "use_cross_support": True,
                            "false_alarm_form": "likelihood_ratio", "birth_false_alarm": True}) \
         == "false_alarm[support,cross_support,likelihood_ratio,birth]"
+    assert features_label({"use_affinity": False, "use_proximity": True}) == "false_alarm[proximity]"
+    assert features_label({"use_false_alarm": False, "use_box": False, "use_shape": False, "use_heat": False,
+                           "affinity_existence": True, "affinity_attenuation": True}) \
+        == "affinity[motion,bp,existence,attenuation]"
     assert features_label({"use_affinity": False, "encoder_statistics": True}, bev_available=False) == "false_alarm"
     assert features_label({"use_affinity": False, "heat_class_aligned": True}) == "false_alarm+heat_class_aligned"
     assert features_label({"use_affinity": False, "heat_class_aligned": True}, bev_available=False) == "false_alarm"

@@ -67,8 +67,7 @@ def features_label(networks: Mapping | None, oracle: Mapping | None = None, bev_
             inputs.append("attenuation")
         parts.append(f"affinity[{','.join(inputs)}]")
     if networks.get("use_false_alarm", True):
-        extra = [name for name in ("score", "class", "range", "speed", "support", "cross_support",
-                                                   "proximity")
+        extra = [name for name in ("score", "class", "range", "speed", "support", "cross_support", "proximity")
                  if networks.get(f"use_{name}")]
         if networks.get("false_alarm_form", "coefficient") == "likelihood_ratio":
             extra.append("likelihood_ratio")

@@ -49,7 +49,8 @@ other measurements. Why it was tried: the clutter intensity mu_FA f_FA(z) of a w
 BP's likelihood ratio prefers a measurement metres from a PO's prediction to a miss, and on the embedded data
 the largest part of the oracle's headroom is such detections displaced from their object. Measured (README,
 "Results on the embedded data", session 15): without BEV maps the affinity row with it gains +0.011 on
-synth_test with every seed, and nothing on 32 and 64 held-out scenes. Default: off.
+synth_test with every seed, and +0.001 and +0.003 (within the seed spread) on 32 and 64 held-out scenes.
+Default: off.
 
 A capped ratio (model.networks.false_alarm_max_ratio = c, not in the paper): min(LR_j, c) in place of LR_j
 on both sides. With c = 1 the networks can only weaken a measurement, as the paper's f_omega in (0, 1) does,

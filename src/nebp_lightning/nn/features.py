@@ -69,7 +69,8 @@ class PoFeatures:
     shape: [I, D_s] and heat: [I, D_h] from `BevEncoder` on the BEV patches of frame k-1 taken at the PO's
         estimate at k-1 (eq. D1); None when the data set has no BEV maps or the features are switched off.
     existence: [I] the predicted existence probability r (detached) and class_index: [I] long, the POs'
-        class; needed only for D_Far's legacy-PO proximity (`legacy_proximity`).
+        class; needed only for D_Far's legacy-PO proximity (`legacy_proximity`) and, existence, for the
+        affinity network's use_existence.
     """
 
     motion: torch.Tensor
