@@ -115,6 +115,31 @@ def test_the_birth_head_learns_from_its_own_loss_and_the_unroll(data_cache, tmp_
             assert sum(float(g.abs().sum()) for g in grads) > 0, name
 
 
+def test_the_state_loss_reaches_the_affinity_network(data_cache, tmp_path):
+    """model.loss.state_weight: the window's loss gains w L_S, and L_S alone (where the association marginals send
+    each PO, against its object) gives the affinity network gradients."""
+    import hydra
+
+    cfg = compose_train(["experiment=nebp_plus_heldout", "data.bev=none", "model.networks.use_false_alarm=false",
+                         "model.networks.affinity_attenuation=true", "model.loss.state_weight=2.0"], tmp_path)
+    datamodule = make_datamodule(cfg)
+    datamodule.setup("fit")
+    module = hydra.utils.instantiate(cfg.model, tracker=to_plain(cfg.tracker), class_params={},
+                                     bev_available=False, init_bias={"affinity": 0.5, "false_alarm": 0.0})
+    torch.nn.init.normal_(module.networks.output_layers()[0].weight, std=1.0)  # f_rho away from 0 on some pairs
+    window = next(iter(datamodule.train_dataloader()))
+    terms = module.unroll(window)
+    assert {"L_A", "L_S", "loss"} <= set(terms) and float(terms["L_S"].detach()) > 0
+    torch.testing.assert_close(terms["loss"], terms["L_A"] + 2.0 * terms["L_S"])
+    module.zero_grad()
+    terms["L_S"].backward()
+    grads = [p.grad for p in module.networks.affinity.parameters() if p.grad is not None]
+    assert grads and sum(float(g.abs().sum()) for g in grads) > 0
+    with pytest.raises(Exception, match="state_weight must be >= 0"):
+        hydra.utils.instantiate(cfg.model, tracker=to_plain(cfg.tracker), class_params={}, bev_available=False,
+                                loss={**to_plain(cfg.model.loss), "state_weight": -1.0})
+
+
 def test_multirun_trains_checkpoints_reports_held_out_and_eval_and_resume_reproduce(data_cache, tmp_path):
     """train.py -m over two loss weights (one process), then eval.py of run 0's best checkpoint and a resume of
     its last one. train.py's single-run mode as users start it is test_ddp_two_processes."""

@@ -21,6 +21,7 @@ import torch
 from lightning import LightningModule
 from lightning.pytorch.trainer.states import TrainerFn
 
+from nebp_lightning.bp.association import association_marginals
 from nebp_lightning.bp.params import ClassParams
 from nebp_lightning.bp.tracker import MultiClassTracker
 from nebp_lightning.data.bev import BevSource, NoBev, PatchCache
@@ -35,7 +36,7 @@ from nebp_lightning.hparams import METRIC_KEYS as METRICS
 from nebp_lightning.hparams import log_run
 from nebp_lightning.lit.enhancer import FrameEnhancer, frame_hooks, make_bev_source
 from nebp_lightning.lit.plots import SceneTrace
-from nebp_lightning.nn.losses import affinity_loss, false_alarm_loss
+from nebp_lightning.nn.losses import affinity_loss, false_alarm_loss, state_loss
 from nebp_lightning.nn.base import EnhancementNetworks, build_networks
 from nebp_lightning.eval.output_policy import OutputPolicy
 from nebp_lightning.tracking import build_class_params, make_tracker
@@ -73,7 +74,10 @@ class NebpPlusModule(LightningModule):
         self.save_hyperparameters(ignore=["optimizer", "scheduler"])
         self.optimizer_factory, self.scheduler_factory = optimizer, scheduler
         self.loss_cfg = {"u": 0.5, "affinity_weight": 1.0, "false_alarm_weight": 1.0, "false_alarm_gated": False,
-                         **dict(loss or {})}
+                         "state_weight": 0.0, **dict(loss or {})}
+        if not float(self.loss_cfg["state_weight"]) >= 0.0:
+            raise ConfigError(f"model.loss.state_weight must be >= 0 (0: no state loss), got "
+                              f"{self.loss_cfg['state_weight']!r}")
         if not 0.0 <= float(self.loss_cfg["u"]) <= 1.0:
             raise ConfigError(f"model.loss.u must lie in [0, 1] (paper Sec. III-D), got {self.loss_cfg['u']!r}")
         self.networks = build_networks(architecture, {"false_alarm_u": float(self.loss_cfg["u"]), **dict(networks)},
@@ -157,6 +161,23 @@ class NebpPlusModule(LightningModule):
                                             logit=logit).total
         return terms
 
+    def _state_loss(self, record, po_instance: torch.Tensor, frame) -> torch.Tensor | None:
+        """L_S of one class and frame (`state_loss`): the association marginals of the enhanced messages,
+        recomputed as the tracker computes them, against the frame's annotations of the class."""
+        ctx, out = record.context, record.out
+        boxes = [b for b in frame.ground_truth if b.tracking_name == record.class_name]
+        if not boxes or not len(ctx.legacy) or not len(ctx.detections):
+            return None
+        table = self.tracker.trackers[record.class_name].table
+        p_legacy, _ = association_marginals(out.beta_enh, out.xi_enh, table.num_iterations, table.tolerance)
+        device, dtype = out.beta_enh.device, out.beta_enh.dtype
+        predicted = ctx.predicted_estimate[:, :2].detach().to(dtype)
+        measured = ctx.detections.z[:, :2].to(dtype)
+        candidates = torch.cat([predicted[:, None, :], measured[None].expand(len(predicted), -1, -1)], dim=1)
+        gt_instance = torch.tensor([b.instance for b in boxes], dtype=torch.long, device=device)
+        gt_xy = torch.tensor([b.xy for b in boxes], dtype=dtype, device=device)
+        return state_loss(p_legacy, candidates, ctx.legacy.existence, po_instance.to(device), gt_instance, gt_xy)
+
     def unroll(self, window: SceneWindow) -> dict[str, torch.Tensor]:
         """Track the window's frames with the networks in the loop; the mean loss terms over (class, frame)."""
         if window.is_first or window.scene_token != self._scene:
@@ -176,13 +197,18 @@ class NebpPlusModule(LightningModule):
                                                        record.context.legacy.ids.device)
                 for key, value in self._losses(record, po_instance).items():
                     sums.setdefault(key, []).append(value)
+                if float(self.loss_cfg["state_weight"]) > 0.0:
+                    value = self._state_loss(record, po_instance, frame)
+                    if value is not None:
+                        sums.setdefault("L_S", []).append(value)
             self._labels.update(frame, tracks)
             self._prev_token = frame.sample_token
         means = {key: torch.stack(values).mean() for key, values in sums.items()}
         # A zero-valued term on every parameter keeps the graph (and DDP's reducer) whole on empty windows.
         total = sum(0.0 * p.sum() for p in self.parameters())
         total = total + float(self.loss_cfg["affinity_weight"]) * means.get("L_A", 0.0) \
-            + float(self.loss_cfg["false_alarm_weight"]) * (means.get("L_F", 0.0) + means.get("L_B", 0.0))
+            + float(self.loss_cfg["false_alarm_weight"]) * (means.get("L_F", 0.0) + means.get("L_B", 0.0)) \
+            + float(self.loss_cfg["state_weight"]) * means.get("L_S", 0.0)
         means["loss"] = total
         return means
 

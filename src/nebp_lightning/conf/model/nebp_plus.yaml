@@ -44,6 +44,7 @@ loss:
   u: 0.5                    # weight of L_F2 (false alarms), u in [0, 1]
   affinity_weight: 1.0
   false_alarm_weight: 1.0
+  state_weight: 0.0         # not in the paper: weight of L_S, the expected Huber distance between what the association sends each PO and its object (nn/losses.py state_loss); 0: off
   false_alarm_gated: false  # not in the paper: L_F only on the measurements inside some legacy PO's gate (those whose legacy messages f_omega scales; with networks.birth_false_alarm the birth head serves the rest)
 affinity_lr_scale: 1.0      # not in the paper: the affinity network trains at optimizer.lr x this (D_Far and the encoder at lr)
 detach_between_frames: false  # true: no gradient from a frame's losses into the earlier frames of its window
