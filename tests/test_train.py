@@ -34,6 +34,19 @@ def compose_train(overrides, out_dir):
                                            *overrides])
 
 
+def no_bev_module_and_window(overrides, tmp_path):
+    """(cfg, module, first training window) of a no-BEV training config, the module built as train.py builds it
+    (with an init bias that puts f_rho and D_Far's logit away from their plain-BP start)."""
+    import hydra
+
+    cfg = compose_train(["experiment=nebp_plus_heldout", "data.bev=none", *overrides], tmp_path)
+    datamodule = make_datamodule(cfg)
+    datamodule.setup("fit")
+    module = hydra.utils.instantiate(cfg.model, tracker=to_plain(cfg.tracker), class_params={},
+                                     bev_available=False, init_bias={"affinity": 0.5, "false_alarm": 0.0})
+    return cfg, module, next(iter(datamodule.train_dataloader()))
+
+
 def run_cli(script, args, cache, timeout=600):
     env = {**os.environ, "NEBP_DATA_CACHE": str(cache), "MPLBACKEND": "Agg"}
     proc = subprocess.run([sys.executable, str(ROOT / script), *args], cwd=ROOT, env=env, capture_output=True,
@@ -94,15 +107,8 @@ def test_gradients_reach_every_network_parameter_through_the_unrolled_associatio
 def test_the_birth_head_learns_from_its_own_loss_and_the_unroll(data_cache, tmp_path):
     """model.networks.birth_false_alarm: the window's loss has L_B, and both D_Far and the birth head get
     gradients through the unrolled association (the birth head through the new-PO side only)."""
-    import hydra
-
-    cfg = compose_train(["experiment=nebp_plus_heldout", "data.bev=none", "model.networks.use_support=true",
-                         "model.networks.use_affinity=false", "model.networks.birth_false_alarm=true"], tmp_path)
-    datamodule = make_datamodule(cfg)
-    datamodule.setup("fit")
-    module = hydra.utils.instantiate(cfg.model, tracker=to_plain(cfg.tracker), class_params={},
-                                     bev_available=False, init_bias={"affinity": 0.5, "false_alarm": 0.0})
-    window = next(iter(datamodule.train_dataloader()))
+    _, module, window = no_bev_module_and_window(["model.networks.use_support=true", "model.networks.use_affinity=false",
+                                                  "model.networks.birth_false_alarm=true"], tmp_path)
     terms = module.unroll(window)
     assert {"L_F", "L_B", "loss"} <= set(terms) and float(terms["L_B"].detach()) > 0
     torch.testing.assert_close(terms["loss"], terms["L_F"] + terms["L_B"])
@@ -120,14 +126,10 @@ def test_the_state_loss_reaches_the_affinity_network(data_cache, tmp_path):
     each PO, against its object) gives the affinity network gradients."""
     import hydra
 
-    cfg = compose_train(["experiment=nebp_plus_heldout", "data.bev=none", "model.networks.use_false_alarm=false",
-                         "model.networks.affinity_attenuation=true", "model.loss.state_weight=2.0"], tmp_path)
-    datamodule = make_datamodule(cfg)
-    datamodule.setup("fit")
-    module = hydra.utils.instantiate(cfg.model, tracker=to_plain(cfg.tracker), class_params={},
-                                     bev_available=False, init_bias={"affinity": 0.5, "false_alarm": 0.0})
+    cfg, module, window = no_bev_module_and_window(["model.networks.use_false_alarm=false",
+                                                    "model.networks.affinity_attenuation=true",
+                                                    "model.loss.state_weight=2.0"], tmp_path)
     torch.nn.init.normal_(module.networks.output_layers()[0].weight, std=1.0)  # f_rho away from 0 on some pairs
-    window = next(iter(datamodule.train_dataloader()))
     terms = module.unroll(window)
     assert {"L_A", "L_S", "loss"} <= set(terms) and float(terms["L_S"].detach()) > 0
     torch.testing.assert_close(terms["loss"], terms["L_A"] + 2.0 * terms["L_S"])
