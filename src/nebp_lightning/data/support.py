@@ -65,19 +65,21 @@ def _with_support(frame: Frame, earlier: list[Frame]) -> Frame:
                                              torch.tensor([len(m[1]) for m in moved], device=device))
         same = owner[:, None] == prev_owner[None, :]
         distance = (z[:, None] - xy[None]).norm(dim=2)
-        support = torch.cat([_nearest(distance, same, score), _nearest(distance, ~same, score)], dim=1)
+        support = torch.cat([nearest_within(distance, same, score), nearest_within(distance, ~same, score)], dim=1)
         for name, part in zip(names, support.split([len(frame.detections[n]) for n in names])):
             detections[name] = dataclasses.replace(frame.detections[name], support=part)
     return dataclasses.replace(frame, detections=detections)
 
 
-def _nearest(distance: torch.Tensor, allowed: torch.Tensor, score: torch.Tensor) -> torch.Tensor:
-    """[J, 2] (d_j, s_j) from distances [J, P] to the boxes `allowed` [J, P] (bool) with scores [P]."""
+def nearest_within(distance: torch.Tensor, allowed: torch.Tensor, value: torch.Tensor,
+                   cap: float = SUPPORT_MAX_DISTANCE) -> torch.Tensor:
+    """[J, 2] (d_j, v_j) from distances [J, P] to the items `allowed` [J, P] (bool) with values [P]: the distance
+    to the nearest allowed item, capped at `cap`, and its value (0 when none lies within the cap)."""
     distance = torch.where(allowed, distance, torch.full_like(distance, math.inf))
     nearest_distance, nearest = distance.min(dim=1)
-    within = nearest_distance <= SUPPORT_MAX_DISTANCE
-    nearest_score = torch.where(within, torch.index_select(score, 0, nearest), torch.zeros_like(nearest_distance))
-    return torch.stack([nearest_distance.clamp(max=SUPPORT_MAX_DISTANCE), nearest_score], 1)
+    within = nearest_distance <= cap
+    nearest_value = torch.where(within, torch.index_select(value, 0, nearest), torch.zeros_like(nearest_distance))
+    return torch.stack([nearest_distance.clamp(max=cap), nearest_value], 1)
 
 
 def _no_support(z: torch.Tensor) -> torch.Tensor:

@@ -6,7 +6,6 @@ differences first and cast afterwards, so that positions of hundreds of metres l
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from typing import Sequence
 
@@ -14,6 +13,7 @@ import torch
 
 from nebp_lightning.data.classes import TRACKING_CLASSES
 from nebp_lightning.data.frames import ClassDetections
+from nebp_lightning.data.support import nearest_within
 
 
 def feature_scale(value: float | Sequence[float], size: int, name: str) -> torch.Tensor:
@@ -157,13 +157,10 @@ def legacy_proximity(po: PoFeatures, meas: MeasurementFeatures) -> torch.Tensor:
     if not len(x) or not len(z):
         return torch.stack([cap, cap, torch.zeros_like(cap)], 1)
     distance = (z[:, None] - x[None]).norm(dim=2)  # [J, I]
+    same = torch.ones_like(distance, dtype=torch.bool)
     if po.class_index is not None and meas.class_index is not None:
-        distance = torch.where(meas.class_index[:, None] == po.class_index[None], distance,
-                               torch.full_like(distance, math.inf))
+        same = meas.class_index[:, None] == po.class_index[None]
     existence = po.existence.detach().to(z.dtype)
-    established = torch.where(existence[None] >= PROXIMITY_EXISTENCE, distance, torch.full_like(distance, math.inf))
-    d_est = established.min(dim=1).values
-    d_any, nearest = distance.min(dim=1)
-    r_any = torch.where(d_any <= PROXIMITY_MAX_DISTANCE, torch.index_select(existence, 0, nearest),
-                        torch.zeros_like(d_any))
-    return torch.stack([d_est.clamp(max=PROXIMITY_MAX_DISTANCE), d_any.clamp(max=PROXIMITY_MAX_DISTANCE), r_any], 1)
+    established = same & (existence[None] >= PROXIMITY_EXISTENCE)
+    d_est = nearest_within(distance, established, existence, PROXIMITY_MAX_DISTANCE)[:, :1]
+    return torch.cat([d_est, nearest_within(distance, same, existence, PROXIMITY_MAX_DISTANCE)], dim=1)
