@@ -144,8 +144,7 @@ class FrameEnhancer:
             po_shape, po_heat, meas_shape, meas_heat = self._features(class_name, ctx)
             po = PoFeatures(motion=ctx.predicted_estimate[:, :4].detach().to(self.dtype),
                             box=ctx.legacy.birth_box.to(self.dtype), shape=po_shape, heat=po_heat,
-                            existence=ctx.legacy.existence.detach(),
-                            class_index=class_indices(class_name, len(ctx.legacy), self.device))
+                            existence=ctx.legacy.existence.detach())  # one class: no class_index needed
             meas = MeasurementFeatures.from_detections(_as_dtype(ctx.detections, self.dtype), shape=meas_shape,
                                                        heat=meas_heat, class_name=class_name, ego_xy=self.ego_xy)
             out = self.networks(ctx.messages.beta, ctx.xi, po, meas, ctx.pair_mask)

@@ -153,9 +153,8 @@ def legacy_proximity(po: PoFeatures, meas: MeasurementFeatures) -> torch.Tensor:
     if po.existence is None:
         raise ValueError("legacy_proximity needs PoFeatures.existence")
     z, x = meas.motion[:, :2], po.motion[:, :2].to(meas.motion.dtype)
-    cap = torch.full((len(z),), PROXIMITY_MAX_DISTANCE, dtype=z.dtype, device=z.device)
     if not len(x) or not len(z):
-        return torch.stack([cap, cap, torch.zeros_like(cap)], 1)
+        return z.new_tensor([PROXIMITY_MAX_DISTANCE, PROXIMITY_MAX_DISTANCE, 0.0]).expand(len(z), 3).clone()
     distance = (z[:, None] - x[None]).norm(dim=2)  # [J, I]
     same = torch.ones_like(distance, dtype=torch.bool)
     if po.class_index is not None and meas.class_index is not None:
