@@ -142,6 +142,34 @@ def test_the_state_loss_reaches_the_affinity_network(data_cache, tmp_path):
                                 loss={**to_plain(cfg.model.loss), "state_weight": -1.0})
 
 
+def test_the_clutter_network_learns_from_l_c_alone_at_its_own_rate(data_cache, tmp_path):
+    """model.networks.clutter_intensity: the window's loss gains L_C, which alone gives D_Clu gradients (its
+    weight enters the messages detached, so L_F's gradient does not reach it); D_Clu trains at model.clutter_lr;
+    the NEBP architecture has no clutter network and says so."""
+    import hydra
+
+    cfg, module, window = no_bev_module_and_window(["model.networks.use_affinity=false",
+                                                    "model.networks.clutter_intensity=true",
+                                                    "model.loss.clutter_reference_points=16", "model.clutter_lr=0.05"],
+                                                   tmp_path)
+    terms = module.unroll(window)
+    assert {"L_F", "L_C", "loss"} <= set(terms) and float(terms["L_C"].detach()) > 0
+    torch.testing.assert_close(terms["loss"], terms["L_F"] + terms["L_C"])
+    clutter = list(module.networks.clutter.parameters())
+    module.zero_grad()
+    terms["L_F"].backward(retain_graph=True)
+    assert all(p.grad is None or float(p.grad.abs().sum()) == 0 for p in clutter)
+    terms["L_C"].backward()
+    assert sum(float(p.grad.abs().sum()) for p in clutter) > 0
+    groups = module.parameter_groups()
+    own = [g for g in groups if {id(p) for p in g["params"]} == {id(p) for p in clutter}]
+    assert len(own) == 1 and own[0]["lr"] == 0.05
+    assert sum(len(g["params"]) for g in groups) == len(list(module.parameters()))
+    with pytest.raises(Exception, match="clutter_intensity=true is a setting of NEBP"):
+        hydra.utils.instantiate(cfg.model, tracker=to_plain(cfg.tracker), class_params={}, bev_available=False,
+                                architecture="nebp")
+
+
 def test_multirun_trains_checkpoints_reports_held_out_and_eval_and_resume_reproduce(data_cache, tmp_path):
     """train.py -m over two loss weights (one process), then eval.py of run 0's best checkpoint and a resume of
     its last one. train.py's single-run mode as users start it is test_ddp_two_processes."""

@@ -76,6 +76,8 @@ def features_label(networks: Mapping | None, oracle: Mapping | None = None, bev_
         if networks.get("birth_false_alarm"):
             extra.append("birth")
         parts.append(f"false_alarm[{','.join(extra)}]" if extra else "false_alarm")
+    if networks.get("clutter_intensity"):
+        parts.append("clutter")
     if networks.get("encoder_statistics") and bev_available and (networks.get("use_shape", True)
                                                                  or networks.get("use_heat", True)):
         parts.append("encoder_statistics")

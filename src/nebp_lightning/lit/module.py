@@ -36,6 +36,8 @@ from nebp_lightning.hparams import METRIC_KEYS as METRICS
 from nebp_lightning.hparams import log_run
 from nebp_lightning.lit.enhancer import FrameEnhancer, frame_hooks, make_bev_source
 from nebp_lightning.lit.plots import SceneTrace
+from nebp_lightning.nn.clutter import clutter_loss, reference_points
+from nebp_lightning.nn.features import class_indices, point_proximity
 from nebp_lightning.nn.losses import affinity_loss, false_alarm_loss, state_loss
 from nebp_lightning.nn.base import EnhancementNetworks, build_networks
 from nebp_lightning.eval.output_policy import OutputPolicy
@@ -67,14 +69,19 @@ class NebpPlusModule(LightningModule):
                  init_bias: Mapping[str, float] | None = None, seed: int = 0, plot_every_n_epochs: int = 1,
                  fast_eval: bool = False, input_stage: Mapping[str, Mapping] | None = None,
                  detach_between_frames: bool = False, architecture: str = "nebp_plus",
-                 affinity_lr_scale: float = 1.0) -> None:
+                 affinity_lr_scale: float = 1.0, clutter_lr: float = 1.0e-2) -> None:
         super().__init__()
         if not float(affinity_lr_scale) >= 0:
             raise ConfigError(f"model.affinity_lr_scale must be >= 0, got {affinity_lr_scale!r}")
+        if not float(clutter_lr) > 0:
+            raise ConfigError(f"model.clutter_lr must be positive, got {clutter_lr!r}")
         self.save_hyperparameters(ignore=["optimizer", "scheduler"])
         self.optimizer_factory, self.scheduler_factory = optimizer, scheduler
         self.loss_cfg = {"u": 0.5, "affinity_weight": 1.0, "false_alarm_weight": 1.0, "false_alarm_gated": False,
-                         "state_weight": 0.0, **dict(loss or {})}
+                         "state_weight": 0.0, "clutter_reference_points": 64, **dict(loss or {})}
+        if not int(self.loss_cfg["clutter_reference_points"]) >= 1:
+            raise ConfigError(f"model.loss.clutter_reference_points must be a positive count, got "
+                              f"{self.loss_cfg['clutter_reference_points']!r}")
         if not float(self.loss_cfg["state_weight"]) >= 0.0:
             raise ConfigError(f"model.loss.state_weight must be >= 0 (0: no state loss), got "
                               f"{self.loss_cfg['state_weight']!r}")
@@ -85,6 +92,9 @@ class NebpPlusModule(LightningModule):
         if float(affinity_lr_scale) != 1.0 and architecture != "nebp_plus":
             raise ConfigError(f"model.affinity_lr_scale={affinity_lr_scale} applies to NEBP+'s affinity network only; "
                               f"model.architecture={architecture!r} has none")
+        if dict(networks).get("clutter_intensity") and architecture != "nebp_plus":
+            raise ConfigError(f"model.networks.clutter_intensity=true is a setting of NEBP+ (model.architecture="
+                              f"nebp_plus); model.architecture={architecture!r} has no clutter network")
         init_bias = {"affinity": -3.0, "false_alarm": 3.0, **dict(init_bias or {})}
         self.networks.init_near_bp(init_bias["affinity"], init_bias["false_alarm"])
         self.tracker_cfg = dict(tracker)
@@ -178,6 +188,27 @@ class NebpPlusModule(LightningModule):
         gt_xy = torch.tensor([b.xy for b in boxes], dtype=dtype, device=device)
         return state_loss(p_legacy, candidates, ctx.legacy.existence, po_instance.to(device), gt_instance, gt_xy)
 
+    def _clutter_loss(self, record, frame) -> torch.Tensor | None:
+        """L_C of one class and frame (nn/clutter.py): the class's false alarms against reference points drawn
+        from BP's clutter density f_FA, both placed against the class's predicted legacy POs; None without false
+        alarms."""
+        ctx = record.context
+        false_alarm = ctx.detections.gt_instance < 0
+        if not bool(false_alarm.any()):
+            return None
+        z = ctx.detections.z[:, :2]
+        half_width = float(self.tracker.trackers[record.class_name].table.roi[0])
+        try:
+            reference = reference_points(frame.ego_xy, half_width, int(self.loss_cfg["clutter_reference_points"]),
+                                         z.dtype, z.device)
+        except ValueError as error:
+            raise ValueError(f"model.networks.clutter_intensity=true: sample {frame.sample_token}: {error}") from None
+        points = torch.cat([z[false_alarm], reference])
+        proximity = point_proximity(points, ctx.predicted_estimate[:, :2], ctx.legacy.existence)
+        logit = self.networks.clutter.logit(proximity, class_indices(record.class_name, len(points), z.device))
+        count = int(false_alarm.sum())
+        return clutter_loss(logit[:count], logit[count:])
+
     def unroll(self, window: SceneWindow) -> dict[str, torch.Tensor]:
         """Track the window's frames with the networks in the loop; the mean loss terms over (class, frame)."""
         if window.is_first or window.scene_token != self._scene:
@@ -201,6 +232,10 @@ class NebpPlusModule(LightningModule):
                     value = self._state_loss(record, po_instance, frame)
                     if value is not None:
                         sums.setdefault("L_S", []).append(value)
+                if getattr(self.networks, "clutter", None) is not None:
+                    value = self._clutter_loss(record, frame)
+                    if value is not None:
+                        sums.setdefault("L_C", []).append(value)
             self._labels.update(frame, tracks)
             self._prev_token = frame.sample_token
         means = {key: torch.stack(values).mean() for key, values in sums.items()}
@@ -208,7 +243,7 @@ class NebpPlusModule(LightningModule):
         total = sum(0.0 * p.sum() for p in self.parameters())
         total = total + float(self.loss_cfg["affinity_weight"]) * means.get("L_A", 0.0) \
             + float(self.loss_cfg["false_alarm_weight"]) * (means.get("L_F", 0.0) + means.get("L_B", 0.0)) \
-            + float(self.loss_cfg["state_weight"]) * means.get("L_S", 0.0)
+            + float(self.loss_cfg["state_weight"]) * means.get("L_S", 0.0) + means.get("L_C", 0.0)
         means["loss"] = total
         return means
 
@@ -235,14 +270,21 @@ class NebpPlusModule(LightningModule):
 
     def parameter_groups(self) -> list[dict]:
         """The optimizer's parameter groups: the affinity network's parameters (not the shared BEV encoder)
-        train at model.optimizer.lr x model.affinity_lr_scale, everything else at model.optimizer.lr."""
-        scale = float(self.hparams.affinity_lr_scale)
+        train at model.optimizer.lr x model.affinity_lr_scale, the clutter network's (nn/clutter.py) at
+        model.clutter_lr, everything else at model.optimizer.lr."""
+        special = []
         affinity = getattr(self.networks, "affinity", None)
-        if scale == 1.0 or affinity is None:
+        if float(self.hparams.affinity_lr_scale) != 1.0 and affinity is not None:
+            special.append((affinity, {"lr_scale": float(self.hparams.affinity_lr_scale)}))
+        clutter = getattr(self.networks, "clutter", None)
+        if clutter is not None:
+            special.append((clutter, {"lr": float(self.hparams.clutter_lr)}))
+        if not special:
             return [{"params": list(self.parameters())}]
-        own = {id(p) for p in affinity.parameters()}
-        return [{"params": [p for p in self.parameters() if id(p) not in own]},
-                {"params": list(affinity.parameters()), "lr_scale": scale}]
+        own = {id(p) for module, _ in special for p in module.parameters()}
+        groups = [{"params": [p for p in self.parameters() if id(p) not in own]}]
+        groups += [{"params": list(module.parameters()), **extra} for module, extra in special]
+        return [group for group in groups if group["params"]]
 
     # --- checkpoints --------------------------------------------------------------------------------
     def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:

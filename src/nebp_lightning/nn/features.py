@@ -152,14 +152,23 @@ def legacy_proximity(po: PoFeatures, meas: MeasurementFeatures) -> torch.Tensor:
     """
     if po.existence is None:
         raise ValueError("legacy_proximity needs PoFeatures.existence")
-    z, x = meas.motion[:, :2], po.motion[:, :2].to(meas.motion.dtype)
-    if not len(x) or not len(z):
-        return z.new_tensor([PROXIMITY_MAX_DISTANCE, PROXIMITY_MAX_DISTANCE, 0.0]).expand(len(z), 3).clone()
-    distance = (z[:, None] - x[None]).norm(dim=2)  # [J, I]
-    same = torch.ones_like(distance, dtype=torch.bool)
+    same = None
     if po.class_index is not None and meas.class_index is not None:
         same = meas.class_index[:, None] == po.class_index[None]
-    existence = po.existence.detach().to(z.dtype)
+    return point_proximity(meas.motion[:, :2], po.motion[:, :2], po.existence, same)
+
+
+def point_proximity(z: torch.Tensor, x: torch.Tensor, existence: torch.Tensor,
+                    same: torch.Tensor | None = None) -> torch.Tensor:
+    """[N, 3] (d_est, d_any, r_any) of points z [N, 2] against POs predicted at x [I, 2] with existence [I]
+    (`legacy_proximity`); same [N, I] bool: the POs each point is compared with (None: all). In z's dtype."""
+    x = x.to(z.dtype)
+    if not len(x) or not len(z):
+        return z.new_tensor([PROXIMITY_MAX_DISTANCE, PROXIMITY_MAX_DISTANCE, 0.0]).expand(len(z), 3).clone()
+    distance = (z[:, None] - x[None]).norm(dim=2)  # [N, I]
+    if same is None:
+        same = torch.ones_like(distance, dtype=torch.bool)
+    existence = existence.detach().to(z.dtype)
     established = same & (existence[None] >= PROXIMITY_EXISTENCE)
     d_est = nearest_within(distance, established, existence, PROXIMITY_MAX_DISTANCE)[:, :1]
     return torch.cat([d_est, nearest_within(distance, same, existence, PROXIMITY_MAX_DISTANCE)], dim=1)

@@ -12,6 +12,7 @@ from torch import nn
 from nebp_lightning.nn.affinity import AffinityNetwork
 from nebp_lightning.errors import ConfigError
 from nebp_lightning.nn.base import EnhancementNetworks, Enhanced, bev_switches, check_messages, last_linear
+from nebp_lightning.nn.clutter import ClutterNetwork
 from nebp_lightning.nn.enhancement import (FALSE_ALARM_FORMS, enhance_messages, false_alarm_likelihood_ratio,
                                           normalise_beta)
 from nebp_lightning.nn.false_alarm import FalseAlarmNetwork
@@ -70,6 +71,9 @@ class NebpPlusNetworks(EnhancementNetworks):
     affinity_attenuation=True (not in the paper) lets f_rho < 0 scale its pair's message by e^{f_rho}
     (nn/enhancement.py): the paper's relu keeps only the boost; affinity_existence=True (not in the paper) gives
     the affinity network the PO's existence beside the motion difference (AffinityNetwork, use_existence).
+    clutter_intensity=True (not in the paper) adds D_Clu (nn/clutter.py), whose estimate of how much denser the
+    false alarms lie where a measurement is than BP's uniform clutter density scales the measurement's messages
+    on both sides (trained by L_C; works with either coefficient or none).
     bev_available=False (a data set without BEV maps) switches shape and heat off with a warning.
     Coefficients are computed in the networks' dtype (float32 by default) and returned in beta's dtype.
 
@@ -97,7 +101,8 @@ class NebpPlusNetworks(EnhancementNetworks):
                  speed_scale: float = 10.0, affinity_trains_encoder: bool = True, heat_class_aligned: bool = False,
                  use_support: bool = False, use_cross_support: bool = False, birth_false_alarm: bool = False,
                  false_alarm_max_ratio: float | None = None, use_proximity: bool = False,
-                 affinity_attenuation: bool = False, affinity_existence: bool = False):
+                 affinity_attenuation: bool = False, affinity_existence: bool = False,
+                 clutter_intensity: bool = False, clutter_hidden: Sequence[int] = (32, 32)):
         super().__init__()
         if false_alarm_form not in FALSE_ALARM_FORMS:
             raise ConfigError(f"model.networks.false_alarm_form must be one of {list(FALSE_ALARM_FORMS)}, got "
@@ -138,6 +143,7 @@ class NebpPlusNetworks(EnhancementNetworks):
             use_support, use_cross_support, use_proximity)
         self.use_proximity = bool(use_proximity) and bool(use_false_alarm)
         self.false_alarm = make_false_alarm() if use_false_alarm else None
+        self.clutter = ClutterNetwork(clutter_hidden, negative_slope) if clutter_intensity else None
         self.birth_false_alarm = make_false_alarm() if birth_false_alarm else None
 
     @classmethod
@@ -179,6 +185,11 @@ class NebpPlusNetworks(EnhancementNetworks):
             birth_logit = self.birth_false_alarm.logit(meas)
             weight_new = false_alarm_likelihood_ratio(birth_logit.to(beta.dtype), self.false_alarm_u,
                                                       self.false_alarm_max_ratio)
+        if self.clutter is not None:
+            proximity = meas.proximity if meas.proximity is not None else legacy_proximity(po, meas)
+            clutter = self.clutter.weight(proximity, meas.class_index).to(beta.dtype)
+            weight_new = (weight if weight_new is None else weight_new) * clutter
+            weight = weight * clutter
         beta_enh, xi_enh = enhance_messages(beta, xi, f_rho, weight, pair_mask, weight_new, self.affinity_attenuation)
         return Enhanced(beta_enh, xi_enh, f_rho, f_omega, logit, birth_logit)
 

@@ -24,6 +24,8 @@ networks:
   affinity_attenuation: false  # not in the paper: f_rho < 0 scales its pair's legacy message by exp(f_rho) (the paper's relu keeps only the boost; nn/enhancement.py)
   affinity_existence: false    # not in the paper: the PO's existence joins the motion difference in the affinity network (nn/affinity.py)
   use_proximity: false      # not in the paper: the legacy-PO proximity (nn/features.py legacy_proximity: the distance to the nearest established and to the nearest PO of the class, its existence) as an input of D_Far
+  clutter_intensity: false  # not in the paper: D_Clu learns how much denser the false alarms lie around the POs than BP's uniform clutter density, and scales each measurement's messages by the inverse (trained by L_C; nn/clutter.py)
+  clutter_hidden: [32, 32]
   birth_false_alarm: false  # not in the paper: a second D_Far, trained on new objects' detections against false alarms, scales the new-PO side (likelihood_ratio form only; nn/enhancement.py)
   false_alarm_shape: true   # D_Far takes the shape feature (the paper); false (not in the paper): the affinity network only
   false_alarm_form: coefficient  # the paper; likelihood_ratio (not in the paper): u f_omega / (1 - f_omega) scales the messages
@@ -45,7 +47,9 @@ loss:
   affinity_weight: 1.0
   false_alarm_weight: 1.0
   state_weight: 0.0         # not in the paper: weight of L_S, the expected Huber distance between what the association sends each PO and its object (nn/losses.py state_loss); 0: off
+  clutter_reference_points: 64  # L_C: points drawn from BP's clutter density per class and frame (with networks.clutter_intensity)
   false_alarm_gated: false  # not in the paper: L_F only on the measurements inside some legacy PO's gate (those whose legacy messages f_omega scales; with networks.birth_false_alarm the birth head serves the rest)
+clutter_lr: 1.0e-2          # not in the paper: the learning rate of the clutter network (networks.clutter_intensity), whose log ratios reach 5 within a few hundred steps only at this rate
 affinity_lr_scale: 1.0      # not in the paper: the affinity network trains at optimizer.lr x this (D_Far and the encoder at lr)
 detach_between_frames: false  # true: no gradient from a frame's losses into the earlier frames of its window
 init_bias:                  # start near plain BP: relu(f_rho) ~ 0, f_omega ~ 1 (likelihood_ratio form: LR = 1)

@@ -1,0 +1,87 @@
+"""The local clutter intensity (model.networks.clutter_intensity, not in the paper).
+
+BP models the false alarms of a class as a Poisson process of mean mu_FA with density f_FA, uniform on the
+ROI square (bp/messages.py). Measurement j enters the legacy messages through q(x, 1, a = j), proportional to
+p_d f(z_j | x) / (mu_FA f_FA(z_j)), and the new-PO side through C_j = mu_u int f_u(x) f(z_j | x) dx /
+(mu_FA f_FA(z_j)) (nn/enhancement.py). If the false alarms have the intensity mu_FA p_FA(z) instead, both
+ratios change by the same factor
+    m_j = f_FA(z_j) / p_FA(z_j),
+which scales the messages as the false-alarm coefficient does (beta_enh_i(j) = m_j beta_hat_i(j),
+xi_enh = 1 + m_j (xi - 1)).
+
+The clutter network D_Clu estimates log p_FA / f_FA from where a point lies against the tracker's POs of its
+class, y = (d_est, d_any, r_any) of `nn.features.point_proximity`, and its class. `clutter_loss` trains it with
+the class-balanced binary cross-entropy of the paper's L_F on the frame's false alarms (target 1) against
+`reference_points` drawn from f_FA (target 0); each term normalised by its count, its logit converges
+pointwise to log p_FA(y) / p_ref(y), p_ref the density of y under f_FA, which is log p_FA(z) / f_FA(z) where
+p_FA depends on z through y. So m_j = exp(-logit_j). D_Clu is trained by L_C alone: m enters the messages
+detached.
+
+Why: on the embedded train split, tracked by BP, the false alarms (detections the devkit's 2 m gate leaves
+unmatched: clutter, duplicates and detections displaced from their object) lie 190 times as densely as f_FA
+says within 0.5 m of an established PO, 5 times at 2 to 3 m, 2.4 times at 3 to 4 m and 0.8 times 10 m or
+more from every established PO (README, "Results on the embedded data", session 16).
+A uniform clutter model makes BP prefer a detection metres from a PO's prediction to a miss.
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from nebp_lightning.data.classes import TRACKING_CLASSES
+from nebp_lightning.nn.features import PROXIMITY_MAX_DISTANCE
+from nebp_lightning.nn.losses import _balanced
+from nebp_lightning.nn.mlp import mlp
+
+_MAX_LOG_RATIO = 20.0  # |logit| clamp of the weight, as the false-alarm likelihood ratio's
+
+
+class ClutterNetwork(nn.Module):
+    """D_Clu: log p_FA(y) / p_ref(y) of a point from its proximity y [N, 3] and its class (module doc)."""
+
+    def __init__(self, hidden: Sequence[int] = (32, 32), negative_slope: float = 0.01):
+        super().__init__()
+        self.net = mlp(3 + len(TRACKING_CLASSES), hidden, 1, negative_slope)
+        last = self.net[-1]
+        nn.init.zeros_(last.weight)  # m = 1 at the start: BP's uniform clutter
+        nn.init.zeros_(last.bias)
+
+    def logit(self, proximity: torch.Tensor, class_index: torch.Tensor) -> torch.Tensor:
+        """[N] from proximity [N, 3] (d_est, d_any, r_any) and class_index [N] (into TRACKING_CLASSES)."""
+        if proximity.dim() != 2 or proximity.shape[1] != 3:
+            raise ValueError(f"ClutterNetwork: proximity must have shape [N, 3], got {list(proximity.shape)}")
+        if class_index is None or class_index.shape != proximity.shape[:1]:
+            raise ValueError("ClutterNetwork needs the class index of every point (MeasurementFeatures.class_index), "
+                             f"got {None if class_index is None else list(class_index.shape)} for "
+                             f"{len(proximity)} points")
+        dtype = self.net[0].weight.dtype
+        scale = proximity.new_tensor([PROXIMITY_MAX_DISTANCE, PROXIMITY_MAX_DISTANCE, 1.0])
+        inputs = torch.cat([proximity / scale, F.one_hot(class_index.long(), len(TRACKING_CLASSES))], dim=1)
+        return self.net(inputs.to(dtype)).squeeze(1)
+
+    def weight(self, proximity: torch.Tensor, class_index: torch.Tensor) -> torch.Tensor:
+        """m = f_FA / p_FA = exp(-logit) [N], |logit| clamped at 20, detached (module doc)."""
+        return torch.exp(-self.logit(proximity, class_index).detach().clamp(-_MAX_LOG_RATIO, _MAX_LOG_RATIO))
+
+
+def reference_points(ego_xy, half_width: float, count: int, dtype: torch.dtype = torch.float32,
+                     device: torch.device | str = "cpu", generator: torch.Generator | None = None) -> torch.Tensor:
+    """[count, 2] points drawn from f_FA: uniform on the ROI square of half side half_width around ego_xy."""
+    if ego_xy is None:
+        raise ValueError("the clutter network's reference points need the frame's ego position (Frame.ego_xy), "
+                         "which this frame does not have")
+    centre = torch.as_tensor(ego_xy, dtype=dtype, device=device).reshape(2)
+    unit = torch.rand(int(count), 2, dtype=dtype, device=device if generator is None else generator.device,
+                      generator=generator).to(device)
+    return centre + (2.0 * unit - 1.0) * float(half_width)
+
+
+def clutter_loss(logit_false_alarms: torch.Tensor, logit_reference: torch.Tensor) -> torch.Tensor:
+    """L_C = -mean log sigmoid(l_FA) - mean log(1 - sigmoid(l_ref)) (module doc); a term without points is 0."""
+    l_1 = _balanced(F.logsigmoid(logit_false_alarms), torch.ones_like(logit_false_alarms))
+    l_0 = _balanced(F.logsigmoid(-logit_reference), torch.ones_like(logit_reference))
+    return l_1 + l_0
