@@ -235,3 +235,22 @@ def test_the_crowded_world_differs_from_the_default_in_its_four_detector_and_den
     assert changed == {"objects_per_scene": (32.0, 96), "pos_noise_std_near": (0.12, 0.35),
                        "pos_noise_std_per_m": (0.006, 0.01), "outlier_prob": (0.08, 0.15)}
     assert worlds["synthetic"].short_hash() != worlds["synthetic_crowded"].short_hash()
+
+
+def test_the_held_out_world_keeps_the_test_scenes_of_split_streams_and_grows_train_and_val(tmp_path):
+    """data=synthetic_heldout: the default world's fields but the split sizes, from per-split streams, so its 256
+    test scenes are those of any other train and val sizes with split_streams."""
+    from dataclasses import asdict
+
+    from nebp_lightning.data.synthetic import TEST_SPLIT, scene_plan
+    from nebp_lightning.data.synthetic.config import SyntheticConfig
+
+    worlds = {name: SyntheticConfig.from_dict(to_plain(composed("train", [f"data={name}"], tmp_path).data.synthetic))
+              for name in ("synthetic", "synthetic_heldout")}
+    default, heldout = asdict(worlds["synthetic"]), asdict(worlds["synthetic_heldout"])
+    changed = {k: (default[k], heldout[k]) for k in default if default[k] != heldout[k]}
+    assert changed == {"split_streams": (False, True), "num_train_scenes": (16, 64), "num_val_scenes": (4, 16),
+                       "num_test_scenes": (8, 256)}
+    small = SyntheticConfig.from_dict({**heldout, "num_train_scenes": 16, "num_val_scenes": 4})
+    test_of = lambda cfg: [(i, s) for i, split, s in scene_plan(cfg) if split == TEST_SPLIT]  # noqa: E731
+    assert test_of(small) == test_of(worlds["synthetic_heldout"]) and len(test_of(small)) == 256
