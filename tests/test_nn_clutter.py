@@ -9,7 +9,8 @@ import torch
 from nebp_lightning.data.classes import TRACKING_CLASSES
 from nebp_lightning.data.frames import ClassDetections
 from nebp_lightning.nn import MeasurementFeatures, NebpPlusNetworks, PoFeatures
-from nebp_lightning.nn.clutter import ClutterNetwork, clutter_loss, reference_points
+from nebp_lightning.nn.clutter import ClutterNetwork, reference_points
+from nebp_lightning.nn.losses import clutter_loss
 from nebp_lightning.nn.enhancement import enhance_messages
 from nebp_lightning.nn.features import PROXIMITY_MAX_DISTANCE, legacy_proximity, point_proximity
 

@@ -36,9 +36,9 @@ from nebp_lightning.hparams import METRIC_KEYS as METRICS
 from nebp_lightning.hparams import log_run
 from nebp_lightning.lit.enhancer import FrameEnhancer, frame_hooks, make_bev_source
 from nebp_lightning.lit.plots import SceneTrace
-from nebp_lightning.nn.clutter import clutter_loss, reference_points
+from nebp_lightning.nn.clutter import reference_points
 from nebp_lightning.nn.features import class_indices, point_proximity
-from nebp_lightning.nn.losses import affinity_loss, false_alarm_loss, state_loss
+from nebp_lightning.nn.losses import affinity_loss, clutter_loss, false_alarm_loss, state_loss
 from nebp_lightning.nn.base import EnhancementNetworks, build_networks
 from nebp_lightning.eval.output_policy import OutputPolicy
 from nebp_lightning.tracking import build_class_params, make_tracker

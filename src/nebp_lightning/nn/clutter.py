@@ -10,9 +10,9 @@ which scales the messages as the false-alarm coefficient does (beta_enh_i(j) = m
 xi_enh = 1 + m_j (xi - 1)).
 
 The clutter network D_Clu estimates log p_FA / f_FA from where a point lies against the tracker's POs of its
-class, y = (d_est, d_any, r_any) of `nn.features.point_proximity`, and its class. `clutter_loss` trains it with
-the class-balanced binary cross-entropy of the paper's L_F on the frame's false alarms (target 1) against
-`reference_points` drawn from f_FA (target 0); each term normalised by its count, its logit converges
+class, y = (d_est, d_any, r_any) of `nn.features.point_proximity`, and its class. L_C (`nn.losses.clutter_loss`)
+trains it with the class-balanced binary cross-entropy of the paper's L_F on the frame's false alarms (target 1)
+against `reference_points` drawn from f_FA (target 0); each term normalised by its count, its logit converges
 pointwise to log p_FA(y) / p_ref(y), p_ref the density of y under f_FA, which is log p_FA(z) / f_FA(z) where
 p_FA depends on z through y. So m_j = exp(-logit_j). D_Clu is trained by L_C alone: m enters the messages
 detached.
@@ -34,7 +34,6 @@ from torch import nn
 
 from nebp_lightning.data.classes import TRACKING_CLASSES
 from nebp_lightning.nn.features import PROXIMITY_MAX_DISTANCE
-from nebp_lightning.nn.losses import _balanced
 from nebp_lightning.nn.mlp import mlp
 
 _MAX_LOG_RATIO = 20.0  # |logit| clamp of the weight, as the false-alarm likelihood ratio's
@@ -78,10 +77,3 @@ def reference_points(ego_xy, half_width: float, count: int, dtype: torch.dtype =
     unit = torch.rand(int(count), 2, dtype=dtype, device=device if generator is None else generator.device,
                       generator=generator).to(device)
     return centre + (2.0 * unit - 1.0) * float(half_width)
-
-
-def clutter_loss(logit_false_alarms: torch.Tensor, logit_reference: torch.Tensor) -> torch.Tensor:
-    """L_C = -mean log sigmoid(l_FA) - mean log(1 - sigmoid(l_ref)) (module doc); a term without points is 0."""
-    l_1 = _balanced(F.logsigmoid(logit_false_alarms), torch.ones_like(logit_false_alarms))
-    l_0 = _balanced(F.logsigmoid(-logit_reference), torch.ones_like(logit_reference))
-    return l_1 + l_0

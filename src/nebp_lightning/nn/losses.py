@@ -1,4 +1,5 @@
-"""The class-balanced binary cross-entropy losses L_A and L_F (paper Sec. III-D)."""
+"""The class-balanced binary cross-entropy losses L_A and L_F (paper Sec. III-D); not in the paper, the state
+loss L_S and the clutter loss L_C (nn/clutter.py)."""
 
 from __future__ import annotations
 
@@ -104,3 +105,10 @@ def state_loss(p_legacy: torch.Tensor, candidates: torch.Tensor, existence: torc
     weight = existence.detach().to(per_po.dtype) * has_object.to(per_po.dtype)
     total = weight.sum()
     return (weight * per_po).sum() / torch.where(total > 0, total, torch.ones_like(total))
+
+
+def clutter_loss(logit_false_alarms: torch.Tensor, logit_reference: torch.Tensor) -> torch.Tensor:
+    """L_C = -mean log sigmoid(l_FA) - mean log(1 - sigmoid(l_ref)) (nn/clutter.py); a term without points is 0."""
+    l_1 = _balanced(F.logsigmoid(logit_false_alarms), torch.ones_like(logit_false_alarms))
+    l_0 = _balanced(F.logsigmoid(-logit_reference), torch.ones_like(logit_reference))
+    return l_1 + l_0
