@@ -33,10 +33,9 @@ import torch.nn.functional as F
 from torch import nn
 
 from nebp_lightning.data.classes import TRACKING_CLASSES
+from nebp_lightning.nn.enhancement import false_alarm_likelihood_ratio
 from nebp_lightning.nn.features import PROXIMITY_MAX_DISTANCE
 from nebp_lightning.nn.mlp import mlp
-
-_MAX_LOG_RATIO = 20.0  # |logit| clamp of the weight, as the false-alarm likelihood ratio's
 
 
 class ClutterNetwork(nn.Module):
@@ -63,8 +62,9 @@ class ClutterNetwork(nn.Module):
         return self.net(inputs.to(dtype)).squeeze(1)
 
     def weight(self, proximity: torch.Tensor, class_index: torch.Tensor) -> torch.Tensor:
-        """m = f_FA / p_FA = exp(-logit) [N], |logit| clamped at 20, detached (module doc)."""
-        return torch.exp(-self.logit(proximity, class_index).detach().clamp(-_MAX_LOG_RATIO, _MAX_LOG_RATIO))
+        """m = f_FA / p_FA = exp(-logit) [N], |logit| clamped as the false-alarm likelihood ratio's, detached
+        (module doc)."""
+        return false_alarm_likelihood_ratio(-self.logit(proximity, class_index).detach(), 1.0)
 
 
 def reference_points(ego_xy, half_width: float, count: int, dtype: torch.dtype = torch.float32,
