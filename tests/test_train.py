@@ -12,6 +12,7 @@ import torch
 from hydra import compose, initialize_config_dir
 
 from nebp_lightning.cli import CONFIG_DIR, make_datamodule, run_train, to_plain
+from nebp_lightning.data.classes import TRACKING_CLASSES
 from nebp_lightning.hparams import AXES, METRIC_TAGS
 from test_eval_cli import hparams_table
 
@@ -142,16 +143,19 @@ def test_the_state_loss_reaches_the_affinity_network(data_cache, tmp_path):
                                 loss={**to_plain(cfg.model.loss), "state_weight": -1.0})
 
 
-def test_the_clutter_network_learns_from_l_c_alone_at_its_own_rate(data_cache, tmp_path):
+@pytest.mark.parametrize("claim", [False, True])
+def test_the_clutter_network_learns_from_l_c_alone_at_its_own_rate(data_cache, tmp_path, claim):
     """model.networks.clutter_intensity: the window's loss gains L_C, which alone gives D_Clu gradients (its
     weight enters the messages detached, so L_F's gradient does not reach it); D_Clu trains at model.clutter_lr;
-    the NEBP architecture has no clutter network and says so."""
+    the NEBP architecture has no clutter network and says so. clutter_claim adds d_claim to D_Clu's inputs."""
     import hydra
 
     cfg, module, window = no_bev_module_and_window(["model.networks.use_affinity=false",
                                                     "model.networks.clutter_intensity=true",
+                                                    f"model.networks.clutter_claim={str(claim).lower()}",
                                                     "model.loss.clutter_reference_points=16", "model.clutter_lr=0.05"],
                                                    tmp_path)
+    assert module.networks.clutter.net[0].in_features == 3 + claim + len(TRACKING_CLASSES)
     terms = module.unroll(window)
     assert {"L_F", "L_C", "loss"} <= set(terms) and float(terms["L_C"].detach()) > 0
     torch.testing.assert_close(terms["loss"], terms["L_F"] + terms["L_C"])

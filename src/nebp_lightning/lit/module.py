@@ -37,7 +37,7 @@ from nebp_lightning.hparams import log_run
 from nebp_lightning.lit.enhancer import FrameEnhancer, frame_hooks, make_bev_source
 from nebp_lightning.lit.plots import SceneTrace
 from nebp_lightning.nn.clutter import reference_points
-from nebp_lightning.nn.features import class_indices, point_proximity
+from nebp_lightning.nn.features import class_indices, point_claim, point_proximity
 from nebp_lightning.nn.losses import affinity_loss, clutter_loss, false_alarm_loss, state_loss
 from nebp_lightning.nn.base import EnhancementNetworks, build_networks
 from nebp_lightning.eval.output_policy import OutputPolicy
@@ -205,6 +205,10 @@ class NebpPlusModule(LightningModule):
             raise ValueError(f"model.networks.clutter_intensity=true: sample {frame.sample_token}: {error}") from None
         points = torch.cat([z[false_alarm], reference])
         proximity = point_proximity(points, ctx.predicted_estimate[:, :2], ctx.legacy.existence)
+        if self.networks.clutter.use_claim:
+            own = torch.cat([false_alarm.nonzero().squeeze(1), torch.full((len(reference),), -1, device=z.device)])
+            proximity = torch.cat([proximity, point_claim(points, ctx.predicted_estimate[:, :2], ctx.legacy.existence,
+                                                          z, own)], dim=1)
         logit = self.networks.clutter.logit(proximity, class_indices(record.class_name, len(points), z.device))
         count = int(false_alarm.sum())
         return clutter_loss(logit[:count], logit[count:])

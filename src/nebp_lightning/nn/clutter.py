@@ -41,23 +41,28 @@ from nebp_lightning.nn.mlp import mlp
 class ClutterNetwork(nn.Module):
     """D_Clu: log p_FA(y) / p_ref(y) of a point from its proximity y [N, 3] and its class (module doc)."""
 
-    def __init__(self, hidden: Sequence[int] = (32, 32), negative_slope: float = 0.01):
+    def __init__(self, hidden: Sequence[int] = (32, 32), negative_slope: float = 0.01, use_claim: bool = False):
         super().__init__()
-        self.net = mlp(3 + len(TRACKING_CLASSES), hidden, 1, negative_slope)
+        self.use_claim = bool(use_claim)
+        self.width = 3 + self.use_claim
+        self.net = mlp(self.width + len(TRACKING_CLASSES), hidden, 1, negative_slope)
         last = self.net[-1]
         nn.init.zeros_(last.weight)  # m = 1 at the start: BP's uniform clutter
         nn.init.zeros_(last.bias)
 
     def logit(self, proximity: torch.Tensor, class_index: torch.Tensor) -> torch.Tensor:
-        """[N] from proximity [N, 3] (d_est, d_any, r_any) and class_index [N] (into TRACKING_CLASSES)."""
-        if proximity.dim() != 2 or proximity.shape[1] != 3:
-            raise ValueError(f"ClutterNetwork: proximity must have shape [N, 3], got {list(proximity.shape)}")
+        """[N] from proximity [N, 3] (d_est, d_any, r_any; with use_claim [N, 4], d_claim of
+        `nn.features.point_claim` appended) and class_index [N] (into TRACKING_CLASSES)."""
+        if proximity.dim() != 2 or proximity.shape[1] != self.width:
+            raise ValueError(f"ClutterNetwork: proximity must have shape [N, {self.width}], got "
+                             f"{list(proximity.shape)}")
         if class_index is None or class_index.shape != proximity.shape[:1]:
             raise ValueError("ClutterNetwork needs the class index of every point (MeasurementFeatures.class_index), "
                              f"got {None if class_index is None else list(class_index.shape)} for "
                              f"{len(proximity)} points")
         dtype = self.net[0].weight.dtype
-        scale = proximity.new_tensor([PROXIMITY_MAX_DISTANCE, PROXIMITY_MAX_DISTANCE, 1.0])
+        scale = proximity.new_tensor([PROXIMITY_MAX_DISTANCE, PROXIMITY_MAX_DISTANCE, 1.0, PROXIMITY_MAX_DISTANCE]
+                                     [:self.width])
         inputs = torch.cat([proximity / scale, F.one_hot(class_index.long(), len(TRACKING_CLASSES))], dim=1)
         return self.net(inputs.to(dtype)).squeeze(1)
 

@@ -172,3 +172,47 @@ def point_proximity(z: torch.Tensor, x: torch.Tensor, existence: torch.Tensor,
     established = same & (existence[None] >= PROXIMITY_EXISTENCE)
     d_est = nearest_within(distance, established, existence, PROXIMITY_MAX_DISTANCE)[:, :1]
     return torch.cat([d_est, nearest_within(distance, same, existence, PROXIMITY_MAX_DISTANCE)], dim=1)
+
+
+def point_claim(z: torch.Tensor, x: torch.Tensor, existence: torch.Tensor, measured: torch.Tensor,
+                self_index: torch.Tensor | None = None, same: torch.Tensor | None = None) -> torch.Tensor:
+    """[N, 1] d_claim of points z [N, 2]: the distance from the nearest established PO (predicted at x [I, 2],
+    existence [I] >= PROXIMITY_EXISTENCE, among `same` [N, I] as in `point_proximity`) to its nearest measurement
+    of the frame, measured [J, 2], other than the point itself (self_index [N]: the point's row in measured, -1
+    for a point that is no measurement; None: none is). PROXIMITY_MAX_DISTANCE without such a PO or
+    measurement within it. In z's dtype (not in the paper).
+
+    Why: a detection displaced metres from its object is the object's only detection in the frame, so its
+    PO has no other measurement near it (d_claim large), while a second object's detection or a duplicate
+    lies beside the PO's own detection (d_claim small). Measured (README, session 17): such displaced
+    detections of the embedded test split carry 0.0088 of the 0.012 AMOTA between BP and the oracle.
+    """
+    x, measured = x.to(z.dtype), measured.to(z.dtype)
+    cap = z.new_full((len(z), 1), PROXIMITY_MAX_DISTANCE)
+    if not len(x) or not len(z) or not len(measured):
+        return cap
+    distance = (z[:, None] - x[None]).norm(dim=2)  # [N, I]
+    established = (existence.detach().to(z.dtype)[None] >= PROXIMITY_EXISTENCE).expand_as(distance)
+    if same is not None:
+        established = established & same
+    distance = torch.where(established, distance, torch.full_like(distance, float("inf")))
+    nearest_distance, nearest = distance.min(dim=1)  # [N]
+    to_measured = (x[nearest][:, None] - measured[None]).norm(dim=2)  # [N, J]
+    if self_index is not None:
+        own = torch.arange(len(measured), device=z.device)[None] == self_index[:, None]
+        to_measured = torch.where(own, torch.full_like(to_measured, float("inf")), to_measured)
+    claim = to_measured.min(dim=1).values
+    claim = torch.where(nearest_distance <= PROXIMITY_MAX_DISTANCE, claim, torch.full_like(claim, float("inf")))
+    return claim.clamp(max=PROXIMITY_MAX_DISTANCE)[:, None]
+
+
+def legacy_claim(po: PoFeatures, meas: MeasurementFeatures) -> torch.Tensor:
+    """[J, 1] d_claim (`point_claim`) of each measurement against the legacy POs of its class and the other
+    measurements (not in the paper)."""
+    if po.existence is None:
+        raise ValueError("legacy_claim needs PoFeatures.existence")
+    same = None
+    if po.class_index is not None and meas.class_index is not None:
+        same = meas.class_index[:, None] == po.class_index[None]
+    z = meas.motion[:, :2]
+    return point_claim(z, po.motion[:, :2], po.existence, z, torch.arange(len(z), device=z.device), same)
