@@ -77,7 +77,7 @@ def features_label(networks: Mapping | None, oracle: Mapping | None = None, bev_
             extra.append("birth")
         parts.append(f"false_alarm[{','.join(extra)}]" if extra else "false_alarm")
     if networks.get("clutter_intensity"):
-        parts.append("clutter")
+        parts.append("clutter[claim]" if networks.get("clutter_claim") else "clutter")
     if networks.get("encoder_statistics") and bev_available and (networks.get("use_shape", True)
                                                                  or networks.get("use_heat", True)):
         parts.append("encoder_statistics")

@@ -22,6 +22,12 @@ unmatched: clutter, duplicates and detections displaced from their object) lie 1
 says within 0.5 m of an established PO, 5 times at 2 to 3 m, 2.4 times at 3 to 4 m and 0.8 times 10 m or
 more from every established PO (README, "Results on the embedded data", session 16).
 A uniform clutter model makes BP prefer a detection metres from a PO's prediction to a miss.
+
+With model.networks.clutter_claim (not in the paper) y also holds d_claim (`nn.features.point_claim`): how far
+the nearest established PO's nearest other measurement lies. A detection displaced from its object is the
+object's only one in the frame, so its PO has no other measurement near it; a second object's box or a duplicate
+lies beside the PO's own. D_Clu learns that (README, session 17: at 2.5 m from an established car PO, 2.3 times
+f_FA with another measurement 0.3 m from the PO, 5.9 times with none), and AMOTA does not move.
 """
 
 from __future__ import annotations
@@ -39,7 +45,8 @@ from nebp_lightning.nn.mlp import mlp
 
 
 class ClutterNetwork(nn.Module):
-    """D_Clu: log p_FA(y) / p_ref(y) of a point from its proximity y [N, 3] and its class (module doc)."""
+    """D_Clu: log p_FA(y) / p_ref(y) of a point from its proximity y [N, 3] (with use_claim [N, 4]: d_claim
+    appended) and its class (module doc)."""
 
     def __init__(self, hidden: Sequence[int] = (32, 32), negative_slope: float = 0.01, use_claim: bool = False):
         super().__init__()
