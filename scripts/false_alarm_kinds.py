@@ -16,6 +16,10 @@ training uses). Every other box of a tracking class is a false detection of one 
 - clutter: the rest.
 Boxes of other classes (barrier, traffic_cone) are left alone. OUT/kinds.json holds the counts and mean scores;
 OUT/<stem>_without_<kind>.json (and _without_all) the detection file without that kind.
+
+Cost (measured, one core): the 256-scene test file of `data=synthetic_heldout` (251,109 boxes, 75 MB) 19 s; a raw
+file of 500 boxes per sample (`val_raw.json` of that world, 320,000 boxes, 84 MB) 17 s at 1.4 GB peak memory. The
+whole file is held in memory, so nuScenes val's raw 788 MB file takes about ten times that.
 """
 
 from __future__ import annotations
@@ -76,19 +80,24 @@ def mark_persistent(results: dict[str, list[dict]], kinds: dict[str, list[str | 
                     neighbours: dict[str, list[str]]) -> None:
     """Turn clutter into persistent where a false box of the class lies within PERSISTENT m in a neighbouring
     sample (neighbours: sample token -> the tokens before and after it)."""
+    false_xy: dict[tuple[str, str], np.ndarray] = {}  # (sample, class) -> xy [F, 2] of its false boxes
+    for token, boxes in results.items():
+        rows: dict[str, list] = {}
+        for box, kind in zip(boxes, kinds[token]):
+            if kind is not None:
+                rows.setdefault(box["detection_name"], []).append(box["translation"][:2])
+        false_xy.update({(token, name): np.array(xy, dtype=float) for name, xy in rows.items()})
     for token, sample_kinds in kinds.items():
-        for row, kind in enumerate(sample_kinds):
-            if kind != "clutter":
-                continue
-            box = results[token][row]
-            xy = np.array(box["translation"][:2], dtype=float)
+        clutter = [row for row, kind in enumerate(sample_kinds) if kind == "clutter"]
+        for name in {results[token][row]["detection_name"] for row in clutter}:
+            rows = [row for row in clutter if results[token][row]["detection_name"] == name]
+            xy = np.array([results[token][row]["translation"][:2] for row in rows], dtype=float)
+            near = np.zeros(len(rows), dtype=bool)
             for other in neighbours.get(token, []):
-                false = [b for b, k in zip(results.get(other, []), kinds.get(other, [])) if k is not None
-                         and b["detection_name"] == box["detection_name"]]
-                if false and _nearest(xy[None], np.array([b["translation"][:2] for b in false], dtype=float))[0][0] \
-                        < PERSISTENT:
-                    sample_kinds[row] = "persistent"
-                    break
+                if (other, name) in false_xy:
+                    near |= _nearest(xy, false_xy[(other, name)])[0] < PERSISTENT
+            for row in np.asarray(rows)[near]:
+                sample_kinds[row] = "persistent"
 
 
 def classify(results: dict[str, list[dict]], annotations: dict[str, list[tuple[str, np.ndarray]]],
