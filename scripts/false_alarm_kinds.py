@@ -5,8 +5,8 @@ data", session 17).
     python scripts/false_alarm_kinds.py --dataroot DIR --version VERSION --detections DETECTIONS.json --out OUT
 
 A box of a tracking class is true when the devkit's matching would count it: Hungarian assignment on the centre
-distance to the sample's annotations of its class, within 2 m (`data/labels.py match_detections`, the labels
-training uses). Every other box of a tracking class is a false detection of one kind, the first that applies:
+distance to the sample's annotations of its class, within 2 m (`data/labels.py gated_assignment` with the
+devkit's gate, the labels training uses). Every other box of a tracking class is a false detection of one kind, the first that applies:
 - confused: within 2 m of an annotation of another tracking class (the object reported as the wrong class);
 - displaced: within 4 m of an annotation of its class to which no box is matched (the object's own detection,
   too far off for the devkit's 2 m);
@@ -32,12 +32,12 @@ from pathlib import Path
 import numpy as np
 
 from nebp_lightning.data.classes import TRACKING_CLASSES
-from nebp_lightning.data.labels import match_detections
+from nebp_lightning.data.labels import DEVKIT_GATE, gated_assignment
 
 KINDS = ("confused", "displaced", "duplicate", "persistent", "clutter")
 NEAR_OBJECT = 4.0  # m: a false box this close to an annotation of its class belongs to that object
 PERSISTENT = 2.0  # m: a false box of the class this close in a neighbouring sample makes it persistent
-CONFUSED = 2.0  # m: the devkit's gate, against the annotations of the other classes
+GATE = DEVKIT_GATE[1]  # m: the devkit's true-positive distance, every class (data/labels.py)
 
 
 def _nearest(xy: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -60,14 +60,14 @@ def false_kinds(boxes: list[dict], annotations: list[tuple[str, np.ndarray]]) ->
         rows, gt_rows = np.flatnonzero(names == name), np.flatnonzero(gt_names == name)
         if not len(rows):
             continue
-        match = match_detections(xy[rows], gt_xy[gt_rows], np.full((len(gt_rows), 3), 2.0)).numpy()
+        match = gated_assignment(xy[rows], gt_xy[gt_rows], np.full(len(gt_rows), GATE))
         matched_gt = set(match[match >= 0].tolist())
         near_same, which = _nearest(xy[rows], gt_xy[gt_rows])
         near_other, _ = _nearest(xy[rows], gt_xy[(gt_names != name) & np.isin(gt_names, TRACKING_CLASSES)])
         for k, row in enumerate(rows):
             if match[k] >= 0:
                 continue
-            if near_other[k] <= CONFUSED:
+            if near_other[k] <= GATE:
                 kinds[row] = "confused"
             elif near_same[k] <= NEAR_OBJECT:
                 kinds[row] = "duplicate" if int(which[k]) in matched_gt else "displaced"
