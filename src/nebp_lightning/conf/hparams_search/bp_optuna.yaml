@@ -21,6 +21,7 @@ tracker:
     birth_mean: 1.0
     birth_vel_std: 1.0
     driving_noise_std: 1.0
+    meas_std_pos: 1.0         # the estimate is the spread within the devkit's 2 m; a detector's displaced boxes lie beyond
 
 hydra:
   callbacks:
@@ -42,6 +43,7 @@ hydra:
         tracker.scale.birth_mean: 1.0
         tracker.scale.birth_vel_std: 1.0
         tracker.scale.driving_noise_std: 1.0
+        tracker.scale.meas_std_pos: 1.0
         tracker.params.gate_sigma: ${tracker.params.gate_sigma}
         tracker.params.prune_threshold: ${tracker.params.prune_threshold}
         tracker.output_policy.submit_threshold: 0.01    # OutputPolicy's defaults (eval/output_policy.py)
@@ -54,6 +56,7 @@ hydra:
       tracker.scale.birth_mean: tag(log, interval(0.1, 10.0))
       tracker.scale.birth_vel_std: tag(log, interval(0.5, 2.0))
       tracker.scale.driving_noise_std: tag(log, interval(0.5, 4.0))
+      tracker.scale.meas_std_pos: tag(log, interval(0.7, 2.0))
       tracker.params.gate_sigma: interval(3.0, 8.0)
       tracker.params.prune_threshold: tag(log, interval(1.0e-5, 1.0e-2))
       tracker.output_policy.submit_threshold: tag(log, interval(1.0e-3, 0.3))
