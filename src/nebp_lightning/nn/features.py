@@ -150,12 +150,18 @@ def legacy_proximity(po: PoFeatures, meas: MeasurementFeatures) -> torch.Tensor:
     embedded data the detections 2 to 6 m from an established PO are half true, and NEBP+ without BEV maps with
     this input is below BP. Classes are compared when both sides carry class_index.
     """
+    return point_proximity(meas.motion[:, :2], po.motion[:, :2], po.existence,
+                           _same_class(po, meas, "legacy_proximity"))
+
+
+def _same_class(po: PoFeatures, meas: MeasurementFeatures, caller: str) -> torch.Tensor | None:
+    """[J, I] bool, measurement j and PO i of one class (None when either side lacks class_index); checks that
+    the POs carry their existence, which `caller` needs."""
     if po.existence is None:
-        raise ValueError("legacy_proximity needs PoFeatures.existence")
-    same = None
-    if po.class_index is not None and meas.class_index is not None:
-        same = meas.class_index[:, None] == po.class_index[None]
-    return point_proximity(meas.motion[:, :2], po.motion[:, :2], po.existence, same)
+        raise ValueError(f"{caller} needs PoFeatures.existence")
+    if po.class_index is None or meas.class_index is None:
+        return None
+    return meas.class_index[:, None] == po.class_index[None]
 
 
 def point_proximity(z: torch.Tensor, x: torch.Tensor, existence: torch.Tensor,
@@ -209,10 +215,6 @@ def point_claim(z: torch.Tensor, x: torch.Tensor, existence: torch.Tensor, measu
 def legacy_claim(po: PoFeatures, meas: MeasurementFeatures) -> torch.Tensor:
     """[J, 1] d_claim (`point_claim`) of each measurement against the legacy POs of its class and the other
     measurements (not in the paper)."""
-    if po.existence is None:
-        raise ValueError("legacy_claim needs PoFeatures.existence")
-    same = None
-    if po.class_index is not None and meas.class_index is not None:
-        same = meas.class_index[:, None] == po.class_index[None]
+    same = _same_class(po, meas, "legacy_claim")
     z = meas.motion[:, :2]
     return point_claim(z, po.motion[:, :2], po.existence, z, torch.arange(len(z), device=z.device), same)
