@@ -52,7 +52,9 @@ class GaussianPoSet(_PoFields):
 class GaussianMessages:
     """beta [I, J+1] (row-normalised) and pair_index [K, 2] as in `LegacyMessages`, plus what the Kalman
     update needs: missed_detection_share [I], residual [K, 4] z_j - H m_i, and for the POs with gated pairs
-    (pair_row [K] names each pair's one) the gain [I', d, 4] and the posterior covariance [I', d, d]."""
+    (pair_row [K] names each pair's one) the gain [I', d, 4] and the posterior covariance [I', d, d]. With an
+    outlier component (`models.PositionVelocityMeasurement`) each pair's posterior is a two-Gaussian mixture:
+    pair_mean [K, d] and pair_covariance [K, d, d] then hold its moment-matched Gaussian (None otherwise)."""
 
     beta: torch.Tensor
     pair_index: torch.Tensor
@@ -61,36 +63,67 @@ class GaussianMessages:
     pair_row: torch.Tensor
     gain: torch.Tensor
     posterior_covariance: torch.Tensor
+    pair_mean: torch.Tensor | None = None
+    pair_covariance: torch.Tensor | None = None
 
 
-def kalman_messages(mean: torch.Tensor, cov: torch.Tensor, existence: torch.Tensor, z: torch.Tensor,
-                    pair_index: torch.Tensor, meas_var: torch.Tensor, log_ratio_const: float | torch.Tensor,
-                    detection_prob: float | torch.Tensor) -> GaussianMessages:
-    """beta of the gated pairs from N(z_j; H m_i, S_i), S_i = H P_i H^T + R (R = diag(meas_var), [4] or
-    per PO [I, 4]), and the Kalman gains. log_ratio_const: log p_d - log mu_FA - log f_FA, a number or one
-    per pair [K]; detection_prob: a number or one per PO [I]. Only the POs with gated pairs are factorised."""
-    num_legacy, num_meas = mean.shape[0], z.shape[0]
-    pi, pj = pair_index[:, 0], pair_index[:, 1]
-    rows, pair_row = torch.unique_consecutive(pi, return_inverse=True)
-    residual = torch.index_select(z, 0, pj) - torch.index_select(mean[:, :4], 0, pi)  # [K, 4]
-    prior_cov = torch.index_select(cov, 0, rows)
-    row_var = meas_var if meas_var.dim() == 1 else torch.index_select(meas_var, 0, rows)
-    innovation_cov = prior_cov[:, :4, :4] + torch.diag_embed(row_var.expand(len(rows), 4))  # S_i [I', 4, 4]
+def _kalman_component(prior_cov: torch.Tensor, row_var: torch.Tensor, residual: torch.Tensor,
+                      pair_row: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(log N(z_j; H m_i, S_i) [K], gain [I', d, 4], posterior covariance [I', d, d]) with R = diag(row_var)."""
+    innovation_cov = prior_cov[:, :4, :4] + torch.diag_embed(row_var)  # S_i [I', 4, 4]
     chol = torch.linalg.cholesky_ex(innovation_cov)[0]
-    if len(pair_index):
+    if len(residual):
         # chol[pair_row] and gain[row] below keep LAPACK's column-major layout (index_select would not), which
         # keeps the solves' rounding, and so the submissions, bit for bit what they were
         whitened = torch.linalg.solve_triangular(chol[pair_row], residual[:, :, None], upper=False)[..., 0]
         log_det = torch.log(torch.diagonal(chol, dim1=1, dim2=2)).sum(1)
         log_det_half = torch.index_select(log_det, 0, pair_row)  # log |S_i|^(1/2)
-        log_mean_l = -0.5 * (whitened**2).sum(1) - log_det_half - 2.0 * math.log(2.0 * math.pi) + log_ratio_const
+        log_n = -0.5 * (whitened**2).sum(1) - log_det_half - 2.0 * math.log(2.0 * math.pi)
     else:
-        log_mean_l = residual.new_zeros(0)
-    beta, share = beta_from_likelihoods(existence, log_mean_l, pair_index, num_legacy, num_meas, detection_prob)
+        log_n = residual.new_zeros(0)
     cross_cov = prior_cov[:, :, :4]  # P_i H^T [I', d, 4]
     gain = torch.cholesky_solve(cross_cov.mT, chol).mT  # P H^T S^-1
     posterior_cov = prior_cov - gain @ cross_cov.mT
-    return GaussianMessages(beta, pair_index, share, residual, pair_row, gain, 0.5 * (posterior_cov + posterior_cov.mT))
+    return log_n, gain, 0.5 * (posterior_cov + posterior_cov.mT)
+
+
+def kalman_messages(mean: torch.Tensor, cov: torch.Tensor, existence: torch.Tensor, z: torch.Tensor,
+                    pair_index: torch.Tensor, meas_var: torch.Tensor, log_ratio_const: float | torch.Tensor,
+                    detection_prob: float | torch.Tensor, outlier: tuple | None = None) -> GaussianMessages:
+    """beta of the gated pairs from N(z_j; H m_i, S_i), S_i = H P_i H^T + R (R = diag(meas_var), [4] or
+    per PO [I, 4]), and the Kalman gains. log_ratio_const: log p_d - log mu_FA - log f_FA, a number or one
+    per pair [K]; detection_prob: a number or one per PO [I]. Only the POs with gated pairs are factorised.
+    outlier: (log_prob [I, 2] = (log(1 - w), log w), outlier_var [I, 4]) of each PO's class: f(z | x) is then
+    the scale mixture of `models.PositionVelocityMeasurement`, its integral over the predicted belief the
+    mixture of the two components' N(z_j; H m_i, S_i), and each pair's posterior their moment-matched mixture."""
+    num_legacy, num_meas = mean.shape[0], z.shape[0]
+    pi, pj = pair_index[:, 0], pair_index[:, 1]
+    rows, pair_row = torch.unique_consecutive(pi, return_inverse=True)
+    residual = torch.index_select(z, 0, pj) - torch.index_select(mean[:, :4], 0, pi)  # [K, 4]
+    prior_cov = torch.index_select(cov, 0, rows)
+
+    def row_variances(var):
+        return (var if var.dim() == 1 else torch.index_select(var, 0, rows)).expand(len(rows), 4)
+
+    log_n, gain, posterior_cov = _kalman_component(prior_cov, row_variances(meas_var), residual, pair_row)
+    pair_mean = pair_cov = None
+    if outlier is not None:
+        log_prob = torch.index_select(outlier[0], 0, pi)  # [K, 2]
+        log_n_out, gain_out, posterior_out = _kalman_component(prior_cov, row_variances(outlier[1]), residual,
+                                                               pair_row)
+        log_in, log_out = log_prob[:, 0] + log_n, log_prob[:, 1] + log_n_out
+        log_n = torch.logaddexp(log_in, log_out)
+        share_out = (log_out - log_n).exp()[:, None]  # p(outlier | z_j, a_i = j)
+        update_in = (gain[pair_row] @ residual[:, :, None])[..., 0]
+        update_out = (gain_out[pair_row] @ residual[:, :, None])[..., 0]
+        shift = (1.0 - share_out) * update_in + share_out * update_out
+        d_in, d_out = update_in - shift, update_out - shift
+        pair_mean = torch.index_select(mean, 0, pi) + shift
+        pair_cov = ((1.0 - share_out[:, :, None]) * (posterior_cov[pair_row] + d_in[:, :, None] * d_in[:, None, :])
+                    + share_out[:, :, None] * (posterior_out[pair_row] + d_out[:, :, None] * d_out[:, None, :]))
+    beta, share = beta_from_likelihoods(existence, log_n + log_ratio_const, pair_index, num_legacy, num_meas,
+                                        detection_prob)
+    return GaussianMessages(beta, pair_index, share, residual, pair_row, gain, posterior_cov, pair_mean, pair_cov)
 
 
 def moment_matched_update(legacy: GaussianPoSet, messages: GaussianMessages, p_legacy: torch.Tensor) -> None:
@@ -106,14 +139,17 @@ def moment_matched_update(legacy: GaussianPoSet, messages: GaussianMessages, p_l
     w_missed, w_pair = w_missed / total, w_pair / torch.index_select(total, 0, pi)
     prior_mean, prior_cov = legacy.mean, legacy.covariance
     row = messages.pair_row
-    pair_mean = (torch.index_select(prior_mean, 0, pi)
-                 + (messages.gain[row] @ messages.residual[:, :, None])[..., 0])  # [K, d]
+    if messages.pair_mean is None:
+        pair_mean = (torch.index_select(prior_mean, 0, pi)
+                     + (messages.gain[row] @ messages.residual[:, :, None])[..., 0])  # [K, d]
+        pair_cov = torch.index_select(messages.posterior_covariance, 0, row)
+    else:
+        pair_mean, pair_cov = messages.pair_mean, messages.pair_covariance
     mean = (w_missed[:, None] * prior_mean).index_add(0, pi, w_pair[:, None] * pair_mean)
     dm0 = prior_mean - mean
     dm = pair_mean - torch.index_select(mean, 0, pi)
     cov = w_missed[:, None, None] * (prior_cov + dm0[:, :, None] * dm0[:, None, :])
-    cov = cov.index_add(0, pi, w_pair[:, None, None] * (torch.index_select(messages.posterior_covariance, 0, row)
-                                                        + dm[:, :, None] * dm[:, None, :]))
+    cov = cov.index_add(0, pi, w_pair[:, None, None] * (pair_cov + dm[:, :, None] * dm[:, None, :]))
     legacy.mean, legacy.covariance = mean, 0.5 * (cov + cov.mT)
     legacy.estimate = mean
 
@@ -176,7 +212,9 @@ class GaussianBeliefs:
         messages = kalman_messages(pos.mean, pos.covariance, pos.existence, z, pair_index,
                                    torch.index_select(table.meas_var, 0, cls),
                                    torch.index_select(table.ratio_const, 0, pair_cls),
-                                   torch.index_select(table.detection, 0, cls))
+                                   torch.index_select(table.detection, 0, cls),
+                                   (torch.index_select(table.outlier_log_prob, 0, cls),
+                                    torch.index_select(table.outlier_var, 0, cls)) if table.has_outliers else None)
         return messages, pos.mean
 
     def update(self, pos: GaussianPoSet, messages: GaussianMessages, p_legacy: torch.Tensor, cls: torch.Tensor,

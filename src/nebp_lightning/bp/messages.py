@@ -62,14 +62,15 @@ def gate(predicted_mean: torch.Tensor, predicted_var: torch.Tensor, cls: torch.T
 
     predicted_mean, predicted_var: [I, 4] per-component mean and variance of the predicted measurement H x;
     cls [I] and zcls [J] (sorted) the classes of the POs and measurements. The gate adds the measurement noise
-    and uses a diagonal Mahalanobis distance below the class's gate_sigma^2. layout "dense" computes it for
+    (the outlier component's where the class has one: `ClassTable.gate_var`) and uses a diagonal Mahalanobis
+    distance below the class's gate_sigma^2. layout "dense" computes it for
     all I x J pairs, "classes" only for the sum_c I_c J_c pairs of the same class (`same_class_pairs`: the
     classes of many scenes in one `bp.scene_batch` step); "auto" takes "classes" above GATE_DENSE_MAX_ENTRIES
     = I * J entries when fewer than half of them are of the same class. Both give the same pairs.
     """
     if not (len(cls) and len(z)):
         return torch.zeros(0, 2, dtype=torch.long, device=z.device)
-    total_var = predicted_var + torch.index_select(table.meas_var, 0, cls)
+    total_var = predicted_var + torch.index_select(table.gate_var, 0, cls)
     gate2 = torch.index_select(table.gate2, 0, cls)
     num_classes, counts = len(table.gate2), None
     if layout == "auto":
@@ -193,10 +194,24 @@ def gated_messages(particles: torch.Tensor, mean: torch.Tensor, existence: torch
     centred = centred_measurements(particles, mean, rows, None if slot is None else slot[rows])
     offset, term = pair_log_likelihood(centred, mean, z, pair_index, 1.0 / table.meas_std[cls[rows]],
                                        table.log_normaliser[cls[pi]], rows)
+    if table.has_outliers:
+        offset, term = outlier_mixture(offset, term, *pair_log_likelihood(
+            centred, mean, z, pair_index, 1.0 / table.outlier_std[cls[rows]], table.outlier_log_normaliser[cls[pi]],
+            rows), table.outlier_log_prob[cls[pi]])
     log_mean_l, shape = particle_pair_messages(offset, term, table.ratio_const[cls[pi]])
     beta, share = beta_from_likelihoods(existence, log_mean_l, pair_index, len(existence), len(z),
                                         table.detection[cls])
     return LegacyMessages(beta=beta, pair_index=pair_index, shape=shape, missed_detection_share=share)
+
+
+def outlier_mixture(offset: torch.Tensor, term: torch.Tensor, offset_out: torch.Tensor, term_out: torch.Tensor,
+                    log_prob: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(offset [K], term [K, P]) of log f = log((1 - w) f_in + w f_out), the scale mixture of
+    `models.PositionVelocityMeasurement`, from each component's (`pair_log_likelihood`); log_prob [K, 2] holds
+    (log(1 - w), log w) of each pair's class. The term stays in the particles' dtype."""
+    offset_in = offset + log_prob[:, 0]
+    gap = (offset_out + log_prob[:, 1] - offset_in).to(term.dtype)  # -inf for a class without outliers
+    return offset_in, torch.logaddexp(term, gap[:, None] + term_out)
 
 
 def log_likelihood_ratio_constant(params: ClassParams) -> float:

@@ -151,19 +151,36 @@ def make_motion_model(name: str, driving_noise_std: float) -> MotionModel:
 
 
 class PositionVelocityMeasurement:
-    """z = H x + n, H picks (p_x, p_y, v_x, v_y), n ~ N(0, diag(s_p^2, s_p^2, s_v^2, s_v^2))."""
+    """z = H x + n, H picks (p_x, p_y, v_x, v_y), n ~ N(0, diag(s_p^2, s_p^2, s_v^2, s_v^2)) (eq. lik_legacy_PO).
+
+    Not in the paper, off by default (outlier_prob = 0): a detector's displaced boxes (its object's box a few
+    metres off) as a scale mixture, n ~ (1 - w) N(0, R) + w N(0, R_out), R_out the position variances times
+    outlier_scale^2 (velocity unchanged). The outlier component keeps such a box associated with its PO while
+    moving the PO's belief far less than the Gaussian would."""
 
     measurement_dim = 4
 
-    def __init__(self, std_pos: float, std_vel: float) -> None:
+    def __init__(self, std_pos: float, std_vel: float, outlier_prob: float = 0.0, outlier_scale: float = 3.0) -> None:
         for name, value in (("meas_std_pos", std_pos), ("meas_std_vel", std_vel)):
             if not value > 0.0:
                 raise ConfigError(f"{name} must be positive, got {value!r}")
+        if not 0.0 <= outlier_prob < 1.0:
+            raise ConfigError(f"outlier_prob must lie in [0, 1), got {outlier_prob!r}")
+        if not outlier_scale >= 1.0:
+            raise ConfigError(f"outlier_scale must be at least 1, got {outlier_scale!r}")
         self.std_pos = float(std_pos)
         self.std_vel = float(std_vel)
+        self.outlier_prob = float(outlier_prob)
+        self.outlier_scale = float(outlier_scale)
 
     def std(self, dtype=torch.float64, device: torch.device | str = "cpu") -> torch.Tensor:
         return torch.tensor([self.std_pos, self.std_pos, self.std_vel, self.std_vel], dtype=dtype, device=device)
+
+    def outlier_std(self, dtype=torch.float64, device: torch.device | str = "cpu") -> torch.Tensor:
+        """The standard deviations of the outlier component (position times outlier_scale)."""
+        k = self.outlier_scale
+        return torch.tensor([k * self.std_pos, k * self.std_pos, self.std_vel, self.std_vel], dtype=dtype,
+                            device=device)
 
     def covariance(self, dtype=torch.float64, device: torch.device | str = "cpu") -> torch.Tensor:
         return torch.diag(self.std(dtype, device) ** 2)
@@ -177,7 +194,16 @@ class PositionVelocityMeasurement:
         """log of the Gaussian normalising constant (2 pi)^-2 |R|^-1/2."""
         return -2.0 * math.log(2.0 * math.pi) - 2.0 * math.log(self.std_pos) - 2.0 * math.log(self.std_vel)
 
+    def outlier_log_normaliser(self) -> float:
+        """log (2 pi)^-2 |R_out|^-1/2 of the outlier component."""
+        return self.log_normaliser() - 2.0 * math.log(self.outlier_scale)
+
     def log_likelihood(self, z: torch.Tensor, predicted: torch.Tensor) -> torch.Tensor:
         """log f(z | x) for z [..., 4] against predicted measurements H x [..., 4] (broadcasting)."""
         r = (z - predicted) / self.std(z.dtype, z.device)
-        return -0.5 * (r * r).sum(-1) + self.log_normaliser()
+        inlier = -0.5 * (r * r).sum(-1) + self.log_normaliser()
+        if self.outlier_prob == 0.0:
+            return inlier
+        r = (z - predicted) / self.outlier_std(z.dtype, z.device)
+        outlier = -0.5 * (r * r).sum(-1) + self.outlier_log_normaliser()
+        return torch.logaddexp(inlier + math.log1p(-self.outlier_prob), outlier + math.log(self.outlier_prob))

@@ -19,6 +19,9 @@ class ClassParams:
     clutter_mean: mu_FA, mean number of false alarms per frame in the region of interest.
     birth_mean: mu_u, mean number of newly detected objects per frame.
     meas_std_pos, meas_std_vel: standard deviations of the linear Gaussian measurement noise (m, m/s).
+    outlier_prob, outlier_scale: not in the paper; 0 (the default) is its Gaussian noise. With w > 0 the noise
+        is the scale mixture (1 - w) N(0, R) + w N(0, R_out), R_out's position std outlier_scale times
+        meas_std_pos (`models.PositionVelocityMeasurement`): a detector's displaced boxes. The gate uses R_out.
     driving_noise_std: standard deviation of the white-noise jerk of the constant-acceleration model
         (m/s^3); for the constant-velocity model, of the white-noise acceleration (m/s^2).
     birth_vel_std, birth_acc_std: zero-mean Gaussian prior of a new object's velocity and acceleration.
@@ -49,6 +52,8 @@ class ClassParams:
     birth_mean: float = 0.01
     meas_std_pos: float = 0.5
     meas_std_vel: float = 1.0
+    outlier_prob: float = 0.0
+    outlier_scale: float = 3.0
     driving_noise_std: float = 2.0
     birth_vel_std: float = 5.0
     birth_acc_std: float = 1.0
@@ -91,6 +96,10 @@ class ClassParams:
             value = getattr(self, name)
             if int(value) != value or value < 1:
                 raise ConfigError(f"ClassParams.{name} must be a positive integer, got {value!r}")
+        if not 0.0 <= self.outlier_prob < 1.0:
+            raise ConfigError(f"ClassParams.outlier_prob must lie in [0, 1), got {self.outlier_prob!r}")
+        if self.outlier_scale < 1.0:
+            raise ConfigError(f"ClassParams.outlier_scale must be at least 1, got {self.outlier_scale!r}")
         if not 0.0 <= self.rejuvenation_ess <= 1.0:
             raise ConfigError(f"ClassParams.rejuvenation_ess must lie in [0, 1], got {self.rejuvenation_ess!r}")
         if self.tolerance < 0.0:

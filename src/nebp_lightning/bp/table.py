@@ -3,6 +3,7 @@ with its class index (`cls` [N], `zcls` [J]). A single-class tracker is the same
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, fields, replace
 from typing import Sequence
 
@@ -17,9 +18,12 @@ from nebp_lightning.bp.score import log_ratio_rows, uses_score
 def birth_belief(params: ClassParams, state_dim: int) -> tuple[float, list[float]]:
     """(velocity gain, variances [d]) of the Gaussian f_u(x) f(z_j | x), normalised: mean (z_p, gain z_v, 0),
     covariance diag(variances). Position ~ N(z_p, s_p^2 I) (f_u uniform in position); velocity ~ the Gaussian
-    posterior of the prior N(0, s_b^2 I) and the measured velocity; acceleration ~ N(0, s_a^2 I)."""
+    posterior of the prior N(0, s_b^2 I) and the measured velocity; acceleration ~ N(0, s_a^2 I). With an outlier
+    component (outlier_prob w, scale k) the position is the scale mixture, moment-matched: ((1 - w) + w k^2) s_p^2."""
     prior_var, meas_var = params.birth_vel_std**2, params.meas_std_vel**2
-    var = [params.meas_std_pos**2] * 2 + [prior_var * meas_var / (prior_var + meas_var)] * 2 \
+    w, k = params.outlier_prob, params.outlier_scale
+    pos_var = params.meas_std_pos**2 if w == 0.0 else ((1.0 - w) + w * k * k) * params.meas_std_pos**2
+    var = [pos_var] * 2 + [prior_var * meas_var / (prior_var + meas_var)] * 2 \
         + [params.birth_acc_std**2] * (state_dim - 4)
     return prior_var / (prior_var + meas_var), var
 
@@ -32,7 +36,10 @@ class ClassTable:
     survival p_s, detection p_d, ratio_const log p_d - log mu_FA - log f_FA (eq. DA_beta), gate2 the squared
     gate, prune T_pru, declare T_dec, rejuvenation_ess, roi half width, xi_const / xi_var (eq. DA_xi),
     driving_std, meas_std / meas_var [C, 4], log_normaliser of f(z | x), birth_gain / birth_var [C, d] of
-    `birth_belief`, score_log_ratio [C, K] or None (no class uses the score)."""
+    `birth_belief`, score_log_ratio [C, K] or None (no class uses the score); outlier_log_prob [C, 2]
+    (log(1 - w), log w), outlier_std / outlier_var [C, 4] and outlier_log_normaliser of the outlier component of
+    f(z | x), has_outliers when some class has w > 0 (`models.PositionVelocityMeasurement`), gate_var [C, 4]
+    the noise the gate adds (the outlier component's where w > 0)."""
 
     survival: torch.Tensor
     detection: torch.Tensor
@@ -51,6 +58,12 @@ class ClassTable:
     birth_gain: torch.Tensor
     birth_var: torch.Tensor
     score_log_ratio: torch.Tensor | None
+    outlier_log_prob: torch.Tensor
+    outlier_std: torch.Tensor
+    outlier_var: torch.Tensor
+    outlier_log_normaliser: torch.Tensor
+    gate_var: torch.Tensor
+    has_outliers: bool
     num_iterations: int
     tolerance: float
 
@@ -64,6 +77,8 @@ class ClassTable:
         stds = [[m.std_pos, m.std_pos, m.std_vel, m.std_vel] for m in measurements]
         meas_std = torch.tensor(stds, dtype=dtype, device=device).reshape(len(params), 4)
         tables = [p.score_log_ratio for p in params]
+        outlier_std = torch.stack([m.outlier_std(dtype, device) for m in measurements]).reshape(len(params), 4)
+        with_outliers = row(m.outlier_prob > 0.0 for m in measurements).bool()[:, None]
         return ClassTable(
             survival=row(p.survival_prob for p in params), detection=row(p.detection_prob for p in params),
             ratio_const=row(log_likelihood_ratio_constant(p) for p in params),
@@ -76,6 +91,13 @@ class ClassTable:
             birth_gain=row(b[0] for b in births),
             birth_var=torch.tensor([b[1] for b in births], dtype=dtype, device=device).reshape(len(params), -1),
             score_log_ratio=log_ratio_rows(tables, dtype, device) if uses_score(tables) else None,
+            outlier_log_prob=torch.tensor([[math.log1p(-m.outlier_prob),
+                                            math.log(m.outlier_prob) if m.outlier_prob > 0.0 else -math.inf]
+                                           for m in measurements], dtype=dtype, device=device).reshape(len(params), 2),
+            outlier_std=outlier_std, outlier_var=outlier_std**2,
+            outlier_log_normaliser=row(m.outlier_log_normaliser() for m in measurements),
+            gate_var=torch.where(with_outliers, outlier_std**2, meas_std**2),
+            has_outliers=any(m.outlier_prob > 0.0 for m in measurements),
             num_iterations=max((p.num_iterations for p in params), default=1),
             tolerance=min((p.tolerance for p in params), default=0.0))
 

@@ -647,7 +647,8 @@ class BpClassTracker:
 
     def __init__(self, params: ClassParams, motion: MotionModel, beliefs, dtype: torch.dtype) -> None:
         self.params, self.motion, self.beliefs, self.dtype = params, motion, beliefs, dtype
-        self.measurement = PositionVelocityMeasurement(params.meas_std_pos, params.meas_std_vel)
+        self.measurement = PositionVelocityMeasurement(params.meas_std_pos, params.meas_std_vel, params.outlier_prob,
+                                                       params.outlier_scale)
         self.table = ClassTable.build([params], [motion], [self.measurement], dtype, "cpu")
         self.reset()
 

@@ -18,6 +18,8 @@ params:
   birth_mean: 0.01
   meas_std_pos: 0.5
   meas_std_vel: 1.0
+  outlier_prob: 0.0                   # not in the paper: w of the scale-mixture noise for displaced boxes (0: Gaussian)
+  outlier_scale: 3.0                  # its outlier component's position std, in units of meas_std_pos
   driving_noise_std: 2.0
   birth_vel_std: 5.0
   birth_acc_std: 1.0
