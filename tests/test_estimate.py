@@ -20,9 +20,10 @@ HALF = 54.0
 SCORE_TRUE, SCORE_FALSE = (4.0, 2.0), (2.0, 4.0)  # Beta parameters of true and false detection scores
 
 
-def _simulate(seed=0, num_scenes=12, num_frames=40):
+def _simulate(seed=0, num_scenes=12, num_frames=40, outlier_prob=0.0, outlier_scale=1.0):
     """An independent model-exact simulator: white-jerk CA motion, Poisson births, geometric deaths,
-    Bernoulli detections with Gaussian noise, Poisson clutter uniform on the ROI (ego fixed at 0)."""
+    Bernoulli detections with Gaussian noise, Poisson clutter uniform on the ROI (ego fixed at 0). With
+    outlier_prob a detection's position noise has outlier_scale times the std (a displaced box)."""
     rng = np.random.default_rng(seed)
     t = TRUTH
     gain = np.array([DT**3 / 6, DT**2 / 2, DT])
@@ -48,7 +49,8 @@ def _simulate(seed=0, num_scenes=12, num_frames=40):
                 # velocity as the devkit would see it is the annotation's own; use the true velocity
                 gt.append(GroundTruthBox(i, "car", tuple(x[0]), tuple(x[1]), (1.9, 4.5, 1.6), 0.0))
                 if rng.random() < t["detection_prob"]:
-                    z.append(np.concatenate([x[0] + rng.normal(0, t["meas_std_pos"], 2),
+                    std = t["meas_std_pos"] * (outlier_scale if outlier_prob and rng.random() < outlier_prob else 1.0)
+                    z.append(np.concatenate([x[0] + rng.normal(0, std, 2),
                                              x[1] + rng.normal(0, t["meas_std_vel"], 2)]))
                     score.append(rng.beta(*SCORE_TRUE))
             for _ in range(rng.poisson(t["clutter_mean"])):
@@ -83,6 +85,47 @@ def test_recovers_simulated_parameters(simulated):
     for key, truth in TRUTH.items():
         assert car[key] == pytest.approx(truth, rel=TOLERANCE[key]), key
     ClassParams(**car)  # every estimate is a valid parameter value
+
+
+def test_outlier_fit_recovers_the_scale_mixture():
+    """fit_outlier_mixture against samples of its own model: inlier and outlier Gaussians and clutter uniform on
+    the disk, truncated to it (tolerances: a few standard errors of 20,000 samples)."""
+    from nebp_lightning.data.estimate import OUTLIER_RADIUS, fit_outlier_mixture
+
+    rng = np.random.default_rng(1)
+    std = np.where(rng.random(20000) < 0.1, 0.3 * 4.0, 0.3)
+    r = rng.normal(0.0, 1.0, (20000, 2)) * std[:, None]
+    r = r[np.hypot(*r.T) <= OUTLIER_RADIUS]
+    angle, radius = rng.uniform(0, 2 * np.pi, 600), OUTLIER_RADIUS * np.sqrt(rng.random(600))
+    r = np.concatenate([r, np.stack([radius * np.cos(angle), radius * np.sin(angle)], 1)])
+    fit = fit_outlier_mixture(r)
+    assert fit["meas_std_pos"] == pytest.approx(0.3, rel=0.02)
+    assert fit["outlier_scale"] == pytest.approx(4.0, rel=0.06)
+    assert fit["outlier_prob"] == pytest.approx(0.1, rel=0.1)
+    # a box 4.5 m off is clutter more likely than its object's; one 1 m off is its object's
+    far = np.flatnonzero(np.hypot(*r.T) > 4.5)
+    near = np.flatnonzero(np.hypot(*r.T) < 1.0)
+    assert fit["responsibility"](far).mean() < 0.5 < fit["responsibility"](near).min()
+
+
+def test_outlier_estimate_counts_displaced_boxes_as_detections():
+    """With displaced boxes (15 % of detections with 5 times the position std, 41 % of those past the 2 m
+    labelling gate) the plain estimate counts them as misses and clutter; tracker.estimate_outliers recovers
+    p_d, mu_FA, s_p and the mixture."""
+    scenes = _simulate(seed=3, outlier_prob=0.15, outlier_scale=5.0)
+    plain = estimate_from_frames(scenes, roi_half_width=HALF)["car"]
+    car = estimate_from_frames(scenes, roi_half_width=HALF, outliers=True)["car"]
+    assert plain["detection_prob"] < TRUTH["detection_prob"] - 0.02
+    assert plain["clutter_mean"] > TRUTH["clutter_mean"] * 1.2
+    assert plain["meas_std_pos"] > TRUTH["meas_std_pos"] * 1.2
+    assert car["detection_prob"] == pytest.approx(TRUTH["detection_prob"], abs=0.02)
+    assert car["clutter_mean"] == pytest.approx(TRUTH["clutter_mean"], rel=0.15)
+    assert car["meas_std_pos"] == pytest.approx(TRUTH["meas_std_pos"], rel=0.05)
+    assert car["outlier_prob"] == pytest.approx(0.15, rel=0.2)
+    assert car["outlier_scale"] == pytest.approx(5.0, rel=0.1)
+    ClassParams(**car)
+    for name in ("bicycle", "pedestrian"):  # no annotations: nothing to fit
+        assert "outlier_prob" not in estimate_from_frames(scenes[:2], roi_half_width=HALF, outliers=True)[name]
 
 
 def test_score_log_ratio_recovers_the_score_densities(simulated):

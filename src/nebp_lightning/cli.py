@@ -84,7 +84,7 @@ def estimate_or_load_params(tracker_cfg: Mapping, stage_cfg: Mapping | None, tra
             source.set_input_stage(stage)
             with progress_stage(f"estimating per-class BP parameters from split {source.split!r} "
                                 f"({source.detections_path})"):
-                params = estimate_class_params(source)
+                params = estimate_class_params(source, outliers=bool(tracker_cfg.get("estimate_outliers", False)))
             estimated = True
     params = params or {}
     if estimated:
@@ -228,7 +228,8 @@ def _within(key: str, root: str) -> bool:
 
 # Command-line keys that make eval.py with ckpt_path estimate the BP parameters and the input stage (or read
 # them from the file) instead of taking the checkpoint's.
-REESTIMATE_KEYS = ("data.train_split", "data.train_detections", "tracker.params_file", "tracker.estimate")
+REESTIMATE_KEYS = ("data.train_split", "data.train_detections", "tracker.params_file", "tracker.estimate",
+                   "tracker.estimate_outliers")
 
 
 def refuse_model_overrides(keys: Iterable[str], ckpt_path: str) -> None:
@@ -389,7 +390,8 @@ def run_eval(cfg: DictConfig, out_dir: Path, overrides: list[str] | None = None)
         def estimate():
             return estimated_params(paths, tracker_cfg, out_dir, stage_cfg, progress)
 
-        key = ["estimate", to_plain(cfg.data), stage_cfg, tracker_cfg.get("params_file"), tracker_cfg.get("estimate", True)]
+        key = ["estimate", to_plain(cfg.data), stage_cfg, tracker_cfg.get("params_file"), tracker_cfg.get("estimate", True),
+               tracker_cfg.get("estimate_outliers", False)]
         estimated, stage = reused_inputs(key, estimate) if reuse else estimate()
         params = configured_params(tracker_cfg, estimated)
         save_tracker_params(out_dir / "tracker_params.yaml", params, estimated, stage, policy)

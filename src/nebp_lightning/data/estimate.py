@@ -24,6 +24,8 @@ from nebp_lightning.errors import ConfigError
 log = logging.getLogger(__name__)
 
 MIN_SAMPLES = 20  # below this many samples of a quantity the tracker's default is kept for it
+OUTLIER_MIN_SAMPLES = 200  # a mixture of three components needs more than a mean
+OUTLIER_RADIUS = 5.0  # m: how far from its annotation the outlier fit looks for the object's box
 
 
 @dataclass
@@ -37,6 +39,8 @@ class _ClassCounts:
     survived_steps: int = 0
     deaths: int = 0
     pos_residuals: list = field(default_factory=list)
+    wide_residuals: list = field(default_factory=list)  # [2] each: annotation to its nearest box (outlier fit)
+    wide_unmatched: list = field(default_factory=list)  # whether that box is unmatched (a labelled false alarm)
     vel_residuals: list = field(default_factory=list)
     birth_velocities: list = field(default_factory=list)
     third_differences: list = field(default_factory=list)
@@ -73,6 +77,7 @@ def _count_scene(frames: list[Frame], roi_half_width: float, counts: dict[str, _
             c.true_scores.extend(score[dets.gt_instance.numpy() >= 0])
             c.false_scores.extend(score[dets.gt_instance.numpy() < 0])
             z = dets.z.numpy()
+            _nearest_boxes(z[:, :2], np.asarray(matched), [(i, boxes[i].xy) for i in sorted(in_roi)], c)
             for j, i in enumerate(matched):
                 if i < 0:
                     continue
@@ -101,12 +106,89 @@ def _count_scene(frames: list[Frame], roi_half_width: float, counts: dict[str, _
         c.intervals.extend(intervals)
 
 
+def _nearest_boxes(det_xy: np.ndarray, matched: np.ndarray, annotations: list, c: _ClassCounts) -> None:
+    """For each annotation (instance, xy) the residual to its nearest box within OUTLIER_RADIUS among those
+    matched to it or to none: its own box, or a box of it displaced past the labelling gate."""
+    if not (len(det_xy) and annotations):
+        return
+    instances = np.array([i for i, _ in annotations])
+    residual = det_xy[None, :, :] - np.array([xy for _, xy in annotations], dtype=np.float64)[:, None, :]
+    dist = np.hypot(residual[..., 0], residual[..., 1])
+    allowed = (matched[None, :] == instances[:, None]) | (matched[None, :] < 0)
+    dist = np.where(allowed & (dist <= OUTLIER_RADIUS), dist, np.inf)
+    nearest = dist.argmin(1)
+    for a, j in enumerate(nearest):
+        if np.isfinite(dist[a, j]):
+            c.wide_residuals.append(residual[a, j])
+            c.wide_unmatched.append(bool(matched[j] < 0))
+
+
+def fit_outlier_mixture(residuals: np.ndarray, radius: float = OUTLIER_RADIUS) -> dict[str, float]:
+    """Maximum-likelihood scale mixture of the position residuals [N, 2] (all within `radius`).
+
+    The model of `models.PositionVelocityMeasurement` plus clutter, each truncated to the disk of `radius`:
+    p(r) = a N(r; 0, s^2 I) / P(s) + b N(r; 0, (k s)^2 I) / P(k s) + c / (pi radius^2), a + b + c = 1,
+    P(sigma) = 1 - exp(-radius^2 / (2 sigma^2)) the disk's mass. Returns meas_std_pos s, outlier_scale k,
+    outlier_prob w = (b / P(k s)) / (a / P(s) + b / P(k s)) (the untruncated share of object boxes that are
+    outliers) and, for the labelled false alarms among the residuals, `responsibility`, the function giving
+    each residual's probability of being its object's box (either component)."""
+    from scipy.optimize import minimize
+
+    r2 = np.einsum("ij,ij->i", residuals, residuals)
+    log_clutter = -math.log(math.pi * radius**2)
+
+    def components(theta):
+        """(s, k, log (a, b, c), log of each component's weighted density [3, N]) of the parameters theta =
+        (log s, log(k - 1), log a / c, log b / c)."""
+        s, k = math.exp(theta[0]), 1.0 + math.exp(theta[1])
+        log_weights = np.array([theta[2], theta[3], 0.0])
+        log_weights = log_weights - np.logaddexp.reduce(log_weights)
+        terms = [log_w - r2 / (2.0 * sigma**2) - math.log(2.0 * math.pi * sigma**2)
+                 - math.log(-math.expm1(-radius**2 / (2.0 * sigma**2)))
+                 for sigma, log_w in ((s, log_weights[0]), (k * s, log_weights[1]))]
+        return s, k, log_weights, np.stack(terms + [np.full_like(r2, log_weights[2] + log_clutter)])
+
+    def negative_log_likelihood(theta):
+        return -float(np.logaddexp.reduce(components(theta)[3], axis=0).sum())
+
+    inside = r2 <= 4.0
+    s0 = math.sqrt(max(r2[inside].mean() / 2.0, 1e-6)) if inside.any() else 0.5
+    theta0 = np.array([math.log(s0), math.log(3.0), math.log(0.9 / 0.02), math.log(0.08 / 0.02)])
+    theta = minimize(negative_log_likelihood, theta0, method="Nelder-Mead",
+                     options=dict(xatol=1e-4, fatol=1e-6, maxiter=4000)).x
+    s, k, log_weights, terms = components(theta)
+    mass = [-math.expm1(-radius**2 / (2.0 * sigma**2)) for sigma in (s, k * s)]
+    a, b = math.exp(log_weights[0]) / mass[0], math.exp(log_weights[1]) / mass[1]
+
+    def responsibility(points):
+        t = components(theta)[3][:, points]
+        return np.exp(np.logaddexp(t[0], t[1]) - np.logaddexp.reduce(t, axis=0))
+
+    return dict(meas_std_pos=s, outlier_scale=k, outlier_prob=b / (a + b), responsibility=responsibility)
+
+
+def _outlier_params(c: _ClassCounts, params: dict) -> dict[str, float]:
+    """meas_std_pos, outlier_prob and outlier_scale of `fit_outlier_mixture`; detection_prob and clutter_mean
+    moved by the expected number of labelled false alarms that are displaced boxes of their object."""
+    fit = fit_outlier_mixture(np.asarray(c.wide_residuals, dtype=np.float64))
+    unmatched = np.flatnonzero(np.asarray(c.wide_unmatched))
+    displaced = float(fit.pop("responsibility")(unmatched).sum())
+    out = {k: float(v) for k, v in fit.items()}
+    out["outlier_scale"] = max(out["outlier_scale"], 1.0)
+    out["outlier_prob"] = min(out["outlier_prob"], 0.99)
+    if "detection_prob" in params and c.annotations_in_roi:
+        out["detection_prob"] = min(max((c.detected_annotations_in_roi + displaced) / c.annotations_in_roi, 1e-3), 1.0)
+    if "clutter_mean" in params:
+        out["clutter_mean"] = max((c.false_alarms - displaced) / c.frames, 1e-3)
+    return out
+
+
 def _rms(values: list, centred: bool) -> float:
     a = np.asarray(values, dtype=np.float64)
     return float(a.std() if centred else np.sqrt(np.mean(a * a)))
 
 
-def _params_of(name: str, c: _ClassCounts, min_samples: int) -> dict[str, float]:
+def _params_of(name: str, c: _ClassCounts, min_samples: int, outliers: bool = False) -> dict[str, float]:
     dt = float(np.median(c.intervals)) if c.intervals else 0.5
     # quantity -> (sample count, estimate); estimates are clipped into ClassParams' valid ranges
     candidates = {
@@ -133,6 +215,12 @@ def _params_of(name: str, c: _ClassCounts, min_samples: int) -> dict[str, float]
             params[key] = list(value) if isinstance(value, tuple) else float(value)
         else:
             skipped.append(f"{key} ({count} samples)")
+    if outliers:
+        if len(c.wide_residuals) >= OUTLIER_MIN_SAMPLES:
+            params.update(_outlier_params(c, params))
+        else:
+            skipped.append(f"outlier_prob, outlier_scale ({len(c.wide_residuals)} samples, "
+                           f"{OUTLIER_MIN_SAMPLES} needed)")
     if skipped:
         log.warning("class %s: fewer than %d samples, keeping the tracker defaults for %s",
                     name, min_samples, ", ".join(skipped))
@@ -140,7 +228,7 @@ def _params_of(name: str, c: _ClassCounts, min_samples: int) -> dict[str, float]
 
 
 def estimate_from_frames(scenes: list[list[Frame]], roi_half_width: float = 54.0,
-                         min_samples: int = MIN_SAMPLES) -> dict[str, dict[str, float]]:
+                         min_samples: int = MIN_SAMPLES, outliers: bool = False) -> dict[str, dict[str, float]]:
     """Per-class ClassParams field values from labelled scenes (lists of frames in time order).
 
     detection_prob: detected annotations / annotations in the ROI; clutter_mean: unmatched detections per
@@ -152,19 +240,23 @@ def estimate_from_frames(scenes: list[list[Frame]], roi_half_width: float = 54.0
     driving_noise_std: white-jerk std from third differences of annotation positions; score_log_ratio: the
     log ratio of the score histograms of matched and unmatched detections (`bp.score`). A quantity with fewer
     than `min_samples` samples is left out (the tracker's default applies) with a logged warning.
+    outliers (`tracker.estimate_outliers`, not in the paper): meas_std_pos, outlier_prob and outlier_scale of the
+    scale-mixture noise from each annotation's nearest box within OUTLIER_RADIUS (`fit_outlier_mixture`); the
+    displaced boxes among the labelled false alarms then count as detections in detection_prob and not as
+    clutter in clutter_mean.
     """
     counts = {name: _ClassCounts() for name in TRACKING_CLASSES}
     for frames in scenes:
         if frames:
             _count_scene(frames, roi_half_width, counts)
-    params = {name: _params_of(name, counts[name], min_samples) for name in TRACKING_CLASSES}
+    params = {name: _params_of(name, counts[name], min_samples, outliers) for name in TRACKING_CLASSES}
     for name, values in params.items():
         log.info("estimated parameters of %s: %s", name,
                  {k: (round(v, 4) if isinstance(v, float) else v) for k, v in values.items()})
     return params
 
 
-def estimate_class_params(source, min_samples: int = MIN_SAMPLES) -> dict[str, dict[str, float]]:
+def estimate_class_params(source, min_samples: int = MIN_SAMPLES, outliers: bool = False) -> dict[str, dict[str, float]]:
     """Per-class ClassParams field values estimated from a NuScenesSource with annotations and detections.
 
     See `estimate_from_frames` for the estimators.
@@ -174,7 +266,7 @@ def estimate_class_params(source, min_samples: int = MIN_SAMPLES) -> dict[str, d
     if not source.has_annotations:
         raise ConfigError(f"{source!r}: split {source.split!r} has no annotations; parameters cannot be estimated")
     return estimate_from_frames([source.frames(s) for s in source.scene_tokens], source.roi_half_width,
-                                min_samples)
+                                min_samples, outliers)
 
 
 def _plain_value(value):
