@@ -13,7 +13,7 @@ from test_tracker import DT, simulate_scene
 D = torch.float64
 BASE = dict(num_particles=200, clutter_mean=2.0, meas_std_pos=0.3, meas_std_vel=0.5, survival_prob=0.99,
             clutter_vel_max=10.0, birth_mean=0.05)
-PARAMS = {"car": ClassParams(**BASE, driving_noise_std=1.0),
+PARAMS = {"car": ClassParams(**BASE, driving_noise_std=1.0, outlier_prob=0.1, outlier_scale=4.0),  # mixture noise
           "pedestrian": ClassParams(**{**BASE, "meas_std_pos": 0.2}, detection_prob=0.8, driving_noise_std=0.5,
                                     score_log_ratio=(-1.0, -0.5, 0.0, 0.5, 1.0)),
           "bus": ClassParams(**BASE)}
