@@ -147,11 +147,13 @@ def test_hydra_tracker_gaussian_selects_the_backend():
     assert set(out) == set(params) and len(out["car"]) == 1 and len(out["bus"]) == 0
 
 
-def test_batched_multi_class_step_equals_stepping_every_class_on_its_own():
+@pytest.mark.parametrize("car_outliers", [{}, dict(outlier_prob=0.1, outlier_scale=5.0)], ids=["gaussian", "mixture"])
+def test_batched_multi_class_step_equals_stepping_every_class_on_its_own(car_outliers):
     """GaussianMultiClassTracker without hooks runs all classes as one program; with (identity) hooks every
-    class steps on its own. Same detections: same identities, estimates and existence probabilities."""
+    class steps on its own. Same detections: same identities, estimates and existence probabilities; also with
+    the mixture noise (`tests/test_outliers.py`) on one class only."""
     base = dict(clutter_mean=2.0, meas_std_pos=0.3, meas_std_vel=0.5, survival_prob=0.99, clutter_vel_max=10.0)
-    params = {"car": ClassParams(**base, detection_prob=0.9, birth_mean=0.05, driving_noise_std=1.0),
+    params = {"car": ClassParams(**base, detection_prob=0.9, birth_mean=0.05, driving_noise_std=1.0, **car_outliers),
               "pedestrian": ClassParams(**{**base, "meas_std_pos": 0.2}, detection_prob=0.7, birth_mean=0.1,
                                         driving_noise_std=0.5, gate_sigma=4.0),
               "bus": ClassParams()}

@@ -10,7 +10,7 @@ import torch
 from hydra import compose, initialize_config_dir
 
 from nebp_lightning.bp import ClassParams
-from nebp_lightning.bp.gaussian import GaussianClassTracker, GaussianMultiClassTracker, kalman_messages
+from nebp_lightning.bp.gaussian import GaussianClassTracker, kalman_messages
 from nebp_lightning.bp.messages import gated_messages
 from nebp_lightning.bp.models import ConstantAcceleration, PositionVelocityMeasurement
 from nebp_lightning.bp.table import ClassTable, birth_belief
@@ -127,23 +127,6 @@ def test_a_displaced_box_pulls_the_track_less_and_starts_no_po(make):
     (gaussian_error, _), (mixture_error, _) = run(0.0, 2.0), run(0.1, 2.0)
     assert gaussian_error > 0.7 and mixture_error < 0.15, (gaussian_error, mixture_error)
     assert run(0.0, 3.0)[1] == 2 and run(0.1, 3.0)[1] == 1
-
-
-def test_batched_classes_with_and_without_outliers_equal_per_class_steps():
-    params = {"car": ClassParams(clutter_mean=2.0, meas_std_pos=0.3, meas_std_vel=0.5, birth_mean=0.05,
-                                 outlier_prob=0.1, outlier_scale=5.0),
-              "pedestrian": ClassParams(clutter_mean=1.0, meas_std_pos=0.2, meas_std_vel=0.5, detection_prob=0.7)}
-    frames = list(zip(simulate_scene(seed=5, num_frames=16), simulate_scene(seed=6, num_frames=16)))
-    identity = {name: (lambda ctx: (ctx.messages.beta, ctx.xi)) for name in params}
-    batched, single = GaussianMultiClassTracker(params), GaussianMultiClassTracker(params)
-    for k, ((z_car, _), (z_ped, _)) in enumerate(frames):
-        dets = {"car": torch.tensor(z_car, dtype=D), "pedestrian": torch.tensor(z_ped, dtype=D)}
-        a, b = batched.step(dets, k * DT, (0.0, 0.0)), single.step(dets, k * DT, (0.0, 0.0), enhance=identity)
-        for name in params:
-            assert torch.equal(a[name].ids, b[name].ids), (k, name)
-            torch.testing.assert_close(a[name].state, b[name].state, rtol=1e-7, atol=1e-7)
-            torch.testing.assert_close(a[name].existence, b[name].existence, rtol=1e-6, atol=1e-9)
-    assert len(a["car"]) > 3 and len(a["pedestrian"]) > 3
 
 
 def test_birth_belief_has_the_mixtures_position_variance():
