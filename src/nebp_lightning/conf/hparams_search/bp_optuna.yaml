@@ -46,6 +46,7 @@ hydra:
         tracker.scale.meas_std_pos: 1.0
         tracker.params.gate_sigma: ${tracker.params.gate_sigma}
         tracker.params.prune_threshold: ${tracker.params.prune_threshold}
+        tracker.estimate_outliers: ${tracker.estimate_outliers}
         tracker.output_policy.submit_threshold: 0.01    # OutputPolicy's defaults (eval/output_policy.py)
         tracker.output_policy.combine: arithmetic
         tracker.output_policy.existence_weight: 0.5
@@ -59,6 +60,7 @@ hydra:
       tracker.scale.meas_std_pos: tag(log, interval(0.7, 2.0))
       tracker.params.gate_sigma: interval(3.0, 8.0)
       tracker.params.prune_threshold: tag(log, interval(1.0e-5, 1.0e-2))
+      tracker.estimate_outliers: choice(false, true)   # the scale-mixture noise for displaced boxes (not in the paper)
       tracker.output_policy.submit_threshold: tag(log, interval(1.0e-3, 0.3))
       tracker.output_policy.combine: choice(arithmetic, geometric)
       tracker.output_policy.existence_weight: interval(0.0, 1.0)
