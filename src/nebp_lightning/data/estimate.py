@@ -49,7 +49,8 @@ class _ClassCounts:
     false_scores: list = field(default_factory=list)
 
 
-def _count_scene(frames: list[Frame], roi_half_width: float, counts: dict[str, _ClassCounts]) -> None:
+def _count_scene(frames: list[Frame], roi_half_width: float, counts: dict[str, _ClassCounts],
+                 outliers: bool = False) -> None:
     # instance -> {frame index: GroundTruthBox}, per class
     tracks: dict[str, dict[int, dict]] = {name: defaultdict(dict) for name in TRACKING_CLASSES}
     first_in_roi: dict[str, dict[int, int]] = {name: {} for name in TRACKING_CLASSES}
@@ -77,7 +78,8 @@ def _count_scene(frames: list[Frame], roi_half_width: float, counts: dict[str, _
             c.true_scores.extend(score[dets.gt_instance.numpy() >= 0])
             c.false_scores.extend(score[dets.gt_instance.numpy() < 0])
             z = dets.z.numpy()
-            _nearest_boxes(z[:, :2], np.asarray(matched), [(i, boxes[i].xy) for i in sorted(in_roi)], c)
+            if outliers:
+                _nearest_boxes(z[:, :2], np.asarray(matched), [(i, boxes[i].xy) for i in sorted(in_roi)], c)
             for j, i in enumerate(matched):
                 if i < 0:
                     continue
@@ -248,7 +250,7 @@ def estimate_from_frames(scenes: list[list[Frame]], roi_half_width: float = 54.0
     counts = {name: _ClassCounts() for name in TRACKING_CLASSES}
     for frames in scenes:
         if frames:
-            _count_scene(frames, roi_half_width, counts)
+            _count_scene(frames, roi_half_width, counts, outliers)
     params = {name: _params_of(name, counts[name], min_samples, outliers) for name in TRACKING_CLASSES}
     for name, values in params.items():
         log.info("estimated parameters of %s: %s", name,
