@@ -139,6 +139,10 @@ def fit_outlier_mixture(residuals: np.ndarray, radius: float = OUTLIER_RADIUS) -
     r2 = np.einsum("ij,ij->i", residuals, residuals)
     log_clutter = -math.log(math.pi * radius**2)
 
+    def disk_mass(sigma):
+        """P(sigma): the mass of N(0, sigma^2 I) on the disk."""
+        return -math.expm1(-radius**2 / (2.0 * sigma**2))
+
     def components(theta):
         """(s, k, log (a, b, c), log of each component's weighted density [3, N]) of the parameters theta =
         (log s, log(k - 1), log a / c, log b / c)."""
@@ -146,7 +150,7 @@ def fit_outlier_mixture(residuals: np.ndarray, radius: float = OUTLIER_RADIUS) -
         log_weights = np.array([theta[2], theta[3], 0.0])
         log_weights = log_weights - np.logaddexp.reduce(log_weights)
         terms = [log_w - r2 / (2.0 * sigma**2) - math.log(2.0 * math.pi * sigma**2)
-                 - math.log(-math.expm1(-radius**2 / (2.0 * sigma**2)))
+                 - math.log(disk_mass(sigma))
                  for sigma, log_w in ((s, log_weights[0]), (k * s, log_weights[1]))]
         return s, k, log_weights, np.stack(terms + [np.full_like(r2, log_weights[2] + log_clutter)])
 
@@ -159,11 +163,10 @@ def fit_outlier_mixture(residuals: np.ndarray, radius: float = OUTLIER_RADIUS) -
     theta = minimize(negative_log_likelihood, theta0, method="Nelder-Mead",
                      options=dict(xatol=1e-4, fatol=1e-6, maxiter=4000)).x
     s, k, log_weights, terms = components(theta)
-    mass = [-math.expm1(-radius**2 / (2.0 * sigma**2)) for sigma in (s, k * s)]
-    a, b = math.exp(log_weights[0]) / mass[0], math.exp(log_weights[1]) / mass[1]
+    a, b = math.exp(log_weights[0]) / disk_mass(s), math.exp(log_weights[1]) / disk_mass(k * s)
 
     def responsibility(points):
-        t = components(theta)[3][:, points]
+        t = terms[:, points]
         return np.exp(np.logaddexp(t[0], t[1]) - np.logaddexp.reduce(t, axis=0))
 
     return dict(meas_std_pos=s, outlier_scale=k, outlier_prob=b / (a + b), responsibility=responsibility)
