@@ -41,7 +41,7 @@ def test_both_backends_compose_from_one_base_with_only_their_own_keys(tmp_path):
 
 
 @pytest.mark.parametrize("override", ["tracker.params.num_particles=10000", "tracker.params.rejuvenation_ess=0.2",
-                                      "+tracker.classes.car.num_particles=500", "+tracker.scale.num_particles=2"])
+                                      "+tracker.classes.car.num_particles=500", "tracker.scale.num_particles=2"])
 @pytest.mark.parametrize("config", ["eval", "train"])
 def test_an_override_the_gaussian_backend_ignores_is_an_error_naming_it(config, override, tmp_path):
     experiment = "experiment=bp" if config == "eval" else "experiment=nebp_plus"
@@ -60,6 +60,20 @@ def test_the_particle_backend_takes_its_own_keys(tmp_path):
                             "+tracker.classes.car.rejuvenation_ess=0.2"], tmp_path)
     tracker = configured_tracker(to_plain(cfg.tracker), {}, 0)
     assert tracker.params["bus"].num_particles == 300 and tracker.params["car"].rejuvenation_ess == 0.2
+
+
+def test_a_scale_factor_is_set_without_a_plus_and_the_others_stay_one(tmp_path):
+    from nebp_lightning.bp.params import scalable_fields
+    from nebp_lightning.cli import configured_params
+
+    base = to_plain(composed("eval", ["experiment=bp"], tmp_path).tracker)
+    assert set(base["scale"]) == scalable_fields()  # a new ClassParams field is listed, so it needs no `+` either
+    cfg = composed("eval", ["experiment=bp", "tracker.scale.meas_std_pos=1.5", "tracker.scale.survival_prob=2"],
+                   tmp_path)
+    estimated = {"car": {"meas_std_pos": 0.4, "survival_prob": 0.99, "birth_mean": 0.2}}
+    plain, scaled = configured_params(base, estimated)["car"], configured_params(to_plain(cfg.tracker), estimated)["car"]
+    assert scaled.meas_std_pos == pytest.approx(0.6) and scaled.survival_prob == pytest.approx(0.98)
+    assert scaled.replace(meas_std_pos=plain.meas_std_pos, survival_prob=plain.survival_prob) == plain
 
 
 @pytest.mark.parametrize("config,overrides", [

@@ -131,13 +131,20 @@ class ClassParams:
 SCALED_COMPLEMENT = ("survival_prob", "detection_prob")  # `scale_params` scales 1 - p of these
 
 
+def scalable_fields() -> set[str]:
+    """The ClassParams fields `tracker.scale` may name (the two that are not numbers left out)."""
+    return {f.name for f in fields(ClassParams)} - {"score_log_ratio", "lazy_births"}
+
+
 def scale_params(params: ClassParams, scale: Mapping[str, float] | None) -> ClassParams:
     """`params` with every field named in `scale` multiplied by its factor (config `tracker.scale`, what a
     sweep tunes across classes while keeping each class's estimate). For survival_prob and detection_prob the
-    factor multiplies the complement 1 - p (the death and the miss probability), p kept >= 1e-3."""
+    factor multiplies the complement 1 - p (the death and the miss probability), p kept >= 1e-3. A factor
+    None is 1 (the config lists every field with null, so `tracker.scale.NAME=F` needs no `+`)."""
+    scale = {name: factor for name, factor in dict(scale or {}).items() if factor is not None}
     if not scale:
         return params
-    known = {f.name for f in fields(ClassParams)} - {"score_log_ratio", "lazy_births"}
+    known = scalable_fields()
     unknown = sorted(set(scale) - known)
     if unknown:
         raise ConfigError(f"tracker.scale: unknown tracker parameter(s) {unknown}; known: {sorted(known)}")

@@ -35,5 +35,25 @@ params:
   rejuvenation_ess: null              # particle backend only (particle.yaml)
   lazy_births: null                   # particle backend only (particle.yaml)
 classes: {}
-scale: {}                             # field -> factor on every class's value (after estimates and `classes`);
-                                      # for survival_prob and detection_prob the factor scales 1 - p
+scale:                                # field -> factor on every class's value (after estimates and `classes`);
+                                      # for survival_prob and detection_prob the factor scales 1 - p; null: 1
+  survival_prob: null
+  detection_prob: null
+  clutter_mean: null
+  birth_mean: null
+  meas_std_pos: null
+  meas_std_vel: null
+  outlier_prob: null
+  outlier_scale: null
+  driving_noise_std: null
+  birth_vel_std: null
+  birth_acc_std: null
+  clutter_vel_max: null
+  num_iterations: null
+  tolerance: null
+  prune_threshold: null
+  declare_threshold: null
+  gate_sigma: null
+  roi_half_width: null
+  num_particles: null                 # particle backend only
+  rejuvenation_ess: null              # particle backend only
