@@ -191,6 +191,8 @@ def test_features_label_names_the_false_alarm_inputs_and_form():
     assert features_label({"use_affinity": False, "clutter_intensity": True}) == "false_alarm+clutter"
     assert features_label({"use_affinity": False, "use_false_alarm": False, "clutter_intensity": True,
                            "clutter_claim": True}) == "clutter[claim]"
+    assert features_label({"use_affinity": False, "clutter_intensity": True, "clutter_claim": True,
+                           "clutter_cross": True}) == "false_alarm+clutter[claim,cross]"
     assert features_label({"use_false_alarm": False, "use_box": False, "use_shape": False, "use_heat": False,
                            "affinity_existence": True, "affinity_attenuation": True}) \
         == "affinity[motion,bp,existence,attenuation]"

@@ -80,7 +80,8 @@ def test_class_tracker_with_an_enhancement_hook_on_the_inputs_device(device):
 NO_BEV_BIRTH = ["experiment=nebp_plus_heldout", "data.bev=none", "model.networks.use_support=true",
                 "model.networks.use_cross_support=true", "model.networks.use_proximity=true",
                 "model.networks.birth_false_alarm=true", "model.networks.clutter_intensity=true",
-                "model.networks.clutter_claim=true", "model.loss.false_alarm_gated=true"]
+                "model.networks.clutter_claim=true", "model.networks.clutter_cross=true",
+                "model.loss.false_alarm_gated=true"]
 
 
 @pytest.mark.parametrize("device", DEVICES)

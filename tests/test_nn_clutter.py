@@ -13,8 +13,9 @@ from nebp_lightning.nn.clutter import ClutterNetwork, reference_points
 from nebp_lightning.nn.losses import clutter_loss
 from nebp_lightning.nn.enhancement import enhance_messages
 from nebp_lightning.errors import ConfigError
-from nebp_lightning.nn.features import (PROXIMITY_EXISTENCE, PROXIMITY_MAX_DISTANCE, legacy_claim, legacy_proximity,
-                                         point_claim, point_proximity)
+from nebp_lightning.nn.features import (CROSS_WIDTH, PROXIMITY_EXISTENCE, PROXIMITY_MAX_DISTANCE, legacy_claim,
+                                         legacy_cross_proximity, legacy_proximity, point_claim,
+                                         point_cross_proximity, point_proximity)
 
 D = torch.float64
 
@@ -184,3 +185,72 @@ def test_the_clutter_network_reads_the_claim_only_when_switched_on():
         ClutterNetwork(hidden=(4,)).double().logit(torch.ones(2, 4, dtype=D), car)
     with pytest.raises(ConfigError, match="clutter_claim=true .* needs model.networks.clutter_intensity=true"):
         NebpPlusNetworks(use_affinity=False, bev_available=False, use_shape=False, use_heat=False, clutter_claim=True)
+
+
+def _cross_by_loops(z, z_class, po_xy, existence, po_class):
+    """(d_cross, one-hot class) by enumeration: the nearest established PO of another class within the cap."""
+    out = torch.zeros(len(z), CROSS_WIDTH, dtype=z.dtype)
+    for n in range(len(z)):
+        best, best_class = PROXIMITY_MAX_DISTANCE, None
+        for i in range(len(po_xy)):
+            d = float((z[n] - po_xy[i]).norm())
+            if int(po_class[i]) != int(z_class[n]) and existence[i] >= PROXIMITY_EXISTENCE and d <= best:
+                best, best_class = d, int(po_class[i])
+        out[n, 0] = best
+        if best_class is not None:
+            out[n, 1 + best_class] = 1.0
+    return out
+
+
+def test_point_cross_proximity_agrees_with_enumeration_and_ignores_the_points_own_class():
+    gen = torch.Generator().manual_seed(8)
+    po_xy, r = 24 * torch.rand(9, 2, generator=gen, dtype=D), torch.rand(9, generator=gen, dtype=D)
+    po_class = torch.randint(0, len(TRACKING_CLASSES), (9,), generator=gen)
+    z = 24 * torch.rand(11, 2, generator=gen, dtype=D)
+    z_class = torch.randint(0, len(TRACKING_CLASSES), (11,), generator=gen)
+    got = point_cross_proximity(z, z_class, po_xy, r, po_class)
+    torch.testing.assert_close(got, _cross_by_loops(z, z_class, po_xy, r, po_class), rtol=0, atol=1e-12)
+    assert got.dtype == D and bool((got[:, 1:].sum(1) <= 1).all())
+    # a truck box on an established car PO: 0.3 m and the car's class; the truck PO beside it does not count
+    car, truck = TRACKING_CLASSES.index("car"), TRACKING_CLASSES.index("truck")
+    box = torch.tensor([[0.0, 0.0]], dtype=D)
+    pos = torch.tensor([[0.3, 0.0], [0.1, 0.0]], dtype=D)
+    y = point_cross_proximity(box, torch.tensor([truck]), pos, torch.tensor([0.9, 0.9], dtype=D),
+                              torch.tensor([car, truck]))
+    assert y[0, 0].item() == pytest.approx(0.3) and y[0, 1:].nonzero().flatten().tolist() == [car]
+    # an unestablished car PO, or none at all: the cap and no class
+    none = [[PROXIMITY_MAX_DISTANCE] + [0.0] * (CROSS_WIDTH - 1)]
+    assert point_cross_proximity(box, torch.tensor([truck]), pos, torch.tensor([0.2, 0.9], dtype=D),
+                                 torch.tensor([car, truck])).tolist() == none
+    assert point_cross_proximity(box, torch.tensor([truck]), pos[:0], r[:0], po_class[:0]).tolist() == none
+
+
+def test_nebp_plus_feeds_the_cross_class_proximity_to_the_clutter_network_and_needs_the_classes():
+    """clutter_cross: D_Clu reads (d_est, d_any, r_any, d_cross, class of that PO) of each measurement against the
+    POs of the step of all classes (class_index on both sides); without the classes it says what it needs."""
+    torch.manual_seed(0)
+    nets = NebpPlusNetworks(use_affinity=False, use_false_alarm=False, use_shape=False, use_heat=False,
+                            bev_available=False, clutter_intensity=True, clutter_hidden=(8,), clutter_cross=True).double()
+    assert nets.clutter.net[0].in_features == 3 + CROSS_WIDTH + len(TRACKING_CLASSES)
+    torch.nn.init.normal_(nets.clutter.net[-1].weight, std=1.0)
+    gen = torch.Generator().manual_seed(2)
+    car, truck = TRACKING_CLASSES.index("car"), TRACKING_CLASSES.index("truck")
+    beta, xi = torch.rand(3, 4, generator=gen, dtype=D), 1 + torch.rand(3, generator=gen, dtype=D)
+    po = PoFeatures(motion=torch.tensor([[0.0, 0, 0, 0], [5.0, 0, 0, 0], [20.0, 0, 0, 0]], dtype=D),
+                    box=torch.ones(3, 3, dtype=D), existence=torch.tensor([0.9, 0.8, 0.7], dtype=D),
+                    class_index=torch.tensor([car, truck, truck]))
+    meas = MeasurementFeatures(motion=torch.tensor([[0.2, 0, 0, 0], [5.5, 0, 0, 0], [19.0, 0, 0, 0]], dtype=D),
+                               box=torch.ones(3, 3, dtype=D), class_index=torch.tensor([truck, truck, car]))
+    pair_mask = po.class_index[:, None] == meas.class_index[None]
+    beta[:, 1:] = torch.where(pair_mask, beta[:, 1:], torch.zeros_like(beta[:, 1:]))
+    out = nets(beta, xi, po, meas, pair_mask)
+    y = torch.cat([legacy_proximity(po, meas), legacy_cross_proximity(po, meas)], dim=1)
+    assert y[:, 3].tolist() == pytest.approx([0.2, 5.5, 1.0])  # the car PO, the car PO, the truck PO at 20 m
+    m = torch.exp(-nets.clutter.logit(y, meas.class_index)).detach()
+    expected = enhance_messages(beta, xi, torch.zeros(3, 3, dtype=D), m, pair_mask)
+    torch.testing.assert_close(out.beta_enh, expected[0])
+    torch.testing.assert_close(out.xi_enh, expected[1])
+    with pytest.raises(ValueError, match="class_index of both"):
+        nets(beta, xi, PoFeatures(motion=po.motion, box=po.box, existence=po.existence), meas, pair_mask)
+    with pytest.raises(ConfigError, match="clutter_cross=true .* needs model.networks.clutter_intensity=true"):
+        NebpPlusNetworks(use_affinity=False, bev_available=False, use_shape=False, use_heat=False, clutter_cross=True)

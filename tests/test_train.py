@@ -143,19 +143,23 @@ def test_the_state_loss_reaches_the_affinity_network(data_cache, tmp_path):
                                 loss={**to_plain(cfg.model.loss), "state_weight": -1.0})
 
 
-@pytest.mark.parametrize("claim", [False, True])
-def test_the_clutter_network_learns_from_l_c_alone_at_its_own_rate(data_cache, tmp_path, claim):
+@pytest.mark.parametrize("claim,cross", [(False, False), (True, False), (False, True)])
+def test_the_clutter_network_learns_from_l_c_alone_at_its_own_rate(data_cache, tmp_path, claim, cross):
     """model.networks.clutter_intensity: the window's loss gains L_C, which alone gives D_Clu gradients (its
     weight enters the messages detached, so L_F's gradient does not reach it); D_Clu trains at model.clutter_lr;
-    the NEBP architecture has no clutter network and says so. clutter_claim adds d_claim to D_Clu's inputs."""
+    the NEBP architecture has no clutter network and says so. clutter_claim adds d_claim to D_Clu's inputs,
+    clutter_cross the cross-class proximity (against the other classes' POs of the step)."""
     import hydra
+
+    from nebp_lightning.nn.features import CROSS_WIDTH
 
     cfg, module, window = no_bev_module_and_window(["model.networks.use_affinity=false",
                                                     "model.networks.clutter_intensity=true",
                                                     f"model.networks.clutter_claim={str(claim).lower()}",
+                                                    f"model.networks.clutter_cross={str(cross).lower()}",
                                                     "model.loss.clutter_reference_points=16", "model.clutter_lr=0.05"],
                                                    tmp_path)
-    assert module.networks.clutter.net[0].in_features == 3 + claim + len(TRACKING_CLASSES)
+    assert module.networks.clutter.net[0].in_features == 3 + claim + CROSS_WIDTH * cross + len(TRACKING_CLASSES)
     terms = module.unroll(window)
     assert {"L_F", "L_C", "loss"} <= set(terms) and float(terms["L_C"].detach()) > 0
     torch.testing.assert_close(terms["loss"], terms["L_F"] + terms["L_C"])

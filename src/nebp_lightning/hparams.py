@@ -77,7 +77,8 @@ def features_label(networks: Mapping | None, oracle: Mapping | None = None, bev_
             extra.append("birth")
         parts.append(f"false_alarm[{','.join(extra)}]" if extra else "false_alarm")
     if networks.get("clutter_intensity"):
-        parts.append("clutter[claim]" if networks.get("clutter_claim") else "clutter")
+        extra = [name for name in ("claim", "cross") if networks.get(f"clutter_{name}")]
+        parts.append(f"clutter[{','.join(extra)}]" if extra else "clutter")
     if networks.get("encoder_statistics") and bev_available and (networks.get("use_shape", True)
                                                                  or networks.get("use_heat", True)):
         parts.append("encoder_statistics")

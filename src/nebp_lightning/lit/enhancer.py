@@ -53,6 +53,8 @@ class Record:
     class_name: str
     context: StepContext
     out: Enhanced
+    frame_pos: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None  # every class's legacy POs of the
+    # step (predicted position [I, 2], existence [I], class index [I]); None from a per-class step
 
 
 def _as_dtype(detections: ClassDetections, dtype: torch.dtype) -> ClassDetections:
@@ -179,6 +181,7 @@ class FrameEnhancer:
         meas.class_index = meas_class
         out = self.networks(ctx.messages.beta, ctx.xi, po, meas, ctx.pair_mask)
         if self.records is not None:
+            frame_pos = (po.motion[:, :2], po.existence, po_class)
             for k, name in enumerate(names):
                 cols = torch.nonzero(zcls == k).squeeze(1)
                 if not len(cols):  # a class without measurements: its hook is never called
@@ -190,7 +193,7 @@ class FrameEnhancer:
                     torch.index_select(torch.index_select(out.beta_enh, 0, rows), 1,
                                        torch.cat([cols.new_zeros(1), cols + 1])),
                     pick(out.xi_enh), torch.index_select(torch.index_select(out.f_rho, 0, rows), 1, cols),
-                    pick(out.f_omega), pick(out.f_omega_logit), pick(out.birth_logit))))
+                    pick(out.f_omega), pick(out.f_omega_logit), pick(out.birth_logit)), frame_pos))
         return out.beta_enh, out.xi_enh
 
     def hooks(self, class_names) -> FrameHooks:

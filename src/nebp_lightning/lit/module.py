@@ -37,7 +37,7 @@ from nebp_lightning.hparams import log_run
 from nebp_lightning.lit.enhancer import FrameEnhancer, frame_hooks, make_bev_source
 from nebp_lightning.lit.plots import SceneTrace
 from nebp_lightning.nn.clutter import reference_points
-from nebp_lightning.nn.features import class_indices, point_claim, point_proximity
+from nebp_lightning.nn.features import class_indices, point_claim, point_cross_proximity, point_proximity
 from nebp_lightning.nn.losses import affinity_loss, clutter_loss, false_alarm_loss, state_loss
 from nebp_lightning.nn.base import EnhancementNetworks, build_networks
 from nebp_lightning.eval.output_policy import OutputPolicy
@@ -209,7 +209,17 @@ class NebpPlusModule(LightningModule):
             own = torch.cat([false_alarm.nonzero().squeeze(1), torch.full((len(reference),), -1, device=z.device)])
             proximity = torch.cat([proximity, point_claim(points, ctx.predicted_estimate[:, :2], ctx.legacy.existence,
                                                           z, own)], dim=1)
-        logit = self.networks.clutter.logit(proximity, class_indices(record.class_name, len(points), z.device))
+        point_class = class_indices(record.class_name, len(points), z.device)
+        if self.networks.clutter.use_cross:
+            if record.frame_pos is None:
+                raise ValueError("model.networks.clutter_cross=true compares each point with the POs of the other "
+                                 "classes, which only the tracker's step of all classes at once gives; this step "
+                                 "ran class by class (tracker classes with different particle counts or motion "
+                                 "models)")
+            xy, existence, po_class = record.frame_pos
+            proximity = torch.cat([proximity, point_cross_proximity(points, point_class, xy, existence, po_class)],
+                                  dim=1)
+        logit = self.networks.clutter.logit(proximity, point_class)
         count = int(false_alarm.sum())
         return clutter_loss(logit[:count], logit[count:])
 

@@ -28,6 +28,12 @@ the nearest established PO's nearest other measurement lies. A detection displac
 object's only one in the frame, so its PO has no other measurement near it; a second object's box or a duplicate
 lies beside the PO's own. D_Clu learns that (README, session 17: at 2.5 m from an established car PO, 2.3 times
 f_FA with another measurement 0.3 m from the PO, 5.9 times with none), and AMOTA does not move.
+
+With model.networks.clutter_cross (not in the paper) y also holds (d_cross, class) of
+`nn.features.point_cross_proximity`: how far the nearest established PO of another class lies, and its class.
+A detector that reports an object as another class puts a false alarm of that class on the object's PO, so
+the false alarms of a class lie densely on the established POs of the classes it is confused with (a truck's
+on cars, a bicycle's on pedestrians), which the class's own POs cannot show.
 """
 
 from __future__ import annotations
@@ -40,26 +46,27 @@ from torch import nn
 
 from nebp_lightning.data.classes import TRACKING_CLASSES
 from nebp_lightning.nn.enhancement import false_alarm_likelihood_ratio
-from nebp_lightning.nn.features import PROXIMITY_MAX_DISTANCE
+from nebp_lightning.nn.features import CROSS_WIDTH, PROXIMITY_MAX_DISTANCE
 from nebp_lightning.nn.mlp import mlp
 
 
 class ClutterNetwork(nn.Module):
-    """D_Clu: log p_FA(y) / p_ref(y) of a point from its proximity y [N, 3] (with use_claim [N, 4]: d_claim
-    appended) and its class (module doc)."""
+    """D_Clu: log p_FA(y) / p_ref(y) of a point from its proximity y [N, 3] (with use_claim d_claim appended,
+    with use_cross the CROSS_WIDTH columns of `point_cross_proximity` after it) and its class (module doc)."""
 
-    def __init__(self, hidden: Sequence[int] = (32, 32), negative_slope: float = 0.01, use_claim: bool = False):
+    def __init__(self, hidden: Sequence[int] = (32, 32), negative_slope: float = 0.01, use_claim: bool = False,
+                 use_cross: bool = False):
         super().__init__()
-        self.use_claim = bool(use_claim)
-        self.width = 3 + self.use_claim
+        self.use_claim, self.use_cross = bool(use_claim), bool(use_cross)
+        self.width = 3 + self.use_claim + CROSS_WIDTH * self.use_cross
         self.net = mlp(self.width + len(TRACKING_CLASSES), hidden, 1, negative_slope)
         last = self.net[-1]
         nn.init.zeros_(last.weight)  # m = 1 at the start: BP's uniform clutter
         nn.init.zeros_(last.bias)
 
     def logit(self, proximity: torch.Tensor, class_index: torch.Tensor) -> torch.Tensor:
-        """[N] from proximity [N, 3] (d_est, d_any, r_any; with use_claim [N, 4], d_claim of
-        `nn.features.point_claim` appended) and class_index [N] (into TRACKING_CLASSES)."""
+        """[N] from proximity [N, width] (d_est, d_any, r_any; with use_claim d_claim of `nn.features.point_claim`,
+        with use_cross `nn.features.point_cross_proximity` appended) and class_index [N] (into TRACKING_CLASSES)."""
         if proximity.dim() != 2 or proximity.shape[1] != self.width:
             raise ValueError(f"ClutterNetwork: proximity must have shape [N, {self.width}], got "
                              f"{list(proximity.shape)}")
@@ -68,8 +75,9 @@ class ClutterNetwork(nn.Module):
                              f"got {None if class_index is None else list(class_index.shape)} for "
                              f"{len(proximity)} points")
         dtype = self.net[0].weight.dtype
-        scale = proximity.new_tensor([PROXIMITY_MAX_DISTANCE, PROXIMITY_MAX_DISTANCE, 1.0, PROXIMITY_MAX_DISTANCE]
-                                     [:self.width])
+        scale = ([PROXIMITY_MAX_DISTANCE, PROXIMITY_MAX_DISTANCE, 1.0] + [PROXIMITY_MAX_DISTANCE] * self.use_claim
+                 + ([PROXIMITY_MAX_DISTANCE] + [1.0] * (CROSS_WIDTH - 1)) * self.use_cross)
+        scale = proximity.new_tensor(scale)
         inputs = torch.cat([proximity / scale, F.one_hot(class_index.long(), len(TRACKING_CLASSES))], dim=1)
         return self.net(inputs.to(dtype)).squeeze(1)
 

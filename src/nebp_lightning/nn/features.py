@@ -212,6 +212,51 @@ def point_claim(z: torch.Tensor, x: torch.Tensor, existence: torch.Tensor, measu
     return claim.clamp(max=PROXIMITY_MAX_DISTANCE)[:, None]
 
 
+CROSS_WIDTH = 1 + len(TRACKING_CLASSES)  # d_cross and the one-hot class of that PO
+
+
+def point_cross_proximity(z: torch.Tensor, z_class: torch.Tensor, x: torch.Tensor, existence: torch.Tensor,
+                          x_class: torch.Tensor) -> torch.Tensor:
+    """[N, CROSS_WIDTH] (d_cross, one-hot class) of points z [N, 2] of classes z_class [N] against POs predicted
+    at x [I, 2] with existence [I] and classes x_class [I] (indices into TRACKING_CLASSES): the distance to the
+    nearest established PO (existence >= PROXIMITY_EXISTENCE) of another class, capped at
+    PROXIMITY_MAX_DISTANCE, and that PO's class (zeros without such a PO within the cap). In z's dtype (not in
+    the paper).
+
+    Why: a detector that reports an object as another class (a car as a truck) puts a false alarm of that
+    class on the object's established PO of its own class. Measured (README, session 20): on the embedded test
+    split such confused boxes hold 0.0016 of the 0.0052 AMOTA between BP and the oracle, and the class's own
+    POs do not show them.
+    """
+    x = x.to(z.dtype)
+    out = z.new_zeros(len(z), CROSS_WIDTH)
+    out[:, 0] = PROXIMITY_MAX_DISTANCE
+    if not len(x) or not len(z):
+        return out
+    distance = (z[:, None] - x[None]).norm(dim=2)  # [N, I]
+    other = (z_class[:, None] != x_class[None]) & (existence.detach()[None] >= PROXIMITY_EXISTENCE)
+    distance = torch.where(other, distance, torch.full_like(distance, float("inf")))
+    nearest_distance, nearest = distance.min(dim=1)
+    within = nearest_distance <= PROXIMITY_MAX_DISTANCE
+    out[:, 0] = nearest_distance.clamp(max=PROXIMITY_MAX_DISTANCE)
+    rows = within.nonzero().squeeze(1)
+    out[rows, 1 + torch.index_select(x_class, 0, torch.index_select(nearest, 0, rows)).long()] = 1.0
+    return out
+
+
+def legacy_cross_proximity(po: PoFeatures, meas: MeasurementFeatures) -> torch.Tensor:
+    """[J, CROSS_WIDTH] `point_cross_proximity` of each measurement against the legacy POs of the other classes
+    (not in the paper); both sides must carry class_index, as the step of all classes at once gives them."""
+    if po.existence is None:
+        raise ValueError("legacy_cross_proximity needs PoFeatures.existence")
+    if po.class_index is None or meas.class_index is None:
+        raise ValueError("legacy_cross_proximity compares a measurement with the POs of the other classes: it needs "
+                         "the class_index of both (the tracker's step of all classes at once; a per-class step "
+                         "sees one class only)")
+    return point_cross_proximity(meas.motion[:, :2], meas.class_index, po.motion[:, :2], po.existence,
+                                 po.class_index)
+
+
 def legacy_claim(po: PoFeatures, meas: MeasurementFeatures) -> torch.Tensor:
     """[J, 1] d_claim (`point_claim`) of each measurement against the legacy POs of its class and the other
     measurements (not in the paper)."""

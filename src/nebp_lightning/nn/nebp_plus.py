@@ -16,7 +16,8 @@ from nebp_lightning.nn.clutter import ClutterNetwork
 from nebp_lightning.nn.enhancement import (FALSE_ALARM_FORMS, enhance_messages, false_alarm_likelihood_ratio,
                                           normalise_beta)
 from nebp_lightning.nn.false_alarm import FalseAlarmNetwork
-from nebp_lightning.nn.features import MeasurementFeatures, PoFeatures, legacy_claim, legacy_proximity
+from nebp_lightning.nn.features import (MeasurementFeatures, PoFeatures, legacy_claim, legacy_cross_proximity,
+                                         legacy_proximity)
 
 __all__ = ["TABLE_II_ROWS", "Enhanced", "NebpPlusNetworks"]
 
@@ -103,7 +104,7 @@ class NebpPlusNetworks(EnhancementNetworks):
                  false_alarm_max_ratio: float | None = None, use_proximity: bool = False,
                  affinity_attenuation: bool = False, affinity_existence: bool = False,
                  clutter_intensity: bool = False, clutter_hidden: Sequence[int] = (32, 32),
-                 clutter_claim: bool = False):
+                 clutter_claim: bool = False, clutter_cross: bool = False):
         super().__init__()
         if false_alarm_form not in FALSE_ALARM_FORMS:
             raise ConfigError(f"model.networks.false_alarm_form must be one of {list(FALSE_ALARM_FORMS)}, got "
@@ -144,10 +145,12 @@ class NebpPlusNetworks(EnhancementNetworks):
             use_support, use_cross_support, use_proximity)
         self.use_proximity = bool(use_proximity) and bool(use_false_alarm)
         self.false_alarm = make_false_alarm() if use_false_alarm else None
-        if clutter_claim and not clutter_intensity:
-            raise ConfigError("model.networks.clutter_claim=true is an input of the clutter network and needs "
-                              "model.networks.clutter_intensity=true")
-        self.clutter = ClutterNetwork(clutter_hidden, negative_slope, clutter_claim) if clutter_intensity else None
+        for name, on in (("clutter_claim", clutter_claim), ("clutter_cross", clutter_cross)):
+            if on and not clutter_intensity:
+                raise ConfigError(f"model.networks.{name}=true is an input of the clutter network and needs "
+                                  f"model.networks.clutter_intensity=true")
+        self.clutter = (ClutterNetwork(clutter_hidden, negative_slope, clutter_claim, clutter_cross)
+                        if clutter_intensity else None)
         self.birth_false_alarm = make_false_alarm() if birth_false_alarm else None
 
     @classmethod
@@ -193,6 +196,8 @@ class NebpPlusNetworks(EnhancementNetworks):
             proximity = meas.proximity if meas.proximity is not None else legacy_proximity(po, meas)
             if self.clutter.use_claim:
                 proximity = torch.cat([proximity, legacy_claim(po, meas)], dim=1)
+            if self.clutter.use_cross:
+                proximity = torch.cat([proximity, legacy_cross_proximity(po, meas)], dim=1)
             clutter = self.clutter.weight(proximity, meas.class_index).to(beta.dtype)
             weight_new = (weight if weight_new is None else weight_new) * clutter
             weight = weight * clutter

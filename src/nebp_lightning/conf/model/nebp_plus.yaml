@@ -27,6 +27,7 @@ networks:
   clutter_intensity: false  # not in the paper: D_Clu learns how much denser the false alarms lie around the POs than BP's uniform clutter density, and scales each measurement's messages by the inverse (trained by L_C; nn/clutter.py)
   clutter_hidden: [32, 32]
   clutter_claim: false      # not in the paper: D_Clu also reads d_claim, how far the nearest established PO's nearest other measurement lies (nn/features.py point_claim: a detection displaced from its object is the object's only one)
+  clutter_cross: false      # not in the paper: D_Clu also reads how far the nearest established PO of another class lies, and its class (nn/features.py point_cross_proximity: a box of the wrong class lies on its object's PO)
   birth_false_alarm: false  # not in the paper: a second D_Far, trained on new objects' detections against false alarms, scales the new-PO side (likelihood_ratio form only; nn/enhancement.py)
   false_alarm_shape: true   # D_Far takes the shape feature (the paper); false (not in the paper): the affinity network only
   false_alarm_form: coefficient  # the paper; likelihood_ratio (not in the paper): u f_omega / (1 - f_omega) scales the messages
