@@ -272,3 +272,25 @@ def test_the_held_out_world_keeps_the_test_scenes_of_split_streams_and_grows_tra
     small = SyntheticConfig.from_dict({**heldout, "num_train_scenes": 16, "num_val_scenes": 4})
     test_of = lambda cfg: [(i, s) for i, split, s in scene_plan(cfg) if split == TEST_SPLIT]  # noqa: E731
     assert test_of(small) == test_of(worlds["synthetic_heldout"]) and len(test_of(small)) == 256
+
+
+def _leaves(tree, prefix=""):
+    if isinstance(tree, dict):
+        return {k: v for key, sub in tree.items() for k, v in _leaves(sub, f"{prefix}{key}.").items()}
+    return {prefix[:-1]: tree}
+
+
+@pytest.mark.parametrize("data", ["synthetic", "nuscenes"])
+def test_the_no_bev_recipe_is_the_papers_recipe_with_its_four_switches_on_any_data(data, tmp_path):
+    """experiment=nebp_plus_nobev differs from experiment=nebp_plus in the BEV maps (none, also over data=nuscenes),
+    the estimated mixture noise and the clutter network with the cross-class proximity, and nothing else."""
+    leaves = {name: _leaves(to_plain(composed("train", [f"data={data}", f"experiment={name}"], tmp_path)))
+              for name in ("nebp_plus", "nebp_plus_nobev")}
+    changed = {k: (leaves["nebp_plus"].get(k), v) for k, v in leaves["nebp_plus_nobev"].items()
+               if leaves["nebp_plus"].get(k) != v}
+    expected = {"task_name": ("nebp_plus", "nebp_plus_nobev"), "tags": (["nebp_plus"], ["nebp_plus", "nobev"]),
+                "tracker.estimate_outliers": (False, True),
+                "model.networks.clutter_intensity": (False, True), "model.networks.clutter_cross": (False, True)}
+    if leaves["nebp_plus"]["data.bev"] != "none":  # data=nuscenes has no BEV maps unless given
+        expected["data.bev"] = (leaves["nebp_plus"]["data.bev"], "none")
+    assert changed == expected and leaves["nebp_plus_nobev"]["data.bev"] == "none"
