@@ -87,6 +87,42 @@ class ClutterNetwork(nn.Module):
         return false_alarm_likelihood_ratio(-self.logit(proximity, class_index).detach(), 1.0)
 
 
+ESTABLISHED_EXISTENCE = 0.9  # the existence of the PO a point is placed against in `density_ratios`
+
+
+def density_ratios(network: ClutterNetwork, distances: Sequence[float]) -> dict[str, dict[str, list[float]]]:
+    """What D_Clu learned: p_FA / f_FA = exp(logit) at each of `distances` (m), per class of the point (outer
+    key), from an established PO (existence ESTABLISHED_EXISTENCE) of its own class (inner key "own") and, with
+    use_cross, from an established PO of each other class with no PO of its own class within
+    PROXIMITY_MAX_DISTANCE (inner key: that class). d_claim, where read, is at its cap (no other measurement)."""
+    d = torch.as_tensor(list(distances), dtype=torch.float64)
+    cap = torch.full_like(d, PROXIMITY_MAX_DISTANCE)
+    no_po = torch.stack([cap, cap, torch.zeros_like(d)], 1)
+    own_po = torch.stack([d, d, torch.full_like(d, ESTABLISHED_EXISTENCE)], 1)
+    claim = [cap[:, None]] if network.use_claim else []
+
+    def cross(other: str | None) -> list[torch.Tensor]:
+        if not network.use_cross:
+            return []
+        one_hot = torch.zeros(len(d), CROSS_WIDTH - 1, dtype=torch.float64)
+        if other is None:
+            return [cap[:, None], one_hot]
+        one_hot[:, TRACKING_CLASSES.index(other)] = 1.0
+        return [d[:, None], one_hot]
+
+    def ratio(name: str, proximity: torch.Tensor, other: str | None) -> list[float]:
+        index = torch.full((len(d),), TRACKING_CLASSES.index(name))
+        with torch.no_grad():
+            return network.logit(torch.cat([proximity, *claim, *cross(other)], 1), index).double().exp().tolist()
+
+    table = {}
+    for name in TRACKING_CLASSES:
+        table[name] = {"own": ratio(name, own_po, None)}
+        if network.use_cross:
+            table[name].update({other: ratio(name, no_po, other) for other in TRACKING_CLASSES if other != name})
+    return table
+
+
 def reference_points(ego_xy, half_width: float, count: int, dtype: torch.dtype = torch.float32,
                      device: torch.device | str = "cpu", generator: torch.Generator | None = None) -> torch.Tensor:
     """[count, 2] points drawn from f_FA: uniform on the ROI square of half side half_width around ego_xy."""
