@@ -224,24 +224,18 @@ def point_cross_proximity(z: torch.Tensor, z_class: torch.Tensor, x: torch.Tenso
     the paper).
 
     Why: a detector that reports an object as another class (a car as a truck) puts a false alarm of that
-    class on the object's established PO of its own class. Measured (README, session 20): on the embedded test
-    split such confused boxes hold 0.0016 of the 0.0052 AMOTA between BP and the oracle, and the class's own
-    POs do not show them.
+    class on the object's established PO of its own class. Measured (README, sessions 18 and 20): on the
+    embedded test split such confused boxes hold 0.0016 of the 0.0052 AMOTA between BP and the oracle, and the
+    class's own POs do not show them.
     """
     x = x.to(z.dtype)
-    out = z.new_zeros(len(z), CROSS_WIDTH)
-    out[:, 0] = PROXIMITY_MAX_DISTANCE
     if not len(x) or not len(z):
-        return out
+        return torch.cat([z.new_full((len(z), 1), PROXIMITY_MAX_DISTANCE), z.new_zeros(len(z), CROSS_WIDTH - 1)], 1)
     distance = (z[:, None] - x[None]).norm(dim=2)  # [N, I]
     other = (z_class[:, None] != x_class[None]) & (existence.detach()[None] >= PROXIMITY_EXISTENCE)
-    distance = torch.where(other, distance, torch.full_like(distance, float("inf")))
-    nearest_distance, nearest = distance.min(dim=1)
-    within = nearest_distance <= PROXIMITY_MAX_DISTANCE
-    out[:, 0] = nearest_distance.clamp(max=PROXIMITY_MAX_DISTANCE)
-    rows = within.nonzero().squeeze(1)
-    out[rows, 1 + torch.index_select(x_class, 0, torch.index_select(nearest, 0, rows)).long()] = 1.0
-    return out
+    nearest = nearest_within(distance, other, (x_class + 1).to(z.dtype), PROXIMITY_MAX_DISTANCE)  # class + 1, 0: none
+    one_hot = torch.nn.functional.one_hot(nearest[:, 1].round().long(), CROSS_WIDTH)[:, 1:].to(z.dtype)
+    return torch.cat([nearest[:, :1], one_hot], 1)
 
 
 def legacy_cross_proximity(po: PoFeatures, meas: MeasurementFeatures) -> torch.Tensor:
