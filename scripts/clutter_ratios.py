@@ -13,25 +13,20 @@ import sys
 from pathlib import Path
 
 from nebp_lightning.errors import CheckpointError, UserError
-from nebp_lightning.lit.module import read_checkpoint
+from nebp_lightning.lit.module import load_module
 from nebp_lightning.nn.clutter import ClutterNetwork, density_ratios
 
 DISTANCES = (0.2, 0.5, 1.0, 1.5, 2.0, 3.0, 4.0, 6.0, 8.0)
-PREFIX = "networks.clutter."
 
 
 def clutter_network(ckpt: Path) -> ClutterNetwork:
-    """D_Clu with the weights of a train.py checkpoint; a CheckpointError naming the path without one."""
-    checkpoint = read_checkpoint(ckpt)
-    networks = dict(checkpoint["hyper_parameters"].get("networks") or {})
-    weights = {k[len(PREFIX):]: v for k, v in checkpoint["state_dict"].items() if k.startswith(PREFIX)}
-    if not networks.get("clutter_intensity") or not weights:
+    """D_Clu of a train.py checkpoint (the model as eval.py loads it); a CheckpointError naming the path
+    without one."""
+    network = getattr(load_module(ckpt, None, None).networks, "clutter", None)
+    if network is None:
         raise CheckpointError(f"{ckpt}: the model has no clutter network (it was trained without "
                               f"model.networks.clutter_intensity=true)")
-    network = ClutterNetwork(networks.get("clutter_hidden", (32, 32)), networks.get("negative_slope", 0.01),
-                             bool(networks.get("clutter_claim")), bool(networks.get("clutter_cross")))
-    network.load_state_dict(weights)
-    return network.eval()
+    return network
 
 
 def format_table(table: dict[str, dict[str, list[float]]], distances) -> str:

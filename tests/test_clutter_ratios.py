@@ -12,6 +12,7 @@ import torch
 from nebp_lightning.data.classes import TRACKING_CLASSES
 from nebp_lightning.nn.clutter import ESTABLISHED_EXISTENCE, ClutterNetwork, density_ratios
 from nebp_lightning.nn.features import PROXIMITY_MAX_DISTANCE
+from test_eval_cli import save_checkpoint, training_module
 
 C = len(TRACKING_CLASSES)
 
@@ -59,23 +60,21 @@ def test_density_ratios_read_the_network_at_its_columns():
 
 
 def test_the_script_prints_and_plots_a_checkpoints_ratios_and_names_a_model_without_them(tmp_path, capsys):
+    module = training_module(tmp_path, "model.networks.clutter_intensity=true", "model.networks.clutter_claim=true",
+                             "model.networks.clutter_cross=true", "model.networks.clutter_hidden=[]")
     net, _, _ = linear_network()
-    hyper = {"networks": {"clutter_intensity": True, "clutter_hidden": [], "clutter_claim": True,
-                          "clutter_cross": True}}
-    state = {f"networks.clutter.{k}": v for k, v in net.state_dict().items()}
-    ckpt = tmp_path / "epoch_000.ckpt"
-    torch.save({"state_dict": state, "hyper_parameters": hyper, "epoch": 0}, ckpt)
+    module.networks.clutter.load_state_dict(net.state_dict())
+    ckpt = save_checkpoint(module, tmp_path / "epoch_000.ckpt")
     png = tmp_path / "ratios.png"
     assert clutter_ratios.main(["--ckpt", str(ckpt), "--plot", str(png)]) == 0
     out = capsys.readouterr().out
     assert png.stat().st_size > 0 and f"plot: {png}" in out
     truck = out[out.index("truck: p_FA / f_FA"):].splitlines()
     row = next(line for line in truck if line.split()[0] == "car").split()[1:]
-    expected = density_ratios(net.float(), clutter_ratios.DISTANCES)["truck"]["car"]
+    expected = density_ratios(net, clutter_ratios.DISTANCES)["truck"]["car"]
     assert [float(v) for v in row] == pytest.approx(expected, abs=0.051)
 
-    plain = tmp_path / "no_clutter.ckpt"
-    torch.save({"state_dict": {}, "hyper_parameters": {"networks": {}}, "epoch": 0}, plain)
+    plain = save_checkpoint(training_module(tmp_path), tmp_path / "no_clutter.ckpt")
     assert clutter_ratios.main(["--ckpt", str(plain)]) == 2
     assert f"{plain}: the model has no clutter network" in capsys.readouterr().err
     assert clutter_ratios.main(["--ckpt", str(tmp_path / "missing.ckpt")]) == 2
