@@ -210,12 +210,7 @@ class NebpPlusModule(LightningModule):
             proximity = torch.cat([proximity, point_claim(points, ctx.predicted_estimate[:, :2], ctx.legacy.existence,
                                                           z, own)], dim=1)
         point_class = class_indices(record.class_name, len(points), z.device)
-        if self.networks.clutter.use_cross:
-            if record.frame_pos is None:
-                raise ValueError("model.networks.clutter_cross=true compares each point with the POs of the other "
-                                 "classes, which only the tracker's step of all classes at once gives; this step "
-                                 "ran class by class (tracker classes with different particle counts or motion "
-                                 "models)")
+        if self.networks.clutter.use_cross:  # a per-class step has no frame_pos: its hook already raised
             xy, existence, po_class = record.frame_pos
             proximity = torch.cat([proximity, point_cross_proximity(points, point_class, xy, existence, po_class)],
                                   dim=1)
