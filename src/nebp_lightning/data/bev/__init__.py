@@ -1,0 +1,25 @@
+"""Bird's-eye-view (BEV) feature patches: the shape and heat features of paper Sec. III-B (eqs. D1, D2).
+
+The detector backbone's BEV feature map (C_s shape channels) and heat map (C_h channels) are sampled in a
+square patch of S x S cells around query positions (a PO's previous estimate, a measurement's position).
+- `source`: the BevSource interface and patch layout, NoBev, the PatchCache, class-aligned heat;
+- `maps`: exported maps, one `.npz` per sample (MapBev, write_map);
+- `synthetic`: the synthetic world's maps, rendered on demand (SyntheticBev).
+"""
+
+from nebp_lightning.data.bev.maps import MapBev, write_map
+from nebp_lightning.data.bev.source import (
+                                            CPU,
+                                            HEAT_CHANNELS,
+                                            HEAT_GROUP,
+                                            SHAPE_CHANNELS,
+                                            BevMapError,
+                                            BevSource,
+                                            NoBev,
+                                            PatchCache,
+                                            class_aligned_heat,
+)
+from nebp_lightning.data.bev.synthetic import SyntheticBev
+
+__all__ = ["CPU", "HEAT_CHANNELS", "HEAT_GROUP", "SHAPE_CHANNELS", "BevMapError", "BevSource", "MapBev", "NoBev",
+           "PatchCache", "SyntheticBev", "class_aligned_heat", "write_map"]
