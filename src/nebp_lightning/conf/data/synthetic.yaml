@@ -20,5 +20,6 @@ synthetic:               # SyntheticConfig fields (any of them may be set here);
   num_val_scenes: 4
   num_test_scenes: 8     # scenes after train and val: adding them leaves those unchanged
   split_streams: false   # true: every split from its own random streams (grow one split, keep the others); other scenes
+  write_sweeps: false    # true: also write the LIDAR_TOP sweeps (samples/LIDAR_TOP/*.pcd.bin) for scripts/export_bev.py
   scene_seconds: 20.0
   objects_per_scene: 32.0

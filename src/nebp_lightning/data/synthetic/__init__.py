@@ -13,6 +13,7 @@ cache folder (`default_data_root`) and reused afterwards. Layout of a data root:
     root/detections/*_raw.json     the same padded to 500 boxes per sample, as a real detector's file
                                    (`data.raw_detections`; written on first use)
     root/bev/world.npz             per-sample emitters and appearance signatures for SyntheticBev
+    root/samples/LIDAR_TOP/*.pcd.bin  the LIDAR_TOP sweeps, with write_sweeps only (synthetic/lidar.py)
     root/synthetic_config.json     the SyntheticConfig that generated the root (written last)
 
 The split names are TRAIN_SPLIT = "synth_train", VAL_SPLIT = "synth_val" and TEST_SPLIT = "synth_test", not
@@ -132,8 +133,11 @@ def generate(root: str | Path, config: SyntheticConfig) -> Path:
         writer.splits.setdefault(split, [])
         writer.results.setdefault(split, {})
     writer.write(root, _DETECTION_FILES, signature_streams(config, instances))
+    marker = config.to_dict()
+    if not config.write_sweeps:  # the default: the marker of a root generated before the field existed
+        del marker["write_sweeps"]
     # The marker is written last: a root without it is incomplete.
-    (root / CONFIG_FILE).write_text(json.dumps(config.to_dict(), indent=1, sort_keys=True))
+    (root / CONFIG_FILE).write_text(json.dumps(marker, indent=1, sort_keys=True))
     return root
 
 

@@ -51,6 +51,10 @@ class SyntheticConfig:
     scenes. true: scene p of each split comes from its own stream (seed, split, p) and each split's
     instances draw their BEV signatures from their own stream, so each split can grow or shrink without
     changing another (its scenes are then other scenes than with false).
+
+    write_sweeps: also write the LIDAR_TOP sweep file that every sample_data record names
+    (`samples/LIDAR_TOP/*.pcd.bin`, nuScenes layout; see `nebp_lightning.data.synthetic.lidar`); false (the
+    default) leaves the data root, its hash and every file as without the field.
     """
 
     seed: int = 0
@@ -110,10 +114,13 @@ class SyntheticConfig:
     heat_noise: float = 0.2
     bev_background_noise: float = 0.3
     split_streams: bool = False
+    write_sweeps: bool = False
 
     def __post_init__(self) -> None:
         if not isinstance(self.split_streams, bool):
             raise ConfigError(f"SyntheticConfig.split_streams must be true or false, got {self.split_streams!r}")
+        if not isinstance(self.write_sweeps, bool):
+            raise ConfigError(f"SyntheticConfig.write_sweeps must be true or false, got {self.write_sweeps!r}")
         if self.split_streams and max(self.num_train_scenes, self.num_val_scenes, self.num_test_scenes) >= 1000:
             raise ConfigError("SyntheticConfig.split_streams: at most 999 scenes per split (scene names "
                               "synth-<split><position>)")
@@ -170,6 +177,8 @@ class SyntheticConfig:
         fields_ = asdict(self)
         if not self.split_streams:  # the default, and every data root generated before the field existed
             del fields_["split_streams"]
+        if not self.write_sweeps:
+            del fields_["write_sweeps"]
         text = json.dumps({"generator": GENERATOR_VERSION, **fields_}, sort_keys=True)
         return hashlib.sha1(text.encode()).hexdigest()[:10]
 

@@ -172,6 +172,10 @@ class DataRootWriter:
         for split, results in self.results.items():
             (root / "detections" / detection_files[split]).write_text(json.dumps({"meta": meta, "results": results}))
         self._write_bev(root / "bev" / "world.npz", signatures)
+        if c.write_sweeps:
+            from nebp_lightning.data.synthetic.lidar import write_sweeps
+
+            write_sweeps(root, self.tables, c.seed)
 
     def _write_bev(self, path: Path, signatures: list[tuple[int, np.random.Generator]]) -> None:
         """The compact world file SyntheticBev renders from (format in nebp_lightning.data.bev)."""
