@@ -487,3 +487,117 @@ def test_bad_affinity_switch_is_refused_before_anything_is_written(overrides, me
     with pytest.raises(ConfigError, match=re.escape(message)):
         run_eval(compose_eval([*overrides, *SMALL_DATA, "progress=false"], out), out)
     assert not out.exists() or not any(out.iterdir())
+
+
+def unannotated_copy(source_root: Path, split: str, root: Path) -> tuple[Path, set[str]]:
+    """A copy of a nuScenes-format data root in which `split` has no annotations, as nuScenes test: every
+    sample_annotation record of its samples removed, and the instances left without one. Returns the copy
+    and the sample tokens of the split (read from the tables, independently of the loader)."""
+    import shutil
+
+    shutil.copytree(source_root, root)
+    tables = root / "v1.0-synthetic"
+    load = lambda name: json.loads((tables / f"{name}.json").read_text())  # noqa: E731
+    scene_names = set(load("splits")[split])
+    scenes = {scene["token"] for scene in load("scene") if scene["name"] in scene_names}
+    samples = {sample["token"] for sample in load("sample") if sample["scene_token"] in scenes}
+    annotations = [a for a in load("sample_annotation") if a["sample_token"] not in samples]
+    assert len(annotations) < len(load("sample_annotation"))  # the split had annotations
+    kept = {a["instance_token"] for a in annotations}
+    (tables / "sample_annotation.json").write_text(json.dumps(annotations))
+    (tables / "instance.json").write_text(json.dumps([i for i in load("instance") if i["token"] in kept]))
+    return root, samples
+
+
+@pytest.fixture()
+def test_split_root(data_cache, tmp_path):
+    """(data=nuscenes overrides of a copied small synthetic root whose synth_test split has no annotations,
+    the split's sample tokens)."""
+    from nebp_lightning.cli import to_plain
+    from nebp_lightning.data.resolve import resolve_data
+    from nebp_lightning.data.synthetic import detections_path
+
+    source = resolve_data(to_plain(compose_eval(SMALL_DATA, tmp_path / "compose").data)).dataroot
+    root, samples = unannotated_copy(source, "synth_test", tmp_path / "no_test_annotations")
+    return ["data=nuscenes", f"data.dataroot={root}", "data.version=v1.0-synthetic", "data.split=synth_test",
+            f"data.detections={detections_path(root, 'synth_test')}", "progress=false"], samples
+
+
+def test_a_split_without_annotations_gets_a_submission_not_evaluated(test_split_root, trained_checkpoint, tmp_path,
+                                                                     caplog):
+    """eval.evaluate=false tracks a split without annotations (nuScenes test) and writes its submission in the
+    official format, every sample token present and the meta of eval.meta, without metrics: an NEBP+
+    checkpoint with BEV maps, and BP with its parameters and input stage estimated on the annotated train
+    split."""
+    import logging
+
+    from nuscenes.eval.common.config import config_factory
+    from nuscenes.eval.common.loaders import load_prediction
+    from nuscenes.eval.tracking.data_classes import TrackingBox
+
+    from nebp_lightning.data.synthetic import detections_path
+    from nebp_lightning.eval.submission import MAX_BOXES_PER_SAMPLE, load_submission
+
+    config_factory("tracking_nips_2019")  # registers the tracking class names the devkit's reader checks against
+
+    data, samples = test_split_root
+    root = Path(data[1].split("=", 1)[1])
+    meta = {"use_camera": True, "use_lidar": True, "use_radar": False, "use_map": True, "use_external": False}
+    runs = {"nebp_plus": ["experiment=nebp_plus", f"ckpt_path={trained_checkpoint}", "data.bev=synthetic"],
+            "bp": ["experiment=bp", "data.train_split=synth_train",
+                   f"data.train_detections={detections_path(root, 'synth_train')}"]}
+    for name, run in runs.items():
+        out = tmp_path / name
+        command_line = [*run, *data, "eval.evaluate=false", "eval.meta.use_camera=true", "eval.meta.use_map=true"]
+        caplog.clear()
+        with caplog.at_level(logging.INFO, logger="nebp_lightning.cli"):
+            assert run_eval(compose_eval(command_line, out), out, command_line) == {}
+        result = out / "tracking_results.json"
+        submission = load_submission(result)  # our reader validates every box
+        assert set(submission.results) == samples and submission.meta == meta, name
+        assert submission.num_boxes() > 0, name
+        predictions, devkit_meta = load_prediction(str(result), MAX_BOXES_PER_SAMPLE, TrackingBox)
+        assert set(predictions.sample_tokens) == samples and devkit_meta == meta
+        assert not (out / "metrics_summary.json").exists() and (out / "tracking_stats.json").is_file()
+        assert (out / "class_params.yaml").is_file() == (name == "bp")  # estimated on the train split
+        written = [r.getMessage() for r in caplog.records if "not evaluated" in r.getMessage()]
+        assert written == [f"submission {result} written, not evaluated (eval.evaluate=false): {len(samples)} "
+                           f"samples of split 'synth_test', meta {meta}"], name
+
+
+def test_evaluating_a_split_without_annotations_is_one_line_naming_the_split(test_split_root, trained_checkpoint,
+                                                                            tmp_path, capsys):
+    """eval.evaluate=true (the default) on a split without annotations: exit code 2 and one line naming the split,
+    before anything is tracked or written."""
+    from nebp_lightning.errors import exit_on_user_error
+
+    data, _ = test_split_root
+    for run in (["experiment=bp"], ["experiment=nebp_plus", f"ckpt_path={trained_checkpoint}"]):
+        out = tmp_path / run[0].split("=")[1]
+        command_line = [*run, *data]
+        with pytest.raises(SystemExit) as exit_info:
+            exit_on_user_error(run_eval)(compose_eval(command_line, out), out, command_line)
+        assert exit_info.value.code == 2
+        err = capsys.readouterr().err
+        assert "Traceback" not in err
+        (line,) = [line for line in err.splitlines() if line.startswith("Error: ")]
+        assert line.startswith("Error: data.split='synth_test' of ") and "has no annotations" in line, line
+        assert "eval.evaluate=false" in line
+        assert not out.exists() or not any(out.iterdir())
+
+
+@pytest.mark.parametrize("override,message", [
+    ("eval.evaluate=maybe", "eval.evaluate='maybe': must be true or false"),
+    ("eval.meta.use_radar=1", "eval.meta.use_radar=1: must be true or false"),
+    ("+eval.meta.use_sonar=true", "eval.meta.use_sonar: not a submission meta flag"),
+    ("eval.device=tpu", "eval.device='tpu': must be cpu, cuda, cuda:N or auto"),
+])
+def test_bad_submission_settings_are_refused_before_any_data_is_read(override, message, tmp_path, monkeypatch):
+    from nebp_lightning import cli
+    from nebp_lightning.errors import ConfigError
+
+    monkeypatch.setattr(cli, "resolve_data", lambda *a: pytest.fail("the data was read"))
+    out = tmp_path / "run"
+    with pytest.raises(ConfigError, match=re.escape(message)):
+        run_eval(compose_eval(["experiment=bp", override], out), out)
+    assert not out.exists() or not any(out.iterdir())

@@ -17,10 +17,11 @@ from nebp_lightning.bp.params import ClassParams, load_class_params
 from nebp_lightning.bp.tracker import MultiClassTracker
 from nebp_lightning.data.input_stage import INPUT_STAGE_KEY, InputStage, estimate_input_stage
 from nebp_lightning.data.resolve import DataPaths, resolve_data
+from nebp_lightning.device import check_trainer_device, resolve_device
 from nebp_lightning.errors import ConfigError
 from nebp_lightning.eval.devkit import evaluate_tracking
 from nebp_lightning.eval.output_policy import OUTPUT_POLICY_KEY, OutputPolicy
-from nebp_lightning.eval.submission import TrackingSubmission
+from nebp_lightning.eval.submission import TrackingSubmission, submission_meta
 from nebp_lightning.hparams import METRIC_KEYS, axes, features_label, flatten, log_run, run_label
 from nebp_lightning.progress import stage as progress_stage
 from nebp_lightning.tracking import (BACKEND_ONLY_PARAMS, TrackingStats, build_class_params, check_backend_params,
@@ -178,10 +179,11 @@ def open_split(paths: DataPaths, input_stage: InputStage | None = None, progress
 
 def track_and_evaluate(cfg: DictConfig, out_dir: Path, tracker: MultiClassTracker, source, enhance_for=None,
                        progress: bool = True, policy: OutputPolicy | None = None
-                       ) -> tuple[dict[str, Any], dict[str, float]]:
+                       ) -> tuple[dict[str, Any] | None, dict[str, float]]:
     """Track every scene of the split, write the submission of `policy` (default: tracker.output_policy)
-    and stats, evaluate (the devkit, or the fast evaluator with eval.fast=true). Returns (metrics, stats)."""
-    submission = TrackingSubmission(source.sample_tokens())
+    with the meta of eval.meta, and the stats, evaluate (the devkit, or the fast evaluator with
+    eval.fast=true). Returns (metrics, stats); metrics None with eval.evaluate=false (nothing evaluated)."""
+    submission = TrackingSubmission(source.sample_tokens(), eval_meta(cfg))
     policy = policy or OutputPolicy.from_config(to_plain(cfg.tracker).get("output_policy"))
     processes = OmegaConf.select(cfg, "eval.processes", default=1)
     scene_batch = check_scene_batch(OmegaConf.select(cfg, "eval.scene_batch", default=1), enhance_for is not None,
@@ -194,6 +196,8 @@ def track_and_evaluate(cfg: DictConfig, out_dir: Path, tracker: MultiClassTracke
         print(f"frames built and tracked in {time.perf_counter() - start:.1f} s{over}", file=sys.stderr, flush=True)
     result_path = submission.write(out_dir / "tracking_results.json")
     write_json(out_dir / "tracking_stats.json", stats.as_dict())
+    if not eval_evaluate(cfg):
+        return None, stats.as_dict()
     metrics = evaluate_tracking(result_path, source.dataroot, source.version, source.split, out_dir,
                                 verbose=bool(cfg.get("verbose_devkit", False)), fast=eval_fast(cfg), nusc=source.nusc)
     return metrics, stats.as_dict()
@@ -202,6 +206,34 @@ def track_and_evaluate(cfg: DictConfig, out_dir: Path, tracker: MultiClassTracke
 def eval_fast(cfg: DictConfig) -> bool:
     """eval.fast: the fast devkit-exact evaluator instead of the devkit's TrackingEval (false when absent)."""
     return bool(OmegaConf.select(cfg, "eval.fast", default=False))
+
+
+def eval_evaluate(cfg: DictConfig) -> bool:
+    """eval.evaluate: evaluate the written submission (true when absent); false: the submission alone, for a
+    split without annotations (nuScenes test)."""
+    value = OmegaConf.select(cfg, "eval.evaluate", default=True)
+    if not isinstance(value, bool):
+        raise ConfigError(f"eval.evaluate={value!r}: must be true or false")
+    return value
+
+
+def eval_meta(cfg: DictConfig) -> dict[str, bool]:
+    """eval.meta: the submission's meta flags (use_lidar, use_camera, ...; LiDAR-only when absent)."""
+    return submission_meta(to_plain(OmegaConf.select(cfg, "eval.meta", default=None)))
+
+
+def eval_device(cfg: DictConfig):
+    """eval.device as a torch device (cpu when absent), checked against this machine (`device.resolve_device`)."""
+    return resolve_device(OmegaConf.select(cfg, "eval.device", default="cpu"))
+
+
+def check_annotated(source, paths: DataPaths) -> None:
+    """eval.evaluate=true needs the annotations of the tracked split: a split without any (nuScenes test) is
+    a ConfigError naming it, before anything is tracked or written."""
+    if not source.has_annotations:
+        raise ConfigError(f"data.split={paths.split!r} of {paths.dataroot / paths.version} has no annotations: "
+                          f"nothing to evaluate against; eval.evaluate=false writes its submission without "
+                          f"evaluating it")
 
 
 def format_metrics(metrics: Mapping[str, Any]) -> str:
@@ -343,16 +375,25 @@ def run_eval(cfg: DictConfig, out_dir: Path, overrides: list[str] | None = None)
     the three files, print the metrics. `overrides`: the command line's (Hydra's task overrides); with
     ckpt_path they decide which settings come from the command line and which from the checkpoint."""
     apply_threads(cfg)
-    check_processes(OmegaConf.select(cfg, "eval.processes", default=1))
+    processes = OmegaConf.select(cfg, "eval.processes", default=1)
+    check_processes(processes)
     check_scene_batch(OmegaConf.select(cfg, "eval.scene_batch", default=1),
                       cfg.get("ckpt_path") is not None or cfg.get("oracle") is not None,
                       OmegaConf.select(cfg, "tracker.backend"))
+    device, evaluate = eval_device(cfg), eval_evaluate(cfg)
+    eval_meta(cfg)  # a bad flag fails before any data is read
+    if device.type != "cpu" and processes != 1:
+        raise ConfigError(f"eval.processes={processes} forks CPU worker processes and a CUDA context does not "
+                          f"survive a fork; with eval.device={OmegaConf.select(cfg, 'eval.device')} use "
+                          f"eval.processes=1")
     paths = resolve_data(to_plain(cfg.data))
     progress = bool(cfg.get("progress", True))
     reuse = bool(OmegaConf.select(cfg, "eval.reuse_inputs", default=False))
     # The evaluated split first (its detections parsed and checked): bad data fails before a file is written.
     source = (reused_inputs(["split", to_plain(cfg.data)], lambda: open_split(paths, None, progress)) if reuse
               else open_split(paths, None, progress))
+    if evaluate:
+        check_annotated(source, paths)
     enhance_for, policy = None, None
     stage_cfg = to_plain(cfg.get("input_stage"))
     oracle = to_plain(cfg.get("oracle"))
@@ -370,12 +411,13 @@ def run_eval(cfg: DictConfig, out_dir: Path, overrides: list[str] | None = None)
 
         keys = override_keys(overrides or [])
         refuse_model_overrides(keys, cfg.ckpt_path)
-        module = load_module(cfg.ckpt_path, paths.bev, paths.dataroot)
+        module = load_module(cfg.ckpt_path, paths.bev, paths.dataroot, device)
         features = features_label(module.hparams["networks"], bev_available=module.hparams.get("bev_available", True))
         if not keep_affinity:
             drop_affinity_term(module, cfg.ckpt_path)
             features += "-no_affinity_term"
         tracker, stage, policy, tracker_cfg = checkpoint_tracker(cfg, module.hparams, keys, paths, out_dir, progress)
+        tracker.to(device)
         enhance_for = module.enhancer_factory(tracker)
         run = axes(features, (module.hparams.get("loss") or {}).get("u"), trained_lr(cfg.ckpt_path), tracker_cfg,
                    tracker.seed, cfg.get("tags"))
@@ -396,7 +438,7 @@ def run_eval(cfg: DictConfig, out_dir: Path, overrides: list[str] | None = None)
         params = configured_params(tracker_cfg, estimated)
         save_tracker_params(out_dir / "tracker_params.yaml", params, estimated, stage, policy)
         warn_if_tuned_on(tracker_cfg, paths)
-        tracker = make_tracker(tracker_cfg, params, int(cfg.seed))
+        tracker = make_tracker(tracker_cfg, params, int(cfg.seed)).to(device)
         if oracle:
             from nebp_lightning.oracle import OracleEnhancer
 
@@ -406,6 +448,14 @@ def run_eval(cfg: DictConfig, out_dir: Path, overrides: list[str] | None = None)
     if oracle and not source.has_annotations:
         raise ConfigError(f"experiment=oracle needs the annotations of data.split={paths.split!r}: it has none")
     metrics, stats = track_and_evaluate(cfg, out_dir, tracker, source, enhance_for, progress, policy)
+    tracking_line = (f"tracking: {stats['frames']} frames in {stats['tracking_seconds']:.1f} s "
+                     f"({stats['frames_per_second']:.1f} frames/s), peak RSS {stats['peak_rss_mb']:.0f} MB")
+    if metrics is None:
+        log.info("submission %s written, not evaluated (eval.evaluate=false): %d samples of split %r, meta %s",
+                 out_dir / "tracking_results.json", len(source.sample_tokens()), paths.split, eval_meta(cfg))
+        print(tracking_line)
+        print(f"results in {out_dir}")
+        return {}
     values = {f"hp/{key}": float(metrics[key]) for key in METRIC_KEYS}
     if paths.test_split and paths.split == paths.test_split:  # the held-out split: the column of train.py's OUT/test
         values.update({f"test/{key}": float(metrics[key]) for key in METRIC_KEYS})
@@ -415,8 +465,7 @@ def run_eval(cfg: DictConfig, out_dir: Path, overrides: list[str] | None = None)
     for logger in loggers:
         logger.finalize("success")
     print(format_metrics(metrics))
-    print(f"tracking: {stats['frames']} frames in {stats['tracking_seconds']:.1f} s "
-          f"({stats['frames_per_second']:.1f} frames/s), peak RSS {stats['peak_rss_mb']:.0f} MB")
+    print(tracking_line)
     print(f"results in {out_dir}")
     return metrics
 
@@ -524,6 +573,7 @@ def build_training(cfg: DictConfig, out_dir: Path):
 
     if cfg.get("oracle"):
         raise ConfigError("experiment=oracle (oracle=...) has nothing to train: run eval.py experiment=oracle")
+    check_trainer_device(to_plain(cfg.trainer))  # trainer=gpu without a GPU: one line, before any data is read
     if cfg.get("ckpt_path"):
         from nebp_lightning.lit.module import read_checkpoint
 
@@ -578,7 +628,8 @@ def run_train(cfg: DictConfig, out_dir: Path, overrides: list[str] | None = None
     if test_source is not None and not trainer.fast_dev_run and trainer.is_global_zero:
         from nebp_lightning.lit.module import load_module
 
-        selected = load_module(best, datamodule.bev, datamodule.dataroot) if best else model
+        device = trainer.strategy.root_device  # the trainer's (Lightning moves the model back to the CPU after fit)
+        selected = load_module(best, datamodule.bev, datamodule.dataroot, device) if best else model.to(device)
         log.info("held-out report of %s on split %r", best or "the last weights", test_source.split)
         test_metrics = report_held_out(cfg, selected, test_source, out_dir / "test", trainer.loggers,
                                        trainer.global_step)

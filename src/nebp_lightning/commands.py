@@ -106,4 +106,4 @@ def evaluate(cfg: DictConfig) -> float:
 
     hydra_cfg = HydraConfig.get()
     metrics = run_eval(cfg, Path(hydra_cfg.runtime.output_dir), list(hydra_cfg.overrides.task))
-    return float(metrics["amota"])
+    return float(metrics.get("amota", "nan"))  # nan: eval.evaluate=false, nothing evaluated

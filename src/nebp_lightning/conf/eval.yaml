@@ -25,6 +25,16 @@ eval:
                      # Gaussian BP, 1 for the particle backend (its random stream) and with networks; or a number
   reuse_inputs: false  # true: runs in one process with the same data and input stage share the estimate and frames
   affinity: true     # false: an NEBP+ checkpoint tracks without its affinity term (f_rho = 0): what that term adds
+  device: cpu        # cpu | cuda | cuda:N | auto (cuda when present, else cpu): the checkpoint is loaded onto it and
+                     # the tracker and networks run on it (the same tracks; Gaussian backend up to rounding)
+  evaluate: true     # false: write OUT/tracking_results.json and do not evaluate it; for a split without annotations
+                     # (nuScenes test), whose submission goes to the evaluation server
+  meta:              # the submission's meta: the inputs the detections (and the BEV maps) were computed from
+    use_camera: false
+    use_lidar: true
+    use_radar: false
+    use_map: false
+    use_external: false
 hydra:
   searchpath:
     - file://conf   # the working directory's conf/: conf/local/default.yaml, or a config of your own (e.g. conf/data/mine.yaml)

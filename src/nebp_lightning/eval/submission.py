@@ -21,7 +21,7 @@ import msgspec
 
 from nebp_lightning.atomic import write_atomic
 from nebp_lightning.data.classes import TRACKING_CLASSES
-from nebp_lightning.errors import MissingFileError, UserError
+from nebp_lightning.errors import ConfigError, MissingFileError, UserError
 
 MAX_BOXES_PER_SAMPLE = 500
 
@@ -49,6 +49,22 @@ _CLASS_SET = frozenset(TRACKING_CLASSES)
 
 class SubmissionError(UserError, ValueError):
     """A tracking submission (in memory or on disk) that the official evaluation would reject."""
+
+
+def submission_meta(values: Mapping[str, Any] | None, key: str = "eval.meta") -> dict[str, bool]:
+    """The submission's `meta` of a config section: each of the five modality flags (use_camera, use_lidar,
+    use_radar, use_map, use_external) a boolean, the ones not given from ``DEFAULT_META``. A ConfigError
+    naming ``key.flag`` for another key or a value that is not true / false (the nuScenes server reads these
+    flags to list the entry's inputs)."""
+    values = dict(values or {})
+    unknown = sorted(set(values) - set(DEFAULT_META))
+    if unknown:
+        raise ConfigError(f"{key}.{unknown[0]}: not a submission meta flag; the flags are "
+                          f"{', '.join(DEFAULT_META)}")
+    for name, value in values.items():
+        if not isinstance(value, bool):
+            raise ConfigError(f"{key}.{name}={value!r}: must be true or false")
+    return {**DEFAULT_META, **values}
 
 
 def yaw_to_quaternion(yaw: float) -> tuple[float, float, float, float]:

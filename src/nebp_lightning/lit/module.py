@@ -485,6 +485,8 @@ def read_checkpoint(ckpt_path: str | Path) -> dict[str, Any]:
         raise CheckpointError(f"ckpt_path={path} is not a checkpoint: not an archive written by torch.save "
                               f"({path.stat().st_size} bytes)")
     try:
+        # on the host: its settings and optimizer state are read here, not computed with (a checkpoint
+        # written on a GPU reads on a CPU-only machine); load_module puts the weights on their device
         checkpoint = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as err:
         reason = (str(err).strip().splitlines() or [""])[0]
@@ -497,14 +499,16 @@ def read_checkpoint(ckpt_path: str | Path) -> dict[str, Any]:
     return checkpoint
 
 
-def load_module(ckpt_path: str | Path, bev: str | None, dataroot) -> NebpPlusModule:
-    """A trained module from a checkpoint, on CPU, in eval mode, with the BEV source of the data."""
+def load_module(ckpt_path: str | Path, bev: str | None, dataroot,
+                device: torch.device | str = "cpu") -> NebpPlusModule:
+    """A trained module from a checkpoint, on `device` (its weights and its tracker), in eval mode, with the
+    BEV source of the data."""
     read_checkpoint(ckpt_path)
     try:
-        module = NebpPlusModule.load_from_checkpoint(Path(ckpt_path), map_location="cpu")
+        module = NebpPlusModule.load_from_checkpoint(Path(ckpt_path), map_location=torch.device(device))
     except (TypeError, KeyError, RuntimeError) as err:  # hyper-parameters or weights of another model version
         raise CheckpointError(f"ckpt_path={ckpt_path} does not fit this NebpPlusModule "
                               f"({type(err).__name__}: {(str(err).strip().splitlines() or [''])[0]})") from err
-    module.eval()
+    module.to(torch.device(device)).eval()  # a module without weights too: its tracker follows (`_apply`)
     module.bev = make_bev_source(bev, dataroot) if module.hparams.bev_available else NoBev()
     return module
