@@ -7,9 +7,11 @@ import numpy as np
 import pytest
 import torch
 
-from nebp_lightning.data.bev import BevMapError, MapBev, NoBev, SyntheticBev, class_aligned_heat, write_map
+from nebp_lightning.data.bev import (DEFAULT_HEAT_LAYOUT, BevMapError, MapBev, NoBev, SyntheticBev, class_aligned_heat,
+                                     synthetic_heat_layout, write_map)
 from nebp_lightning.data.classes import TRACKING_CLASSES, tracking_class_of_category
 from nebp_lightning.data.synthetic import VAL_SPLIT, SyntheticConfig, detections_path, generate
+from nebp_lightning.errors import ConfigError
 
 CONFIG = SyntheticConfig(seed=11, num_train_scenes=1, num_val_scenes=1, num_test_scenes=0, scene_seconds=5.0)
 
@@ -203,9 +205,18 @@ def test_map_bev_errors_name_the_sample_file_and_key(tmp_path):
         maps.patches("tok1", torch.zeros(1, 2))
     good = dict(shape=np.zeros((64, 4, 4), np.float32), heat=np.zeros((32, 4, 4), np.float32),
                 resolution=np.float64(0.5), origin=np.zeros(2), yaw=np.float64(0.0))
+    np.savez(tmp_path / "good.npz", **good)
+    maps.patches("good", torch.zeros(1, 2))  # the first file read fixes the widths: 64 and 32
     np.savez(tmp_path / "wrong_channels.npz", **{**good, "shape": np.zeros((63, 4, 4), np.float32)})
-    with pytest.raises(BevMapError, match=r"wrong_channels.npz: array 'shape' must have shape \[64, H, W\]"):
+    with pytest.raises(BevMapError, match=r"wrong_channels.npz: array 'shape' has 63 channels, but the maps of "
+                                          rf"{tmp_path} have 64 \(good.npz\)"):
         maps.patches("wrong_channels", torch.zeros(1, 2))
+    np.savez(tmp_path / "layout.npz", **good, heat_layout=np.array(["car"] * 32))
+    with pytest.raises(BevMapError, match=r"layout.npz: 'heat_layout' \('car',.* differs from None of good.npz"):
+        maps.patches("layout", torch.zeros(1, 2))
+    np.savez(tmp_path / "flat.npz", **{**good, "heat": np.zeros((4, 4), np.float32)})
+    with pytest.raises(BevMapError, match=r"flat.npz: array 'heat' must have shape \[C, H, W\]"):
+        maps.patches("flat", torch.zeros(1, 2))
     np.savez(tmp_path / "no_origin.npz", **{k: v for k, v in good.items() if k != "origin"})
     with pytest.raises(BevMapError, match="no_origin.npz: missing array 'origin'"):
         maps.patches("no_origin", torch.zeros(1, 2))
@@ -213,7 +224,9 @@ def test_map_bev_errors_name_the_sample_file_and_key(tmp_path):
     with pytest.raises(BevMapError, match="bad_heat.npz.*differ"):
         maps.patches("bad_heat", torch.zeros(1, 2))
     with pytest.raises(BevMapError, match=r"x.npz: array 'heat'"):
-        write_map(tmp_path / "x.npz", good["shape"], np.zeros((3, 4, 4)), 0.5, (0.0, 0.0))
+        write_map(tmp_path / "x.npz", good["shape"], np.zeros((4, 4)), 0.5, (0.0, 0.0))
+    with pytest.raises(BevMapError, match=r"y.npz: 'heat_layout' must be 32 strings"):
+        write_map(tmp_path / "y.npz", good["shape"], good["heat"], 0.5, (0.0, 0.0), heat_layout=["car"] * 3)
 
 
 def test_no_bev_has_no_features():
@@ -221,3 +234,104 @@ def test_no_bev_has_no_features():
     shape, heat = source.patches("any", torch.zeros(5, 2))
     assert source.has_features is False and shape.shape == (5, 0, 8, 8) and heat.shape == (5, 0, 8, 8)
     assert SyntheticBev.has_features and MapBev.has_features
+
+
+WIDE = SyntheticConfig(seed=11, num_train_scenes=1, num_val_scenes=1, num_test_scenes=0, scene_seconds=5.0,
+                       bev_shape_channels=256, bev_heat_channels=10)
+
+
+@pytest.fixture(scope="session")
+def wide_bev(tmp_path_factory) -> SyntheticBev:
+    return SyntheticBev(generate(tmp_path_factory.mktemp("bev_wide") / "root", WIDE))
+
+
+def test_synthetic_world_renders_maps_of_any_width(bev, wide_bev, root, tables):
+    """A 256/10 world: patches of those widths; heat layout 1 channel per tracking class, 1 objectness, 2
+    background only (10 // 8 = 1); a true detection's class channel and the objectness channel carry its
+    evidence, the background channels none; the shape signature has unit-variance channels as at 64."""
+    assert (bev.shape_channels, bev.heat_channels, bev.heat_layout) == (64, 32, DEFAULT_HEAT_LAYOUT)
+    assert wide_bev.heat_layout == (*TRACKING_CLASSES, "objectness", "background", "background")
+    assert (wide_bev.shape_channels, wide_bev.heat_channels) == (256, 10)
+    assert WIDE.short_hash() != CONFIG.short_hash()
+    base = wide_bev.world["signature_base"]
+    assert base.shape[1] == 256 and np.allclose((base ** 2).mean(1), 1.0, atol=1e-5)
+    # the same scenes and detections as the default-width world: only the maps differ
+    assert wide_bev.index == bev.index
+    pairs, _, _ = true_detections(root, tables)
+    hits, background, objectness = [], [], []
+    for det, _ in pairs[:40]:
+        shape, heat = wide_bev.patches(det["sample_token"], torch.tensor([det["translation"][:2]]))
+        assert shape.shape == (1, 256, 8, 8) and heat.shape == (1, 10, 8, 8)
+        centre = heat[0, :, 3:5, 3:5].mean(dim=(1, 2))
+        hits.append(TRACKING_CLASSES[int(centre[:7].argmax())] == det["detection_name"])
+        objectness.append(float(centre[7]))
+        background.append(float(centre[8:].abs().max()))
+    # one channel a class (the default averages 4): noisier than at 32, far above chance (1 / 7)
+    assert np.mean(hits) > 0.6 and np.median(objectness) > 0.5 and np.median(background) < 0.5 * np.median(objectness)
+    token = next(iter(wide_bev.index))
+    map_shape, map_heat = wide_bev.render_map(token, (0.0, 0.0), 3, 5, 0.5)
+    assert map_shape.shape == (256, 3, 5) and map_heat.shape == (10, 3, 5)
+
+
+def test_synthetic_heat_layout_and_width_errors():
+    assert synthetic_heat_layout(32) == tuple(c for c in TRACKING_CLASSES for _ in range(4)) + ("objectness",) * 4
+    assert synthetic_heat_layout(17) == tuple(c for c in TRACKING_CLASSES for _ in range(2)) + ("objectness",) * 2 \
+        + ("background",)
+    with pytest.raises(ConfigError, match="bev_heat_channels=7: .*at least 8 channels"):
+        SyntheticConfig(bev_heat_channels=7)
+    with pytest.raises(ConfigError, match="bev_shape_channels must be at least 1"):
+        SyntheticConfig(bev_shape_channels=0)
+    # the default widths leave the data set hash (the cache folder) as before the fields existed
+    assert SyntheticConfig(bev_shape_channels=64, bev_heat_channels=32).short_hash() == SyntheticConfig().short_hash()
+    assert SyntheticConfig(bev_heat_channels=10).short_hash() != SyntheticConfig().short_hash()
+
+
+def test_map_bev_round_trip_of_wide_maps(wide_bev, tmp_path):
+    """Maps of 256 shape and 10 heat channels with their heat layout: MapBev declares those widths and layout
+    (from the first file, before any patch is read) and its patches at cell centres are the renderer's."""
+    tokens = list(wide_bev.index)[:2]
+    res, height, width = 0.5, 24, 20
+    for token in tokens:
+        origin = wide_bev.world["emitter_xy"][wide_bev.world["emitter_offsets"][wide_bev.index[token]]] - 5.0
+        shape, heat = wide_bev.render_map(token, origin, height, width, res)
+        write_map(tmp_path / f"{token}.npz", shape, heat, res, origin, heat_layout=wide_bev.heat_layout)
+    maps = MapBev(tmp_path, patch_size=8, resolution=res)
+    assert (maps.shape_channels, maps.heat_channels, maps.heat_layout) == (256, 10, wide_bev.heat_layout)
+    for token in tokens:
+        _, _, _, origin, _ = maps.load(token)
+        xy = torch.tensor(origin + res * np.array([[3.5 + 4, 3.5 + 9], [3.5 + 10, 3.5 + 2]]))
+        got_shape, got_heat = maps.patches(token, xy)
+        want_shape, want_heat = wide_bev.patches(token, xy)
+        assert got_shape.shape == (2, 256, 8, 8) and got_heat.shape == (2, 10, 8, 8)
+        assert torch.allclose(got_shape, want_shape, atol=1e-5) and torch.allclose(got_heat, want_heat, atol=1e-5)
+    # without a heat_layout array the layout is unknown
+    write_map(tmp_path / "plain" / "t.npz", np.zeros((256, 2, 2)), np.zeros((10, 2, 2)), res, (0.0, 0.0))
+    assert MapBev(tmp_path / "plain").heat_layout is None
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(FileNotFoundError, match="holds no <sample_token>.npz map"):
+        MapBev(tmp_path / "empty").shape_channels
+
+
+def test_class_aligned_heat_of_a_10_channel_layout():
+    """A detector-like layout: 10 channels, one a tracking class in an order of its own, plus barrier (2),
+    traffic_cone (6) and construction_vehicle (9), tied to no tracking class. Class c's channel first, then the
+    other classes' in TRACKING_CLASSES order, then channels 2, 6, 9; computed by hand."""
+    layout = ("car", "truck", "barrier", "bus", "trailer", "motorcycle", "traffic_cone", "bicycle", "pedestrian",
+              "construction_vehicle")
+    # TRACKING_CLASSES bicycle bus car motorcycle pedestrian trailer truck own channels 7 3 0 5 8 4 1
+    heat = torch.arange(10.0)[None, :, None, None].expand(3, 10, 2, 2).clone()
+    aligned = class_aligned_heat(heat, torch.tensor([0, 2, 6]), layout)
+    assert aligned[:, :, 0, 1].tolist() == [[7, 3, 0, 5, 8, 4, 1, 2, 6, 9],
+                                            [0, 7, 3, 5, 8, 4, 1, 2, 6, 9],
+                                            [1, 7, 3, 0, 5, 8, 4, 2, 6, 9]]
+    # the synthetic default layout given explicitly: the default permutation
+    heat32 = torch.randn(4, 32, 3, 3)
+    classes = torch.tensor([0, 3, 6, 4])
+    assert torch.equal(class_aligned_heat(heat32, classes, DEFAULT_HEAT_LAYOUT), class_aligned_heat(heat32, classes))
+    with pytest.raises(ConfigError, match=r"heat_class_aligned=true needs .* the BEV heat layout is None"):
+        class_aligned_heat(heat, torch.tensor([0, 2, 6]), None)
+    uneven = ("car", "car") + layout[2:]  # car owns two channels, truck none
+    with pytest.raises(ConfigError, match=r"same number of channels; the BEV heat layout is \('car', 'car'"):
+        class_aligned_heat(heat, torch.tensor([0, 2, 6]), uneven)
+    with pytest.raises(ValueError, match=r"heat patches \[N, 10, S, S\]"):
+        class_aligned_heat(heat32, classes, layout)

@@ -571,6 +571,8 @@ def build_training(cfg: DictConfig, out_dir: Path):
     import hydra
     import lightning
 
+    from nebp_lightning.lit.enhancer import make_bev_source
+
     if cfg.get("oracle"):
         raise ConfigError("experiment=oracle (oracle=...) has nothing to train: run eval.py experiment=oracle")
     check_trainer_device(to_plain(cfg.trainer))  # trainer=gpu without a GPU: one line, before any data is read
@@ -594,9 +596,12 @@ def build_training(cfg: DictConfig, out_dir: Path):
     if test_source is not None:
         test_source.set_input_stage(stage)
     bev_available = datamodule.bev not in (None, "none", "None", "")
+    bev = make_bev_source(datamodule.bev, datamodule.dataroot)  # the encoder's input widths come from the maps
     model = hydra.utils.instantiate(cfg.model, tracker=tracker_cfg, class_params=estimated,
                                     bev_available=bev_available, fast_eval=eval_fast(cfg),
-                                    input_stage=stage.as_dict() if stage is not None else None)
+                                    input_stage=stage.as_dict() if stage is not None else None,
+                                    shape_channels=bev.shape_channels, heat_channels=bev.heat_channels,
+                                    heat_layout=None if bev.heat_layout is None else list(bev.heat_layout))
     model.output_dir = out_dir
     return datamodule, model, test_source, tracker_cfg, bev_available
 

@@ -25,8 +25,7 @@ from pathlib import Path
 import torch
 
 from nebp_lightning.bp.tracker import StepContext
-from nebp_lightning.data.bev import (HEAT_CHANNELS, SHAPE_CHANNELS, BevSource, MapBev, NoBev, PatchCache,
-                                     SyntheticBev)
+from nebp_lightning.data.bev import BevSource, MapBev, NoBev, PatchCache, SyntheticBev
 from nebp_lightning.data.classes import TRACKING_CLASSES
 from nebp_lightning.data.frames import ClassDetections
 from nebp_lightning.errors import ConfigError
@@ -95,8 +94,8 @@ class FrameEnhancer:
         cached: through the patch cache (the measurements of a sample)."""
         if sample_token is None or len(xy) == 0:  # no previous frame (scene start): no legacy PO needs one
             size, device = self.bev.patch_size, self.device
-            return (torch.zeros(len(xy), SHAPE_CHANNELS, size, size, device=device),
-                    torch.zeros(len(xy), HEAT_CHANNELS, size, size, device=device))
+            return (torch.zeros(len(xy), self.bev.shape_channels, size, size, device=device),
+                    torch.zeros(len(xy), self.bev.heat_channels, size, size, device=device))
         xy = xy.detach().to("cpu", torch.float32)
         source = self.patch_cache if cached and self.patch_cache is not None else self.bev
         shape, heat = source.patches(sample_token, xy)

@@ -14,7 +14,7 @@ import math
 import random
 import zipfile
 from pathlib import Path
-from typing import Any, Callable, Mapping
+from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 import torch
@@ -24,7 +24,7 @@ from lightning.pytorch.trainer.states import TrainerFn
 from nebp_lightning.bp.association import association_marginals
 from nebp_lightning.bp.params import ClassParams
 from nebp_lightning.bp.tracker import MultiClassTracker
-from nebp_lightning.data.bev import BevSource, NoBev, PatchCache
+from nebp_lightning.data.bev import DEFAULT_HEAT_LAYOUT, BevSource, NoBev, PatchCache
 from nebp_lightning.data.classes import TRACKING_CLASSES
 from nebp_lightning.data.datamodule import SceneWindow
 from nebp_lightning.data.labels import SceneLabels, association_targets, birth_targets, false_alarm_targets
@@ -61,6 +61,9 @@ class NebpPlusModule(LightningModule):
     checkpoint, so that `eval.py ckpt_path=...` filters the same way).
     detach_between_frames: cut the gradient path from one frame's losses into the earlier frames of the
     window (through the existence probabilities carried by the tracker); default False, the paper's unroll.
+    shape_channels, heat_channels, heat_layout: the widths and heat layout of the BEV maps the networks read
+    (`BevSource`; the encoder's input widths, its outputs stay 64 and 32); the defaults are the synthetic
+    world's, which every checkpoint written before these were recorded was trained on.
     """
 
     def __init__(self, networks: Mapping[str, Any], tracker: Mapping[str, Any],
@@ -69,8 +72,17 @@ class NebpPlusModule(LightningModule):
                  init_bias: Mapping[str, float] | None = None, seed: int = 0, plot_every_n_epochs: int = 1,
                  fast_eval: bool = False, input_stage: Mapping[str, Mapping] | None = None,
                  detach_between_frames: bool = False, architecture: str = "nebp_plus",
-                 affinity_lr_scale: float = 1.0, clutter_lr: float = 1.0e-2) -> None:
+                 affinity_lr_scale: float = 1.0, clutter_lr: float = 1.0e-2, shape_channels: int = 64,
+                 heat_channels: int = 32, heat_layout: Sequence[str] | None = DEFAULT_HEAT_LAYOUT) -> None:
         super().__init__()
+        heat_layout = None if heat_layout is None else [str(name) for name in heat_layout]  # a list in the hparams
+        shape_channels, heat_channels = int(shape_channels), int(heat_channels)
+        if heat_layout is not None and len(heat_layout) != heat_channels:
+            raise ConfigError(f"model: heat_layout has {len(heat_layout)} entries, heat_channels={heat_channels}")
+        for key, value in (("shape_channels", shape_channels), ("heat_channels", heat_channels)):
+            if key in dict(networks) and int(dict(networks)[key]) != value:
+                raise ConfigError(f"model.networks.{key}={dict(networks)[key]}: the encoder's input width comes from "
+                                  f"the BEV maps, which have {value}; leave model.networks.{key} unset")
         if not float(affinity_lr_scale) >= 0:
             raise ConfigError(f"model.affinity_lr_scale must be >= 0, got {affinity_lr_scale!r}")
         if not float(clutter_lr) > 0:
@@ -87,8 +99,10 @@ class NebpPlusModule(LightningModule):
                               f"{self.loss_cfg['state_weight']!r}")
         if not 0.0 <= float(self.loss_cfg["u"]) <= 1.0:
             raise ConfigError(f"model.loss.u must lie in [0, 1] (paper Sec. III-D), got {self.loss_cfg['u']!r}")
-        self.networks = build_networks(architecture, {"false_alarm_u": float(self.loss_cfg["u"]), **dict(networks)},
+        self.networks = build_networks(architecture, {"false_alarm_u": float(self.loss_cfg["u"]), **dict(networks),
+                                                      "shape_channels": shape_channels, "heat_channels": heat_channels},
                                        bev_available=bev_available)
+        self.networks.set_heat_layout(heat_layout)
         if float(affinity_lr_scale) != 1.0 and architecture != "nebp_plus":
             raise ConfigError(f"model.affinity_lr_scale={affinity_lr_scale} applies to NEBP+'s affinity network only; "
                               f"model.architecture={architecture!r} has none")
@@ -511,4 +525,26 @@ def load_module(ckpt_path: str | Path, bev: str | None, dataroot,
                               f"({type(err).__name__}: {(str(err).strip().splitlines() or [''])[0]})") from err
     module.to(torch.device(device)).eval()  # a module without weights too: its tracker follows (`_apply`)
     module.bev = make_bev_source(bev, dataroot) if module.hparams.bev_available else NoBev()
+    check_bev_widths(module, bev, ckpt_path)
     return module
+
+
+def check_bev_widths(module: NebpPlusModule, bev: str | None, ckpt_path: str | Path) -> None:
+    """A ConfigError, before any tracking, if the networks of a checkpoint read BEV maps of other widths (or of
+    another known heat layout) than the data's `module.bev`. A data set without maps is left to the caller
+    (`cli.checkpoint_tracker` says what to give instead)."""
+    networks, source = module.networks, module.bev
+    if networks.encoder is None or not source.has_features:
+        return
+    hparams = module.hparams
+    trained = (int(hparams.get("shape_channels", 64)), int(hparams.get("heat_channels", 32)))
+    given = (source.shape_channels, source.heat_channels)
+    if (networks.use_shape and trained[0] != given[0]) or (networks.use_heat and trained[1] != given[1]):
+        raise ConfigError(f"ckpt_path={ckpt_path} was trained on BEV maps of {trained[0]} shape and {trained[1]} heat "
+                          f"channels; data.bev={bev} has {given[0]} shape and {given[1]} heat channels: give maps of "
+                          f"the checkpoint's widths, or train on these")
+    layout = networks.heat_layout
+    if networks.use_heat and layout is not None and source.heat_layout is not None \
+            and tuple(layout) != tuple(source.heat_layout):
+        raise ConfigError(f"ckpt_path={ckpt_path} was trained on BEV heat maps of layout {list(layout)}; data.bev={bev} "
+                          f"has heat layout {list(source.heat_layout)}")

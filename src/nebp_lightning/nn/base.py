@@ -15,7 +15,7 @@ from typing import Any, Mapping, NamedTuple, Sequence
 import torch
 from torch import nn
 
-from nebp_lightning.data.bev import class_aligned_heat
+from nebp_lightning.data.bev import DEFAULT_HEAT_LAYOUT, aligned_channels, class_aligned_heat
 from nebp_lightning.data.frames import ClassDetections
 from nebp_lightning.errors import ConfigError
 from nebp_lightning.nn.encoder import BevEncoder
@@ -77,9 +77,18 @@ class EnhancementNetworks(nn.Module):
                        heat_class_aligned: bool = False) -> None:
         self.use_shape, self.use_heat = use_shape, use_heat
         self.heat_class_aligned = bool(heat_class_aligned) and use_heat
+        # the synthetic default's layout until `set_heat_layout` gives the data's (NebpPlusModule does)
+        self.heat_layout = DEFAULT_HEAT_LAYOUT if heat_channels == len(DEFAULT_HEAT_LAYOUT) else None
         self.encoder = (BevEncoder(use_shape, use_heat, shape_channels, heat_channels, patch_size, shape_dim,
                                    heat_dim, conv_channels, hidden, negative_slope, statistics)
                         if use_shape or use_heat else None)
+
+    def set_heat_layout(self, heat_layout) -> None:
+        """The heat layout of the data (`BevSource.heat_layout`); with heat_class_aligned a ConfigError naming
+        it unless every tracking class owns the same number of channels (`data.bev.aligned_channels`)."""
+        self.heat_layout = None if heat_layout is None else tuple(str(name) for name in heat_layout)
+        if self.heat_class_aligned:
+            aligned_channels(self.heat_layout)
 
     def encode(self, shape_patch: torch.Tensor | None, heat_patch: torch.Tensor | None,
                class_index: torch.Tensor | None = None) -> tuple[torch.Tensor | None, torch.Tensor | None]:
@@ -92,7 +101,7 @@ class EnhancementNetworks(nn.Module):
         if self.heat_class_aligned and heat_patch is not None:
             if class_index is None:
                 raise ValueError("heat_class_aligned: encode needs the class index of every heat patch")
-            heat_patch = class_aligned_heat(heat_patch, class_index)
+            heat_patch = class_aligned_heat(heat_patch, class_index, self.heat_layout)
         return self.encoder(shape_patch if self.use_shape else None, heat_patch if self.use_heat else None)
 
     def po_features(self, motion: torch.Tensor, box: torch.Tensor, shape_patch: torch.Tensor | None = None,

@@ -23,3 +23,5 @@ synthetic:               # SyntheticConfig fields (any of them may be set here);
   write_sweeps: false    # true: also write the LIDAR_TOP sweeps (samples/LIDAR_TOP/*.pcd.bin) for scripts/export_bev.py
   scene_seconds: 20.0
   objects_per_scene: 32.0
+  bev_shape_channels: 64   # widths of the rendered BEV maps (feature, heat); the networks' encoder inputs follow
+  bev_heat_channels: 32    # heat: C_h // 8 channels per tracking class, as many objectness, the rest background

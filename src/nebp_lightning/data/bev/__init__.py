@@ -10,6 +10,7 @@ square patch of S x S cells around query positions (a PO's previous estimate, a 
 from nebp_lightning.data.bev.maps import MapBev, write_map
 from nebp_lightning.data.bev.source import (
                                             CPU,
+                                            DEFAULT_HEAT_LAYOUT,
                                             HEAT_CHANNELS,
                                             HEAT_GROUP,
                                             SHAPE_CHANNELS,
@@ -17,9 +18,12 @@ from nebp_lightning.data.bev.source import (
                                             BevSource,
                                             NoBev,
                                             PatchCache,
+                                            aligned_channels,
                                             class_aligned_heat,
+                                            synthetic_heat_layout,
 )
 from nebp_lightning.data.bev.synthetic import SyntheticBev
 
-__all__ = ["CPU", "HEAT_CHANNELS", "HEAT_GROUP", "SHAPE_CHANNELS", "BevMapError", "BevSource", "MapBev", "NoBev",
-           "PatchCache", "SyntheticBev", "class_aligned_heat", "write_map"]
+__all__ = ["CPU", "DEFAULT_HEAT_LAYOUT", "HEAT_CHANNELS", "HEAT_GROUP", "SHAPE_CHANNELS", "BevMapError", "BevSource",
+           "MapBev", "NoBev", "PatchCache", "SyntheticBev", "aligned_channels", "class_aligned_heat",
+           "synthetic_heat_layout", "write_map"]

@@ -5,13 +5,16 @@ Each emitter (object, false alarm, duplicate) of a sample adds a feature vector 
 its size (standard deviations length / 4 + 0.25 m and width / 4 + 0.25 m along and across its heading),
 scaled by its amplitude (weak for occluded objects and false evidence), on top of a smooth random background
 field (random Fourier features, std background_noise per channel).
-- shape: an object's 64-d appearance signature cos(w t) b_i + sin(w t) d_i (b_i, d_i orthogonal,
+- shape: an object's C_s-d appearance signature cos(w t) b_i + sin(w t) d_i (b_i, d_i orthogonal,
   unit-variance channels; w = signature_drift_per_s; t the sample time in its scene), persistent and
   slowly drifting, plus per-frame noise N(0, signature_noise^2); false evidence gets a fresh random
   signature every frame (inconsistent).
-- heat: class evidence in channel group 4c..4c+3 of tracking class c (index into TRACKING_CLASSES) and
-  objectness in channels 28..31, each times (1 + N(0, heat_noise^2)); false evidence has half the class
-  evidence and a random second class group.
+- heat (`synthetic_heat_layout`, g = C_h // 8 channels a group): class evidence in channel group
+  g c..g c + g - 1 of tracking class c (index into TRACKING_CLASSES) and objectness in the next g channels,
+  each times (1 + N(0, heat_noise^2)); false evidence has half the class evidence and a random second class
+  group; any channels after those carry the background field only. The default widths C_s = 64, C_h = 32
+  (g = 4: objectness in channels 28..31) are the world file's unless it says otherwise
+  (`data.synthetic.bev_shape_channels`, `bev_heat_channels`).
 Values are a deterministic function of (seed, sample, position): repeated and overlapping queries agree.
 """
 
@@ -25,7 +28,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from nebp_lightning.data.bev.source import CPU, HEAT_CHANNELS, HEAT_GROUP, SHAPE_CHANNELS, BevSource
+from nebp_lightning.data.bev.source import CPU, HEAT_CHANNELS, BevSource, synthetic_heat_layout
 from nebp_lightning.data.classes import TRACKING_CLASSES
 from nebp_lightning.errors import MissingFileError
 
@@ -82,6 +85,11 @@ class SyntheticBev(BevSource):
         with np.load(self.path, allow_pickle=False) as data:
             self.world = {key: data[key] for key in data.files}
         super().__init__(patch_size or int(self.world["patch_size"]), resolution or float(self.world["resolution"]))
+        self.shape_channels = int(self.world["signature_base"].shape[1])
+        # written only for a non-default width, so that the default world file is that of before the field
+        self.heat_channels = int(self.world.get("heat_channels", HEAT_CHANNELS))
+        self.heat_layout = synthetic_heat_layout(self.heat_channels)
+        self._heat_group = self.heat_channels // (len(TRACKING_CLASSES) + 1)
         self.index = {str(t): i for i, t in enumerate(self.world["sample_token"])}
         self._fields: OrderedDict[int, _SampleField] = OrderedDict()
 
@@ -91,7 +99,7 @@ class SyntheticBev(BevSource):
         return self.index[sample_token]
 
     def emitter_features(self, sample_index: int) -> tuple[np.ndarray, np.ndarray, np.random.Generator]:
-        """Per-emitter shape [E, 64] and heat [E, 32] vectors of a sample, and its background stream."""
+        """Per-emitter shape [E, C_s] and heat [E, C_h] vectors of a sample, and its background stream."""
         w = self.world
         lo, hi = w["emitter_offsets"][sample_index], w["emitter_offsets"][sample_index + 1]
         inst, cls = w["emitter_instance"][lo:hi], w["emitter_class"][lo:hi].astype(np.int64)
@@ -99,18 +107,19 @@ class SyntheticBev(BevSource):
         rng = np.random.default_rng([int(w["seed"]), 2, sample_index])
         angle = float(w["signature_drift_per_s"]) * float(w["sample_time"][sample_index])
         real = inst >= 0
-        shape = rng.normal(size=(e, SHAPE_CHANNELS))  # fresh signatures for false evidence
+        shape = rng.normal(size=(e, self.shape_channels))  # fresh signatures for false evidence
         shape[real] = (math.cos(angle) * w["signature_base"][inst[real]]
                        + math.sin(angle) * w["signature_drift"][inst[real]])
         shape += rng.normal(0.0, float(w["signature_noise"]), size=shape.shape)
-        heat = np.zeros((e, HEAT_CHANNELS))
-        group = np.arange(HEAT_GROUP)
+        g, num_classes = self._heat_group, len(TRACKING_CLASSES)
+        heat = np.zeros((e, self.heat_channels))
+        group = np.arange(g)
         rows = np.arange(e)[:, None]
-        heat[rows, cls[:, None] * HEAT_GROUP + group] = np.where(real, 1.0, 0.5)[:, None]
-        other = rng.integers(0, len(TRACKING_CLASSES), size=e)
+        heat[rows, cls[:, None] * g + group] = np.where(real, 1.0, 0.5)[:, None]
+        other = rng.integers(0, num_classes, size=e)
         fake = ~real
-        heat[rows[fake], other[fake, None] * HEAT_GROUP + group] += rng.uniform(0.0, 0.5, size=(int(fake.sum()), 1))
-        heat[:, len(TRACKING_CLASSES) * HEAT_GROUP:] = 1.0
+        heat[rows[fake], other[fake, None] * g + group] += rng.uniform(0.0, 0.5, size=(int(fake.sum()), 1))
+        heat[:, num_classes * g:(num_classes + 1) * g] = 1.0
         heat *= 1.0 + rng.normal(0.0, float(w["heat_noise"]), size=heat.shape)
         return shape, heat, rng
 
@@ -132,15 +141,15 @@ class SyntheticBev(BevSource):
             sigma_w=wl[:, 0] / 4 + 0.25, sigma_l=wl[:, 1] / 4 + 0.25,
             amplitude=torch.from_numpy(w["emitter_amplitude"][lo:hi]),
             shape_vec=torch.from_numpy(shape_vec).float(), heat_vec=torch.from_numpy(heat_vec).float(),
-            reference=reference, shape_background=self._background_waves(rng, reference, SHAPE_CHANNELS),
-            heat_background=self._background_waves(rng, reference, HEAT_CHANNELS))
+            reference=reference, shape_background=self._background_waves(rng, reference, self.shape_channels),
+            heat_background=self._background_waves(rng, reference, self.heat_channels))
         self._fields[sample_index] = field
         if len(self._fields) > _SAMPLE_CACHE:
             self._fields.popitem(last=False)
         return field
 
     def values_at(self, sample_token: str, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """shape [M, 64] and heat [M, 32] (float32) of the rendered maps at global points [M, 2]."""
+        """shape [M, C_s] and heat [M, C_h] (float32) of the rendered maps at global points [M, 2]."""
         field = self._field(self._sample_index(sample_token))
         points = torch.as_tensor(points, dtype=torch.float64, device=CPU).reshape(-1, 2)
         return self._render(field, field.footprint(points[:, None, :] - field.xy[None]), points)
@@ -180,18 +189,18 @@ class SyntheticBev(BevSource):
         weight = torch.zeros(n, s * s, len(field.xy), dtype=field.amplitude.dtype, device=CPU)
         weight[patch, :, emitter] = field.footprint(points[patch] - field.xy[emitter][:, None, :], emitter)
         shape, heat = self._render(field, weight.reshape(n * s * s, len(field.xy)), points.reshape(-1, 2))
-        shape = shape.reshape(n, s, s, SHAPE_CHANNELS).permute(0, 3, 1, 2).contiguous()
-        heat = heat.reshape(n, s, s, HEAT_CHANNELS).permute(0, 3, 1, 2).contiguous()
+        shape = shape.reshape(n, s, s, self.shape_channels).permute(0, 3, 1, 2).contiguous()
+        heat = heat.reshape(n, s, s, self.heat_channels).permute(0, 3, 1, 2).contiguous()
         return shape, heat
 
     def render_map(self, sample_token: str, origin: tuple[float, float], height: int, width: int,
                    resolution: float, yaw: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
-        """Full maps shape [64, H, W], heat [32, H, W] on the grid of the MapBev format (for export)."""
+        """Full maps shape [C_s, H, W], heat [C_h, H, W] on the grid of the MapBev format (for export)."""
         i, j = np.meshgrid(np.arange(height), np.arange(width), indexing="ij")
         u = np.array([math.cos(yaw), math.sin(yaw)])
         v = np.array([-math.sin(yaw), math.cos(yaw)])
         points = np.asarray(origin, dtype=np.float64) + resolution * (j[..., None] * u + i[..., None] * v)
         shape, heat = self.values_at(sample_token, torch.from_numpy(points.reshape(-1, 2)))
-        return (shape.T.reshape(SHAPE_CHANNELS, height, width).numpy(),
-                heat.T.reshape(HEAT_CHANNELS, height, width).numpy())
+        return (shape.T.reshape(self.shape_channels, height, width).numpy(),
+                heat.T.reshape(self.heat_channels, height, width).numpy())
 

@@ -42,7 +42,9 @@ class SyntheticConfig:
     does with a bush or a reflection); score Beta parameters;
     non_tracking_per_frame (barrier / traffic_cone boxes the loader must ignore); roi_half_width (m).
 
-    BEV: bev_patch_size cells of bev_resolution m; signature_drift_per_s (rad/s the appearance signature
+    BEV: bev_patch_size cells of bev_resolution m; bev_shape_channels C_s and bev_heat_channels C_h, the widths
+    of the rendered maps (64 and 32 by default; the heat layout of C_h is `data.bev.synthetic_heat_layout`, at
+    least 8 channels); signature_drift_per_s (rad/s the appearance signature
     turns), signature_noise (per-frame noise std per channel, signature channels have unit std),
     heat_noise, bev_background_noise (std per channel of the background field).
 
@@ -114,6 +116,8 @@ class SyntheticConfig:
     heat_noise: float = 0.2
     bev_background_noise: float = 0.3
     split_streams: bool = False
+    bev_shape_channels: int = 64
+    bev_heat_channels: int = 32
     write_sweeps: bool = False
 
     def __post_init__(self) -> None:
@@ -136,13 +140,19 @@ class SyntheticConfig:
         if sum(self.class_mix.values()) <= 0:
             raise ConfigError("SyntheticConfig.class_mix must have a positive entry")
         for name in ("num_train_scenes", "num_val_scenes", "num_test_scenes", "bev_patch_size", "seed", "phantom_frames_min",
-                     "phantom_frames_max"):
+                     "phantom_frames_max", "bev_shape_channels", "bev_heat_channels"):
             value = getattr(self, name)
             if isinstance(value, bool) or int(value) != value or value < 0:
                 raise ConfigError(f"SyntheticConfig.{name} must be a non-negative integer, got {value!r}")
             object.__setattr__(self, name, int(value))
         if self.bev_patch_size < 1:
             raise ConfigError(f"SyntheticConfig.bev_patch_size must be at least 1, got {self.bev_patch_size}")
+        if self.bev_shape_channels < 1:
+            raise ConfigError(f"SyntheticConfig.bev_shape_channels must be at least 1, got {self.bev_shape_channels}")
+        if self.bev_heat_channels < len(TRACKING_CLASSES) + 1:
+            raise ConfigError(f"SyntheticConfig.bev_heat_channels={self.bev_heat_channels}: the synthetic heat map "
+                              f"needs at least {len(TRACKING_CLASSES) + 1} channels (one per tracking class and one "
+                              f"objectness)")
         for name in ("scene_seconds", "keyframe_hz", "roi_half_width", "annotation_range", "bev_resolution"):
             if not getattr(self, name) > 0:
                 raise ConfigError(f"SyntheticConfig.{name} must be positive, got {getattr(self, name)!r}")
@@ -175,8 +185,10 @@ class SyntheticConfig:
         from nebp_lightning.data.synthetic import GENERATOR_VERSION
 
         fields_ = asdict(self)
-        if not self.split_streams:  # the default, and every data root generated before the field existed
-            del fields_["split_streams"]
+        # A field at its default is left out: the hash of every data root generated before the field existed
+        for name, default in (("split_streams", False), ("bev_shape_channels", 64), ("bev_heat_channels", 32)):
+            if fields_[name] == default:
+                del fields_[name]
         if not self.write_sweeps:
             del fields_["write_sweeps"]
         text = json.dumps({"generator": GENERATOR_VERSION, **fields_}, sort_keys=True)

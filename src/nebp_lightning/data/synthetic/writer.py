@@ -17,7 +17,6 @@ import numpy as np
 from nebp_lightning.data.synthetic.config import SyntheticConfig
 from nebp_lightning.data.synthetic.detector import Emitters, attribute_name, yaw_quaternion
 
-SHAPE_CHANNELS = 64
 CATEGORIES = {  # nuScenes category name -> tracking class (None: present in the taxonomy, never annotated)
     "vehicle.bicycle": "bicycle", "vehicle.bus.rigid": "bus", "vehicle.car": "car",
     "vehicle.motorcycle": "motorcycle", "human.pedestrian.adult": "pedestrian",
@@ -180,14 +179,17 @@ class DataRootWriter:
     def _write_bev(self, path: Path, signatures: list[tuple[int, np.random.Generator]]) -> None:
         """The compact world file SyntheticBev renders from (format in nebp_lightning.data.bev)."""
         c = self.config
-        blocks = [(rng.normal(size=(n, SHAPE_CHANNELS)), rng.normal(size=(n, SHAPE_CHANNELS)))
-                  for n, rng in signatures]
+        channels = c.bev_shape_channels
+        blocks = [(rng.normal(size=(n, channels)), rng.normal(size=(n, channels))) for n, rng in signatures]
         base = np.concatenate([b for b, _ in blocks])
         drift = np.concatenate([d for _, d in blocks])
-        # Unit-variance channels: base and drift orthogonal, both of norm sqrt(64).
-        base *= np.sqrt(SHAPE_CHANNELS) / np.linalg.norm(base, axis=1, keepdims=True)
-        drift -= base * (drift * base).sum(1, keepdims=True) / SHAPE_CHANNELS
-        drift *= np.sqrt(SHAPE_CHANNELS) / np.linalg.norm(drift, axis=1, keepdims=True)
+        # Unit-variance channels: base and drift orthogonal, both of norm sqrt(C_s).
+        base *= np.sqrt(channels) / np.linalg.norm(base, axis=1, keepdims=True)
+        drift -= base * (drift * base).sum(1, keepdims=True) / channels
+        drift *= np.sqrt(channels) / np.linalg.norm(drift, axis=1, keepdims=True)
+        # C_s is the signatures' width; C_h is written only when not the default 32, so that a default world
+        # file stays byte-identical to those written before the field existed (SyntheticBev reads 32 then).
+        heat = {} if c.bev_heat_channels == 32 else {"heat_channels": np.int64(c.bev_heat_channels)}
         em = self.bev_emitters
         path.parent.mkdir(parents=True, exist_ok=True)
         write_npz(
@@ -205,5 +207,5 @@ class DataRootWriter:
             signature_drift=drift.astype(np.float32),
             seed=np.int64(c.seed), patch_size=np.int64(c.bev_patch_size), resolution=np.float64(c.bev_resolution),
             signature_drift_per_s=np.float64(c.signature_drift_per_s), signature_noise=np.float64(c.signature_noise),
-            heat_noise=np.float64(c.heat_noise), background_noise=np.float64(c.bev_background_noise),
+            heat_noise=np.float64(c.heat_noise), background_noise=np.float64(c.bev_background_noise), **heat,
         )
