@@ -26,6 +26,7 @@ import torch
 
 from nebp_lightning.bp.tracker import StepContext
 from nebp_lightning.data.bev import BevSource, MapBev, NoBev, PatchCache, SyntheticBev
+from nebp_lightning.data.bev.store import BevStore, is_bev_store
 from nebp_lightning.data.classes import TRACKING_CLASSES
 from nebp_lightning.data.frames import ClassDetections
 from nebp_lightning.errors import ConfigError
@@ -34,15 +35,15 @@ from nebp_lightning.nn.features import MeasurementFeatures, PoFeatures, class_in
 
 
 def make_bev_source(bev: str | None, dataroot: str | Path | None) -> BevSource:
-    """The BEV source of a data config: 'synthetic' (rendered from the generated world), 'none'/None, or a
-    directory of exported maps."""
+    """The BEV source of a data config: 'synthetic' (rendered from the generated world), 'none'/None, a BEV
+    store (a directory with a meta.json, data/bev/store.py) or a directory of per-sample maps."""
     if bev in (None, "none", "None", ""):
         return NoBev()
     if bev == "synthetic":
         if dataroot is None:
             raise ConfigError("data.bev=synthetic needs the synthetic data root")
         return SyntheticBev(dataroot)
-    return MapBev(bev)
+    return BevStore(bev) if is_bev_store(bev) else MapBev(bev)
 
 
 @dataclass

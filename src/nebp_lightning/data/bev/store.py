@@ -1,0 +1,515 @@
+"""The BEV feature store: one split's BEV maps, written once, read at random by sample token, keeping only the
+map cells that the networks' patches can read (paper Sec. III-B: S x S patches at each measurement, eq. D2,
+and at a PO's previous estimate, eq. D1). Full description, sizes and commands: docs/bev-store.md.
+
+A store is a directory:
+  meta.json   {"format": "nebp-bev-store", "version": 1, "shape_channels", "heat_channels", "heat_layout",
+              "dtype": "float16", "patch_size", "patch_resolution", "coverage": "positions" | "full",
+              "margin", "samples"}
+  index.npz   one row per sample: sample_token, its map geometry (resolution, origin [2], yaw, height,
+              width; as in the per-sample .npz format of maps.py), offset (bytes into cells.bin), kept (cells
+              kept) and crc32 (of the sample's chunk)
+  cells.bin   per sample, at its offset, a chunk: the kept-cell mask (H * W bits, row-major, np.packbits,
+              padded to ALIGN bytes), then the kept cells in row-major order, [kept, C_s + C_h] float16
+              (channels last: shape channels, then heat channels), padded to ALIGN bytes.
+
+Coverage: with positions (where the networks will query: the post-input-stage detections), a sample keeps
+every cell that a bilinear read at a point within reach = (S - 1) / 2 * patch_resolution + margin metres of
+one of its positions, in global x and in global y, can use (`coverage_mask`). So a patch whose centre lies
+within `margin` of a position (in x and in y) reads what the full map gives (to float16 rounding); elsewhere
+a cell that is not kept reads as 0, like a cell beyond the map's edge. Without positions the whole map is kept.
+
+Cells, not tiles: a sample keeps exactly the cells its queries can touch; blocks of T x T cells would keep
+several times more (docs/bev-store.md) and a read decodes the whole chunk anyway (one contiguous read, its
+checksum, one float16 -> float32 conversion), so its cost grows with the bytes kept.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+import tempfile
+import zlib
+from collections import OrderedDict
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from nebp_lightning.data.bev.maps import MapBev
+from nebp_lightning.data.bev.source import CPU, BevMapError, BevSource
+from nebp_lightning.errors import MissingFileError
+from nebp_lightning.progress import bar
+
+FORMAT = "nebp-bev-store"
+VERSION = 1
+META, INDEX, CELLS = "meta.json", "index.npz", "cells.bin"
+ALIGN = 64  # bytes: every chunk and its cells start at a multiple of this in cells.bin
+DEFAULT_MARGIN = 1.0  # metres
+_SLACK = 1e-6  # cells: the coverage test keeps a cell that float rounding of a boundary point might reach
+_INDEX_FIELDS = ("sample_token", "resolution", "origin", "yaw", "height", "width", "offset", "kept", "crc32")
+
+
+class BevStoreError(BevMapError):
+    """A BEV store that is malformed, corrupt or does not fit what is asked of it; the message names the
+    store, the sample token (where one is at fault) and the field."""
+
+
+def _error(store: Path, sample_token: str | None, field: str, text: str) -> BevStoreError:
+    sample = f"sample {sample_token!r}: " if sample_token is not None else ""
+    return BevStoreError(f"BEV store {store}: {sample}{field}: {text}")
+
+
+def is_bev_store(path: str | Path) -> bool:
+    """Whether path is a BEV store directory (it holds a meta.json), as opposed to a per-sample map folder."""
+    return (Path(path) / META).is_file()
+
+
+def cell_coordinates(points: np.ndarray, resolution: float, origin: np.ndarray, yaw: float
+                     ) -> tuple[np.ndarray, np.ndarray]:
+    """(column, row) map coordinates, in cells, of global points [..., 2] (float64): cell [i, j] is centred
+    at origin + j * resolution * u + i * resolution * v, u = (cos yaw, sin yaw), v = (-sin yaw, cos yaw)."""
+    delta = np.asarray(points, dtype=np.float64) - np.asarray(origin, dtype=np.float64)
+    cos, sin = math.cos(yaw), math.sin(yaw)
+    return ((delta[..., 0] * cos + delta[..., 1] * sin) / resolution,
+            (-delta[..., 0] * sin + delta[..., 1] * cos) / resolution)
+
+
+def coverage_mask(height: int, width: int, resolution: float, origin: np.ndarray, yaw: float,
+                  positions: np.ndarray, reach: float) -> np.ndarray:
+    """[H, W] bool: the cells a bilinear read at some point q with |q - p| <= reach in global x and in global
+    y, for some p in positions [N, 2], can use (a nonzero weight needs |column - j| < 1 and |row - i| < 1).
+
+    Exact, by separating axes: the square of half side reach around p (axes the global x and y, seen from the
+    map rotated by -yaw) meets the square of half side 1 around cell [i, j] (the map's axes)."""
+    mask = np.zeros((height, width), dtype=bool)
+    positions = np.asarray(positions, dtype=np.float64).reshape(-1, 2)
+    if not len(positions):
+        return mask
+    cos, sin = math.cos(yaw), math.sin(yaw)
+    half = reach / resolution  # the query square's half side in cells
+    spread = abs(cos) + abs(sin)  # half extent of a unit-half-side square projected onto the other's axis
+    bound = 1.0 + half * spread + _SLACK
+    col, row = cell_coordinates(positions, resolution, origin, yaw)
+    steps = np.arange(-math.ceil(bound), math.ceil(bound) + 1)
+    cols = np.floor(col).astype(np.int64)[:, None, None] + steps[None, None, :]
+    rows = np.floor(row).astype(np.int64)[:, None, None] + steps[None, :, None]
+    d_col, d_row = cols - col[:, None, None], rows - row[:, None, None]
+    near = (np.abs(d_col) <= bound) & (np.abs(d_row) <= bound)
+    near &= np.abs(d_col * cos - d_row * sin) <= half + spread + _SLACK  # along global x: (cos, -sin) in (col, row)
+    near &= np.abs(d_col * sin + d_row * cos) <= half + spread + _SLACK  # along global y: (sin, cos)
+    near &= (rows >= 0) & (rows < height) & (cols >= 0) & (cols < width)
+    rows, cols = np.broadcast_to(rows, near.shape), np.broadcast_to(cols, near.shape)
+    mask[rows[near], cols[near]] = True
+    return mask
+
+
+def chunk_bytes(height: int, width: int, kept: int, channels: int) -> int:
+    """Bytes of one sample's chunk in cells.bin: the padded mask and the padded float16 cells."""
+    return _padded(-(-height * width // 8)) + _padded(2 * kept * channels)
+
+
+def _padded(size: int) -> int:
+    return -(-size // ALIGN) * ALIGN
+
+
+def _as_numpy(value: Any, store: Path, sample_token: str, field: str) -> np.ndarray:
+    """A map given as a numpy array or a torch tensor (any device, any real dtype) as a numpy array."""
+    if isinstance(value, torch.Tensor):
+        value = value.detach().cpu()
+        value = (value.float() if value.dtype == torch.bfloat16 else value).numpy()  # numpy has no bfloat16
+    array = np.asarray(value)
+    if array.dtype.kind not in "fiu":
+        raise _error(store, sample_token, field, f"must hold real numbers, got dtype {array.dtype}")
+    return array
+
+
+def _non_finite(array: np.ndarray, store: Path, sample_token: str, field: str) -> None:
+    if array.dtype.kind == "f" and not np.isfinite(array).all():
+        bad = np.argwhere(~np.isfinite(array))
+        raise _error(store, sample_token, field, f"{len(bad)} values are NaN or infinite (first at "
+                                                 f"[channel, row, column] {bad[0].tolist()})")
+
+
+class BevStoreWriter:
+    """Writes a BEV store (module docstring), one sample at a time: `add(sample_token, feature_map, heat_map,
+    resolution, origin, yaw)` with feature_map [C_s, H, W] and heat_map [C_h, H, W] (numpy or torch, any real
+    dtype, stored as float16), origin the global (x, y) of cell [0, 0]'s centre, yaw in radians (the geometry
+    of maps.py). The first sample fixes C_s and C_h (heat_layout, when given, fixes C_h).
+
+    positions: {sample_token: [N, 2] global xy} where the networks will query each sample (every added sample
+    must have an entry), or None to keep whole maps; margin: metres around a position that a query centre
+    may lie and still read what the full map gives; patch_size, patch_resolution: the patches that will be
+    read (BevStore reads with these). Everything goes to a temporary directory beside path, renamed onto path
+    by `close()`: a failed run (an exception in the `with` block) leaves nothing at path."""
+
+    def __init__(self, path: str | Path, positions: Mapping[str, Any] | None = None, margin: float = DEFAULT_MARGIN,
+                 patch_size: int = 8, patch_resolution: float = 0.5, heat_layout: Sequence[str] | None = None):
+        self.path = Path(path)
+        if os.path.lexists(self.path):
+            raise _error(self.path, None, "path", "already exists; a store is written once (remove it first)")
+        if margin is None or not math.isfinite(margin) or margin < 0:
+            raise _error(self.path, None, "margin", f"must be a non-negative number of metres, got {margin!r}")
+        if int(patch_size) != patch_size or patch_size < 1:
+            raise _error(self.path, None, "patch_size", f"must be a positive integer, got {patch_size!r}")
+        if not math.isfinite(patch_resolution) or not patch_resolution > 0:
+            raise _error(self.path, None, "patch_resolution", f"must be a positive number, got {patch_resolution!r}")
+        self.positions, self.margin = positions, float(margin)
+        self.patch_size, self.patch_resolution = int(patch_size), float(patch_resolution)
+        self.reach = (self.patch_size - 1) / 2 * self.patch_resolution + self.margin
+        self.heat_layout = None if heat_layout is None else tuple(str(name) for name in heat_layout)
+        self.shape_channels: int | None = None
+        self.heat_channels: int | None = None if self.heat_layout is None else len(self.heat_layout)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._temporary = Path(tempfile.mkdtemp(dir=self.path.parent, prefix=f".{self.path.name}.", suffix=".tmp"))
+        self._cells = open(self._temporary / CELLS, "wb")  # noqa: SIM115 (open until close or abort)
+        self._rows: dict[str, list] = {name: [] for name in _INDEX_FIELDS}
+        self._tokens: set[str] = set()
+        self._offset = 0
+        self._closed = False
+
+    def __enter__(self) -> BevStoreWriter:
+        return self
+
+    def __exit__(self, kind, error, traceback) -> None:
+        if kind is None:
+            self.close()
+        else:
+            self.abort()
+
+    def __len__(self) -> int:
+        return len(self._tokens)
+
+    def add(self, sample_token: str, feature_map: Any, heat_map: Any, resolution: float, origin: Any,
+            yaw: float = 0.0) -> None:
+        """Add one sample (class docstring); a BevStoreError naming the store, the sample and the field for
+        anything that cannot be stored as given."""
+        if self._closed:
+            raise _error(self.path, sample_token, "add", "the writer is closed")
+        if not isinstance(sample_token, str) or not sample_token:
+            raise _error(self.path, None, "sample_token", f"must be a non-empty string, got {sample_token!r}")
+        if sample_token in self._tokens:
+            raise _error(self.path, sample_token, "sample_token", "added twice")
+        shape = _as_numpy(feature_map, self.path, sample_token, "feature_map")
+        heat = _as_numpy(heat_map, self.path, sample_token, "heat_map")
+        resolution, origin, yaw = self._geometry(sample_token, resolution, origin, yaw)
+        self._check_widths(sample_token, shape, heat)
+        _non_finite(shape, self.path, sample_token, "feature_map")
+        _non_finite(heat, self.path, sample_token, "heat_map")
+        height, width = shape.shape[1:]
+        mask = self._mask(sample_token, height, width, resolution, origin, yaw)
+        cells = np.ascontiguousarray(np.concatenate([shape[:, mask], heat[:, mask]]).T, dtype=np.float16)
+        if not np.isfinite(cells).all():
+            field = "feature_map" if not np.isfinite(cells[:, :shape.shape[0]]).all() else "heat_map"
+            raise _error(self.path, sample_token, field, "values beyond the float16 range (|x| > 65504)")
+        bits = np.packbits(mask.ravel())
+        chunk = [bits.tobytes(), bytes(_padded(len(bits)) - len(bits)), cells.tobytes()]
+        chunk.append(bytes(_padded(len(chunk[2])) - len(chunk[2])))
+        crc = 0
+        for part in chunk:
+            crc = zlib.crc32(part, crc)
+            self._cells.write(part)
+        row = {"sample_token": sample_token, "resolution": resolution, "origin": origin, "yaw": yaw,
+               "height": height, "width": width, "offset": self._offset, "kept": len(cells), "crc32": crc}
+        for name, value in row.items():
+            self._rows[name].append(value)
+        self._tokens.add(sample_token)
+        self._offset += sum(len(part) for part in chunk)
+
+    def _geometry(self, sample_token: str, resolution, origin, yaw) -> tuple[float, np.ndarray, float]:
+        resolution_ = np.asarray(resolution, dtype=np.float64)
+        if resolution_.size != 1 or not math.isfinite(float(resolution_)) or not float(resolution_) > 0:
+            raise _error(self.path, sample_token, "resolution", f"must be a positive number, got {resolution!r}")
+        origin_ = np.asarray(origin, dtype=np.float64).reshape(-1)
+        if origin_.shape != (2,) or not np.isfinite(origin_).all():
+            raise _error(self.path, sample_token, "origin", f"must be 2 finite numbers (global x, y), got {origin!r}")
+        yaw_ = np.asarray(yaw, dtype=np.float64)
+        if yaw_.size != 1 or not math.isfinite(float(yaw_)):
+            raise _error(self.path, sample_token, "yaw", f"must be a finite number (radians), got {yaw!r}")
+        return float(resolution_), origin_, float(yaw_)
+
+    def _check_widths(self, sample_token: str, shape: np.ndarray, heat: np.ndarray) -> None:
+        for field, array in (("feature_map", shape), ("heat_map", heat)):
+            if array.ndim != 3 or min(array.shape) < 1:
+                raise _error(self.path, sample_token, field, f"must have shape [C, H, W] with C, H, W >= 1, got "
+                                                             f"{list(array.shape)}")
+        if shape.shape[1:] != heat.shape[1:]:
+            raise _error(self.path, sample_token, "heat_map", f"H, W {list(heat.shape[1:])} differ from the "
+                                                              f"feature_map's {list(shape.shape[1:])}")
+        for field, width, fixed, by in (
+                ("feature_map", shape.shape[0], self.shape_channels, "the store's earlier samples"),
+                ("heat_map", heat.shape[0], self.heat_channels,
+                 "heat_layout" if self.heat_layout is not None else "the store's earlier samples")):
+            if fixed is not None and width != fixed:
+                raise _error(self.path, sample_token, field, f"has {width} channels, {by} have {fixed}")
+        self.shape_channels, self.heat_channels = shape.shape[0], heat.shape[0]
+
+    def _mask(self, sample_token: str, height: int, width: int, resolution: float, origin: np.ndarray,
+              yaw: float) -> np.ndarray:
+        if self.positions is None:
+            return np.ones((height, width), dtype=bool)
+        if sample_token not in self.positions:
+            raise _error(self.path, sample_token, "positions", "has no entry for this sample (give every sample "
+                                                               "its query positions, or positions=None)")
+        xy = np.asarray(self.positions[sample_token], dtype=np.float64)
+        if xy.ndim != 2 or xy.shape[1] != 2 or not np.isfinite(xy).all():
+            raise _error(self.path, sample_token, "positions", f"must be finite global xy [N, 2], got "
+                                                               f"{list(xy.shape)}")
+        return coverage_mask(height, width, resolution, origin, yaw, xy, self.reach)
+
+    def close(self) -> Path:
+        """Write the index and meta.json and rename the store onto path; returns path."""
+        if self._closed:
+            return self.path
+        try:
+            if not self._tokens:
+                raise _error(self.path, None, "samples", "none was added; nothing written")
+            self._cells.flush()
+            os.fsync(self._cells.fileno())
+            self._cells.close()
+            rows = self._rows
+            index = dict(sample_token=np.asarray(rows["sample_token"], dtype=np.str_),
+                         origin=np.stack(rows["origin"]).astype(np.float64),
+                         **{name: np.asarray(rows[name], dtype=np.float64) for name in ("resolution", "yaw")},
+                         **{name: np.asarray(rows[name], dtype=np.int64) for name in ("height", "width", "offset",
+                                                                                       "kept")},
+                         crc32=np.asarray(rows["crc32"], dtype=np.uint32))
+            with open(self._temporary / INDEX, "wb") as file:
+                np.savez(file, **index)
+                file.flush()
+                os.fsync(file.fileno())
+            meta = {"format": FORMAT, "version": VERSION, "shape_channels": self.shape_channels,
+                    "heat_channels": self.heat_channels,
+                    "heat_layout": list(self.heat_layout) if self.heat_layout is not None else None,
+                    "dtype": "float16", "patch_size": self.patch_size, "patch_resolution": self.patch_resolution,
+                    "coverage": "full" if self.positions is None else "positions",
+                    "margin": None if self.positions is None else self.margin, "samples": len(self._tokens)}
+            (self._temporary / META).write_text(json.dumps(meta, indent=2) + "\n")
+            os.chmod(self._temporary, 0o755)  # mkdtemp makes it private; a store is readable like its neighbours
+            if os.path.lexists(self.path):
+                raise _error(self.path, None, "path", "appeared while the store was written; left as it is")
+            os.rename(self._temporary, self.path)
+        except BaseException:
+            self.abort()
+            raise
+        self._closed = True
+        return self.path
+
+    def abort(self) -> None:
+        """Drop everything written so far (nothing is left at path)."""
+        self._closed = True
+        self._cells.close()
+        shutil.rmtree(self._temporary, ignore_errors=True)
+
+
+@dataclass
+class _Sample:
+    """One sample's kept cells decoded for reading: cells [kept + 1, C] float32 (the last row zeros: what a
+    cell not kept reads), rank [H * W] the row of each map cell in cells, and the map geometry."""
+
+    cells: torch.Tensor
+    rank: np.ndarray
+    height: int
+    width: int
+    resolution: float
+    origin: np.ndarray
+    yaw: float
+
+
+class BevStore(BevSource):
+    """A BEV store (module docstring) as a BevSource: `patches(sample_token, xy)` reads the sample's chunk
+    from cells.bin through a memory map, checks its crc32, and samples the patches bilinearly with zeros
+    outside the map and at cells not kept (what MapBev gives from the full maps wherever the store covers the
+    query). Patch size and resolution are the store's (meta.json); the last cache_size samples read stay
+    decoded. shape_channels, heat_channels and heat_layout are the store's."""
+
+    def __init__(self, path: str | Path, cache_size: int = 4):
+        self.path = Path(path)
+        if not self.path.is_dir():
+            raise MissingFileError(f"BEV store {self.path} does not exist")
+        meta = self._read_meta()
+        super().__init__(meta["patch_size"], meta["patch_resolution"])
+        self.shape_channels, self.heat_channels = meta["shape_channels"], meta["heat_channels"]
+        self.heat_layout = None if meta["heat_layout"] is None else tuple(meta["heat_layout"])
+        self.coverage, self.margin = meta["coverage"], meta["margin"]
+        self.channels = self.shape_channels + self.heat_channels
+        self.index = self._read_index(meta["samples"])
+        self._row = {str(token): k for k, token in enumerate(self.index["sample_token"])}
+        if len(self._row) != len(self.index["sample_token"]):
+            raise _error(self.path, None, INDEX, "sample_token: a sample appears twice")
+        self._cells = self._map_cells()
+        self._cache: OrderedDict[str, _Sample] = OrderedDict()
+        self._cache_size = int(cache_size)
+
+    def __len__(self) -> int:
+        return len(self._row)
+
+    def __contains__(self, sample_token: object) -> bool:
+        return sample_token in self._row
+
+    def sample_tokens(self) -> list[str]:
+        """The stored sample tokens in the order they were written."""
+        return list(self._row)
+
+    def _read_meta(self) -> dict:
+        path = self.path / META
+        try:
+            meta = json.loads(path.read_text())
+        except FileNotFoundError:
+            raise _error(self.path, None, META, "is missing") from None
+        except (json.JSONDecodeError, UnicodeDecodeError) as err:
+            raise _error(self.path, None, META, f"not valid JSON ({err})") from None
+        if not isinstance(meta, dict):
+            raise _error(self.path, None, META, f"expected an object, got {type(meta).__name__}")
+        if meta.get("format") != FORMAT:
+            raise _error(self.path, None, f"{META} format", f"expected {FORMAT!r}, got {meta.get('format')!r}")
+        if meta.get("version") != VERSION:
+            raise _error(self.path, None, f"{META} version", f"this reader knows version {VERSION}, got "
+                                                             f"{meta.get('version')!r}")
+
+        def integer(value):
+            return isinstance(value, int) and not isinstance(value, bool) and value >= 1
+
+        def number(value):
+            return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+
+        checks = {"shape_channels": (integer, "a positive integer"), "heat_channels": (integer, "a positive integer"),
+                  "patch_size": (integer, "a positive integer"),
+                  "patch_resolution": (lambda v: number(v) and v > 0, "a positive number"),
+                  "samples": (lambda v: integer(v) or v == 0, "a non-negative integer"),
+                  "dtype": (lambda v: v == "float16", "'float16'"),
+                  "coverage": (lambda v: v in ("positions", "full"), "'positions' or 'full'"),
+                  "margin": (lambda v: v is None or (number(v) and v >= 0), "null or a non-negative number"),
+                  "heat_layout": (lambda v: v is None or (isinstance(v, list) and all(isinstance(s, str) for s in v)
+                                                         and len(v) == meta.get("heat_channels")),
+                                  "null or one string per heat channel")}
+        for key, (ok, expected) in checks.items():
+            if key not in meta:
+                raise _error(self.path, None, f"{META} {key}", "is missing")
+            if not ok(meta[key]):
+                raise _error(self.path, None, f"{META} {key}", f"must be {expected}, got {meta[key]!r}")
+        return meta
+
+    def _read_index(self, samples: int) -> dict[str, np.ndarray]:
+        path = self.path / INDEX
+        if not path.is_file():
+            raise _error(self.path, None, INDEX, "is missing")
+        try:
+            with np.load(path, allow_pickle=False) as data:
+                index = {name: data[name] for name in data.files}
+        except (ValueError, OSError, EOFError) as err:
+            raise _error(self.path, None, INDEX, f"cannot be read ({err})") from None
+        for name in _INDEX_FIELDS:
+            if name not in index:
+                raise _error(self.path, None, f"{INDEX} {name}", "is missing")
+            if len(index[name]) != samples:
+                raise _error(self.path, None, f"{INDEX} {name}", f"has {len(index[name])} rows, {META} says "
+                                                                 f"{samples} samples")
+        if index["origin"].shape != (samples, 2):
+            raise _error(self.path, None, f"{INDEX} origin", f"must be [samples, 2], got {index['origin'].shape}")
+        return index
+
+    def _map_cells(self) -> np.ndarray:
+        path = self.path / CELLS
+        if not path.is_file():
+            raise _error(self.path, None, CELLS, "is missing")
+        size = path.stat().st_size
+        index = self.index
+        ends = index["offset"] + [chunk_bytes(h, w, k, self.channels)
+                                  for h, w, k in zip(index["height"], index["width"], index["kept"])]
+        short = np.flatnonzero(ends > size)
+        if len(short):
+            k = int(short[0])
+            raise _error(self.path, str(index["sample_token"][k]), CELLS,
+                         f"is truncated: {size} bytes, the sample's chunk ends at byte {int(ends[k])}")
+        return np.memmap(path, dtype=np.uint8, mode="r") if size else np.zeros(0, dtype=np.uint8)
+
+    def load(self, sample_token: str) -> _Sample:
+        """The sample's kept cells decoded (cached), its chunk checked against its crc32."""
+        sample = self._cache.get(sample_token)
+        if sample is not None:
+            self._cache.move_to_end(sample_token)
+            return sample
+        k = self._row.get(sample_token)
+        if k is None:
+            raise _error(self.path, sample_token, "sample_token", f"is not in the store ({len(self._row)} samples)")
+        index = self.index
+        height, width, kept = int(index["height"][k]), int(index["width"][k]), int(index["kept"][k])
+        offset = int(index["offset"][k])
+        chunk = np.array(self._cells[offset:offset + chunk_bytes(height, width, kept, self.channels)])
+        crc = zlib.crc32(chunk)
+        if crc != int(index["crc32"][k]):
+            raise _error(self.path, sample_token, CELLS, f"the chunk at byte {offset} fails its crc32 check "
+                                                         f"(stored {int(index['crc32'][k]):#010x}, read {crc:#010x}): "
+                                                         f"the file is corrupt")
+        mask = np.unpackbits(chunk[:-(-height * width // 8)], count=height * width).astype(bool)
+        rank = np.cumsum(mask) - 1
+        if rank[-1] + 1 != kept:
+            raise _error(self.path, sample_token, f"{INDEX} kept", f"{kept} cells, the chunk's mask keeps "
+                                                                   f"{rank[-1] + 1}")
+        rank[~mask] = kept
+        start = _padded(-(-height * width // 8))
+        stored = torch.from_numpy(chunk[start:start + 2 * kept * self.channels].view(np.float16))
+        cells = torch.empty(kept + 1, self.channels, device=CPU)
+        cells[:kept].copy_(stored.view(kept, self.channels))
+        cells[kept] = 0.0
+        sample = _Sample(cells, rank, height, width, float(index["resolution"][k]), index["origin"][k],
+                         float(index["yaw"][k]))
+        self._cache[sample_token] = sample
+        if len(self._cache) > self._cache_size:
+            self._cache.popitem(last=False)
+        return sample
+
+    def patches(self, sample_token: str, xy: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        sample = self.load(sample_token)
+        points = self.patch_points(xy).numpy()  # [N, S, S, 2]
+        n, s = points.shape[0], self.patch_size
+        col, row = cell_coordinates(points.reshape(-1, 2), sample.resolution, sample.origin, sample.yaw)
+        index, weight = _bilinear(col, row, sample.rank, sample.height, sample.width, len(sample.cells) - 1)
+        values = F.embedding_bag(torch.from_numpy(index), sample.cells, per_sample_weights=torch.from_numpy(weight),
+                                 mode="sum")  # [N * S * S, C]: each point's 4 neighbours weighted and summed
+        values = values.view(n, s, s, self.channels).permute(0, 3, 1, 2)
+        return values[:, :self.shape_channels], values[:, self.shape_channels:]
+
+
+def _bilinear(col: np.ndarray, row: np.ndarray, rank: np.ndarray, height: int, width: int, zero: int
+              ) -> tuple[np.ndarray, np.ndarray]:
+    """(rows of the 4 bilinear neighbours in a sample's cells [P, 4] int64, their weights [P, 4] float32) of
+    points at map coordinates col, row [P] (grid_sample's bilinear weights, align_corners=False); a neighbour
+    outside the map or not kept gets the zero row `zero` (rank's value at the cells not kept)."""
+    j0, i0 = np.floor(col), np.floor(row)
+    fc, fr = col - j0, row - i0
+    j0, i0 = j0.astype(np.int64), i0.astype(np.int64)
+    index = np.empty((len(col), 4), dtype=np.int64)
+    weight = np.empty((len(col), 4), dtype=np.float32)
+    for k, (di, dj, w) in enumerate(((0, 0, (1 - fr) * (1 - fc)), (0, 1, (1 - fr) * fc),
+                                     (1, 0, fr * (1 - fc)), (1, 1, fr * fc))):
+        i, j = i0 + di, j0 + dj
+        inside = (i >= 0) & (i < height) & (j >= 0) & (j < width)
+        index[:, k] = np.where(inside, rank[np.where(inside, i * width + j, 0)], zero)
+        weight[:, k] = w
+    return index, weight
+
+
+def convert_map_folder(maps: str | Path, store: str | Path, positions: Mapping[str, Any] | None = None,
+                       margin: float = DEFAULT_MARGIN, patch_size: int = 8, patch_resolution: float = 0.5,
+                       heat_layout: Sequence[str] | None = None, progress: bool = True) -> Path:
+    """Write the store `store` from a per-sample map folder (`<sample_token>.npz`, maps.py): every map of the
+    folder, or with positions the samples positions names (a missing map is an error); heat_layout: the
+    folder's own (its first map's) when None. Returns the store's path."""
+    folder = MapBev(maps, cache_size=1)
+    tokens = list(positions) if positions is not None else sorted(p.stem for p in Path(maps).glob("*.npz"))
+    if not tokens:
+        raise MissingFileError(f"BEV map directory {maps} holds no <sample_token>.npz map")
+    layout = heat_layout if heat_layout is not None else folder.heat_layout
+    with BevStoreWriter(store, positions, margin, patch_size, patch_resolution, layout) as writer:
+        for token in bar(tokens, f"converting {Path(maps).name} to a BEV store", unit="sample", enabled=progress):
+            shape, heat, resolution, origin, yaw = folder.load(token)
+            writer.add(token, shape, heat, resolution, origin, yaw)
+    return Path(store)
