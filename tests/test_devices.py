@@ -1,5 +1,10 @@
 """Every tensor of a tracker step and of a training window follows the device of its inputs (the tracker's
-state moves with `.to(device)` and with the LightningModule); parametrised over the devices present."""
+state moves with `.to(device)` and with the LightningModule), also through eval.py with eval.device;
+parametrised over the devices present."""
+
+import json
+import re
+from pathlib import Path
 
 import pytest
 import torch
@@ -141,3 +146,190 @@ def test_association_in_both_layouts_on_the_inputs_device(layout, device):
     with no_bare_constructors():
         p_legacy, p_new = association_marginals(beta, xi, num_iterations=5, tolerance=1e-9, layout=layout)
     assert p_legacy.device == beta.device and p_new.device == beta.device
+
+
+# --- eval.py on eval.device -----------------------------------------------------------------------------------------
+
+EVAL_RUNS = {"bp": ["experiment=bp"],  # the Gaussian BP, scenes stepping together (eval.scene_batch=auto)
+             "bp-particle": ["experiment=bp", "tracker=particle", "tracker.params.num_particles=50"],
+             "oracle": ["experiment=oracle"],
+             "nebp_plus": ["experiment=nebp_plus"]}  # ckpt_path added: a checkpoint of untrained networks
+
+
+def eval_on(device, overrides, out, monkeypatch):
+    """run_eval with eval.device=device, every tracking step under `no_bare_constructors` (the frames are built
+    before, on the host). Returns (the submission's results, {"tracker": device, "networks": device})."""
+    from test_eval_cli import SMALL_DATA, compose_eval
+    from nebp_lightning import tracking
+    from nebp_lightning.cli import run_eval
+
+    seen, track_scenes = {}, tracking.track_scenes
+
+    def checked(scenes, tracker, submission, policy=None, enhance_for=None, *args, **kwargs):
+        seen["tracker"] = tracker.device
+        networks = getattr(enhance_for, "networks", None)
+        if networks is not None:
+            seen["networks"] = next(networks.parameters()).device
+        with no_bare_constructors():
+            return track_scenes(scenes, tracker, submission, policy, enhance_for, *args, **kwargs)
+
+    command_line = [*overrides, f"eval.device={device}", *SMALL_DATA, "data.split=synth_test", "eval.fast=true",
+                    "progress=false"]
+    with monkeypatch.context() as patch:
+        patch.setattr(tracking, "track_scenes", checked)
+        run_eval(compose_eval(command_line, out), out, command_line)
+    return json.loads((out / "tracking_results.json").read_text())["results"], seen
+
+
+def assert_same_tracks(results, reference):
+    assert results.keys() == reference.keys()
+    for token, boxes in reference.items():
+        assert [(b["tracking_id"], b["tracking_name"]) for b in results[token]] == \
+            [(b["tracking_id"], b["tracking_name"]) for b in boxes], token
+        for a, b in zip(results[token], boxes):
+            assert a["translation"] == pytest.approx(b["translation"], abs=1e-6)
+            assert a["tracking_score"] == pytest.approx(b["tracking_score"], abs=1e-6)
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("run", list(EVAL_RUNS))
+def test_eval_tracks_on_eval_device_creating_no_tensor_off_it(run, device, data_cache, tmp_path, monkeypatch):
+    """eval.device: the checkpoint's networks and the tracker are on it, no tracking step creates a tensor
+    without its input's device, and the tracks are the CPU's (the particle backend's random stream is the
+    device's own: equal in distribution only)."""
+    from test_eval_cli import save_checkpoint, training_module
+
+    overrides = EVAL_RUNS[run]
+    if run == "nebp_plus":
+        module = training_module(tmp_path, "tracker=gaussian")
+        overrides = [*overrides, f"ckpt_path={save_checkpoint(module, tmp_path / 'trained.ckpt')}"]
+    results, seen = eval_on(device, overrides, tmp_path / device, monkeypatch)
+    assert seen["tracker"].type == device
+    assert ("networks" in seen) == (run == "nebp_plus") and seen.get("networks", seen["tracker"]).type == device
+    assert sum(len(boxes) for boxes in results.values()) > 20
+    if device != "cpu" and run != "bp-particle":
+        reference, _ = eval_on("cpu", overrides, tmp_path / "cpu", monkeypatch)
+        assert_same_tracks(results, reference)
+
+
+@pytest.mark.parametrize("run", ["bp", "nebp_plus"])
+def test_eval_device_reaches_the_checkpoint_and_the_tracker(run, data_cache, tmp_path, monkeypatch):
+    """The wiring behind the CUDA cases above, checked on any machine: with a CUDA device present (simulated),
+    eval.device=cuda loads the checkpoint onto cuda:0 and moves the tracker there (the spies keep both on the
+    CPU, where this machine computes)."""
+    from test_eval_cli import SMALL_DATA, compose_eval, save_checkpoint, training_module
+    from nebp_lightning import cli
+    from nebp_lightning.lit import module as lit_module
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: 1)
+    loaded, moved = [], []
+    load_module, make_tracker = lit_module.load_module, cli.make_tracker
+
+    def load_spy(*args, device="cpu"):
+        loaded.append(torch.device(device))
+        return load_module(*args, device="cpu")
+
+    def make_spy(*args, **kwargs):
+        tracker = make_tracker(*args, **kwargs)
+        to = tracker.to
+        tracker.to = lambda device: (moved.append(torch.device(device)), to("cpu"))[1]
+        return tracker
+
+    monkeypatch.setattr(lit_module, "load_module", lambda *args: load_spy(*args[:3], device=args[3]))
+    monkeypatch.setattr(cli, "make_tracker", make_spy)
+    overrides = ["experiment=bp"]
+    if run == "nebp_plus":
+        ckpt = save_checkpoint(training_module(tmp_path, "tracker=gaussian"), tmp_path / "trained.ckpt")
+        overrides = ["experiment=nebp_plus", f"ckpt_path={ckpt}"]
+    out = tmp_path / "run"
+    command_line = [*overrides, "eval.device=cuda", *SMALL_DATA, "eval.fast=true", "progress=false"]
+    cli.run_eval(compose_eval(command_line, out), out, command_line)
+    assert loaded == ([torch.device("cuda", 0)] if run == "nebp_plus" else [])
+    assert moved == [torch.device("cuda", 0)]
+    assert (out / "metrics_summary.json").is_file()
+
+
+def test_device_values_against_the_machine(monkeypatch):
+    """resolve_device and check_trainer_device against a machine of 0 or 2 CUDA devices (simulated)."""
+    from nebp_lightning.device import check_trainer_device, resolve_device
+    from nebp_lightning.errors import ConfigError
+
+    for count in (0, 2):
+        monkeypatch.setattr(torch.cuda, "is_available", lambda: count > 0)
+        monkeypatch.setattr(torch.cuda, "device_count", lambda: count)
+        assert resolve_device("auto") == torch.device("cuda:0" if count else "cpu")
+        assert resolve_device(None) == resolve_device("CPU") == torch.device("cpu")
+        check_trainer_device({"accelerator": "cpu", "devices": 4})
+        if count:
+            assert resolve_device("cuda") == torch.device("cuda", 0) and resolve_device("cuda:1").index == 1
+            check_trainer_device({"accelerator": "gpu", "devices": 2})
+            with pytest.raises(ConfigError, match=re.escape("eval.device=cuda:2: this machine has 2 CUDA devices "
+                                                            "(available: cpu, cuda:0, cuda:1)")):
+                resolve_device("cuda:2")
+            with pytest.raises(ConfigError, match=re.escape("trainer.devices=3: this machine has 2 CUDA devices")):
+                check_trainer_device({"accelerator": "gpu", "devices": 3})
+        else:
+            with pytest.raises(ConfigError, match=re.escape("eval.device=cuda: this machine has no CUDA device "
+                                                            "(available: cpu); use eval.device=cpu or eval.device=auto")):
+                resolve_device("cuda")
+            with pytest.raises(ConfigError, match=re.escape("trainer.accelerator=gpu: this machine has no CUDA device "
+                                                            "(available: cpu); train on the CPU with trainer=cpu")):
+                check_trainer_device({"accelerator": "gpu", "devices": 1})
+        for bad in ("gpu", "cuda:x", "cuda:-1", 3):
+            with pytest.raises(ConfigError, match="must be cpu, cuda, cuda:N or auto"):
+                resolve_device(bad)
+
+
+NO_GPU = pytest.mark.skipif(torch.cuda.is_available(), reason="a CUDA device is present")
+
+
+NO_GPU_MESSAGES = {
+    "eval": "Error: eval.device=cuda: this machine has no CUDA device (available: cpu); use eval.device=cpu or "
+            "eval.device=auto",
+    "train": "Error: trainer.accelerator=gpu: this machine has no CUDA device (available: cpu); train on the CPU "
+             "with trainer=cpu"}
+
+
+@NO_GPU
+def test_eval_py_on_cuda_without_a_gpu_is_one_line_before_any_data_is_read(tmp_path):
+    """`eval.py ... eval.device=cuda` on a machine without one: exit code 2, one line naming the key, nothing
+    generated (an empty data cache stays empty) and nothing written."""
+    import os
+    import subprocess
+    import sys
+
+    root = Path(__file__).resolve().parents[1]
+    cache, out = tmp_path / "cache", tmp_path / "out"
+    cache.mkdir()
+    env = {**os.environ, "NEBP_DATA_CACHE": str(cache), "MPLBACKEND": "Agg"}
+    env.pop("HYDRA_FULL_ERROR", None)
+    proc = subprocess.run([sys.executable, str(root / "eval.py"), "experiment=bp", "eval.device=cuda",
+                           f"hydra.run.dir={out}"], cwd=root, env=env, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 2, proc.stderr[-3000:]
+    assert "Traceback" not in proc.stderr
+    assert [line for line in proc.stderr.splitlines() if line.startswith("Error: ")] == [NO_GPU_MESSAGES["eval"]]
+    assert not any(cache.iterdir())
+    assert not [p.name for p in out.iterdir() if p.is_file() and p.suffix != ".log"]
+
+
+@NO_GPU
+def test_train_on_gpu_without_a_gpu_is_one_line_before_any_data_is_read(tmp_path, monkeypatch, capsys):
+    """`train.py ... trainer=gpu` composes and, on a machine without a GPU, ends with exit code 2 and one line
+    naming trainer.accelerator (the entry point's wrapper, in this process), before any data is generated."""
+    from test_train import compose_train
+    from nebp_lightning.cli import run_train
+    from nebp_lightning.errors import exit_on_user_error
+
+    cache, out = tmp_path / "cache", tmp_path / "out"
+    cache.mkdir()
+    monkeypatch.setenv("NEBP_DATA_CACHE", str(cache))
+    cfg = compose_train(["experiment=nebp_plus", "trainer=gpu"], out)
+    assert (cfg.trainer.accelerator, cfg.trainer.devices) == ("gpu", 1)
+    with pytest.raises(SystemExit) as exit_info:
+        exit_on_user_error(run_train)(cfg, out, ["experiment=nebp_plus", "trainer=gpu"])
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err
+    assert "Traceback" not in err
+    assert [line for line in err.splitlines() if line.startswith("Error: ")] == [NO_GPU_MESSAGES["train"]]
+    assert not any(cache.iterdir()) and (not out.exists() or not any(out.iterdir()))

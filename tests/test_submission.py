@@ -135,3 +135,26 @@ def test_load_rejects_bad_files_naming_file_and_field(tmp_path):
     nan_score.write_text(json.dumps({"meta": DEFAULT_META, "results": {"s0": [box(score=float("nan")).serialize()]}}))
     with pytest.raises(SubmissionError, match="tracking_score"):
         load_submission(nan_score)
+
+
+def test_a_configured_meta_is_written_and_read_by_the_devkit(tmp_path):
+    """eval.meta (submission_meta): the flags given over the LiDAR-only default, in the file as the devkit reads
+    it; another key or a value that is not a boolean is refused naming it."""
+    from nuscenes.eval.common.config import config_factory
+    from nuscenes.eval.common.loaders import load_prediction
+    from nuscenes.eval.tracking.data_classes import TrackingBox
+
+    from nebp_lightning.errors import ConfigError
+    from nebp_lightning.eval.submission import submission_meta
+
+    meta = submission_meta({"use_camera": True, "use_lidar": False, "use_external": True})
+    assert meta == {"use_camera": True, "use_lidar": False, "use_radar": False, "use_map": False, "use_external": True}
+    assert submission_meta(None) == submission_meta({}) == DEFAULT_META
+    path = TrackingSubmission(["s0"], meta).write(tmp_path / "results.json")
+    config_factory("tracking_nips_2019")
+    assert load_prediction(str(path), MAX_BOXES_PER_SAMPLE, TrackingBox)[1] == meta
+    assert load_submission(path).meta == meta
+    with pytest.raises(ConfigError, match="eval.meta.use_sonar: not a submission meta flag; the flags are use_camera"):
+        submission_meta({"use_sonar": True, "use_camera": True})
+    with pytest.raises(ConfigError, match="eval.meta.use_map='yes': must be true or false"):
+        submission_meta({"use_map": "yes"})

@@ -34,14 +34,14 @@ def oracle_coefficients(po_instance: torch.Tensor, meas_instance: torch.Tensor, 
     """(f_rho [I, J], f_omega [J]) from the identities of the legacy POs [I] and the measurements [J] (-1: none);
     f_rho is affinity_value on the true pairs inside pair_mask [I, J]; with false_alarm_auc, f_omega is the
     likelihood ratio of an evidence of that AUC drawn from `generator` (module docstring)."""
-    num_meas = len(meas_instance)
+    num_meas, device = len(meas_instance), meas_instance.device
     if not false_alarm:
-        f_omega = torch.ones(num_meas, dtype=dtype)
+        f_omega = torch.ones(num_meas, dtype=dtype, device=device)
     elif false_alarm_auc is None:
         f_omega = false_alarm_targets(meas_instance, dtype)
     else:
         f_omega = evidence_likelihood_ratio(false_alarm_targets(meas_instance, dtype), false_alarm_auc, generator)
-    f_rho = torch.zeros(len(po_instance), num_meas, dtype=dtype)
+    f_rho = torch.zeros(len(po_instance), num_meas, dtype=dtype, device=device)
     if affinity:
         f_rho = affinity_value * association_targets(po_instance, meas_instance, dtype) * pair_mask
     return f_rho, f_omega
