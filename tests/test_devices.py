@@ -153,7 +153,29 @@ def test_association_in_both_layouts_on_the_inputs_device(layout, device):
 EVAL_RUNS = {"bp": ["experiment=bp"],  # the Gaussian BP, scenes stepping together (eval.scene_batch=auto)
              "bp-particle": ["experiment=bp", "tracker=particle", "tracker.params.num_particles=50"],
              "oracle": ["experiment=oracle"],
-             "nebp_plus": ["experiment=nebp_plus"]}  # ckpt_path added: a checkpoint of untrained networks
+             "nebp_plus": ["experiment=nebp_plus"],  # ckpt_path added: a checkpoint of untrained networks
+             "nebp_plus-store": ["experiment=nebp_plus"]}  # and data.bev=STORE (the `bev_store` fixture)
+
+
+@pytest.fixture()
+def bev_store(data_cache, tmp_path):
+    """A BEV store of synth_test (test_eval_cli.SMALL_DATA) written with BevStoreWriter: the synthetic world's
+    maps rendered around the ego (2 m cells), the cells kept around the split's detections."""
+    from test_eval_cli import SMALL_DATA, compose_eval
+    from nebp_lightning.cli import open_split, to_plain
+    from nebp_lightning.data.bev import BevStoreWriter, SyntheticBev, detection_positions
+    from nebp_lightning.data.resolve import resolve_data
+
+    paths = resolve_data(to_plain(compose_eval([*SMALL_DATA, "data.split=synth_test"], tmp_path / "compose").data))
+    source, world = open_split(paths, None, progress=False), SyntheticBev(paths.dataroot)
+    with BevStoreWriter(tmp_path / "store", detection_positions(source, progress=False),
+                        heat_layout=world.heat_layout) as writer:
+        for scene in source.scene_tokens:
+            for frame in source.raw_frames(scene):
+                origin = (frame.ego_xy[0] - 54.0, frame.ego_xy[1] - 54.0)
+                writer.add(frame.sample_token, *world.render_map(frame.sample_token, origin, 55, 55, 2.0), 2.0,
+                           origin, 0.0)
+    return tmp_path / "store"
 
 
 def eval_on(device, overrides, out, monkeypatch):
@@ -170,6 +192,7 @@ def eval_on(device, overrides, out, monkeypatch):
         networks = getattr(enhance_for, "networks", None)
         if networks is not None:
             seen["networks"] = next(networks.parameters()).device
+            seen["bev"] = type(enhance_for.bev).__name__
         with no_bare_constructors():
             return track_scenes(scenes, tracker, submission, policy, enhance_for, *args, **kwargs)
 
@@ -193,19 +216,23 @@ def assert_same_tracks(results, reference):
 
 @pytest.mark.parametrize("device", DEVICES)
 @pytest.mark.parametrize("run", list(EVAL_RUNS))
-def test_eval_tracks_on_eval_device_creating_no_tensor_off_it(run, device, data_cache, tmp_path, monkeypatch):
+def test_eval_tracks_on_eval_device_creating_no_tensor_off_it(run, device, data_cache, tmp_path, monkeypatch,
+                                                               request):
     """eval.device: the checkpoint's networks and the tracker are on it, no tracking step creates a tensor
-    without its input's device, and the tracks are the CPU's (the particle backend's random stream is the
-    device's own: equal in distribution only)."""
+    without its input's device (BEV patches of the synthetic world or of a store included), and the tracks
+    are the CPU's (the particle backend's random stream is the device's own: equal in distribution only)."""
     from test_eval_cli import save_checkpoint, training_module
 
-    overrides = EVAL_RUNS[run]
-    if run == "nebp_plus":
+    overrides = list(EVAL_RUNS[run])
+    if run.startswith("nebp_plus"):
         module = training_module(tmp_path, "tracker=gaussian")
         overrides = [*overrides, f"ckpt_path={save_checkpoint(module, tmp_path / 'trained.ckpt')}"]
+    if run == "nebp_plus-store":
+        overrides.append(f"data.bev={request.getfixturevalue('bev_store')}")
     results, seen = eval_on(device, overrides, tmp_path / device, monkeypatch)
     assert seen["tracker"].type == device
-    assert ("networks" in seen) == (run == "nebp_plus") and seen.get("networks", seen["tracker"]).type == device
+    assert ("networks" in seen) == run.startswith("nebp_plus") and seen.get("networks", seen["tracker"]).type == device
+    assert seen.get("bev") == {"nebp_plus": "SyntheticBev", "nebp_plus-store": "BevStore"}.get(run)
     assert sum(len(boxes) for boxes in results.values()) > 20
     if device != "cpu" and run != "bp-particle":
         reference, _ = eval_on("cpu", overrides, tmp_path / "cpu", monkeypatch)
