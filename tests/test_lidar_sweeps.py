@@ -92,7 +92,7 @@ def test_sweeps_load_with_the_devkit_and_their_points_lie_on_the_boxes_they_were
             assert mine.sum() == min(ann["num_lidar_pts"], MAX_OBJECT_POINTS)
             if not mine.any():
                 continue
-            scaled, centre = box_frame(nusc, ann["token"], xyz[:, mine])
+            scaled, _ = box_frame(nusc, ann["token"], xyz[:, mine])
             # inside the box, and on its surface: one coordinate at +-1 (float32 in the sensor frame: ~1e-5 m)
             assert np.abs(scaled).max() <= 1 + 1e-3
             assert np.allclose(np.abs(scaled).max(axis=0), 1.0, atol=1e-3)

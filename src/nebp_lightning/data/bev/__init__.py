@@ -6,7 +6,9 @@ square patch of S x S cells around query positions (a PO's previous estimate, a 
 - `maps`: exported maps, one `.npz` per sample (MapBev, write_map);
 - `synthetic`: the synthetic world's maps, rendered on demand (SyntheticBev);
 - `store`: a split's maps, written once, only the cells the patches can read (BevStore, BevStoreWriter);
-- `positions`: where the networks will query each sample (the store's positions, detection_positions).
+- `positions`: where the networks will query each sample (the store's positions, detection_positions);
+- `export`: a detector backbone's maps of every LiDAR sweep of nuScenes splits into a store (scripts/export_bev.py);
+- `standin`: a randomly initialised stand-in for such a backbone (StandInBackbone).
 """
 
 from nebp_lightning.data.bev.maps import MapBev, write_map
