@@ -327,6 +327,49 @@ def test_a_model_setting_cannot_change_for_a_trained_model(override, message, tr
     assert not (tmp_path / "tracking_results.json").exists()
 
 
+def test_a_checkpoint_refuses_bev_maps_of_another_width(trained_checkpoint, data_cache, tmp_path, capsys):
+    """A checkpoint trained on 64/32 maps and a world rendered at 256/10: exit code 2 before tracking, one
+    line naming both widths and data.bev, nothing written."""
+    from nebp_lightning.errors import exit_on_user_error
+
+    command_line = ["experiment=nebp_plus", f"ckpt_path={trained_checkpoint}", *SMALL_DATA,
+                    "data.synthetic.bev_shape_channels=256", "data.synthetic.bev_heat_channels=10", "progress=false"]
+    with pytest.raises(SystemExit) as exit_info:
+        exit_on_user_error(run_eval)(compose_eval(command_line, tmp_path), tmp_path, command_line)
+    assert exit_info.value.code == 2
+    err = [line for line in capsys.readouterr().err.strip().splitlines() if "Error" in line]
+    assert err == [f"Error: ckpt_path={trained_checkpoint} was trained on BEV maps of 64 shape and 32 heat channels; "
+                   "data.bev=synthetic has 256 shape and 10 heat channels: give maps of the checkpoint's widths, or "
+                   "train on these"]
+    assert not (tmp_path / "tracking_results.json").exists()
+
+
+def test_heat_class_alignment_needs_a_layout_of_equal_class_groups(tmp_path):
+    """model.networks.heat_class_aligned=true on maps of unknown heat layout (per-sample maps without a
+    heat_layout array) or of classes owning unequal channel counts: a ConfigError naming the layout."""
+    import hydra
+
+    from nebp_lightning.cli import to_plain
+    from nebp_lightning.errors import ConfigError, user_error_in
+
+    with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
+        cfg = compose("train", overrides=["experiment=nebp_plus", "model.networks.heat_class_aligned=true",
+                                          f"paths.output_dir={tmp_path}", f"paths.root_dir={ROOT}"])
+    build = lambda **widths: hydra.utils.instantiate(cfg.model, tracker=to_plain(cfg.tracker),  # noqa: E731
+                                                     class_params={}, bev_available=True, **widths)
+    for widths, message in [({"heat_channels": 10, "heat_layout": None},
+                             r"heat_class_aligned=true needs .* the BEV heat layout is None$"),
+                            ({"heat_channels": 3, "heat_layout": ["car", "car", "bus"]},
+                             r"the BEV heat layout is \('car', 'car', 'bus'\)$")]:
+        with pytest.raises(Exception) as error:  # Hydra's instantiate wraps it; the CLI finds it (user_error_in)
+            build(**widths)
+        assert isinstance(user_error_in(error.value), ConfigError)
+        assert re.search(message, str(user_error_in(error.value)))
+    module = build(shape_channels=16, heat_channels=8, heat_layout=["bicycle", "bus", "car", "motorcycle",
+                                                                    "pedestrian", "trailer", "truck", "objectness"])
+    assert module.networks.encoder.heat.in_channels == 8 and module.networks.encoder.shape.in_channels == 16
+
+
 def hparams_table(directory):
     """What TensorBoard's HPARAMS tab shows of the run logged in `directory`: (column names in the order the
     tab lists them, this run's values, metric columns, scalar tags)."""

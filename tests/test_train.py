@@ -73,6 +73,25 @@ def test_fast_dev_run_trains_and_validates(backend, data_cache, tmp_path):
     assert 0.0 <= metrics["amota"] <= 1.0
 
 
+def test_training_at_other_bev_widths_builds_the_encoder_of_the_data(data_cache, tmp_path):
+    """Maps of 256 shape and 10 heat channels (one per tracking class, one objectness, two background): the
+    encoder reads those widths, still gives the paper's 64 and 32 features (heat channels aligned to the
+    box's class), the module records the widths and layout for the checkpoint, and a training step runs."""
+    from nebp_lightning.cli import build_training
+
+    cfg = compose_train(["experiment=nebp_plus", "debug=fdr", "data.synthetic.bev_shape_channels=256",
+                         "data.synthetic.bev_heat_channels=10", "model.networks.heat_class_aligned=true"], tmp_path)
+    _, model, *_ = build_training(cfg, tmp_path / "built")
+    encoder = model.networks.encoder
+    assert encoder.shape.conv[0].in_channels == 256 and encoder.heat.conv[0].in_channels == 10
+    shape, heat = model.networks.encode(torch.randn(3, 256, 8, 8), torch.randn(3, 10, 8, 8), torch.tensor([0, 2, 6]))
+    assert shape.shape == (3, 64) and heat.shape == (3, 32)
+    assert (model.hparams.shape_channels, model.hparams.heat_channels) == (256, 10)
+    assert model.hparams.heat_layout == [*TRACKING_CLASSES, "objectness", "background", "background"]
+    metrics = run_train(cfg, tmp_path)
+    assert 0.0 <= metrics["amota"] <= 1.0
+
+
 def test_data_without_bev_features_trains_without_shape_and_heat(data_cache, tmp_path):
     cfg = compose_train(["experiment=nebp_plus", "debug=fdr", "data.bev=none"], tmp_path)
     with pytest.warns(UserWarning, match="no BEV feature maps"):
