@@ -371,9 +371,11 @@ def trained_lr(ckpt_path: str) -> float | None:
 
 
 def run_eval(cfg: DictConfig, out_dir: Path, overrides: list[str] | None = None) -> dict[str, Any]:
-    """eval.py: track the split with BP (NEBP+ from ckpt_path, or the ground-truth oracle of `oracle`), write
-    the three files, print the metrics. `overrides`: the command line's (Hydra's task overrides); with
-    ckpt_path they decide which settings come from the command line and which from the checkpoint."""
+    """eval.py: track the split with BP (NEBP+ from ckpt_path, or the ground-truth oracle of `oracle`) on
+    eval.device, write the three files, print the metrics and return them; with eval.evaluate=false only the
+    submission and the stats, and {} (nothing evaluated). `overrides`: the command line's (Hydra's task
+    overrides); with ckpt_path they decide which settings come from the command line and which from the
+    checkpoint."""
     apply_threads(cfg)
     processes = OmegaConf.select(cfg, "eval.processes", default=1)
     check_processes(processes)
