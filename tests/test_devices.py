@@ -283,8 +283,8 @@ def test_device_values_against_the_machine(monkeypatch):
     from nebp_lightning.errors import ConfigError
 
     for count in (0, 2):
-        monkeypatch.setattr(torch.cuda, "is_available", lambda: count > 0)
-        monkeypatch.setattr(torch.cuda, "device_count", lambda: count)
+        monkeypatch.setattr(torch.cuda, "is_available", lambda count=count: count > 0)
+        monkeypatch.setattr(torch.cuda, "device_count", lambda count=count: count)
         assert resolve_device("auto") == torch.device("cuda:0" if count else "cpu")
         assert resolve_device(None) == resolve_device("CPU") == torch.device("cpu")
         check_trainer_device({"accelerator": "cpu", "devices": 4})

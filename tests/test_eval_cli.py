@@ -604,8 +604,8 @@ def test_a_split_without_annotations_gets_a_submission_not_evaluated(test_split_
         assert not (out / "metrics_summary.json").exists() and (out / "tracking_stats.json").is_file()
         assert (out / "class_params.yaml").is_file() == (name == "bp")  # estimated on the train split
         written = [r.getMessage() for r in caplog.records if "not evaluated" in r.getMessage()]
-        assert written == [f"submission {result} written, not evaluated (eval.evaluate=false): {len(samples)} "
-                           f"samples of split 'synth_test', meta {meta}"], name
+        assert written == [(f"submission {result} written, not evaluated (eval.evaluate=false): {len(samples)} "
+                            f"samples of split 'synth_test', meta {meta}")], name
 
 
 def test_evaluating_a_split_without_annotations_is_one_line_naming_the_split(test_split_root, trained_checkpoint,
