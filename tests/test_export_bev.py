@@ -213,6 +213,11 @@ def test_errors_are_one_line_naming_the_sample_and_the_file_and_nothing_is_writt
     assert first in error and "feature_map" in error and "[1, 64, 54, 54]" in error
     assert not out.exists() and not list(tmp_path.iterdir())
 
+    assert export_bev.main(export_args(world, out, "--heat-layout", "car,truck",
+                                       backbone="test_export_bev:wide_backbone")) == 2
+    error = error_line(capsys)
+    assert first in error and "heat_map" in error and "10 channels" in error and not out.exists()
+
     assert export_bev.main(export_args(world, out, backbone="test_export_bev:no_geometry")) == 2
     error = error_line(capsys)
     assert "declares no map resolution and no origin" in error and "--resolution" in error and not out.exists()
@@ -229,3 +234,31 @@ def test_errors_are_one_line_naming_the_sample_and_the_file_and_nothing_is_writt
     error = error_line(capsys)
     assert nusc.sample[5]["token"] in error and str(copy / sd["filename"]) in error
     assert not out.exists()
+
+
+def test_the_backbone_factory_and_its_checkpoint(tmp_path):
+    from nebp_lightning.data.bev.export import load_backbone
+    from nebp_lightning.errors import ConfigError, MissingFileError
+
+    trained = StandInBackbone(shape_channels=96, heat_channels=len(DETECTION_CLASSES), resolution=1.0, hidden=8,
+                              seed=11)
+    path = tmp_path / "backbone.pth"
+    torch.save({"state_dict": trained.state_dict()}, path)
+    module = load_backbone("test_export_bev:wide_backbone", path)
+    assert not module.training
+    for name, value in trained.state_dict().items():
+        assert torch.equal(module.state_dict()[name], value)
+    assert not torch.equal(wide_backbone().head.weight, trained.head.weight)  # the file's weights, not the seed's
+    torch.save(StandInBackbone(shape_channels=8).state_dict(), path)
+    with pytest.raises(ConfigError, match=f"{path} does not fit test_export_bev:wide_backbone"):
+        load_backbone("test_export_bev:wide_backbone", path)
+    path.write_text("not a checkpoint")
+    with pytest.raises(ConfigError, match=f"{path} cannot be read as a state dict"):
+        load_backbone("test_export_bev:wide_backbone", path)
+    with pytest.raises(MissingFileError, match="missing.pth does not exist"):
+        load_backbone("test_export_bev:wide_backbone", tmp_path / "missing.pth")
+    for spec, message in (("nomodule", "expected pkg.module:factory"), ("no_such_package:f", "cannot import it"),
+                          ("test_export_bev:DETECTION_CLASSES", "is a tuple, not a function"),
+                          ("builtins:dict", "returned a dict, not a torch.nn.Module")):
+        with pytest.raises(ConfigError, match=message):
+            load_backbone(spec)

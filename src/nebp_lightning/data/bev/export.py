@@ -69,6 +69,8 @@ def load_backbone(spec: str, checkpoint: str | Path | None = None) -> nn.Module:
         factory = getattr(importlib.import_module(module_name), attribute)
     except (ImportError, AttributeError) as err:
         raise ConfigError(f"--backbone {spec!r}: cannot import it ({err})") from err
+    if not callable(factory):
+        raise ConfigError(f"--backbone {spec!r}: {attribute} is a {type(factory).__name__}, not a function")
     module = factory()
     if not isinstance(module, nn.Module):
         raise ConfigError(f"--backbone {spec!r} returned a {type(module).__name__}, not a torch.nn.Module")
@@ -76,7 +78,10 @@ def load_backbone(spec: str, checkpoint: str | Path | None = None) -> nn.Module:
         path = Path(checkpoint)
         if not path.is_file():
             raise MissingFileError(f"backbone checkpoint {path} does not exist")
-        state = torch.load(path, map_location="cpu", weights_only=True)
+        try:
+            state = torch.load(path, map_location="cpu", weights_only=True)
+        except Exception as err:  # pickle, zip and torch errors alike: not a file torch.save wrote
+            raise ConfigError(f"backbone checkpoint {path} cannot be read as a state dict ({err})") from err
         state = state.get("state_dict", state) if isinstance(state, dict) else state
         try:
             module.load_state_dict(state)
@@ -198,7 +203,6 @@ def export(sources: list, module: nn.Module, store: str | Path, geometry: MapGeo
         positions = {token: xy for source in sources
                      for token, xy in detection_positions(source, progress=progress).items()}
     options = {} if margin is None else {"margin": margin}
-    widths = None
     with BevStoreWriter(store, positions=positions, patch_size=patch_size, patch_resolution=patch_resolution,
                         heat_layout=heat_layout, **options) as writer:
         for source in sources:
@@ -207,18 +211,9 @@ def export(sources: list, module: nn.Module, store: str | Path, geometry: MapGeo
                              enabled=progress):
                 points = load_sweep(nusc, source.dataroot, token, sweeps)
                 feature_map, heat_map = run_backbone(module, points, device, token)
-                found = (feature_map.shape[0], heat_map.shape[0])
-                if widths is None:
-                    widths = found
-                    if heat_layout is not None and len(heat_layout) != found[1]:
-                        raise BevMapError(f"sample {token}: heat_map has {found[1]} channels, the heat layout "
-                                          f"{len(heat_layout)} ({list(heat_layout)})")
-                elif found != widths:
-                    raise BevMapError(f"sample {token}: backbone returned {found[0]} feature and {found[1]} heat "
-                                      f"channels, earlier samples {widths[0]} and {widths[1]}")
                 rotation, translation = sensor_pose(nusc, nusc.get("sample_data",
                                                                    nusc.get("sample", token)["data"]["LIDAR_TOP"]))
                 origin, yaw = global_geometry(geometry, rotation, translation)
-                writer.add(token, feature_map.to(torch.float16).cpu(), heat_map.to(torch.float16).cpu(),
-                           geometry.resolution, origin, yaw)
+                # the writer checks the widths against the first sample's and the heat layout, and stores float16
+                writer.add(token, feature_map, heat_map, geometry.resolution, origin, yaw)
     return Path(store)
