@@ -204,7 +204,8 @@ class BevStoreWriter:
         _non_finite(heat, self.path, sample_token, "heat_map")
         height, width = shape.shape[1:]
         mask = self._mask(sample_token, height, width, resolution, origin, yaw)
-        cells = np.ascontiguousarray(np.concatenate([shape[:, mask], heat[:, mask]]).T, dtype=np.float16)
+        with np.errstate(over="ignore"):  # a value beyond float16's range becomes inf, refused below
+            cells = np.ascontiguousarray(np.concatenate([shape[:, mask], heat[:, mask]]).T, dtype=np.float16)
         if not np.isfinite(cells).all():
             field = "feature_map" if not np.isfinite(cells[:, :shape.shape[0]]).all() else "heat_map"
             raise _error(self.path, sample_token, field, "values beyond the float16 range (|x| > 65504)")
@@ -242,12 +243,13 @@ class BevStoreWriter:
         if shape.shape[1:] != heat.shape[1:]:
             raise _error(self.path, sample_token, "heat_map", f"H, W {list(heat.shape[1:])} differ from the "
                                                               f"feature_map's {list(shape.shape[1:])}")
+        earlier = "the store's earlier samples have"
         for field, width, fixed, by in (
-                ("feature_map", shape.shape[0], self.shape_channels, "the store's earlier samples"),
+                ("feature_map", shape.shape[0], self.shape_channels, earlier),
                 ("heat_map", heat.shape[0], self.heat_channels,
-                 "heat_layout" if self.heat_layout is not None else "the store's earlier samples")):
+                 "heat_layout names" if self.heat_layout is not None and not self._tokens else earlier)):
             if fixed is not None and width != fixed:
-                raise _error(self.path, sample_token, field, f"has {width} channels, {by} have {fixed}")
+                raise _error(self.path, sample_token, field, f"has {width} channels, {by} {fixed}")
         self.shape_channels, self.heat_channels = shape.shape[0], heat.shape[0]
 
     def _mask(self, sample_token: str, height: int, width: int, resolution: float, origin: np.ndarray,
@@ -310,13 +312,12 @@ class BevStoreWriter:
 
 @dataclass
 class _Sample:
-    """One sample's kept cells decoded for reading: cells [kept + 1, C] float32 (the last row zeros: what a
-    cell not kept reads), rank [H * W] the row of each map cell in cells, and the map geometry."""
+    """One sample's chunk ready to read: cells [kept, C] float16 (a view of the memory map), rank [H + 2,
+    W + 2] the row of each map cell in cells, kept (the zero row) at cells not kept and on a border around the
+    map, and the map geometry."""
 
     cells: torch.Tensor
     rank: np.ndarray
-    height: int
-    width: int
     resolution: float
     origin: np.ndarray
     yaw: float
@@ -346,9 +347,19 @@ class BevStore(BevSource):
         self._cells = self._map_cells()
         self._cache: OrderedDict[str, _Sample] = OrderedDict()
         self._cache_size = int(cache_size)
+        self._scratch: torch.Tensor | None = None
+        self._verified = np.zeros(len(self._row), dtype=bool)  # chunks checked: the file never changes under it
 
     def __len__(self) -> int:
         return len(self._row)
+
+    def __getstate__(self) -> dict:
+        # pickled (for a spawned process, a deepcopy): the memory map is opened again there, never copied
+        return {**self.__dict__, "_cells": None, "_cache": OrderedDict(), "_scratch": None}
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        self._cells = self._map_cells()
 
     def __contains__(self, sample_token: object) -> bool:
         return sample_token in self._row
@@ -428,10 +439,12 @@ class BevStore(BevSource):
             k = int(short[0])
             raise _error(self.path, str(index["sample_token"][k]), CELLS,
                          f"is truncated: {size} bytes, the sample's chunk ends at byte {int(ends[k])}")
-        return np.memmap(path, dtype=np.uint8, mode="r") if size else np.zeros(0, dtype=np.uint8)
+        # copy-on-write: torch takes a view of it without a warning, and nothing ever writes to it
+        return np.memmap(path, dtype=np.uint8, mode="c") if size else np.zeros(0, dtype=np.uint8)
 
     def load(self, sample_token: str) -> _Sample:
-        """The sample's kept cells decoded (cached), its chunk checked against its crc32."""
+        """The sample's chunk, checked against its crc32 when it is read from cells.bin (the last cache_size
+        samples read are kept)."""
         sample = self._cache.get(sample_token)
         if sample is not None:
             self._cache.move_to_end(sample_token)
@@ -442,59 +455,67 @@ class BevStore(BevSource):
         index = self.index
         height, width, kept = int(index["height"][k]), int(index["width"][k]), int(index["kept"][k])
         offset = int(index["offset"][k])
-        chunk = np.array(self._cells[offset:offset + chunk_bytes(height, width, kept, self.channels)])
-        crc = zlib.crc32(chunk)
+        chunk = self._cells[offset:offset + chunk_bytes(height, width, kept, self.channels)]
+        crc = int(index["crc32"][k]) if self._verified[k] else zlib.crc32(chunk)
         if crc != int(index["crc32"][k]):
             raise _error(self.path, sample_token, CELLS, f"the chunk at byte {offset} fails its crc32 check "
                                                          f"(stored {int(index['crc32'][k]):#010x}, read {crc:#010x}): "
                                                          f"the file is corrupt")
-        mask = np.unpackbits(chunk[:-(-height * width // 8)], count=height * width).astype(bool)
-        rank = np.cumsum(mask) - 1
-        if rank[-1] + 1 != kept:
+        mask = np.unpackbits(chunk[:-(-height * width // 8)], count=height * width).view(bool)
+        rank = np.full((height + 2, width + 2), kept, dtype=np.int64)  # a border of the zero row (index kept)
+        rank[1:-1, 1:-1] = np.where(mask, np.cumsum(mask) - 1, kept).reshape(height, width)
+        if mask.sum() != kept:
             raise _error(self.path, sample_token, f"{INDEX} kept", f"{kept} cells, the chunk's mask keeps "
-                                                                   f"{rank[-1] + 1}")
-        rank[~mask] = kept
+                                                                   f"{mask.sum()}")
         start = _padded(-(-height * width // 8))
-        stored = torch.from_numpy(chunk[start:start + 2 * kept * self.channels].view(np.float16))
-        cells = torch.empty(kept + 1, self.channels, device=CPU)
-        cells[:kept].copy_(stored.view(kept, self.channels))
-        cells[kept] = 0.0
-        sample = _Sample(cells, rank, height, width, float(index["resolution"][k]), index["origin"][k],
+        cells = torch.from_numpy(chunk[start:start + 2 * kept * self.channels].view(np.float16))
+        cells = cells.view(kept, self.channels)
+        self._verified[k] = True
+        sample = _Sample(cells, rank, float(index["resolution"][k]), index["origin"][k],
                          float(index["yaw"][k]))
         self._cache[sample_token] = sample
         if len(self._cache) > self._cache_size:
             self._cache.popitem(last=False)
         return sample
 
+    def _float32_cells(self, kept: int) -> torch.Tensor:
+        """[kept + 1, C] float32, the last row zeros: a buffer kept across reads (a fresh one per read would
+        cost more than filling it: the memory's first touch)."""
+        if self._scratch is None or len(self._scratch) < kept + 1:
+            self._scratch = torch.empty((kept + 1) * 5 // 4, self.channels, device=CPU)
+        cells = self._scratch[:kept + 1]
+        cells[kept] = 0.0
+        return cells
+
     def patches(self, sample_token: str, xy: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         sample = self.load(sample_token)
         points = self.patch_points(xy).numpy()  # [N, S, S, 2]
         n, s = points.shape[0], self.patch_size
         col, row = cell_coordinates(points.reshape(-1, 2), sample.resolution, sample.origin, sample.yaw)
-        index, weight = _bilinear(col, row, sample.rank, sample.height, sample.width, len(sample.cells) - 1)
-        values = F.embedding_bag(torch.from_numpy(index), sample.cells, per_sample_weights=torch.from_numpy(weight),
+        kept = len(sample.cells)
+        index, weight = _bilinear(col, row, sample.rank)
+        cells = self._float32_cells(kept)
+        cells[:kept].copy_(sample.cells)
+        values = F.embedding_bag(torch.from_numpy(index), cells, per_sample_weights=torch.from_numpy(weight),
                                  mode="sum")  # [N * S * S, C]: each point's 4 neighbours weighted and summed
         values = values.view(n, s, s, self.channels).permute(0, 3, 1, 2)
         return values[:, :self.shape_channels], values[:, self.shape_channels:]
 
 
-def _bilinear(col: np.ndarray, row: np.ndarray, rank: np.ndarray, height: int, width: int, zero: int
-              ) -> tuple[np.ndarray, np.ndarray]:
+def _bilinear(col: np.ndarray, row: np.ndarray, rank: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(rows of the 4 bilinear neighbours in a sample's cells [P, 4] int64, their weights [P, 4] float32) of
-    points at map coordinates col, row [P] (grid_sample's bilinear weights, align_corners=False); a neighbour
-    outside the map or not kept gets the zero row `zero` (rank's value at the cells not kept)."""
-    j0, i0 = np.floor(col), np.floor(row)
-    fc, fr = col - j0, row - i0
-    j0, i0 = j0.astype(np.int64), i0.astype(np.int64)
-    index = np.empty((len(col), 4), dtype=np.int64)
-    weight = np.empty((len(col), 4), dtype=np.float32)
-    for k, (di, dj, w) in enumerate(((0, 0, (1 - fr) * (1 - fc)), (0, 1, (1 - fr) * fc),
-                                     (1, 0, fr * (1 - fc)), (1, 1, fr * fc))):
-        i, j = i0 + di, j0 + dj
-        inside = (i >= 0) & (i < height) & (j >= 0) & (j < width)
-        index[:, k] = np.where(inside, rank[np.where(inside, i * width + j, 0)], zero)
-        weight[:, k] = w
-    return index, weight
+    points at map coordinates col, row [P] (grid_sample's bilinear weights, align_corners=False); rank
+    [H + 2, W + 2]: the row of each map cell with a border of zero rows around the map, where a neighbour
+    outside the map is clipped to."""
+    height, width = rank.shape[0] - 2, rank.shape[1] - 2
+    i0, j0 = np.floor(row), np.floor(col)
+    steps = np.arange(2)
+    rows = np.clip(i0.astype(np.int64)[:, None] + steps, -1, height) + 1  # [P, 2]: rows i0, i0 + 1
+    cols = np.clip(j0.astype(np.int64)[:, None] + steps, -1, width) + 1
+    index = rank.reshape(-1)[(rows[:, :, None] * (width + 2) + cols[:, None, :]).reshape(-1, 4)]
+    fr, fc = (row - i0).astype(np.float32), (col - j0).astype(np.float32)
+    weight = np.stack([1 - fr, fr], 1)[:, :, None] * np.stack([1 - fc, fc], 1)[:, None, :]
+    return index, weight.reshape(-1, 4)
 
 
 def convert_map_folder(maps: str | Path, store: str | Path, positions: Mapping[str, Any] | None = None,
