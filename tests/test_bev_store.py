@@ -284,6 +284,21 @@ def test_detection_positions_are_the_tracker_s_detections_and_the_next_sample_s_
     assert detection_xy({}).shape == (0, 2)
 
 
+def test_query_coverage_script_prints_shares_that_grow_with_the_margin(capsys):
+    path = Path(__file__).resolve().parents[1] / "scripts" / "bev_query_coverage.py"
+    spec = importlib.util.spec_from_file_location("bev_query_coverage", path)
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)
+    assert script.main(["--scenes", "1", "--scene-seconds", "4"]) == 0
+    out = capsys.readouterr().out
+    lines = out[out.index("PO queries"):].strip().splitlines()
+    assert int(lines[0].split(":")[1].split(",")[0]) > 0
+    table = np.array([[float(x) for x in line.split()] for line in lines[2:]])
+    np.testing.assert_array_equal(table[:, 0], script.MARGINS)
+    assert (np.diff(table[:, 1:], axis=0) >= 0).all() and (table[:, 1:] <= 1).all()
+    assert (table[:, 1] >= table[:, 2]).all() and table[-1, 3] > 0.5  # the next sample's detections add coverage
+
+
 # --- errors: one line naming the store, the sample and the field; UserErrors (the CLI's exit code 2) ---------
 
 
