@@ -363,8 +363,8 @@ def test_writer_refuses_a_bad_resolution_a_duplicate_a_missing_position_and_a_wr
     with pytest.raises(BevStoreError) as error, BevStoreWriter(tmp_path / "other", heat_layout=["car"]) as writer:
         writer.add("a", shape, heat, RESOLUTION, origin, yaw)
     expect(error, "'a'", "heat_map", "has 3 channels, heat_layout names 1")
-    for options, field in (({"margin": -0.5}, "margin"), ({"patch_size": 0}, "patch_size"),
-                           ({"patch_resolution": 0.0}, "patch_resolution")):
+    for options, field in (({"margin": -0.5}, "margin"), ({"margin": "1"}, "margin"), ({"patch_size": 0}, "patch_size"),
+                           ({"patch_size": 2.5}, "patch_size"), ({"patch_resolution": 0.0}, "patch_resolution")):
         with pytest.raises(BevStoreError) as error:
             BevStoreWriter(tmp_path / "other", **options)
         expect(error, field)

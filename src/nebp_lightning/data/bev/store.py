@@ -1,6 +1,7 @@
-"""The BEV feature store: one split's BEV maps, written once, read at random by sample token, keeping only the
-map cells that the networks' patches can read (paper Sec. III-B: S x S patches at each measurement, eq. D2,
-and at a PO's previous estimate, eq. D1). Full description, sizes and commands: docs/bev-store.md.
+"""The BEV feature store: a split's BEV maps (or several splits'), written once, read at random by sample
+token, keeping only the map cells that the networks' patches can read (paper Sec. III-B: S x S patches at
+each measurement, eq. D2, and at a PO's previous estimate, eq. D1). Description, sizes, commands:
+docs/bev-store.md.
 
 A store is a directory:
   meta.json   {"format": "nebp-bev-store", "version": 1, "shape_channels", "heat_channels", "heat_layout",
@@ -115,6 +116,12 @@ def chunk_bytes(height: int, width: int, kept: int, channels: int) -> int:
     return _padded(-(-height * width // 8)) + _padded(2 * kept * channels)
 
 
+def _is_number(value: Any) -> bool:
+    """A finite real number (numpy scalars too), not a bool."""
+    return isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool) \
+        and math.isfinite(value)
+
+
 def _padded(size: int) -> int:
     return -(-size // ALIGN) * ALIGN
 
@@ -154,11 +161,11 @@ class BevStoreWriter:
         self.path = Path(path)
         if os.path.lexists(self.path):
             raise _error(self.path, None, "path", "already exists; a store is written once (remove it first)")
-        if margin is None or not math.isfinite(margin) or margin < 0:
+        if not (_is_number(margin) and margin >= 0):
             raise _error(self.path, None, "margin", f"must be a non-negative number of metres, got {margin!r}")
-        if int(patch_size) != patch_size or patch_size < 1:
+        if not (_is_number(patch_size) and int(patch_size) == patch_size and patch_size >= 1):
             raise _error(self.path, None, "patch_size", f"must be a positive integer, got {patch_size!r}")
-        if not math.isfinite(patch_resolution) or not patch_resolution > 0:
+        if not (_is_number(patch_resolution) and patch_resolution > 0):
             raise _error(self.path, None, "patch_resolution", f"must be a positive number, got {patch_resolution!r}")
         self.positions, self.margin = positions, float(margin)
         self.patch_size, self.patch_resolution = int(patch_size), float(patch_resolution)
@@ -292,7 +299,10 @@ class BevStoreWriter:
                     "dtype": "float16", "patch_size": self.patch_size, "patch_resolution": self.patch_resolution,
                     "coverage": "full" if self.positions is None else "positions",
                     "margin": None if self.positions is None else self.margin, "samples": len(self._tokens)}
-            (self._temporary / META).write_text(json.dumps(meta, indent=2) + "\n")
+            with open(self._temporary / META, "w") as file:
+                file.write(json.dumps(meta, indent=2) + "\n")
+                file.flush()
+                os.fsync(file.fileno())
             os.chmod(self._temporary, 0o755)  # mkdtemp makes it private; a store is readable like its neighbours
             if os.path.lexists(self.path):
                 raise _error(self.path, None, "path", "appeared while the store was written; left as it is")
@@ -462,8 +472,10 @@ class BevStore(BevSource):
                                                          f"(stored {int(index['crc32'][k]):#010x}, read {crc:#010x}): "
                                                          f"the file is corrupt")
         mask = np.unpackbits(chunk[:-(-height * width // 8)], count=height * width).view(bool)
-        rank = np.full((height + 2, width + 2), kept, dtype=np.int64)  # a border of the zero row (index kept)
-        rank[1:-1, 1:-1] = np.where(mask, np.cumsum(mask) - 1, kept).reshape(height, width)
+        rank = np.full((height + 2, width + 2), kept, dtype=np.int32)  # a border of the zero row (index kept)
+        inner = np.cumsum(mask, dtype=np.int32) - 1
+        inner[~mask] = kept
+        rank[1:-1, 1:-1] = inner.reshape(height, width)
         if mask.sum() != kept:
             raise _error(self.path, sample_token, f"{INDEX} kept", f"{kept} cells, the chunk's mask keeps "
                                                                    f"{mask.sum()}")
@@ -503,15 +515,16 @@ class BevStore(BevSource):
 
 
 def _bilinear(col: np.ndarray, row: np.ndarray, rank: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(rows of the 4 bilinear neighbours in a sample's cells [P, 4] int64, their weights [P, 4] float32) of
+    """(rows of the 4 bilinear neighbours in a sample's cells [P, 4] int32, their weights [P, 4] float32) of
     points at map coordinates col, row [P] (grid_sample's bilinear weights, align_corners=False); rank
     [H + 2, W + 2]: the row of each map cell with a border of zero rows around the map, where a neighbour
     outside the map is clipped to."""
     height, width = rank.shape[0] - 2, rank.shape[1] - 2
     i0, j0 = np.floor(row), np.floor(col)
-    steps = np.arange(2)
-    rows = np.clip(i0.astype(np.int64)[:, None] + steps, -1, height) + 1  # [P, 2]: rows i0, i0 + 1
-    cols = np.clip(j0.astype(np.int64)[:, None] + steps, -1, width) + 1
+    steps = np.arange(2, dtype=np.int32)
+    # clipped in float first: a point far beyond the map must not overflow int32
+    rows = np.clip(np.clip(i0, -2, height).astype(np.int32)[:, None] + steps, -1, height) + 1  # rows i0, i0 + 1
+    cols = np.clip(np.clip(j0, -2, width).astype(np.int32)[:, None] + steps, -1, width) + 1
     index = rank.reshape(-1)[(rows[:, :, None] * (width + 2) + cols[:, None, :]).reshape(-1, 4)]
     fr, fc = (row - i0).astype(np.float32), (col - j0).astype(np.float32)
     weight = np.stack([1 - fr, fr], 1)[:, :, None] * np.stack([1 - fc, fc], 1)[:, None, :]
