@@ -84,7 +84,7 @@ def test_store_reads_zeros_where_it_keeps_nothing(world):
         u, v = np.array([math.cos(yaw), math.sin(yaw)]), np.array([-math.sin(yaw), math.cos(yaw)])
         centres = origin + RESOLUTION * (col.reshape(-1, 1) * u + row.reshape(-1, 1) * v)
         far = (np.abs(centres[:, None] - positions[None]).max(-1) > REACH + 1.75 + 3 * RESOLUTION).all(1)
-        query = torch.from_numpy(centres[far][::7])
+        query = torch.from_numpy(np.concatenate([centres[far][::7], [[1e12, -1e12]]]))  # and far off the map
         assert len(query) > 10
         shape, heat = store.patches(token, query)
         assert torch.equal(shape, torch.zeros_like(shape)) and torch.equal(heat, torch.zeros_like(heat))
