@@ -107,7 +107,7 @@ BAD_DETECTIONS = {  # kind: (mutation of the evaluated split's detection file, w
     "401-digit integer": (_huge_integer, r"\[0\]\.translation: not finite"),
     "deep nesting": (lambda c: b'{"results": {"s": ' + b"[" * 100000 + b"]" * 100000 + b"}}", "nested too deeply"),
     "truncated": (lambda c: json.dumps(c).encode()[:5000], "not valid JSON"),
-    "not UTF-8": (_non_utf8, "not valid JSON: 'utf-8' codec"),
+    "not UTF-8": (_non_utf8, r"not valid UTF-8 at byte offset \d+ \(line 1, byte 0xff\)"),
     "unknown sample token": (_unknown_token, r"results\['no-such-sample'\]: sample token is not in the data set"),
     "unknown class": (_set("detection_name", "tank"), r"\[0\]\.detection_name: 'tank' is not"),
 }

@@ -8,6 +8,7 @@ from pathlib import Path
 from typing import Any, Mapping
 
 from nebp_lightning.errors import ConfigError, MissingFileError
+from nebp_lightning.utf8 import check_utf8
 
 
 @dataclass(frozen=True)
@@ -167,7 +168,8 @@ def load_class_params(path: str | Path) -> dict[str, dict[str, float]]:
     path = Path(path)
     if not path.is_file():
         raise MissingFileError(f"tracker parameter file {path} does not exist")
-    text = path.read_text()
+    check_utf8(path, error=ConfigError)
+    text = path.read_text(encoding="utf-8")
     try:
         values = json.loads(text) if path.suffix == ".json" else yaml.safe_load(text)
     except (json.JSONDecodeError, yaml.YAMLError) as err:

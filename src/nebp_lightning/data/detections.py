@@ -28,6 +28,7 @@ from nebp_lightning.data.classes import NON_TRACKING_DETECTION_CLASSES, TRACKING
 from nebp_lightning.data.frames import ClassDetections
 from nebp_lightning.errors import MissingFileError, UserError
 from nebp_lightning.progress import bar
+from nebp_lightning.utf8 import check_utf8
 
 DETECTION_CLASSES: frozenset[str] = frozenset(TRACKING_CLASSES) | frozenset(NON_TRACKING_DETECTION_CLASSES)
 
@@ -246,7 +247,8 @@ def load_detections(
     the sample token, the box index and the field for any malformed entry: a missing field, a wrong type
     (booleans are not numbers), a non-finite or out-of-range number, a score outside [0, 1] (percentages
     are named as such), an unknown class; a sample token that is not in `valid_sample_tokens` (when given)
-    is an error too. Memory: the file's bytes, the arrays, and one sample's Python objects at a time.
+    is an error too, and so is invalid UTF-8 anywhere in the file (its byte offset named). Memory: the file's
+    bytes, the arrays, and one sample's Python objects at a time.
     """
     path = Path(path)
     if not path.is_file():
@@ -254,6 +256,7 @@ def load_detections(
     buffer = path.read_bytes()
     if not buffer.strip():
         raise DetectionsFormatError(f"{path}: not valid JSON: the file is empty")
+    check_utf8(path, buffer, DetectionsFormatError)  # msgspec leaves unknown fields and meta unchecked
     samples = _split_samples(path, buffer)
     out: dict[str, dict[str, ClassDetections]] = {}
     for sample_token, raw in bar(samples.items(), f"parsing {path.name}", total=len(samples), unit="sample",

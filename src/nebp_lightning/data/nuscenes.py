@@ -21,6 +21,7 @@ from nebp_lightning.data.labels import label_detections  # noqa: F401 (the loade
 from nebp_lightning.data.support import with_temporal_support
 from nebp_lightning.errors import ConfigError, MissingFileError, UserError
 from nebp_lightning.progress import stage
+from nebp_lightning.utf8 import check_utf8
 
 log = logging.getLogger(__name__)
 
@@ -41,8 +42,9 @@ def available_splits(dataroot: str | Path, version: str) -> dict[str, list[str]]
     splits = dict(create_splits_scenes())
     custom = Path(dataroot) / version / "splits.json"
     if custom.is_file():
+        check_utf8(custom, error=NuScenesFormatError)
         try:
-            values = json.loads(custom.read_text())
+            values = json.loads(custom.read_text(encoding="utf-8"))
         except json.JSONDecodeError as err:
             raise NuScenesFormatError(f"{custom}: not valid JSON: {err}") from err
         if not isinstance(values, dict) or not all(isinstance(v, list) for v in values.values()):
@@ -65,6 +67,8 @@ def load_tables(dataroot: Path, version: str):
     cached = _TABLES.get(key)
     if cached is not None and cached[0] == stamp:
         return cached[1]
+    for table in TABLE_NAMES:  # the devkit's json.load would name neither the file nor the offset
+        check_utf8(table_root / f"{table}.json", error=NuScenesFormatError)
     try:
         with stage(f"loading nuScenes tables {table_root}"):
             nusc = NuScenes(version=version, dataroot=str(dataroot), verbose=False)

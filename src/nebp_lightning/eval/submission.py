@@ -22,6 +22,7 @@ import msgspec
 from nebp_lightning.atomic import write_atomic
 from nebp_lightning.data.classes import TRACKING_CLASSES
 from nebp_lightning.errors import ConfigError, MissingFileError, UserError
+from nebp_lightning.utf8 import check_utf8
 
 MAX_BOXES_PER_SAMPLE = 500
 
@@ -238,8 +239,9 @@ def load_submission(path: str | os.PathLike) -> TrackingSubmission:
     path = Path(path)
     if not path.is_file():
         raise MissingFileError(f"tracking submission {path} does not exist")
+    check_utf8(path, error=SubmissionError)
     try:
-        with path.open() as file:
+        with path.open(encoding="utf-8") as file:
             content = json.load(file)
     except json.JSONDecodeError as error:
         raise SubmissionError(f"{path}: not valid JSON ({error})") from None
