@@ -42,6 +42,7 @@ def test_nebp_eval_of_a_non_editable_install_runs_on_the_embedded_data(installed
     site, env = installed
     where = run([sys.executable, "-c", "import nebp_lightning; print(nebp_lightning.__file__)"], tmp_path, env)
     assert where.stdout.strip() == str(site / "nebp_lightning" / "__init__.py")  # not the checkout
+    assert (site / "hydra_plugins" / "nebp_lightning_sweeper" / "plugins.py").is_file()  # the sweeper's plugin
     run([str(site / "bin" / "nebp-eval"), "experiment=bp", *SMALL_DATA, "eval.fast=true", "progress=false",
          "hydra.run.dir=out"], tmp_path, env)
     summary = json.loads((tmp_path / "out" / "metrics_summary.json").read_text())

@@ -244,6 +244,7 @@ def test_multirun_trains_checkpoints_reports_held_out_and_eval_and_resume_reprod
     test_tokens = set(json.loads((out / "test" / "tracking_results.json").read_text())["results"])
     assert not test_tokens & set(json.loads((out / "tracking_results.json").read_text())["results"])
     (best,) = (out / "checkpoints").glob("epoch_*.ckpt")
+    assert json.loads((out / "selected_checkpoint.json").read_text())["checkpoint"] == str(best)  # for a sweep
 
     # eval.py reports any split; on synth_test with the selected checkpoint it is train.py's held-out report.
     evaluated = tmp_path / "eval"

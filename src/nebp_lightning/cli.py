@@ -30,6 +30,7 @@ from nebp_lightning.tracking import (BACKEND_ONLY_PARAMS, TrackingStats, build_c
 
 log = logging.getLogger(__name__)
 TUNING_KEY = "tuning"  # the section of a sweep's best_params.yaml naming the split it was tuned on
+SELECTED_CHECKPOINT_FILE = "selected_checkpoint.json"  # train.py's OUT/: the checkpoint selected on validation
 
 
 CONFIG_DIR = Path(__file__).resolve().parent / "conf"  # the Hydra configs of train.py and eval.py (pkg://nebp_lightning.conf)
@@ -622,6 +623,11 @@ def run_train(cfg: DictConfig, out_dir: Path, overrides: list[str] | None = None
     metrics = getattr(model, "last_val_metrics", None)
     checkpoint = trainer.checkpoint_callback
     best = checkpoint.best_model_path if checkpoint is not None and checkpoint.best_model_path else None
+    if trainer.is_global_zero:  # for a sweep's best trial (nebp_lightning.tuning.BestTraining)
+        score = checkpoint.best_model_score if best else None
+        write_json(out_dir / SELECTED_CHECKPOINT_FILE,
+                   {"checkpoint": best, "monitor": checkpoint.monitor if best else None,
+                    "score": None if score is None else float(score)})
     if cfg.get("final_validation", True) and not trainer.fast_dev_run:
         model.final_validation = True
         model.run_hparams = train_hparams(cfg, tracker_cfg, bev_available, overrides or [])

@@ -19,7 +19,6 @@ from hydra.core.hydra_config import HydraConfig  # noqa: E402
 from omegaconf import DictConfig, OmegaConf  # noqa: E402
 
 from nebp_lightning.errors import exit_on_user_error  # noqa: E402
-import nebp_lightning.tuning  # noqa: E402,F401  (registers hydra/sweeper/sampler=start_tpe for hparams_search)
 
 CONFIG_PATH = "pkg://nebp_lightning.conf"
 

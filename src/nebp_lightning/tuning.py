@@ -1,11 +1,19 @@
-"""The best trial of a sweep as a parameter file (`hparams_search=bp_optuna`, a Hydra callback).
+"""The best trial of a sweep as a file (`hparams_search`: Hydra callbacks after the sweep).
 
-Every BP run of `eval.py` writes `OUT/tracker_params.yaml` (its effective per-class parameters, input stage
-and output policy). In a sweep each finished trial appends its directory and objective to
-`SWEEP/trials.jsonl`; when the sweep ends, the trial with the highest objective (the first of equals, as
-Optuna's best trial) is copied to `SWEEP/best_params.yaml` with a `tuning` section (data root, split,
-AMOTA, trial directory, trials), which `eval.py tracker.params_file=SWEEP/best_params.yaml` reads.
+The sweeper (hydra/sweeper=resumable_optuna, nebp_lightning.sweep) keeps `SWEEP/trials.jsonl`: every finished
+trial of the study (those of earlier runs on the same storage included) with its run directory, objective,
+parameters and overrides. When the sweep ends:
 
+- `BestParams` (hparams_search=bp_optuna, bp_policy: eval.py runs): every BP run writes `OUT/tracker_params.yaml`
+  (its effective per-class parameters, input stage and output policy); the best trial's is copied to
+  `SWEEP/best_params.yaml` with a `tuning` section (data root, split, AMOTA, trial directory, trials), which
+  `eval.py tracker.params_file=SWEEP/best_params.yaml` reads;
+- `BestTraining` (hparams_search=nebp_optuna: train.py runs): `SWEEP/best_params.yaml` with the best trial's
+  searched values and overrides and a `tuning` section (validation split, AMOTA, run directory, the selected
+  checkpoint, its held-out AMOTA when the run has one, trials): `eval.py experiment=... ckpt_path=CHECKPOINT`
+  evaluates it.
+
+The best trial is the one with the highest objective, the first of equals (as Optuna's best trial).
 The searches' sampler (`override /hydra/sweeper/sampler: start_tpe`) is TPE whose trial 0 is given
 (`hydra.sweeper.sampler.first_trial`: the estimate, factors 1, the configured thresholds and the default
 output policy; `nebp_lightning.sampler.StartTPESampler`), so a search starts from the estimated tracker and
@@ -17,59 +25,35 @@ from __future__ import annotations
 import json
 import logging
 import math
-from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Dict
+from typing import Any
 
-from hydra.core.config_store import ConfigStore
 from hydra.experimental.callback import Callback
-from hydra.types import RunMode
-from hydra_plugins.hydra_optuna_sweeper.config import TPESamplerConfig
 from omegaconf import DictConfig, OmegaConf
+
+from nebp_lightning.atomic import write_atomic
 
 log = logging.getLogger(__name__)
 
-TRIALS_FILE = "trials.jsonl"
+TRIALS_FILE = "trials.jsonl"  # written by nebp_lightning.sweep
 BEST_PARAMS_FILE = "best_params.yaml"
-
-
-@dataclass
-class StartTPESamplerConfig(TPESamplerConfig):
-    """The sweeper's TPE config with first_trial (searched key -> value of trial 0)."""
-
-    _target_: str = "nebp_lightning.sampler.StartTPESampler"
-    first_trial: Dict[str, Any] = field(default_factory=dict)
-
-
-ConfigStore.instance().store(group="hydra/sweeper/sampler", name="start_tpe", node=StartTPESamplerConfig,
-                             provider="nebp_lightning")
 
 
 class BestParams(Callback):
     """Hydra callback (hydra.callbacks) that writes SWEEP/best_params.yaml from a sweep of eval.py runs."""
-
-    def on_multirun_start(self, config: DictConfig, **kwargs: Any) -> None:
-        sweep_dir = Path(config.hydra.sweep.dir)
-        sweep_dir.mkdir(parents=True, exist_ok=True)
-        (sweep_dir / TRIALS_FILE).write_text("")  # this sweep's trials only
-
-    def on_job_end(self, config: DictConfig, job_return: Any, **kwargs: Any) -> None:
-        if config.hydra.mode != RunMode.MULTIRUN:
-            return
-        try:
-            value = float(job_return.return_value)
-        except Exception:  # a failed trial (return_value re-raises its error) or a non-numeric objective
-            return
-        line = json.dumps({"num": int(config.hydra.job.num), "dir": str(config.hydra.runtime.output_dir),
-                           "value": value})
-        with open(Path(config.hydra.sweep.dir) / TRIALS_FILE, "a") as file:  # one short append per trial
-            file.write(line + "\n")
 
     def on_multirun_end(self, config: DictConfig, **kwargs: Any) -> None:
         from nebp_lightning.data.resolve import resolve_data
 
         paths = resolve_data(OmegaConf.to_container(config.data, resolve=True))
         write_best_params(Path(config.hydra.sweep.dir), str(paths.dataroot), paths.split)
+
+
+class BestTraining(Callback):
+    """Hydra callback (hydra.callbacks) that writes SWEEP/best_params.yaml from a sweep of train.py runs."""
+
+    def on_multirun_end(self, config: DictConfig, **kwargs: Any) -> None:
+        write_best_training(Path(config.hydra.sweep.dir), str(config.data.split))
 
 
 def read_trials(path: Path) -> list[dict[str, Any]]:
@@ -81,12 +65,20 @@ def read_trials(path: Path) -> list[dict[str, Any]]:
             continue
         try:
             trial = json.loads(line)
-            trial = {"num": int(trial["num"]), "dir": str(trial["dir"]), "value": float(trial["value"])}
+            trial = {**trial, "num": int(trial["num"]), "dir": str(trial["dir"]), "value": float(trial["value"])}
         except (ValueError, TypeError, KeyError) as error:
             log.warning("%s line %d is not a trial (%s: %s); skipped", path, number, type(error).__name__, error)
             continue
         trials.append(trial)
     return trials
+
+
+def best_trial(sweep_dir: Path) -> tuple[list[dict[str, Any]], dict[str, Any]]:
+    """(the finished trials with a finite objective, the best of them) of SWEEP/trials.jsonl."""
+    trials = [t for t in read_trials(sweep_dir / TRIALS_FILE) if math.isfinite(t["value"])]
+    if not trials:
+        raise RuntimeError(f"{sweep_dir}: no trial of this sweep finished with a finite objective")
+    return trials, max(sorted(trials, key=lambda t: t["num"]), key=lambda t: t["value"])
 
 
 def write_best_params(sweep_dir: Path, dataroot: str, split: str) -> Path:
@@ -95,10 +87,7 @@ def write_best_params(sweep_dir: Path, dataroot: str, split: str) -> Path:
     from nebp_lightning.cli import TUNING_KEY
     from nebp_lightning.data.estimate import save_class_params
 
-    trials = [t for t in read_trials(sweep_dir / TRIALS_FILE) if math.isfinite(t["value"])]
-    if not trials:
-        raise RuntimeError(f"{sweep_dir}: no trial of this sweep finished with a finite objective")
-    best = max(sorted(trials, key=lambda t: t["num"]), key=lambda t: t["value"])
+    trials, best = best_trial(sweep_dir)
     params = load_class_params(Path(best["dir"]) / "tracker_params.yaml")
     params[TUNING_KEY] = {"dataroot": dataroot, "split": split,
                           "amota": best["value"], "trial": best["dir"], "trials": len(trials)}
@@ -106,4 +95,32 @@ def write_best_params(sweep_dir: Path, dataroot: str, split: str) -> Path:
                              header=f"The best of {len(trials)} trials on split {split!r} (AMOTA {best['value']:.4f}); "
                                     f"report a held-out split")
     log.info("best trial %s (AMOTA %.4f of %d trials): %s", best["dir"], best["value"], len(trials), path)
+    return path
+
+
+def write_best_training(sweep_dir: Path, split: str) -> Path:
+    """SWEEP/best_params.yaml of a sweep of train.py runs (see the module docstring)."""
+    import yaml
+
+    from nebp_lightning.cli import SELECTED_CHECKPOINT_FILE
+
+    trials, best = best_trial(sweep_dir)
+    run = Path(best["dir"])
+    selection = run / SELECTED_CHECKPOINT_FILE
+    checkpoint = json.loads(selection.read_text()).get("checkpoint") if selection.is_file() else None
+    test_summary = run / "test" / "metrics_summary.json"
+    test_amota = float(json.loads(test_summary.read_text())["amota"]) if test_summary.is_file() else None
+    # the overrides that train the best trial's run again (not a sweep: no hparams_search, no hydra.*)
+    overrides = [o for o in best.get("overrides", [])
+                 if not o.split("=")[0].lstrip("+~").startswith(("hparams_search", "hydra"))]
+    content = {"params": best.get("params", {}), "overrides": overrides,
+               "tuning": {"split": split, "amota": best["value"], "trial": str(run), "checkpoint": checkpoint,
+                          "test_amota": test_amota, "trials": len(trials)}}
+    header = (f"# The best of {len(trials)} training trials on validation split {split!r} "
+              f"(AMOTA {best['value']:.4f}):\n"
+              f"#   eval.py experiment=<the sweep's> ckpt_path={checkpoint} data.split=<a held-out split>\n"
+              f"# tuning.test_amota is its held-out figure: compare trials on validation only\n")
+    path = write_atomic(sweep_dir / BEST_PARAMS_FILE, header + yaml.safe_dump(content, sort_keys=False))
+    log.info("best trial %s (validation AMOTA %.4f of %d trials), checkpoint %s: %s", run, best["value"], len(trials),
+             checkpoint, path)
     return path

@@ -7,7 +7,7 @@
 # written as SWEEP/best_params.yaml (nebp_lightning.tuning.BestParams), which tracker.params_file reads.
 # data.split is the tuning split: report another one.
 defaults:
-  - override /hydra/sweeper: optuna
+  - override /hydra/sweeper: resumable_optuna   # Optuna, resumable from persistent storage (nebp_lightning.sweep)
   - override /hydra/sweeper/sampler: start_tpe   # TPE whose trial 0 is first_trial (nebp_lightning.sampler)
   - override /hydra/launcher: joblib
 
@@ -24,6 +24,7 @@ tracker:
     meas_std_pos: 1.0         # the estimate is the spread within the devkit's 2 m; a detector's displaced boxes lie beyond
 
 hydra:
+  mode: MULTIRUN        # a sweep with or without -m
   callbacks:
     best_params:
       _target_: nebp_lightning.tuning.BestParams
@@ -32,7 +33,7 @@ hydra:
   sweeper:
     direction: maximize
     study_name: bp
-    storage: null
+    storage: null       # sqlite:///PATH.db: the study persists, and the same command resumes a killed sweep
     n_trials: 40
     n_jobs: 2           # trials asked per batch: one per launcher process
     sampler:

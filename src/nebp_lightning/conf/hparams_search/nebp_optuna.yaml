@@ -6,19 +6,23 @@
 # reports its selected checkpoint on data.test_split (OUT/test/): compare trials on validation only, and
 # report the test figure of the best one. Two trials run at a time (joblib, one process each).
 defaults:
-  - override /hydra/sweeper: optuna
+  - override /hydra/sweeper: resumable_optuna   # Optuna, resumable from persistent storage (nebp_lightning.sweep)
   - override /hydra/sweeper/sampler: start_tpe   # TPE whose trial 0 is first_trial (nebp_lightning.sampler)
   - override /hydra/launcher: joblib
 
 progress: false
 
 hydra:
+  mode: MULTIRUN        # a sweep with or without -m
+  callbacks:
+    best_training:      # SWEEP/best_params.yaml: the best trial's values, run directory and checkpoint
+      _target_: nebp_lightning.tuning.BestTraining
   launcher:
     n_jobs: 2
   sweeper:
     direction: maximize
     study_name: nebp
-    storage: null
+    storage: null       # sqlite:///PATH.db: the study persists, and the same command resumes a killed sweep
     n_trials: 20
     n_jobs: 2
     sampler:
