@@ -166,10 +166,15 @@ def timed_command(command: list[str], log: Path) -> dict:
     start = time.perf_counter()
     with open(log, "w") as f:
         code = subprocess.call(["/usr/bin/time", "-v", *command], stdout=f, stderr=subprocess.STDOUT, cwd=REPO)
-    text = log.read_text()
+    return {"seconds": time.perf_counter() - start, "exit_code": code, **gnu_time(log.read_text()), "log": str(log)}
+
+
+def gnu_time(text: str) -> dict:
+    """Peak resident memory and CPU seconds (user + system) from GNU time's -v report: on a loaded machine the
+    CPU time, not the wall time, tells what the run costs on free cores (train.py and eval.py use one thread)."""
     peak = re.search(r"Maximum resident set size \(kbytes\): (\d+)", text)
-    return {"seconds": time.perf_counter() - start, "exit_code": code,
-            "peak_mb": int(peak.group(1)) / 1024 if peak else None, "log": str(log)}
+    cpu = [float(v) for v in re.findall(r"(?:User|System) time \(seconds\): ([\d.]+)", text)]
+    return {"peak_mb": int(peak.group(1)) / 1024 if peak else None, "cpu_seconds": sum(cpu) if cpu else None}
 
 
 def epoch_seconds(log_text: str) -> float | None:
@@ -190,6 +195,8 @@ def train(args) -> dict:
                f"hydra.run.dir={run}"]
     result = timed_command(command, out / "train.log")
     result["epoch_seconds"] = epoch_seconds((out / "train.log").read_text())
+    if result["epoch_seconds"] and result["cpu_seconds"]:  # the epoch's share of the run's CPU time
+        result["epoch_cpu_seconds"] = result["epoch_seconds"] * result["cpu_seconds"] / result["seconds"]
     result["windows"] = args.train_scenes * 40 // 8
     return result
 
@@ -220,7 +227,7 @@ def markdown(args, results: dict) -> str:
              "| stage | wall time | peak memory | figures |", "|---|---|---|---|"]
     for stage, r in results.items():
         figures = ", ".join(f"{k} {v:.4g}" if isinstance(v, float) else f"{k} {v}" for k, v in r.items()
-                            if k not in ("seconds", "peak_mb", "log", "path", "dataroot", "unused"))
+                            if k not in ("seconds", "peak_mb", "log", "path", "dataroot"))
         peak = f"{r['peak_mb'] / 1024:.2f} GB" if r.get("peak_mb") else "-"
         lines.append(f"| {stage} | {r['seconds'] / 60:.1f} min | {peak} | {figures} |")
     return "\n".join(lines) + "\n"
