@@ -4,6 +4,7 @@ deviation over its seeds, and the paired difference to BP.
     python scripts/collect_results.py outputs/*/runs/* outputs/multiruns/*/*              # held-out test split
     python scripts/collect_results.py --split val outputs/*/runs/* outputs/multiruns/*/*  # validation split
     python scripts/collect_results.py --classes outputs/*/runs/* outputs/multiruns/*/*     # with each class's AMOTA
+    python scripts/collect_results.py --plot amota.png outputs/*/runs/* outputs/multiruns/*/*  # and as a figure
 
 A run directory holds `.hydra/config.yaml`, `.hydra/overrides.yaml` and its metrics. A training run: the
 validation split's `metrics_summary.json` (data.split, where its checkpoint was selected) and the held-out
@@ -195,6 +196,38 @@ def format_table(rows: list[Row], times: bool = False, classes: bool = False) ->
     return "\n".join(lines)
 
 
+def plot_class_amota(rows: list[Row], path: Path):
+    """Per-class AMOTA of the rows side by side (a group of bars per class, one bar per row; the overall AMOTA
+    first, with the spread over seeds where a row has several), written to `path`; returns the figure."""
+    import os
+
+    os.environ.setdefault("MPLBACKEND", "Agg")
+    import matplotlib.pyplot as plt
+
+    names = sorted({name for row in rows for name in row.class_amota})
+    groups = ["overall", *names]
+    splits = len({row.split for row in rows}) > 1
+    width = 0.8 / len(rows)
+    fig, ax = plt.subplots(figsize=(max(6.0, 1.0 + len(groups) * (0.5 + 0.25 * len(rows))), 4.5), dpi=100)
+    cmap = plt.get_cmap("tab10")
+    for k, row in enumerate(rows):
+        values = [row.amota[0], *(row.class_amota.get(name, math.nan) for name in names)]
+        errors = [row.amota[1]] + [math.nan] * len(names)  # NaN: no error bar
+        positions = [g - 0.4 + width * (k + 0.5) for g in range(len(groups))]
+        ax.bar(positions, values, width, yerr=errors, capsize=2, color=cmap(k % 10),
+               label=f"{row.label} ({row.split})" if splits else row.label)
+    ax.set_xticks(range(len(groups)), groups, rotation=30, ha="right")
+    ax.set_ylim(0.0, 1.0)
+    ax.set_ylabel("AMOTA")
+    ax.set_title(f"AMOTA per class ({', '.join(sorted({row.split for row in rows}))})")
+    ax.legend(fontsize=8, loc="lower right")
+    ax.grid(axis="y", alpha=0.3)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+    return fig
+
+
 def main(argv: list[str] | None = None) -> str:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("runs", nargs="+", type=Path)
@@ -205,6 +238,8 @@ def main(argv: list[str] | None = None) -> str:
     parser.add_argument("--classes", action="store_true",
                         help="add each class's AMOTA (mean over seeds): on a small split a row's difference to BP "
                              "can sit in the few tracks of one rare class")
+    parser.add_argument("--plot", type=Path, default=None, metavar="PNG",
+                        help="also draw each row's per-class AMOTA side by side into PNG")
     args = parser.parse_args(argv)
     runs, skipped = [], []
     for path in args.runs:
@@ -214,8 +249,14 @@ def main(argv: list[str] | None = None) -> str:
         print(f"no {args.split} metrics in: {' '.join(skipped)}", file=sys.stderr)
     if not runs:
         raise SystemExit(f"no run directory with metrics of the {args.split} split among the arguments")
-    table = format_table(table_rows(runs, args.baseline), args.times, args.classes)
+    rows = table_rows(runs, args.baseline)
+    table = format_table(rows, args.times, args.classes)
     print(table)
+    if args.plot is not None:
+        import matplotlib.pyplot as plt
+
+        plt.close(plot_class_amota(rows, args.plot))
+        print(f"per-class AMOTA of {len(rows)} rows: {args.plot}")
     return table
 
 

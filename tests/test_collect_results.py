@@ -158,3 +158,38 @@ def test_classes_adds_each_class_mean_amota(tmp_path):
     assert lines[2].startswith("| bp |") and lines[2].endswith("| - | 0.910 |")
     assert lines[3].startswith("| nebp_plus |") and lines[3].endswith("| 0.850 | 0.920 |")
     assert "| bus |" not in collect.main([*map(str, runs), str(bp)]).splitlines()[0]
+
+
+def test_plot_draws_each_rows_class_amota_side_by_side(tmp_path, monkeypatch):
+    """--plot PNG: a group per class (the overall AMOTA first), one bar per row at its mean over seeds."""
+    import matplotlib.pyplot as plt
+
+    collect = load_script()
+    runs = []
+    for seed, (bus, car) in enumerate([(0.80, 0.90), (0.90, 0.94)]):
+        run = make_run(tmp_path / f"n{seed}", "nebp_plus", seed, ["experiment=nebp_plus", f"seed={seed}"],
+                       val=(0.9,), test=(0.85 + seed / 100,))
+        metrics = json.loads((run / "test" / "metrics_summary.json").read_text())
+        metrics["label_metrics"] = {"amota": {"bus": bus, "car": car}}
+        (run / "test" / "metrics_summary.json").write_text(json.dumps(metrics))
+        runs.append(run)
+    bp = make_run(tmp_path / "bp", "bp", 0, ["experiment=bp", "data.split=synth_test"], val=(0.84,),
+                  split="synth_test")
+    metrics = json.loads((bp / "metrics_summary.json").read_text())
+    metrics["label_metrics"] = {"amota": {"car": 0.91}}
+    (bp / "metrics_summary.json").write_text(json.dumps(metrics))
+    figures = []
+    monkeypatch.setattr(plt, "close", figures.append)  # keep the figure main() closes
+    png = tmp_path / "plots" / "amota.png"
+    collect.main([*map(str, runs), str(bp), "--plot", str(png)])
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    (fig,) = figures
+    ax = fig.axes[0]
+    assert [t.get_text() for t in ax.get_xticklabels()] == ["overall", "bus", "car"]
+    from matplotlib.container import BarContainer
+
+    bars = {}
+    for container in (c for c in ax.containers if isinstance(c, BarContainer)):
+        bars[container.get_label()] = [round(p.get_height(), 6) for p in container.patches]
+    assert bars["bp"][0] == 0.84 and math.isnan(bars["bp"][1]) and bars["bp"][2] == 0.91
+    assert bars["nebp_plus"] == [0.855, 0.85, 0.92]  # the means over the two seeds

@@ -218,6 +218,14 @@ def eval_evaluate(cfg: DictConfig) -> bool:
     return value
 
 
+def eval_render_curves(cfg: DictConfig) -> bool:
+    """eval.render_curves: draw the devkit's per-class metric curves into OUT/plots/ (false when absent)."""
+    value = OmegaConf.select(cfg, "eval.render_curves", default=False)
+    if not isinstance(value, bool):
+        raise ConfigError(f"eval.render_curves={value!r}: must be true or false")
+    return value
+
+
 def eval_meta(cfg: DictConfig) -> dict[str, bool]:
     """eval.meta: the submission's meta flags (use_lidar, use_camera, ...; LiDAR-only when absent)."""
     return submission_meta(to_plain(OmegaConf.select(cfg, "eval.meta", default=None)))
@@ -385,6 +393,8 @@ def run_eval(cfg: DictConfig, out_dir: Path, overrides: list[str] | None = None)
                       OmegaConf.select(cfg, "tracker.backend"))
     device, evaluate = eval_device(cfg), eval_evaluate(cfg)
     eval_meta(cfg)  # a bad flag fails before any data is read
+    if eval_render_curves(cfg) and not evaluate:
+        raise ConfigError("eval.render_curves=true draws the evaluation's curves: it needs eval.evaluate=true")
     if device.type != "cpu" and processes != 1:
         raise ConfigError(f"eval.processes={processes} forks CPU worker processes and a CUDA context does not "
                           f"survive a fork; with eval.device={OmegaConf.select(cfg, 'eval.device')} use "
@@ -459,6 +469,11 @@ def run_eval(cfg: DictConfig, out_dir: Path, overrides: list[str] | None = None)
         print(tracking_line)
         print(f"results in {out_dir}")
         return {}
+    if eval_render_curves(cfg):
+        from nebp_lightning.eval.curves import render_curves
+
+        drawn = render_curves(out_dir)
+        log.info("the devkit's per-class curves: %d figures in %s", len(drawn), drawn[0].parent)
     values = {f"hp/{key}": float(metrics[key]) for key in METRIC_KEYS}
     if paths.test_split and paths.split == paths.test_split:  # the held-out split: the column of train.py's OUT/test
         values.update({f"test/{key}": float(metrics[key]) for key in METRIC_KEYS})

@@ -29,6 +29,7 @@ eval:
                      # the tracker and networks run on it (the same tracks; Gaussian backend up to rounding)
   evaluate: true     # false: write OUT/tracking_results.json and do not evaluate it; for a split without annotations
                      # (nuScenes test), whose submission goes to the evaluation server
+  render_curves: false  # true: the devkit's per-class metric curves (vs recall) as OUT/plots/*.png, either evaluator
   meta:              # the submission's meta: the inputs the detections (and the BEV maps) were computed from
     use_camera: false
     use_lidar: true

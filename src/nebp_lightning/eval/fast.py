@@ -496,6 +496,7 @@ class FrameEvents:
     miss: list[bool] = field(default_factory=list)
     assigned: list[tuple[int, int]] = field(default_factory=list)  # (object, hypothesis) matched in this frame
     match_scores: list[float] = field(default_factory=list)
+    pairs: list[tuple[int, int, bool]] = field(default_factory=list)  # (object index, hypothesis index, switch)
 
 
 def frame_events(fr: ClassFrame, view: FrameView, last: dict[int, int], scores: bool) -> FrameEvents:
@@ -548,6 +549,7 @@ def frame_events(fr: ClassFrame, view: FrameView, last: dict[int, int], scores: 
             out.obj.append(gt[i])
             out.miss.append(True)
     out.false_positives = hyp_free.count(True)
+    out.pairs = pairs  # which boxes matched, for a drawing of the frame (eval/scene_plot.py)
     if scores and matched_hyps:
         out.match_scores = [score for h, score in zip(hyp, view.score) if h in matched_hyps]
     return out
