@@ -8,7 +8,6 @@ import torch
 from nebp_lightning.bp import association_marginals
 from nebp_lightning.bp.association import PairMatrix
 from nebp_lightning.bp.messages import beta_from_likelihoods, mixture_weights
-from nebp_lightning.bp.score import apply_score_likelihood
 
 
 def brute_force_marginals(beta: torch.Tensor, xi: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -226,12 +225,6 @@ def test_beta_from_likelihoods_in_pairs_is_the_dense_softmax():
     held, share_pairs = beta_from_likelihoods(existence, log_l, pair, num_legacy, num_meas, p_d)  # auto: pairs
     assert isinstance(held, PairMatrix) and torch.equal(share, share_pairs)
     torch.testing.assert_close(held.dense(), dense, atol=1e-14, rtol=1e-12)
-    log_g = torch.randn(num_meas, generator=generator, dtype=torch.float64)
-    xi = 1.0 + torch.rand(num_meas, generator=generator, dtype=torch.float64)
-    (scaled, xi_dense), (scaled_held, xi_held) = apply_score_likelihood(dense, xi, log_g), \
-        apply_score_likelihood(held, xi, log_g)
-    torch.testing.assert_close(scaled_held.dense(), scaled, atol=1e-14, rtol=1e-12)
-    assert torch.equal(xi_dense, xi_held)
     weights_dense = mixture_weights(dense, pair, share)
     for got, want in zip(mixture_weights(held, pair, share), weights_dense):
         torch.testing.assert_close(got, want, atol=1e-14, rtol=1e-12)

@@ -31,8 +31,8 @@ clutter_ratios = _load_script()
 
 def linear_network():
     """D_Clu without hidden layers: logit = w . inputs + b, with distinct weights per input column
-    (d_est, d_any, r_any, d_claim, d_cross, the other PO's class, the point's class)."""
-    net = ClutterNetwork(hidden=(), use_claim=True, use_cross=True).double()
+    (d_est, d_any, r_any, d_cross, the other PO's class, the point's class)."""
+    net = ClutterNetwork(hidden=(), use_cross=True).double()
     layer = net.net[-1]
     gen = torch.Generator().manual_seed(0)
     with torch.no_grad():
@@ -44,15 +44,15 @@ def linear_network():
 def test_density_ratios_read_the_network_at_its_columns():
     net, w, b = linear_network()
     cap = PROXIMITY_MAX_DISTANCE
-    d_est, d_any, r_any, claim, d_cross, other, own_class = w[0], w[1], w[2], w[3], w[4], w[5:5 + C], w[5 + C:]
+    d_est, d_any, r_any, d_cross, other, own_class = w[0], w[1], w[2], w[3], w[4:4 + C], w[4 + C:]
     distances = [0.5, 2.0, 7.0]
     table = density_ratios(net, distances)
     assert set(table) == set(TRACKING_CLASSES)
     truck, car = TRACKING_CLASSES.index("truck"), TRACKING_CLASSES.index("car")
-    expected_own = [math.exp((d_est + d_any) * d / cap + r_any * ESTABLISHED_EXISTENCE + claim + d_cross
+    expected_own = [math.exp((d_est + d_any) * d / cap + r_any * ESTABLISHED_EXISTENCE + d_cross
                              + own_class[truck] + b) for d in distances]
     assert table["truck"]["own"] == pytest.approx(expected_own, rel=1e-12)
-    expected_on_car = [math.exp(d_est + d_any + claim + d_cross * d / cap + other[car] + own_class[truck] + b)
+    expected_on_car = [math.exp(d_est + d_any + d_cross * d / cap + other[car] + own_class[truck] + b)
                        for d in distances]
     assert table["truck"]["car"] == pytest.approx(expected_on_car, rel=1e-12)
     assert set(table["truck"]) == {"own"} | (set(TRACKING_CLASSES) - {"truck"})
@@ -60,8 +60,8 @@ def test_density_ratios_read_the_network_at_its_columns():
 
 
 def test_the_script_prints_and_plots_a_checkpoints_ratios_and_names_a_model_without_them(tmp_path, capsys):
-    module = training_module(tmp_path, "model.networks.clutter_intensity=true", "model.networks.clutter_claim=true",
-                             "model.networks.clutter_cross=true", "model.networks.clutter_hidden=[]")
+    module = training_module(tmp_path, "model.networks.clutter_intensity=true", "model.networks.clutter_cross=true",
+                             "model.networks.clutter_hidden=[]")
     net, _, _ = linear_network()
     module.networks.clutter.load_state_dict(net.state_dict())
     ckpt = save_checkpoint(module, tmp_path / "epoch_000.ckpt")

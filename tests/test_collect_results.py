@@ -120,7 +120,7 @@ def test_a_key_added_to_the_tracker_config_between_runs_does_not_break_the_pairi
     """A BP run made before a config key existed still pairs; a shared key with another value does not."""
     collect = load_script()
     older = {**TRACKER, "params": {**TRACKER["params"], "gate_sigma": 5.0}}
-    newer = {**older, "score_likelihood": False, "params": {**older["params"], "lazy_births": True}}
+    newer = {**older, "estimate_outliers": False, "params": {**older["params"], "lazy_births": True}}
     older["params"]["num_particles"] = 1000  # an older config set what the gaussian backend ignores; now null
     newer["params"]["num_particles"] = None
     gate4 = {**older, "params": {**older["params"], "gate_sigma": 4.0}}

@@ -179,23 +179,16 @@ def test_features_label_names_the_false_alarm_inputs_and_form():
     from nebp_lightning.hparams import features_label
 
     assert features_label({"use_affinity": False}) == "false_alarm"
-    assert features_label({"use_affinity": False, "use_class": True, "use_range": True,
-                           "false_alarm_form": "likelihood_ratio"}) == "false_alarm[class,range,likelihood_ratio]"
-    assert features_label({"use_affinity": False, "use_speed": True, "use_support": True, "encoder_statistics": True}) \
-        == "false_alarm[speed,support]+encoder_statistics"
-    assert features_label({"use_affinity": False, "use_support": True, "use_cross_support": True,
-                           "false_alarm_form": "likelihood_ratio", "birth_false_alarm": True}) \
-        == "false_alarm[support,cross_support,likelihood_ratio,birth]"
-    assert features_label({"use_affinity": False, "use_proximity": True}) == "false_alarm[proximity]"
+    assert features_label({"use_affinity": False, "use_class": True, "false_alarm_form": "likelihood_ratio"}) \
+        == "false_alarm[class,likelihood_ratio]"
+    assert features_label({"use_affinity": False, "use_score": True, "use_class": True, "encoder_statistics": True}) \
+        == "false_alarm[score,class]+encoder_statistics"
     assert features_label({"use_affinity": False, "use_false_alarm": False, "clutter_intensity": True}) == "clutter"
     assert features_label({"use_affinity": False, "clutter_intensity": True}) == "false_alarm+clutter"
-    assert features_label({"use_affinity": False, "use_false_alarm": False, "clutter_intensity": True,
-                           "clutter_claim": True}) == "clutter[claim]"
-    assert features_label({"use_affinity": False, "clutter_intensity": True, "clutter_claim": True,
-                           "clutter_cross": True}) == "false_alarm+clutter[claim,cross]"
-    assert features_label({"use_false_alarm": False, "use_box": False, "use_shape": False, "use_heat": False,
-                           "affinity_existence": True, "affinity_attenuation": True}) \
-        == "affinity[motion,bp,existence,attenuation]"
+    assert features_label({"use_affinity": False, "clutter_intensity": True, "clutter_cross": True}) \
+        == "false_alarm+clutter[cross]"
+    assert features_label({"use_false_alarm": False, "use_box": False, "use_shape": False, "use_heat": False}) \
+        == "affinity[motion,bp]"
     assert features_label({"use_affinity": False, "encoder_statistics": True}, bev_available=False) == "false_alarm"
     assert features_label({"use_affinity": False, "heat_class_aligned": True}) == "false_alarm+heat_class_aligned"
     assert features_label({"use_affinity": False, "heat_class_aligned": True}, bev_available=False) == "false_alarm"

@@ -19,8 +19,7 @@ D = torch.float64
 BASE = dict(num_particles=200, clutter_mean=2.0, meas_std_pos=0.3, meas_std_vel=0.5, survival_prob=0.99,
             clutter_vel_max=10.0, birth_mean=0.05)
 PARAMS = {"car": ClassParams(**BASE, driving_noise_std=1.0, outlier_prob=0.1, outlier_scale=4.0),  # mixture noise
-          "pedestrian": ClassParams(**{**BASE, "meas_std_pos": 0.2}, detection_prob=0.8, driving_noise_std=0.5,
-                                    score_log_ratio=(-1.0, -0.5, 0.0, 0.5, 1.0)),
+          "pedestrian": ClassParams(**{**BASE, "meas_std_pos": 0.2}, detection_prob=0.8, driving_noise_std=0.5),
           "bus": ClassParams(**BASE)}
 IDENTITY = {name: (lambda ctx: (ctx.messages.beta, ctx.xi)) for name in PARAMS}
 
@@ -82,22 +81,19 @@ def test_class_tracker_with_an_enhancement_hook_on_the_inputs_device(device):
     assert tracker.pos.particles.device.type == device
 
 
-NO_BEV_BIRTH = ["experiment=nebp_plus_heldout", "data.bev=none", "model.networks.use_support=true",
-                "model.networks.use_cross_support=true", "model.networks.use_proximity=true",
-                "model.networks.birth_false_alarm=true", "model.networks.clutter_intensity=true",
-                "model.networks.clutter_claim=true", "model.networks.clutter_cross=true",
-                "model.loss.false_alarm_gated=true"]
+NO_BEV = ["experiment=nebp_plus_nobev", "model.networks.use_score=true", "model.networks.use_class=true",
+          "model.networks.false_alarm_form=likelihood_ratio"]
 
 
 @pytest.mark.parametrize("device", DEVICES)
 @pytest.mark.parametrize("backend, overrides", [("gaussian", ["experiment=nebp_plus"]),
-                                                ("particle", ["experiment=nebp_plus"]), ("gaussian", NO_BEV_BIRTH)],
-                         ids=["gaussian", "particle", "gaussian-no-bev-birth-head"])
+                                                ("particle", ["experiment=nebp_plus"]), ("gaussian", NO_BEV)],
+                         ids=["gaussian", "particle", "gaussian-no-bev-clutter"])
 def test_module_moves_its_tracker_and_trains_a_window_on_its_device(backend, overrides, device, tmp_path,
                                                                     monkeypatch):
     """`LightningModule.to(device)` moves the tracker's state; a training window (tracker, hooks, networks,
-    labels, losses; also without BEV maps, with the support and the birth head) then creates no tensor off
-    that device, and the loss has gradients."""
+    labels, losses; also without BEV maps, with D_Clu, its cross-class input and D_Far's score and class) then
+    creates no tensor off that device, and the loss has gradients."""
     import hydra
 
     from test_train import compose_train
@@ -118,7 +114,7 @@ def test_module_moves_its_tracker_and_trains_a_window_on_its_device(backend, ove
     with no_bare_constructors():
         terms = module.unroll(window)
         terms["loss"].backward()
-    assert terms["loss"].device.type == device and "L_A" in terms and ("L_B" in terms) == (not bev_available)
+    assert terms["loss"].device.type == device and "L_A" in terms and ("L_C" in terms) == (not bev_available)
     assert all(t.pos.existence.device.type == device for t in module.tracker.trackers.values())
     assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in module.parameters())
 

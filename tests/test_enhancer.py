@@ -1,8 +1,6 @@
 """The NEBP+ hook: features encoded for all classes in one batch equal the per-class computation, and the
 measurements' BEV patches kept across epochs give the losses and gradients of fresh ones."""
 
-import copy
-
 import pytest
 import torch
 
@@ -48,17 +46,17 @@ def test_batched_precompute_matches_per_class_features(tmp_path, heat_class_alig
 def test_step_of_all_classes_with_the_networks_equals_the_per_class_steps(tmp_path, bev_name, heat_class_aligned):
     """NEBP+ sees every class at once (`FrameHooks.joint`): the tracks, each class's record (coefficients,
     enhanced messages, pairs, POs) and the gradients of the losses equal those of stepping class by class
-    (the legacy-PO proximity of D_Far too: the stacked POs of other classes do not count)."""
+    (D_Clu's legacy-PO proximity too: the stacked POs of other classes do not count)."""
     config = SyntheticConfig(num_train_scenes=0, num_val_scenes=1, num_test_scenes=0, scene_seconds=3.0)
     root = ensure_dataset(config, tmp_path / "data")
     source = NuScenesSource(root, config.version, VAL_SPLIT, detections_path(root, VAL_SPLIT))
     frames = source.frames(source.scene_tokens[0])[:4]
     bev = make_bev_source(bev_name, root if bev_name else None)
     torch.manual_seed(0)
-    networks = NebpPlusNetworks(patch_size=bev.patch_size, use_class=True, use_range=True, use_support=True,
-                                use_cross_support=True, use_proximity=True, heat_class_aligned=heat_class_aligned,
-                                bev_available=bev.has_features)
+    networks = NebpPlusNetworks(patch_size=bev.patch_size, use_score=True, use_class=True, clutter_intensity=True,
+                                heat_class_aligned=heat_class_aligned, bev_available=bev.has_features)
     networks.init_near_bp(1.0, 0.0)  # f_rho > 0 on many pairs: the affinity term moves the association
+    torch.nn.init.normal_(networks.clutter.net[-1].weight)  # D_Clu starts at m = 1: make it weigh the messages
     # converged associations: 20 iterations leave crowded car frames sensitive to rounding (~1e-6 m apart)
     params = {name: ClassParams(tolerance=0.0, num_iterations=200) for name in TRACKING_CLASSES}
     joint, per_class = GaussianMultiClassTracker(params), GaussianMultiClassTracker(params)
@@ -85,7 +83,6 @@ def test_step_of_all_classes_with_the_networks_equals_the_per_class_steps(tmp_pa
         assert torch.equal(a.context.legacy.ids, b.context.legacy.ids)
         assert torch.equal(a.context.pair_mask, b.context.pair_mask)
         assert torch.equal(a.context.detections.gt_instance, b.context.detections.gt_instance)
-        assert torch.equal(a.context.detections.support, b.context.detections.support)  # stacked in class order
         for field in ("beta_enh", "xi_enh", "f_rho", "f_omega", "f_omega_logit"):
             torch.testing.assert_close(getattr(a.out, field), getattr(b.out, field), rtol=1e-5, atol=1e-6)
     grads = {}
@@ -98,13 +95,13 @@ def test_step_of_all_classes_with_the_networks_equals_the_per_class_steps(tmp_pa
         torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-6)
 
 
-def test_hook_gives_the_false_alarm_network_the_class_and_the_ego_distance(tmp_path):
+def test_hook_gives_the_false_alarm_network_the_class(tmp_path):
     config = SyntheticConfig(num_train_scenes=0, num_val_scenes=1, num_test_scenes=0, scene_seconds=2.0)
     root = ensure_dataset(config, tmp_path / "data")
     source = NuScenesSource(root, config.version, VAL_SPLIT, detections_path(root, VAL_SPLIT))
     frame = source.frames(source.scene_tokens[0])[0]
     torch.manual_seed(0)
-    networks = NebpPlusNetworks(use_affinity=False, bev_available=False, use_class=True, use_range=True)
+    networks = NebpPlusNetworks(use_affinity=False, bev_available=False, use_class=True)
     tracker = MultiClassTracker({name: ClassParams() for name in TRACKING_CLASSES})
     enhancer = frame_hooks(networks, make_bev_source(None, None), frame, None, record=True)
     with torch.no_grad():
@@ -113,8 +110,7 @@ def test_hook_gives_the_false_alarm_network_the_class_and_the_ego_distance(tmp_p
     for record in enhancer.records:
         det = record.context.detections
         as_float = {k: (v.float() if v is not None and v.is_floating_point() else v) for k, v in vars(det).items()}
-        meas = networks.measurement_features(det.__class__(**as_float), class_name=record.class_name,
-                                             ego_xy=frame.ego_xy)
+        meas = networks.measurement_features(det.__class__(**as_float), class_name=record.class_name)
         torch.testing.assert_close(record.out.f_omega.float(), networks.false_alarm(meas), rtol=1e-5, atol=1e-6)
 
 

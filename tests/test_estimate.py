@@ -81,7 +81,7 @@ TOLERANCE = dict(detection_prob=0.03, clutter_mean=0.1, meas_std_pos=0.08, meas_
 def test_recovers_simulated_parameters(simulated):
     params = estimate_from_frames(simulated, roi_half_width=HALF)
     car = params["car"]
-    assert set(car) == set(TRUTH) | {"score_log_ratio"}
+    assert set(car) == set(TRUTH)
     for key, truth in TRUTH.items():
         assert car[key] == pytest.approx(truth, rel=TOLERANCE[key]), key
     ClassParams(**car)  # every estimate is a valid parameter value
@@ -128,19 +128,6 @@ def test_outlier_estimate_counts_displaced_boxes_as_detections():
         assert "outlier_prob" not in estimate_from_frames(scenes[:2], roi_half_width=HALF, outliers=True)[name]
 
 
-def test_score_log_ratio_recovers_the_score_densities(simulated):
-    """log f_D - log f_FA,s per bin against the Beta bin masses of the simulation (where both are > 3 %)."""
-    from scipy.stats import beta
-
-    table = np.asarray(estimate_from_frames(simulated, roi_half_width=HALF)["car"]["score_log_ratio"])
-    edges = np.linspace(0.0, 1.0, len(table) + 1)
-    true_mass, false_mass = (np.diff(beta(*p).cdf(edges)) for p in (SCORE_TRUE, SCORE_FALSE))
-    both = (true_mass > 0.03) & (false_mass > 0.03)
-    assert both.sum() >= 4
-    np.testing.assert_allclose(table[both], np.log(true_mass / false_mass)[both], atol=0.3)
-    assert table[-1] > 1.5 and table[0] < -1.5  # high scores speak for an object, low ones against
-
-
 def test_classes_without_samples_keep_defaults_with_a_warning(simulated, caplog):
     with caplog.at_level(logging.WARNING, logger="nebp_lightning.data.estimate"):
         params = estimate_from_frames(simulated[:2], roi_half_width=HALF)
@@ -156,9 +143,17 @@ def test_save_round_trip(tmp_path, simulated):
         path = save_class_params(params, tmp_path / f"sub/params{suffix}")
         loaded = load_class_params(path)
         assert loaded == params
-        assert all(isinstance(v, float) or (k == "score_log_ratio" and all(isinstance(x, float) for x in v))
-                   for values in loaded.values() for k, v in values.items())
-        assert isinstance(loaded["car"]["score_log_ratio"], list)
+        assert all(isinstance(v, float) for values in loaded.values() for v in values.values())
+
+
+def test_a_parameter_file_reads_without_the_removed_parameters(tmp_path):
+    """score_log_ratio (the detection score in BP, docs/results.md "Tried and not kept") in a file written before
+    its removal is left out, so the file still gives valid ClassParams."""
+    path = tmp_path / "class_params.yaml"
+    path.write_text("car:\n  clutter_mean: 2.0\n  score_log_ratio: [0.5, -0.5]\ninput_stage:\n  car: {}\n")
+    loaded = load_class_params(path)
+    assert loaded == {"car": {"clutter_mean": 2.0}, "input_stage": {"car": {}}}
+    ClassParams(**loaded["car"])
 
 
 def test_unlabelled_frames_are_rejected():

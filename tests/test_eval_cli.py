@@ -107,27 +107,47 @@ def test_optimizer_and_scheduler_come_from_the_config(scheduler, tmp_path):
     assert type(configured["lr_scheduler"]["scheduler"]).__name__ == expected
 
 
-def test_affinity_lr_scale_puts_the_affinity_network_in_its_own_group(tmp_path):
-    """model.affinity_lr_scale: the affinity network's parameters train at lr x scale, D_Far and the shared
-    encoder at lr; every parameter is in exactly one group, and a scheduler starts from the scaled rates."""
-    from nebp_lightning.errors import ConfigError
+def test_a_checkpoint_naming_removed_settings_loads_at_their_kept_values_and_is_refused_otherwise(tmp_path):
+    """A checkpoint written before the settings of docs/results.md ("Tried and not kept") were removed names them
+    among its hyper-parameters: at today's behaviour it loads with its weights and without them; trained with one
+    switched on, a CheckpointError names the checkpoint and the setting."""
+    import lightning
+    import torch
 
-    def build(*overrides):
-        return training_module(tmp_path, "model.optimizer.lr=0.002", *overrides)
+    from nebp_lightning.errors import CheckpointError
+    from nebp_lightning.lit.module import load_module
 
-    module = build("model.affinity_lr_scale=0.25", "model/scheduler=cosine")
-    configured = module.configure_optimizers()
-    rest, affinity = configured["optimizer"].param_groups
-    assert rest["lr"] == 0.002 and affinity["lr"] == pytest.approx(0.0005)
-    assert {id(p) for p in affinity["params"]} == {id(p) for p in module.networks.affinity.parameters()}
-    assert {id(p) for p in rest["params"]} | {id(p) for p in affinity["params"]} == {id(p) for p in module.parameters()}
-    assert not {id(p) for p in rest["params"]} & {id(p) for p in affinity["params"]}
-    assert {id(p) for p in module.networks.encoder.parameters()} <= {id(p) for p in rest["params"]}
-    assert configured["lr_scheduler"]["scheduler"].base_lrs == [0.002, pytest.approx(0.0005)]
-    assert len(build().configure_optimizers().param_groups) == 1  # the default: one group, as in the paper
-    with pytest.raises(Exception, match="model.affinity_lr_scale=0.5 applies to NEBP") as error:
-        build("model=nebp", "model.affinity_lr_scale=0.5")
-    assert isinstance(error.value.__cause__, ConfigError)  # Hydra's InstantiationException wraps it
+    module = training_module(tmp_path, class_params={"car": {"clutter_mean": 2.0}})
+
+    def old_checkpoint(name, **changes):
+        hparams = dict(module.hparams)
+        hparams["networks"] = {**hparams["networks"], "use_support": False, "range_scale": 54.0,
+                               "false_alarm_shape": True, "false_alarm_max_ratio": None}
+        hparams["loss"] = {**hparams["loss"], "state_weight": 0.0, "false_alarm_gated": False}
+        hparams["tracker"] = {**hparams["tracker"], "score_likelihood": False}
+        hparams["class_params"] = {"car": {"clutter_mean": 2.0, "score_log_ratio": [0.5, -0.5]}}
+        hparams.update(detach_between_frames=False, affinity_lr_scale=1.0)
+        for key, value in changes.items():
+            section, _, field = key.rpartition(".")
+            (hparams[section] if section else hparams)[field] = value
+        path = tmp_path / name
+        torch.save({"state_dict": module.state_dict(), "hyper_parameters": hparams, "epoch": 0,
+                    "pytorch-lightning_version": lightning.__version__}, path)
+        return path
+
+    loaded = load_module(old_checkpoint("old.ckpt"), None, None)
+    assert all(torch.equal(a, b) for a, b in zip(loaded.state_dict().values(), module.state_dict().values()))
+    assert "use_support" not in loaded.hparams["networks"] and "state_weight" not in loaded.hparams["loss"]
+    assert "score_likelihood" not in loaded.hparams["tracker"] and loaded.class_params["car"].clutter_mean == 2.0
+    for key, value, named in (("networks.use_support", True, "model.networks.use_support=True"),
+                              ("networks.false_alarm_shape", False, "model.networks.false_alarm_shape=False"),
+                              ("loss.state_weight", 1.0, "model.loss.state_weight=1.0"),
+                              ("tracker.score_likelihood", True, "tracker.score_likelihood=True"),
+                              ("detach_between_frames", True, "model.detach_between_frames=True")):
+        path = old_checkpoint(f"{key}.ckpt", **{key: value})
+        with pytest.raises(CheckpointError, match=rf"ckpt_path={path} was trained with {named}, a setting that was "
+                                                  r"tried and removed \(docs/results.md"):
+            load_module(path, None, None)
 
 
 def test_only_validation_keeps_bev_patches_across_calls(tmp_path):

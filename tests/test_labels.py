@@ -12,7 +12,6 @@ from nebp_lightning.data.labels import (
     REFERENCE_GATE,
     annotation_gate,
     association_targets,
-    birth_targets,
     false_alarm_targets,
     match_detections,
 )
@@ -127,16 +126,3 @@ def test_association_and_false_alarm_targets():
     assert torch.equal(association_targets(po, meas, dtype=torch.float64), expected)
     assert association_targets(po, torch.zeros(0, dtype=torch.long)).shape == (3, 0)
     assert false_alarm_targets(meas).tolist() == [1.0, 0.0, 1.0, 1.0]
-
-
-def test_birth_targets_are_new_objects_against_false_alarms():
-    """The birth head learns on false alarms (0) and the detections of objects no legacy PO carries (1); an
-    unlabelled PO (-1) carries no false alarm."""
-    po = torch.tensor([3, -1, 5])
-    meas = torch.tensor([5, -1, 3, 4, -1, 7])
-    mask, target = birth_targets(po, meas, dtype=torch.float64)
-    assert mask.tolist() == [False, True, False, True, True, True]
-    assert target[mask].tolist() == [0.0, 1.0, 0.0, 1.0]
-    mask, target = birth_targets(torch.zeros(0, dtype=torch.long), meas)  # no legacy PO: every object is new
-    assert mask.all() and target.tolist() == [1.0, 0.0, 1.0, 1.0, 0.0, 1.0]
-    assert birth_targets(po, torch.zeros(0, dtype=torch.long))[0].shape == (0,)

@@ -13,9 +13,9 @@ from nebp_lightning.nn.clutter import ClutterNetwork, reference_points
 from nebp_lightning.nn.losses import clutter_loss
 from nebp_lightning.nn.enhancement import enhance_messages
 from nebp_lightning.errors import ConfigError
-from nebp_lightning.nn.features import (CROSS_WIDTH, PROXIMITY_EXISTENCE, PROXIMITY_MAX_DISTANCE, legacy_claim,
-                                         legacy_cross_proximity, legacy_proximity, point_claim,
-                                         point_cross_proximity, point_proximity)
+from nebp_lightning.nn.features import (CROSS_WIDTH, PROXIMITY_EXISTENCE, PROXIMITY_MAX_DISTANCE,
+                                         legacy_cross_proximity, legacy_proximity, point_cross_proximity,
+                                         point_proximity)
 
 D = torch.float64
 
@@ -77,15 +77,15 @@ def test_point_proximity_is_legacy_proximity_of_the_points():
     assert point_proximity(z, po_xy[:0], r[:0]).tolist() == [[PROXIMITY_MAX_DISTANCE] * 2 + [0.0]] * 7
 
 
-@pytest.mark.parametrize("use_false_alarm,claim", [(False, False), (True, False), (False, True)])
-def test_nebp_plus_scales_both_sides_of_each_measurement_by_the_clutter_weight(use_false_alarm, claim):
+@pytest.mark.parametrize("use_false_alarm", [False, True])
+def test_nebp_plus_scales_both_sides_of_each_measurement_by_the_clutter_weight(use_false_alarm):
     """clutter_intensity: beta_enh_i(j) = w_j m_j beta_hat_i(j) (+ relu f_rho) and xi_enh = 1 + w_j m_j (xi - 1),
     with w the false-alarm coefficient (1 without it) and m = exp(-D_Clu) on the measurement's proximity; m is
     detached (L_C alone trains D_Clu)."""
     torch.manual_seed(0)
     nets = NebpPlusNetworks(use_affinity=False, use_false_alarm=use_false_alarm, use_shape=False, use_heat=False,
                             bev_available=False, clutter_intensity=True, clutter_hidden=(8,),
-                            false_alarm_hidden=(8,), clutter_claim=claim).double()
+                            false_alarm_hidden=(8,)).double()
     torch.nn.init.normal_(nets.clutter.net[-1].weight, std=1.0)  # away from the start's m = 1
     gen = torch.Generator().manual_seed(0)
     beta = torch.rand(3, 5, generator=gen, dtype=D)
@@ -98,10 +98,6 @@ def test_nebp_plus_scales_both_sides_of_each_measurement_by_the_clutter_weight(u
     meas = nets.measurement_features(det, class_name="truck")
     out = nets(beta, xi, po, meas)
     y = legacy_proximity(po, meas)
-    if claim:  # d_claim: the nearest established PO's nearest other measurement (the PO at the origin)
-        y = torch.cat([y, _claim_by_loops(det.z[:, :2], po.motion[:, :2], po.existence, det.z[:, :2],
-                                          torch.arange(4))], dim=1)
-        assert y[:, 3].tolist() == [3.0, 0.5, 0.5, PROXIMITY_MAX_DISTANCE]  # the last: no PO within the cap
     m = torch.exp(-nets.clutter.logit(y, meas.class_index)).detach()
     assert not torch.allclose(m, torch.ones_like(m))
     w = out.f_omega if use_false_alarm else torch.ones(4, dtype=D)
@@ -117,74 +113,13 @@ def test_nebp_plus_scales_both_sides_of_each_measurement_by_the_clutter_weight(u
         nets(beta, xi, po, MeasurementFeatures(motion=det.z, box=det.size))
 
 
-def _claim_by_loops(z, po_xy, existence, measured, self_index, same=None):
-    """d_claim by enumeration: the nearest established PO of each point, then its nearest other measurement."""
-    out = []
-    for n in range(len(z)):
-        candidates = [i for i in range(len(po_xy)) if existence[i] >= PROXIMITY_EXISTENCE
-                      and (same is None or bool(same[n, i]))]
-        if not candidates:
-            out.append(PROXIMITY_MAX_DISTANCE)
-            continue
-        i = min(candidates, key=lambda c: float((z[n] - po_xy[c]).norm()))
-        if float((z[n] - po_xy[i]).norm()) > PROXIMITY_MAX_DISTANCE:
-            out.append(PROXIMITY_MAX_DISTANCE)
-            continue
-        others = [float((measured[j] - po_xy[i]).norm()) for j in range(len(measured)) if j != int(self_index[n])]
-        out.append(min(others + [PROXIMITY_MAX_DISTANCE]))
-    return torch.tensor(out, dtype=z.dtype)[:, None]
-
-
-def test_point_claim_agrees_with_enumeration_and_excludes_the_point_itself():
-    gen = torch.Generator().manual_seed(5)
-    po_xy, r = 16 * torch.rand(6, 2, generator=gen, dtype=D), torch.rand(6, generator=gen, dtype=D)
-    measured = 16 * torch.rand(9, 2, generator=gen, dtype=D)
-    reference = 16 * torch.rand(4, 2, generator=gen, dtype=D)
-    z = torch.cat([measured[[1, 4, 7]], reference])
-    own = torch.tensor([1, 4, 7, -1, -1, -1, -1])
-    torch.testing.assert_close(point_claim(z, po_xy, r, measured, own), _claim_by_loops(z, po_xy, r, measured, own),
-                               rtol=0, atol=1e-12)
-    # a PO with one measurement: that measurement's claim is the cap (the PO has no other), a second one beside it
-    # makes the claim the distance from the PO to that second one
-    po = torch.tensor([[0.0, 0.0]], dtype=D)
-    one = torch.tensor([[3.0, 0.0]], dtype=D)
-    established = torch.tensor([0.9], dtype=D)
-    assert point_claim(one, po, established, one, torch.tensor([0])).item() == PROXIMITY_MAX_DISTANCE
-    two = torch.tensor([[3.0, 0.0], [0.0, 0.4]], dtype=D)
-    torch.testing.assert_close(point_claim(two, po, established, two, torch.tensor([0, 1])),
-                               torch.tensor([[0.4], [3.0]], dtype=D))
-    # no established PO (existence below the threshold) or no PO at all: the cap
-    assert point_claim(two, po, torch.tensor([0.2], dtype=D), two, torch.tensor([0, 1])).tolist() == \
-        [[PROXIMITY_MAX_DISTANCE]] * 2
-    assert point_claim(two, po[:0], established[:0], two, None).tolist() == [[PROXIMITY_MAX_DISTANCE]] * 2
-
-
-def test_legacy_claim_compares_only_pos_of_the_measurements_class():
-    gen = torch.Generator().manual_seed(6)
-    po_xy, r = 12 * torch.rand(5, 2, generator=gen, dtype=D), 0.5 + 0.5 * torch.rand(5, generator=gen, dtype=D)
-    z = 12 * torch.rand(6, 2, generator=gen, dtype=D)
-    po_class, meas_class = torch.tensor([0, 2, 2, 0, 2]), torch.tensor([2, 2, 0, 2, 0, 2])
-    po = PoFeatures(motion=torch.cat([po_xy, torch.zeros(5, 2, dtype=D)], 1), box=torch.ones(5, 3, dtype=D),
-                    existence=r, class_index=po_class)
-    meas = MeasurementFeatures(motion=torch.cat([z, torch.zeros(6, 2, dtype=D)], 1), box=torch.ones(6, 3, dtype=D),
-                               class_index=meas_class)
-    same = meas_class[:, None] == po_class[None]
-    torch.testing.assert_close(legacy_claim(po, meas), _claim_by_loops(z, po_xy, r, z, torch.arange(6), same),
-                               rtol=0, atol=1e-12)
-    with pytest.raises(ValueError, match="existence"):
-        legacy_claim(PoFeatures(motion=po.motion, box=po.box), meas)
-
-
-def test_the_clutter_network_reads_the_claim_only_when_switched_on():
+def test_the_clutter_network_checks_the_width_of_its_input():
     car = torch.full((2,), TRACKING_CLASSES.index("car"))
-    with_claim = ClutterNetwork(hidden=(4,), use_claim=True).double()
-    assert with_claim.logit(torch.ones(2, 4, dtype=D), car).shape == (2,)
-    with pytest.raises(ValueError, match=r"\[N, 4\]"):
-        with_claim.logit(torch.ones(2, 3, dtype=D), car)
+    assert ClutterNetwork(hidden=(4,)).double().logit(torch.ones(2, 3, dtype=D), car).shape == (2,)
     with pytest.raises(ValueError, match=r"\[N, 3\]"):
         ClutterNetwork(hidden=(4,)).double().logit(torch.ones(2, 4, dtype=D), car)
-    with pytest.raises(ConfigError, match="clutter_claim=true .* needs model.networks.clutter_intensity=true"):
-        NebpPlusNetworks(use_affinity=False, bev_available=False, use_shape=False, use_heat=False, clutter_claim=True)
+    with pytest.raises(ValueError, match=rf"\[N, {3 + CROSS_WIDTH}\]"):
+        ClutterNetwork(hidden=(4,), use_cross=True).double().logit(torch.ones(2, 3, dtype=D), car)
 
 
 def _cross_by_loops(z, z_class, po_xy, existence, po_class):

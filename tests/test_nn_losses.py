@@ -6,7 +6,6 @@ import pytest
 import torch
 
 from nebp_lightning.nn import affinity_loss, false_alarm_loss
-from nebp_lightning.nn.losses import state_loss
 
 D = torch.float64
 
@@ -106,25 +105,3 @@ def test_false_alarm_loss_without_false_alarms_or_true_detections():
 def test_bad_loss_inputs_raise(call, message):
     with pytest.raises(ValueError, match=message):
         call()
-
-
-def test_state_loss_by_hand():
-    """L_S: per PO the association-weighted per-axis Huber loss (delta 1 m) of the candidates (prediction,
-    measurements) against its object; the existence-weighted mean over the POs whose object is annotated; None
-    when there is none. Gradients reach the marginals."""
-    candidates = torch.tensor([[[0.0, 0.0], [0.3, -0.4], [3.3, -0.4]],
-                               [[10.0, 0.5], [12.0, 0.0], [0.0, 0.0]],
-                               [[5.0, 5.0], [5.0, 5.0], [5.0, 5.0]]], dtype=torch.float64)  # [I=3, J+1=3, 2]
-    p_legacy = torch.tensor([[0.2, 0.8, 0.0], [0.5, 0.25, 0.25], [1.0, 0.0, 0.0]], dtype=torch.float64,
-                            requires_grad=True)
-    existence = torch.tensor([0.5, 1.0, 0.9], dtype=torch.float64)
-    po_instance = torch.tensor([4, 7, -1])  # PO 2 carries no object
-    gt_instance, gt_xy = torch.tensor([7, 4]), torch.tensor([[12.0, 0.0], [0.3, -0.4]], dtype=torch.float64)
-    h = lambda d: 0.5 * d * d if abs(d) <= 1 else abs(d) - 0.5  # noqa: E731 (delta 1)
-    po0 = 0.2 * (h(0.3) + h(0.4)) + 0.8 * 0.0
-    po1 = 0.5 * (h(2.0) + h(0.5)) + 0.25 * 0.0 + 0.25 * (h(12.0) + h(0.0))
-    value = state_loss(p_legacy, candidates, existence, po_instance, gt_instance, gt_xy)
-    assert float(value) == pytest.approx((0.5 * po0 + 1.0 * po1) / 1.5, rel=1e-12)
-    value.backward()
-    assert p_legacy.grad[2].abs().sum() == 0 and p_legacy.grad[1, 2] > p_legacy.grad[1, 1]
-    assert state_loss(p_legacy, candidates, existence, torch.tensor([-1, 3, -1]), gt_instance, gt_xy) is None

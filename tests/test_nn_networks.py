@@ -8,7 +8,6 @@ import torch
 
 from nebp_lightning.data.classes import TRACKING_CLASSES
 from nebp_lightning.data.frames import ClassDetections
-from nebp_lightning.errors import ConfigError
 from nebp_lightning.nn.features import PROXIMITY_EXISTENCE, PROXIMITY_MAX_DISTANCE, legacy_proximity
 from nebp_lightning.nn import (TABLE_II_ROWS, AffinityNetwork, BevEncoder, FalseAlarmNetwork, MeasurementFeatures,
                                NebpPlusNetworks, PoFeatures, affinity_loss, false_alarm_loss, normalise_beta)
@@ -187,30 +186,6 @@ def test_affinity_network_matches_its_equations_pair_by_pair():
         torch.testing.assert_close(net(po, meas, beta_hat[k:k + 1], pairs[k:k + 1])[0], f_rho[k])
 
 
-def test_affinity_existence_joins_the_motion_difference():
-    """use_existence: D_m and D_w read (L_m, r_i); without PoFeatures.existence, a clear error."""
-    torch.manual_seed(3)
-    net = AffinityNetwork(use_box=False, use_shape=False, use_heat=False, use_existence=True, similarity_hidden=(8,),
-                          weight_hidden=(16,), affinity_hidden=(4,))
-    assert net.similarity_nets["motion"][0].in_features == 5 and net.weight_net[0].in_features == 5
-    gen = torch.Generator().manual_seed(4)
-    po = PoFeatures(torch.randn(2, 4, dtype=D, generator=gen), torch.ones(2, 3, dtype=D),
-                    existence=torch.tensor([0.2, 0.9], dtype=D))
-    meas = MeasurementFeatures(torch.randn(3, 4, dtype=D, generator=gen), torch.ones(3, 3, dtype=D))
-    pairs = torch.tensor([[1, 2], [0, 0], [1, 0]])
-    beta_hat = torch.tensor([0.7, 0.1, 0.25])
-    f_rho = net(po, meas, beta_hat, pairs)
-    for k, (i, j) in enumerate(pairs.tolist()):
-        l_m = torch.cat([po.motion[i] - meas.motion[j], po.existence[i:i + 1]]).float()
-        r = torch.cat([net.similarity_nets["motion"](l_m), beta_hat[k:k + 1]])
-        omega = torch.sigmoid(net.weight_net(l_m))
-        torch.testing.assert_close(f_rho[k], net.affinity_net((omega * r).sum().unsqueeze(0))[0])
-    with pytest.raises(ValueError, match="PoFeatures.existence is None"):
-        net(PoFeatures(po.motion, po.box), meas, beta_hat, pairs)
-    with pytest.raises(ConfigError, match="use_existence extends the motion difference"):
-        AffinityNetwork(use_motion=False, use_existence=True)
-
-
 def test_false_alarm_network_inputs_follow_the_switches():
     gen = torch.Generator().manual_seed(3)
     meas = MeasurementFeatures(*(torch.randn(5, d, dtype=D, generator=gen) for d in (4, 3, 64, 32)),
@@ -225,63 +200,28 @@ def test_false_alarm_network_inputs_follow_the_switches():
         FalseAlarmNetwork(use_box=False, use_shape=False, use_heat=False)
 
 
-def test_false_alarm_shape_off_keeps_the_shape_feature_in_the_affinity_network_only():
-    """model.networks.false_alarm_shape=false: the measurement's shape patch moves f_rho but not f_omega."""
-    torch.manual_seed(0)
-    nets = NebpPlusNetworks(false_alarm_shape=False, **SMALL)
-    assert nets.false_alarm.inputs == ("box", "heat") and "shape" in nets.affinity.similarities
-    data = inputs()
-    other = dict(data, meas_patches=(data["meas_patches"][0] + 1.0, data["meas_patches"][1]))
-    mask = data["beta"][:, 1:] > 0
-    out, moved = (nets(d["beta"], d["xi"], *features(nets, d), mask) for d in (data, other))
-    assert torch.equal(out.f_omega, moved.f_omega)
-    assert not torch.equal(out.f_rho[mask], moved.f_rho[mask])
-    assert NebpPlusNetworks(**SMALL).false_alarm.inputs == ("box", "shape", "heat")  # the paper
-
-
-def test_measurement_features_carry_the_class_and_the_distance_to_ego():
+def test_measurement_features_carry_the_class():
     det = inputs(num_meas=3)["det"]
-    meas = MeasurementFeatures.from_detections(det, class_name="truck", ego_xy=(99.0, 101.5))
+    meas = MeasurementFeatures.from_detections(det, class_name="truck")
     assert meas.class_index.tolist() == [6, 6, 6]  # TRACKING_CLASSES.index("truck")
-    for j in range(3):
-        x, y = det.z[j, 0].item(), det.z[j, 1].item()
-        assert meas.ego_distance[j].item() == pytest.approx(((x - 99.0) ** 2 + (y - 101.5) ** 2) ** 0.5, rel=1e-12)
-    plain = MeasurementFeatures.from_detections(det)
-    assert plain.class_index is None and plain.ego_distance is None
+    assert MeasurementFeatures.from_detections(det).class_index is None
     with pytest.raises(ValueError, match="tram"):
         MeasurementFeatures.from_detections(det, class_name="tram")
 
 
-def test_false_alarm_network_class_and_range_inputs():
+def test_false_alarm_network_class_input():
     det = inputs(num_meas=4)["det"]
-    net = FalseAlarmNetwork(use_shape=False, use_heat=False, use_class=True, use_range=True, range_scale=50.0,
-                            hidden=(8,)).double()
-    assert net.net[0].in_features == 3 + 7 + 1
-    meas = MeasurementFeatures.from_detections(det, class_name="car", ego_xy=(100.0, 100.0))
+    net = FalseAlarmNetwork(use_shape=False, use_heat=False, use_class=True, hidden=(8,)).double()
+    assert net.net[0].in_features == 3 + 7
+    meas = MeasurementFeatures.from_detections(det, class_name="car")
     one_hot = torch.zeros(4, 7, dtype=D)
     one_hot[:, 2] = 1.0
-    by_hand = net.net(torch.cat([det.size, one_hot, (meas.ego_distance / 50.0)[:, None]], dim=1)).squeeze(1)
-    torch.testing.assert_close(net.logit(meas), by_hand)
+    torch.testing.assert_close(net.logit(meas), net.net(torch.cat([det.size, one_hot], dim=1)).squeeze(1))
     # The same boxes claimed by another class get other coefficients: the class reaches the network.
-    other = MeasurementFeatures.from_detections(det, class_name="pedestrian", ego_xy=(100.0, 100.0))
+    other = MeasurementFeatures.from_detections(det, class_name="pedestrian")
     assert not torch.allclose(net.logit(other), net.logit(meas))
     with pytest.raises(ValueError, match="class_index is None"):
-        net.logit(MeasurementFeatures.from_detections(det, ego_xy=(100.0, 100.0)))
-    with pytest.raises(ValueError, match="range_scale"):
-        FalseAlarmNetwork(use_range=True, range_scale=0.0)
-
-
-def test_false_alarm_network_speed_input():
-    """use_speed: D_Far's last input column is |(vx, vy)| of the measurement / speed_scale."""
-    det = inputs(num_meas=4)["det"]
-    net = FalseAlarmNetwork(use_shape=False, use_heat=False, use_speed=True, speed_scale=5.0, hidden=(8,)).double()
-    assert net.inputs == ("box", "speed") and net.net[0].in_features == 3 + 1
-    meas = MeasurementFeatures.from_detections(det)
-    speed = torch.tensor([(det.z[j, 2] ** 2 + det.z[j, 3] ** 2).sqrt().item() / 5.0 for j in range(4)], dtype=D)
-    torch.testing.assert_close(net.logit(meas), net.net(torch.cat([det.size, speed[:, None]], dim=1)).squeeze(1))
-    with pytest.raises(ConfigError, match="speed_scale"):
-        FalseAlarmNetwork(use_speed=True, speed_scale=-1.0)
-    assert NebpPlusNetworks(use_speed=True, **SMALL).false_alarm.inputs[-1] == "speed"
+        net.logit(MeasurementFeatures.from_detections(det))
 
 
 def brute_force_proximity(po_xy, po_r, po_cls, meas_xy, meas_cls) -> list[list[float]]:
@@ -305,7 +245,7 @@ def brute_force_proximity(po_xy, po_r, po_cls, meas_xy, meas_cls) -> list[list[f
 
 @pytest.mark.parametrize("num_po, num_meas", [(6, 9), (0, 3), (4, 0), (1, 1)])
 def test_legacy_proximity_matches_brute_force(num_po, num_meas):
-    """d_est, d_any, r_any of every measurement against the POs of its class; and D_Far's input columns."""
+    """d_est, d_any, r_any of every measurement against the POs of its class (the clutter network's input)."""
     gen = torch.Generator().manual_seed(num_po + 10 * num_meas)
     po_xy = torch.rand(num_po, 2, generator=gen, dtype=D) * 16.0
     po_r = torch.rand(num_po, generator=gen, dtype=D)
@@ -321,34 +261,6 @@ def test_legacy_proximity_matches_brute_force(num_po, num_meas):
     expected = brute_force_proximity(po_xy.tolist(), po_r.tolist(), po_cls.tolist(), meas_xy.tolist(),
                                      meas_cls.tolist())
     torch.testing.assert_close(got, torch.tensor(expected, dtype=D).reshape(num_meas, 3))
-    net = FalseAlarmNetwork(use_shape=False, use_heat=False, use_proximity=True, hidden=(8,)).double()
-    assert net.inputs == ("box", "proximity") and net.net[0].in_features == 3 + 3
-    meas.proximity = got
-    scale = got.new_tensor([PROXIMITY_MAX_DISTANCE, PROXIMITY_MAX_DISTANCE, 1.0])
-    torch.testing.assert_close(net.logit(meas), net.net(torch.cat([meas.box, got / scale], 1)).squeeze(1))
-
-
-def test_nebp_plus_gives_d_far_the_proximity_of_its_legacy_pos():
-    """With use_proximity, NEBP+'s f_omega is D_Far on the legacy POs' proximity: moving the established PO
-    next to a measurement changes that measurement's coefficient only; without existence, a clear error."""
-    torch.manual_seed(0)
-    nets = NebpPlusNetworks(use_affinity=False, bev_available=False, use_shape=False, use_heat=False,
-                            use_proximity=True, **SMALL).double()
-    data = inputs(num_po=2, num_meas=3)
-    data["det"].z[:, 0] += torch.tensor([0.0, 100.0, 200.0], dtype=D)  # 100 m apart
-    meas = nets.measurement_features(data["det"])
-    far = data["po_motion"].clone()
-    far[:, :2] = -1000.0
-    near = far.clone()
-    near[0, :2] = data["det"].z[1, :2] + 3.0  # 4.2 m from measurement 1, far from the others
-    f = {}
-    for name, motion in (("far", far), ("near", near)):
-        po = PoFeatures(motion=motion, box=data["po_box"], existence=torch.tensor([0.9, 0.1], dtype=D))
-        f[name] = nets(data["beta"][:2], data["xi"], po, meas).f_omega
-    assert not torch.isclose(f["far"][1], f["near"][1])
-    torch.testing.assert_close(f["far"][[0, 2]], f["near"][[0, 2]])
-    with pytest.raises(ValueError, match="PoFeatures.existence"):
-        nets(data["beta"][:2], data["xi"], PoFeatures(motion=far, box=data["po_box"]), meas)
 
 
 def test_data_without_bev_runs_with_a_warning():
@@ -453,26 +365,19 @@ def test_bp_only_networks_in_the_tracker_change_nothing_and_full_networks_run():
     assert enhanced.existence.requires_grad
 
 
-def test_affinity_trains_encoder_off_keeps_l_a_out_of_the_encoder():
-    """affinity_trains_encoder=false: L_A gives the BEV encoder no gradient (the affinity network's own weights
-    still get theirs), L_F still does; the coefficients are those of the shared-encoder model with the same
-    weights. The default (the paper) lets L_A reach the encoder."""
+def test_l_a_and_l_f_both_train_the_shared_bev_encoder():
+    """The paper's one encoder for both networks: L_A gives the BEV encoder gradients (and the affinity network's
+    own weights theirs), and so does L_F."""
     data = inputs(4, 5, seed=4)
     mask = data["beta"][:, 1:] > 0
     target_rho = torch.rand(mask.shape, generator=torch.Generator().manual_seed(5)) > 0.7
-    outputs = {}
-    for shared in (True, False):
-        torch.manual_seed(0)
-        nets = NebpPlusNetworks(affinity_trains_encoder=shared, **SMALL)
-        out = nets(data["beta"], data["xi"], *features(nets, data), mask)
-        outputs[shared] = out
-        affinity_loss(out.f_rho[mask], target_rho[mask]).total.backward(retain_graph=True)
-        encoder_grad = sum(float(p.grad.abs().sum()) for p in nets.encoder.parameters() if p.grad is not None)
-        assert (encoder_grad > 0) == shared
-        assert all(p.grad is not None and float(p.grad.abs().sum()) > 0 for p in nets.affinity.parameters()
-                   if p.requires_grad and p.dim() > 1)
-        nets.zero_grad()
-        false_alarm_loss(out.f_omega, data["det"].score > 0.5, u=0.5, logit=out.f_omega_logit).total.backward()
-        assert sum(float(p.grad.abs().sum()) for p in nets.encoder.heat.parameters()) > 0
-    torch.testing.assert_close(outputs[True].f_rho, outputs[False].f_rho)
-    torch.testing.assert_close(outputs[True].f_omega, outputs[False].f_omega)
+    torch.manual_seed(0)
+    nets = NebpPlusNetworks(**SMALL)
+    out = nets(data["beta"], data["xi"], *features(nets, data), mask)
+    affinity_loss(out.f_rho[mask], target_rho[mask]).total.backward(retain_graph=True)
+    assert sum(float(p.grad.abs().sum()) for p in nets.encoder.parameters() if p.grad is not None) > 0
+    assert all(p.grad is not None and float(p.grad.abs().sum()) > 0 for p in nets.affinity.parameters()
+               if p.requires_grad and p.dim() > 1)
+    nets.zero_grad()
+    false_alarm_loss(out.f_omega, data["det"].score > 0.5, u=0.5, logit=out.f_omega_logit).total.backward()
+    assert sum(float(p.grad.abs().sum()) for p in nets.encoder.heat.parameters()) > 0

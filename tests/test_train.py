@@ -124,61 +124,22 @@ def test_gradients_reach_every_network_parameter_through_the_unrolled_associatio
         assert parameter.grad.abs().sum() > 0, f"{name}: zero gradient"
 
 
-def test_the_birth_head_learns_from_its_own_loss_and_the_unroll(data_cache, tmp_path):
-    """model.networks.birth_false_alarm: the window's loss has L_B, and both D_Far and the birth head get
-    gradients through the unrolled association (the birth head through the new-PO side only)."""
-    _, module, window = no_bev_module_and_window(["model.networks.use_support=true", "model.networks.use_affinity=false",
-                                                  "model.networks.birth_false_alarm=true"], tmp_path)
-    terms = module.unroll(window)
-    assert {"L_F", "L_B", "loss"} <= set(terms) and float(terms["L_B"].detach()) > 0
-    torch.testing.assert_close(terms["loss"], terms["L_F"] + terms["L_B"])
-    for loss in (terms["loss"], sum(t.pos.existence.sum() for t in module.tracker.trackers.values())):
-        module.zero_grad()
-        loss.backward(retain_graph=True)
-        for name, network in (("D_Far", module.networks.false_alarm), ("birth", module.networks.birth_false_alarm)):
-            grads = [p.grad for p in network.parameters()]
-            assert all(g is not None and torch.isfinite(g).all() for g in grads), name
-            assert sum(float(g.abs().sum()) for g in grads) > 0, name
-
-
-def test_the_state_loss_reaches_the_affinity_network(data_cache, tmp_path):
-    """model.loss.state_weight: the window's loss gains w L_S, and L_S alone (where the association marginals send
-    each PO, against its object) gives the affinity network gradients."""
-    import hydra
-
-    cfg, module, window = no_bev_module_and_window(["model.networks.use_false_alarm=false",
-                                                    "model.networks.affinity_attenuation=true",
-                                                    "model.loss.state_weight=2.0"], tmp_path)
-    torch.nn.init.normal_(module.networks.output_layers()[0].weight, std=1.0)  # f_rho away from 0 on some pairs
-    terms = module.unroll(window)
-    assert {"L_A", "L_S", "loss"} <= set(terms) and float(terms["L_S"].detach()) > 0
-    torch.testing.assert_close(terms["loss"], terms["L_A"] + 2.0 * terms["L_S"])
-    module.zero_grad()
-    terms["L_S"].backward()
-    grads = [p.grad for p in module.networks.affinity.parameters() if p.grad is not None]
-    assert grads and sum(float(g.abs().sum()) for g in grads) > 0
-    with pytest.raises(Exception, match="state_weight must be >= 0"):
-        hydra.utils.instantiate(cfg.model, tracker=to_plain(cfg.tracker), class_params={}, bev_available=False,
-                                loss={**to_plain(cfg.model.loss), "state_weight": -1.0})
-
-
-@pytest.mark.parametrize("claim,cross", [(False, False), (True, False), (False, True)])
-def test_the_clutter_network_learns_from_l_c_alone_at_its_own_rate(data_cache, tmp_path, claim, cross):
+@pytest.mark.parametrize("cross", [False, True])
+def test_the_clutter_network_learns_from_l_c_alone_at_its_own_rate(data_cache, tmp_path, cross):
     """model.networks.clutter_intensity: the window's loss gains L_C, which alone gives D_Clu gradients (its
     weight enters the messages detached, so L_F's gradient does not reach it); D_Clu trains at model.clutter_lr;
-    the NEBP architecture has no clutter network and says so. clutter_claim adds d_claim to D_Clu's inputs,
-    clutter_cross the cross-class proximity (against the other classes' POs of the step)."""
+    the NEBP architecture has no clutter network and says so. clutter_cross adds the cross-class proximity to
+    D_Clu's inputs (against the other classes' POs of the step)."""
     import hydra
 
     from nebp_lightning.nn.features import CROSS_WIDTH
 
     cfg, module, window = no_bev_module_and_window(["model.networks.use_affinity=false",
                                                     "model.networks.clutter_intensity=true",
-                                                    f"model.networks.clutter_claim={str(claim).lower()}",
                                                     f"model.networks.clutter_cross={str(cross).lower()}",
                                                     "model.loss.clutter_reference_points=16", "model.clutter_lr=0.05"],
                                                    tmp_path)
-    assert module.networks.clutter.net[0].in_features == 3 + claim + CROSS_WIDTH * cross + len(TRACKING_CLASSES)
+    assert module.networks.clutter.net[0].in_features == 3 + CROSS_WIDTH * cross + len(TRACKING_CLASSES)
     terms = module.unroll(window)
     assert {"L_F", "L_C", "loss"} <= set(terms) and float(terms["L_C"].detach()) > 0
     torch.testing.assert_close(terms["loss"], terms["L_F"] + terms["L_C"])

@@ -128,18 +128,15 @@ def warn_if_tuned_on(tracker_cfg: Mapping, paths: DataPaths) -> None:
         print(f"warning: {message}")
 
 
-def save_tracker_params(path: Path, params: Mapping, estimated: Mapping, stage: InputStage | None,
-                        policy: OutputPolicy) -> Path:
+def save_tracker_params(path: Path, params: Mapping, stage: InputStage | None, policy: OutputPolicy) -> Path:
     """Write what `tracker.params_file=path` needs to track exactly as this run did (with the same backend):
-    every class's effective parameters (the estimated score densities kept), the input stage and the output
+    every class's effective parameters, the input stage and the output
     policy (a sweep's best_params.yaml adds a `tuning` section: nebp_lightning.tuning)."""
     from dataclasses import asdict
 
     from nebp_lightning.data.estimate import save_class_params
 
-    content = {name: {**dict(estimated.get(name) or {}),
-                      **{k: v for k, v in asdict(p).items() if k not in ("score_log_ratio", "roi_half_width")}}
-               for name, p in params.items()}
+    content = {name: {k: v for k, v in asdict(p).items() if k != "roi_half_width"} for name, p in params.items()}
     if stage is not None:
         content[INPUT_STAGE_KEY] = stage.as_dict()
     content[OUTPUT_POLICY_KEY] = policy.as_dict()
@@ -161,7 +158,7 @@ def reused_inputs(key: Any, make: Callable[[], Any]) -> Any:
 def configured_params(tracker_cfg: Mapping, estimated: Mapping) -> dict[str, ClassParams]:
     """The per-class parameters of a tracker config over the values estimated from the training split."""
     return build_class_params(tracker_cfg["params"], tracker_cfg.get("classes"), estimated,
-                              score_likelihood=bool(tracker_cfg.get("score_likelihood")), scale=tracker_cfg.get("scale"))
+                              scale=tracker_cfg.get("scale"))
 
 
 def configured_tracker(tracker_cfg: Mapping, estimated: Mapping, seed: int) -> MultiClassTracker:
@@ -438,7 +435,7 @@ def run_eval(cfg: DictConfig, out_dir: Path, overrides: list[str] | None = None)
                tracker_cfg.get("estimate_outliers", False)]
         estimated, stage = reused_inputs(key, estimate) if reuse else estimate()
         params = configured_params(tracker_cfg, estimated)
-        save_tracker_params(out_dir / "tracker_params.yaml", params, estimated, stage, policy)
+        save_tracker_params(out_dir / "tracker_params.yaml", params, stage, policy)
         warn_if_tuned_on(tracker_cfg, paths)
         tracker = make_tracker(tracker_cfg, params, int(cfg.seed)).to(device)
         if oracle:

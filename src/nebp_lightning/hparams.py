@@ -61,24 +61,14 @@ def features_label(networks: Mapping | None, oracle: Mapping | None = None, bev_
     if networks.get("use_affinity", True):
         inputs = [name for name in ("motion", "box", "shape", "heat", "bp") if networks.get(f"use_{name}", True)
                   and (bev_available or name not in ("shape", "heat"))]
-        if networks.get("affinity_existence") and networks.get("use_motion", True):
-            inputs.append("existence")
-        if networks.get("affinity_attenuation"):
-            inputs.append("attenuation")
         parts.append(f"affinity[{','.join(inputs)}]")
     if networks.get("use_false_alarm", True):
-        extra = [name for name in ("score", "class", "range", "speed", "support", "cross_support", "proximity")
-                 if networks.get(f"use_{name}")]
+        extra = [name for name in ("score", "class") if networks.get(f"use_{name}")]
         if networks.get("false_alarm_form", "coefficient") == "likelihood_ratio":
             extra.append("likelihood_ratio")
-        if networks.get("false_alarm_max_ratio") is not None:
-            extra.append(f"max_ratio={networks['false_alarm_max_ratio']}")
-        if networks.get("birth_false_alarm"):
-            extra.append("birth")
         parts.append(f"false_alarm[{','.join(extra)}]" if extra else "false_alarm")
     if networks.get("clutter_intensity"):
-        extra = [name for name in ("claim", "cross") if networks.get(f"clutter_{name}")]
-        parts.append(f"clutter[{','.join(extra)}]" if extra else "clutter")
+        parts.append("clutter[cross]" if networks.get("clutter_cross") else "clutter")
     if networks.get("encoder_statistics") and bev_available and (networks.get("use_shape", True)
                                                                  or networks.get("use_heat", True)):
         parts.append("encoder_statistics")

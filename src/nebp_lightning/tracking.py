@@ -53,19 +53,16 @@ def check_backend_params(tracker_cfg: Mapping) -> None:
 
 def build_class_params(defaults: Mapping, per_class: Mapping | None = None,
                        estimated: Mapping[str, Mapping] | None = None,
-                       classes: Iterable[str] = TRACKING_CLASSES, score_likelihood: bool = False,
+                       classes: Iterable[str] = TRACKING_CLASSES,
                        scale: Mapping[str, float] | None = None) -> dict[str, ClassParams]:
     """Per-class parameters: config defaults, overridden by estimated values, overridden by explicit per-class
     config entries (what a user writes on the command line wins), then multiplied by the factors of `scale`
-    (`tracker.scale`, `bp.params.scale_params`). The estimated score densities
-    (`score_log_ratio`) enter only with score_likelihood (tracker.score_likelihood); without it BP uses the
-    paper's measurement model."""
+    (`tracker.scale`, `bp.params.scale_params`)."""
     only = {name for names in BACKEND_ONLY_PARAMS.values() for name in names}  # null: the backend does not read it
     defaults = {k: v for k, v in dict(defaults).items() if not (k in only and v is None)}
     per_class = {name: {k: v for k, v in dict(values or {}).items() if not (k in only and v is None)}
                  for name, values in dict(per_class or {}).items()}
-    estimated = {name: {k: v for k, v in dict(values).items() if score_likelihood or k != "score_log_ratio"}
-                 for name, values in dict(estimated or {}).items() if isinstance(values, Mapping)}
+    estimated = {name: dict(values) for name, values in dict(estimated or {}).items() if isinstance(values, Mapping)}
     unknown = sorted(set(per_class) - set(classes))
     if unknown:
         raise ConfigError(f"tracker.classes: unknown class(es) {unknown}; tracking classes: {list(classes)}")

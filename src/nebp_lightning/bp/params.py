@@ -41,9 +41,6 @@ class ClassParams:
         until it is first gated with a measurement, and only then draws its particles (from that predicted
         Gaussian: the distribution the eagerly drawn and predicted particles have, so exact in
         distribution); most new POs are pruned before, and never cost particles. False: draw at birth.
-    score_log_ratio: log f_D(s) - log f_FA,s(s) of the detection score s on K equal bins of [0, 1] (not in
-        the paper; `bp.score`): the score densities of object-originated detections and of false alarms.
-        Empty (the default): the score carries no information, the paper's measurement model.
     """
 
     survival_prob: float = 0.999
@@ -67,20 +64,12 @@ class ClassParams:
     roi_half_width: float = 54.0
     rejuvenation_ess: float = 0.1
     lazy_births: bool = True
-    score_log_ratio: tuple[float, ...] = ()
 
     def __post_init__(self) -> None:
-        ratio = self.score_log_ratio
-        if isinstance(ratio, (str, bytes)) or not hasattr(ratio, "__iter__"):
-            raise ConfigError(f"ClassParams.score_log_ratio must be a list of numbers, got {ratio!r}")
-        ratio = tuple(ratio)
-        if not all(not isinstance(v, bool) and isinstance(v, (int, float)) and math.isfinite(v) for v in ratio):
-            raise ConfigError(f"ClassParams.score_log_ratio must hold finite numbers, got {list(ratio)!r}")
-        object.__setattr__(self, "score_log_ratio", tuple(float(v) for v in ratio))
         if not isinstance(self.lazy_births, bool):
             raise ConfigError(f"ClassParams.lazy_births must be true or false, got {self.lazy_births!r}")
         for f in fields(self):
-            if f.name in ("score_log_ratio", "lazy_births"):
+            if f.name == "lazy_births":
                 continue
             value = getattr(self, f.name)
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
@@ -132,8 +121,8 @@ SCALED_COMPLEMENT = ("survival_prob", "detection_prob")  # `scale_params` scales
 
 
 def scalable_fields() -> set[str]:
-    """The ClassParams fields `tracker.scale` may name (the two that are not numbers left out)."""
-    return {f.name for f in fields(ClassParams)} - {"score_log_ratio", "lazy_births"}
+    """The ClassParams fields `tracker.scale` may name (lazy_births, not a number, left out)."""
+    return {f.name for f in fields(ClassParams)} - {"lazy_births"}
 
 
 def scale_params(params: ClassParams, scale: Mapping[str, float] | None) -> ClassParams:
@@ -155,8 +144,19 @@ def scale_params(params: ClassParams, scale: Mapping[str, float] | None) -> Clas
     return params.replace(**changes)
 
 
+# Per-class parameters that were tried and removed (docs/results.md, "Tried and not kept"): files and checkpoints
+# written before hold them, and they are left out when read (score_log_ratio: the detection score in BP).
+RETIRED_PARAMS = ("score_log_ratio",)
+
+
+def without_retired_params(values: Mapping[str, Any]) -> dict[str, Any]:
+    """One class's parameter values without RETIRED_PARAMS."""
+    return {key: value for key, value in values.items() if key not in RETIRED_PARAMS}
+
+
 def load_class_params(path: str | Path) -> dict[str, dict[str, float]]:
-    """Read a per-class parameter file (YAML or JSON: {class_name: {field: value}}) as plain dicts.
+    """Read a per-class parameter file (YAML or JSON: {class_name: {field: value}}) as plain dicts, without
+    RETIRED_PARAMS.
 
     The file is what `nebp_lightning.data.estimate` writes; values override a tracker config's defaults.
     """
@@ -174,4 +174,4 @@ def load_class_params(path: str | Path) -> dict[str, dict[str, float]]:
         raise ConfigError(f"{path}: not valid {'JSON' if path.suffix == '.json' else 'YAML'}: {err}") from err
     if not isinstance(values, dict) or not all(isinstance(v, dict) for v in values.values()):
         raise ConfigError(f"{path}: expected a mapping {{class_name: {{parameter: value}}}}")
-    return values
+    return {name: without_retired_params(section) for name, section in values.items()}

@@ -12,7 +12,6 @@ import torch
 from nebp_lightning.bp.messages import log_likelihood_ratio_constant, new_po_log_evidence
 from nebp_lightning.bp.models import MotionModel, PositionVelocityMeasurement
 from nebp_lightning.bp.params import ClassParams
-from nebp_lightning.bp.score import log_ratio_rows, uses_score
 
 
 def birth_belief(params: ClassParams, state_dim: int) -> tuple[float, list[float]]:
@@ -36,7 +35,7 @@ class ClassTable:
     survival p_s, detection p_d, ratio_const log p_d - log mu_FA - log f_FA (eq. DA_beta), gate2 the squared
     gate, prune T_pru, declare T_dec, rejuvenation_ess, roi half width, xi_const / xi_var (eq. DA_xi),
     driving_std, meas_std / meas_var [C, 4], log_normaliser of f(z | x), birth_gain / birth_var [C, d] of
-    `birth_belief`, score_log_ratio [C, K] or None (no class uses the score); outlier_log_prob [C, 2]
+    `birth_belief`; outlier_log_prob [C, 2]
     (log(1 - w), log w), outlier_std / outlier_var [C, 4] and outlier_log_normaliser of the outlier component of
     f(z | x), has_outliers when some class has w > 0 (`models.PositionVelocityMeasurement`), gate_var [C, 4]
     the noise the gate adds (the outlier component's where w > 0)."""
@@ -57,7 +56,6 @@ class ClassTable:
     log_normaliser: torch.Tensor
     birth_gain: torch.Tensor
     birth_var: torch.Tensor
-    score_log_ratio: torch.Tensor | None
     outlier_log_prob: torch.Tensor
     outlier_std: torch.Tensor
     outlier_var: torch.Tensor
@@ -76,7 +74,6 @@ class ClassTable:
         births = [birth_belief(p, m.state_dim) for p, m in zip(params, motions)]
         stds = [[m.std_pos, m.std_pos, m.std_vel, m.std_vel] for m in measurements]
         meas_std = torch.tensor(stds, dtype=dtype, device=device).reshape(len(params), 4)
-        tables = [p.score_log_ratio for p in params]
         outlier_std = torch.stack([m.outlier_std(dtype, device) for m in measurements]).reshape(len(params), 4)
         with_outliers = row(m.outlier_prob > 0.0 for m in measurements).bool()[:, None]
         return ClassTable(
@@ -90,7 +87,6 @@ class ClassTable:
             log_normaliser=row(m.log_normaliser() for m in measurements),
             birth_gain=row(b[0] for b in births),
             birth_var=torch.tensor([b[1] for b in births], dtype=dtype, device=device).reshape(len(params), -1),
-            score_log_ratio=log_ratio_rows(tables, dtype, device) if uses_score(tables) else None,
             outlier_log_prob=torch.tensor([[math.log1p(-m.outlier_prob),
                                             math.log(m.outlier_prob) if m.outlier_prob > 0.0 else -math.inf]
                                            for m in measurements], dtype=dtype, device=device).reshape(len(params), 2),

@@ -37,7 +37,6 @@ from nebp_lightning.bp.models import MotionModel, PositionVelocityMeasurement, m
 from nebp_lightning.bp.params import ClassParams
 from nebp_lightning.bp.particles import (degenerate, gaussian_particles, mmse, moment_matched_redraw,
                                          posterior_weights, sample_birth_particles, systematic_resample)
-from nebp_lightning.bp.score import apply_score_likelihood, batched_score_log_ratio
 from nebp_lightning.bp.table import ClassTable
 from nebp_lightning.data.frames import ClassDetections
 
@@ -395,9 +394,6 @@ def step_messages(beliefs, table: ClassTable, pos, cls: torch.Tensor, meas: Clas
         prediction(beliefs, pos, cls, dt, table)
     messages, predicted_estimate = beliefs.legacy_messages(pos, cls, meas.z, zcls, table)
     xi = new_po_messages(meas.z, zcls, table)
-    if table.score_log_ratio is not None:
-        messages.beta, xi = apply_score_likelihood(
-            messages.beta, xi, batched_score_log_ratio(meas.score, zcls, table.score_log_ratio))
     return PendingStep(pos, cls, meas, zcls, messages, predicted_estimate, xi,
                        hook_context(pos, predicted_estimate, meas, messages, xi) if with_context else None)
 
@@ -459,9 +455,8 @@ def stack_detections(per_row: Sequence[ClassDetections | torch.Tensor | None], n
     dets = [empty if d is None else as_detections(d, dtype, device, False) for d in per_row]
     meas = ClassDetections(*(torch.cat([getattr(d, f) for d in dets]) for f in ("z", "size", "height", "yaw", "score")))
     present = [d for d in dets if len(d)]
-    for name in ("gt_instance", "support"):  # the labels (training) and the temporal support travel along
-        if present and all(getattr(d, name) is not None for d in present):
-            setattr(meas, name, torch.cat([getattr(d, name) for d in present]))
+    if present and all(d.gt_instance is not None for d in present):  # the labels (training) travel along
+        meas.gt_instance = torch.cat([d.gt_instance for d in present])
     if not bool(torch.isfinite(meas.z).all()):
         bad = [name_of(k) for k, d in enumerate(dets) if not bool(torch.isfinite(d.z).all())]
         raise ValueError(f"measurements of class(es) {bad} contain NaN or inf")

@@ -16,7 +16,6 @@ from pathlib import Path
 import numpy as np
 
 from nebp_lightning.atomic import write_atomic
-from nebp_lightning.bp.score import score_log_ratio_table
 from nebp_lightning.data.classes import TRACKING_CLASSES
 from nebp_lightning.data.frames import Frame
 from nebp_lightning.errors import ConfigError
@@ -45,8 +44,6 @@ class _ClassCounts:
     birth_velocities: list = field(default_factory=list)
     third_differences: list = field(default_factory=list)
     intervals: list = field(default_factory=list)
-    true_scores: list = field(default_factory=list)
-    false_scores: list = field(default_factory=list)
 
 
 def _count_scene(frames: list[Frame], roi_half_width: float, counts: dict[str, _ClassCounts],
@@ -74,9 +71,6 @@ def _count_scene(frames: list[Frame], roi_half_width: float, counts: dict[str, _
             c.annotations_in_roi += len(in_roi)
             c.detected_annotations_in_roi += len(in_roi & detected)
             c.false_alarms += sum(1 for i in matched if i < 0)
-            score = dets.score.numpy()
-            c.true_scores.extend(score[dets.gt_instance.numpy() >= 0])
-            c.false_scores.extend(score[dets.gt_instance.numpy() < 0])
             z = dets.z.numpy()
             if outliers:
                 _nearest_boxes(z[:, :2], np.asarray(matched), [(i, boxes[i].xy) for i in sorted(in_roi)], c)
@@ -211,13 +205,11 @@ def _params_of(name: str, c: _ClassCounts, min_samples: int, outliers: bool = Fa
         "driving_noise_std": (len(c.third_differences) // 2,
                               lambda: max(math.sqrt(2.0) * _rms(c.third_differences, False) / dt**3, 1e-2)),
     }
-    candidates["score_log_ratio"] = (min(len(c.true_scores), len(c.false_scores)),
-                                     lambda: score_log_ratio_table(np.asarray(c.true_scores), np.asarray(c.false_scores)))
     params, skipped = {}, []
     for key, (count, estimate) in candidates.items():
         if count >= min_samples and (key != "detection_prob" or c.annotations_in_roi > 0):
             value = estimate()
-            params[key] = list(value) if isinstance(value, tuple) else float(value)
+            params[key] = float(value)
         else:
             skipped.append(f"{key} ({count} samples)")
     if outliers:
@@ -242,8 +234,7 @@ def estimate_from_frames(scenes: list[list[Frame]], roi_half_width: float = 54.0
     frame of a scene excluded: everything is new there);
     survival_prob: the maximum-likelihood p_s of geometric annotation lifetimes (tracks still present at
     the end of a scene are censored); birth_vel_std: RMS velocity of annotations at their first appearance;
-    driving_noise_std: white-jerk std from third differences of annotation positions; score_log_ratio: the
-    log ratio of the score histograms of matched and unmatched detections (`bp.score`). A quantity with fewer
+    driving_noise_std: white-jerk std from third differences of annotation positions. A quantity with fewer
     than `min_samples` samples is left out (the tracker's default applies) with a logged warning.
     outliers (`tracker.estimate_outliers`, not in the paper): meas_std_pos, outlier_prob and outlier_scale of the
     scale-mixture noise from each annotation's nearest box within OUTLIER_RADIUS (`fit_outlier_mixture`); the

@@ -18,8 +18,6 @@ class ClassDetections:
     yaw: [J] heading in radians; score: [J] detection score in (0, 1].
     is_true: [J] bool, training label (matched to an annotation), or None when no ground truth is known.
     gt_instance: [J] long, the matched annotation's instance index (-1 for false alarms), or None.
-    support: [J, 4] the temporal support (distance in m, score) of `data.support`, against the previous frame's
-    boxes of the class (columns 0, 1) and of the other classes (2, 3), or None.
     """
 
     z: torch.Tensor
@@ -29,7 +27,6 @@ class ClassDetections:
     score: torch.Tensor
     is_true: torch.Tensor | None = None
     gt_instance: torch.Tensor | None = None
-    support: torch.Tensor | None = None
 
     def __len__(self) -> int:
         return int(self.z.shape[0])

@@ -178,18 +178,6 @@ def false_alarm_targets(meas_instance, dtype: torch.dtype | None = None) -> torc
     return (meas >= 0).to(dtype or torch.get_default_dtype())
 
 
-def birth_targets(po_instance, meas_instance, dtype: torch.dtype | None = None
-                  ) -> tuple[torch.Tensor, torch.Tensor]:
-    """(mask [J] bool, target [J]) of the birth head (nn/enhancement.py): the false alarms (target 0) and the
-    true detections of objects that no legacy PO [I] carries (target 1, a new object for the tracker) are in the
-    mask; the detections of tracked objects are not. On the device of meas_instance (a tensor) or the CPU."""
-    device = meas_instance.device if isinstance(meas_instance, torch.Tensor) else CPU
-    po = torch.as_tensor(po_instance, dtype=torch.long, device=device).reshape(-1)
-    meas = torch.as_tensor(meas_instance, dtype=torch.long, device=device).reshape(-1)
-    tracked = (meas[:, None] == po[None, :]).any(1) & (meas >= 0)
-    return ~tracked, (meas >= 0).to(dtype or torch.get_default_dtype())
-
-
 def label_detections(dets: ClassDetections, ground_truth: list, name: str) -> ClassDetections:
     """A copy of `dets` (ClassDetections) with is_true and gt_instance from gated Hungarian matching to the class's annotations."""
     boxes = [b for b in ground_truth if b.tracking_name == name]

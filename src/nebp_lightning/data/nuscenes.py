@@ -18,7 +18,6 @@ from nebp_lightning.data.detections import load_detections, yaw_of_quaternion
 from nebp_lightning.data.frames import ClassDetections, Frame, GroundTruthBox
 from nebp_lightning.data.input_stage import InputStage
 from nebp_lightning.data.labels import label_detections  # noqa: F401 (the loader's labels; tests import it here)
-from nebp_lightning.data.support import with_temporal_support
 from nebp_lightning.errors import ConfigError, MissingFileError, UserError
 from nebp_lightning.progress import stage
 
@@ -173,8 +172,8 @@ class NuScenesSource:
         return self._has_annotations
 
     def frames(self, scene_token: str) -> list[Frame]:
-        """The frames of one scene in time order, detections through the input stage, with their temporal
-        support (`data.support`) and labelled when the split has annotations (cached after the first call)."""
+        """The frames of one scene in time order, detections through the input stage and labelled when the split
+        has annotations (cached after the first call)."""
         if scene_token not in self._frames:
             label = self.has_annotations
             frames = []
@@ -184,7 +183,7 @@ class NuScenesSource:
                     detections = {name: label_detections(d, raw.ground_truth, name) for name, d in detections.items()}
                 frames.append(Frame(raw.scene_token, raw.sample_token, raw.timestamp, raw.ego_xy, detections,
                                     raw.ground_truth))
-            self._frames[scene_token] = with_temporal_support(frames)
+            self._frames[scene_token] = frames
         return self._frames[scene_token]
 
     def raw_frames(self, scene_token: str) -> list[Frame]:

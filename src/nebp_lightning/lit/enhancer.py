@@ -76,9 +76,8 @@ class FrameEnhancer:
     keeps the measurements' BEV patches across frames and epochs."""
 
     def __init__(self, networks: EnhancementNetworks, bev: BevSource, sample_token: str,
-                 prev_sample_token: str | None, record: bool = False, ego_xy=None,
-                 patch_cache: PatchCache | None = None) -> None:
-        self.networks, self.bev, self.ego_xy, self.patch_cache = networks, bev, ego_xy, patch_cache
+                 prev_sample_token: str | None, record: bool = False, patch_cache: PatchCache | None = None) -> None:
+        self.networks, self.bev, self.patch_cache = networks, bev, patch_cache
         self.sample_token, self.prev_sample_token = sample_token, prev_sample_token
         self.records: list[Record] | None = [] if record else None
         parameter = next(iter(networks.parameters()), None)
@@ -148,7 +147,7 @@ class FrameEnhancer:
                             box=ctx.legacy.birth_box.to(self.dtype), shape=po_shape, heat=po_heat,
                             existence=ctx.legacy.existence.detach())  # one class: no class_index needed
             meas = MeasurementFeatures.from_detections(_as_dtype(ctx.detections, self.dtype), shape=meas_shape,
-                                                       heat=meas_heat, class_name=class_name, ego_xy=self.ego_xy)
+                                                       heat=meas_heat, class_name=class_name)
             out = self.networks(ctx.messages.beta, ctx.xi, po, meas, ctx.pair_mask)
             if self.records is not None:
                 self.records.append(Record(class_name, ctx, out))
@@ -177,7 +176,7 @@ class FrameEnhancer:
                         box=ctx.legacy.birth_box.to(self.dtype), shape=po_shape, heat=po_heat,
                         existence=ctx.legacy.existence.detach(), class_index=po_class)
         meas = MeasurementFeatures.from_detections(_as_dtype(ctx.detections, self.dtype), shape=meas_shape,
-                                                   heat=meas_heat, ego_xy=self.ego_xy)
+                                                   heat=meas_heat)
         meas.class_index = meas_class
         out = self.networks(ctx.messages.beta, ctx.xi, po, meas, ctx.pair_mask)
         if self.records is not None:
@@ -193,7 +192,7 @@ class FrameEnhancer:
                     torch.index_select(torch.index_select(out.beta_enh, 0, rows), 1,
                                        torch.cat([cols.new_zeros(1), cols + 1])),
                     pick(out.xi_enh), torch.index_select(torch.index_select(out.f_rho, 0, rows), 1, cols),
-                    pick(out.f_omega), pick(out.f_omega_logit), pick(out.birth_logit)), frame_pos))
+                    pick(out.f_omega), pick(out.f_omega_logit)), frame_pos))
         return out.beta_enh, out.xi_enh
 
     def hooks(self, class_names) -> FrameHooks:
@@ -215,4 +214,4 @@ def frame_hooks(networks: EnhancementNetworks, bev: BevSource, frame, prev_sampl
                 record: bool = False, patch_cache: PatchCache | None = None) -> FrameEnhancer:
     """A FrameEnhancer for `frame` (its `hooks` encode the BEV features of all classes in one batch)."""
     return FrameEnhancer(networks, bev, frame.sample_token, prev_sample_token, record=record,
-                         ego_xy=frame.ego_xy, patch_cache=patch_cache)
+                         patch_cache=patch_cache)

@@ -21,13 +21,11 @@ import torch
 from lightning import LightningModule
 from lightning.pytorch.trainer.states import TrainerFn
 
-from nebp_lightning.bp.association import association_marginals
 from nebp_lightning.bp.params import ClassParams
 from nebp_lightning.bp.tracker import MultiClassTracker
 from nebp_lightning.data.bev import DEFAULT_HEAT_LAYOUT, BevSource, NoBev, PatchCache
-from nebp_lightning.data.classes import TRACKING_CLASSES
 from nebp_lightning.data.datamodule import SceneWindow
-from nebp_lightning.data.labels import SceneLabels, association_targets, birth_targets, false_alarm_targets
+from nebp_lightning.data.labels import SceneLabels, association_targets, false_alarm_targets
 from nebp_lightning.errors import CheckpointError, ConfigError, MissingFileError
 from nebp_lightning.eval.classification import roc_auc
 from nebp_lightning.eval.devkit import evaluate_tracking
@@ -36,9 +34,10 @@ from nebp_lightning.hparams import METRIC_KEYS as METRICS
 from nebp_lightning.hparams import log_run
 from nebp_lightning.lit.enhancer import FrameEnhancer, frame_hooks, make_bev_source
 from nebp_lightning.lit.plots import SceneTrace
+from nebp_lightning.lit.retired import current_sections
 from nebp_lightning.nn.clutter import reference_points
-from nebp_lightning.nn.features import class_indices, point_claim, point_cross_proximity, point_proximity
-from nebp_lightning.nn.losses import affinity_loss, clutter_loss, false_alarm_loss, state_loss
+from nebp_lightning.nn.features import class_indices, point_cross_proximity, point_proximity
+from nebp_lightning.nn.losses import affinity_loss, clutter_loss, false_alarm_loss
 from nebp_lightning.nn.base import EnhancementNetworks, build_networks
 from nebp_lightning.eval.output_policy import OutputPolicy
 from nebp_lightning.tracking import build_class_params, make_tracker
@@ -59,8 +58,6 @@ class NebpPlusModule(LightningModule):
     with the fast devkit-exact evaluator (config eval.fast) instead of the devkit's TrackingEval.
     input_stage: the per-class input-stage settings the detections were filtered with (kept in the
     checkpoint, so that `eval.py ckpt_path=...` filters the same way).
-    detach_between_frames: cut the gradient path from one frame's losses into the earlier frames of the
-    window (through the existence probabilities carried by the tracker); default False, the paper's unroll.
     shape_channels, heat_channels, heat_layout: the widths and heat layout of the BEV maps the networks read
     (`BevSource`; the encoder's input widths, its outputs stay 64 and 32); the defaults are the synthetic
     world's, which every checkpoint written before these were recorded was trained on.
@@ -71,8 +68,7 @@ class NebpPlusModule(LightningModule):
                  optimizer: Callable | None = None, scheduler: Callable | None = None, bev_available: bool = True,
                  init_bias: Mapping[str, float] | None = None, seed: int = 0, plot_every_n_epochs: int = 1,
                  fast_eval: bool = False, input_stage: Mapping[str, Mapping] | None = None,
-                 detach_between_frames: bool = False, architecture: str = "nebp_plus",
-                 affinity_lr_scale: float = 1.0, clutter_lr: float = 1.0e-2, shape_channels: int = 64,
+                 architecture: str = "nebp_plus", clutter_lr: float = 1.0e-2, shape_channels: int = 64,
                  heat_channels: int = 32, heat_layout: Sequence[str] | None = DEFAULT_HEAT_LAYOUT) -> None:
         super().__init__()
         heat_layout = None if heat_layout is None else [str(name) for name in heat_layout]  # a list in the hparams
@@ -83,29 +79,21 @@ class NebpPlusModule(LightningModule):
             if key in dict(networks) and int(dict(networks)[key]) != value:
                 raise ConfigError(f"model.networks.{key}={dict(networks)[key]}: the encoder's input width comes from "
                                   f"the BEV maps, which have {value}; leave model.networks.{key} unset")
-        if not float(affinity_lr_scale) >= 0:
-            raise ConfigError(f"model.affinity_lr_scale must be >= 0, got {affinity_lr_scale!r}")
         if not float(clutter_lr) > 0:
             raise ConfigError(f"model.clutter_lr must be positive, got {clutter_lr!r}")
         self.save_hyperparameters(ignore=["optimizer", "scheduler"])
         self.optimizer_factory, self.scheduler_factory = optimizer, scheduler
-        self.loss_cfg = {"u": 0.5, "affinity_weight": 1.0, "false_alarm_weight": 1.0, "false_alarm_gated": False,
-                         "state_weight": 0.0, "clutter_reference_points": 64, **dict(loss or {})}
+        self.loss_cfg = {"u": 0.5, "affinity_weight": 1.0, "false_alarm_weight": 1.0, "clutter_reference_points": 64,
+                         **dict(loss or {})}
         if not int(self.loss_cfg["clutter_reference_points"]) >= 1:
             raise ConfigError(f"model.loss.clutter_reference_points must be a positive count, got "
                               f"{self.loss_cfg['clutter_reference_points']!r}")
-        if not float(self.loss_cfg["state_weight"]) >= 0.0:
-            raise ConfigError(f"model.loss.state_weight must be >= 0 (0: no state loss), got "
-                              f"{self.loss_cfg['state_weight']!r}")
         if not 0.0 <= float(self.loss_cfg["u"]) <= 1.0:
             raise ConfigError(f"model.loss.u must lie in [0, 1] (paper Sec. III-D), got {self.loss_cfg['u']!r}")
         self.networks = build_networks(architecture, {"false_alarm_u": float(self.loss_cfg["u"]), **dict(networks),
                                                       "shape_channels": shape_channels, "heat_channels": heat_channels},
                                        bev_available=bev_available)
         self.networks.set_heat_layout(heat_layout)
-        if float(affinity_lr_scale) != 1.0 and architecture != "nebp_plus":
-            raise ConfigError(f"model.affinity_lr_scale={affinity_lr_scale} applies to NEBP+'s affinity network only; "
-                              f"model.architecture={architecture!r} has none")
         if dict(networks).get("clutter_intensity") and architecture != "nebp_plus":
             raise ConfigError(f"model.networks.clutter_intensity=true is a setting of NEBP+ (model.architecture="
                               f"nebp_plus); model.architecture={architecture!r} has no clutter network")
@@ -114,7 +102,7 @@ class NebpPlusModule(LightningModule):
         self.tracker_cfg = dict(tracker)
         self.class_params: dict[str, ClassParams] = build_class_params(
             self.tracker_cfg["params"], self.tracker_cfg.get("classes"), class_params,
-            score_likelihood=bool(self.tracker_cfg.get("score_likelihood", False)), scale=self.tracker_cfg.get("scale"))
+            scale=self.tracker_cfg.get("scale"))
         self.output_policy = OutputPolicy.from_config(self.tracker_cfg.get("output_policy"))
         self.tracker = self.make_tracker()
         self.bev: BevSource = NoBev()
@@ -171,36 +159,9 @@ class NebpPlusModule(LightningModule):
             terms["L_A"], terms["L_A1"], terms["L_A2"] = affinity_loss(out.f_rho[ctx.pair_mask], target)
         if self.networks.use_false_alarm and len(ctx.detections):
             target = false_alarm_targets(meas_instance, dtype=out.f_omega.dtype)
-            f_omega, logit = out.f_omega, out.f_omega_logit
-            if self.loss_cfg["false_alarm_gated"]:  # the measurements whose legacy messages f_omega scales
-                gated = ctx.pair_mask.any(0)
-                f_omega, target = f_omega[gated], target[gated]
-                logit = None if logit is None else logit[gated]
             terms["L_F"], terms["L_F1"], terms["L_F2"] = false_alarm_loss(
-                f_omega, target, float(self.loss_cfg["u"]), logit=logit)
-        if out.birth_logit is not None and len(ctx.detections):
-            mask, target = birth_targets(po_instance, meas_instance, dtype=out.birth_logit.dtype)
-            logit = out.birth_logit[mask]
-            terms["L_B"] = false_alarm_loss(torch.sigmoid(logit), target[mask], float(self.loss_cfg["u"]),
-                                            logit=logit).total
+                out.f_omega, target, float(self.loss_cfg["u"]), logit=out.f_omega_logit)
         return terms
-
-    def _state_loss(self, record, po_instance: torch.Tensor, frame) -> torch.Tensor | None:
-        """L_S of one class and frame (`state_loss`): the association marginals of the enhanced messages,
-        recomputed as the tracker computes them, against the frame's annotations of the class."""
-        ctx, out = record.context, record.out
-        boxes = [b for b in frame.ground_truth if b.tracking_name == record.class_name]
-        if not boxes or not len(ctx.legacy) or not len(ctx.detections):
-            return None
-        table = self.tracker.trackers[record.class_name].table
-        p_legacy, _ = association_marginals(out.beta_enh, out.xi_enh, table.num_iterations, table.tolerance)
-        device, dtype = out.beta_enh.device, out.beta_enh.dtype
-        predicted = ctx.predicted_estimate[:, :2].detach().to(dtype)
-        measured = ctx.detections.z[:, :2].to(dtype)
-        candidates = torch.cat([predicted[:, None, :], measured[None].expand(len(predicted), -1, -1)], dim=1)
-        gt_instance = torch.tensor([b.instance for b in boxes], dtype=torch.long, device=device)
-        gt_xy = torch.tensor([b.xy for b in boxes], dtype=dtype, device=device)
-        return state_loss(p_legacy, candidates, ctx.legacy.existence, po_instance.to(device), gt_instance, gt_xy)
 
     def _clutter_loss(self, record, frame) -> torch.Tensor | None:
         """L_C of one class and frame (nn/clutter.py): the class's false alarms against reference points drawn
@@ -219,10 +180,6 @@ class NebpPlusModule(LightningModule):
             raise ValueError(f"model.networks.clutter_intensity=true: sample {frame.sample_token}: {error}") from None
         points = torch.cat([z[false_alarm], reference])
         proximity = point_proximity(points, ctx.predicted_estimate[:, :2], ctx.legacy.existence)
-        if self.networks.clutter.use_claim:
-            own = torch.cat([false_alarm.nonzero().squeeze(1), torch.full((len(reference),), -1, device=z.device)])
-            proximity = torch.cat([proximity, point_claim(points, ctx.predicted_estimate[:, :2], ctx.legacy.existence,
-                                                          z, own)], dim=1)
         point_class = class_indices(record.class_name, len(points), z.device)
         if self.networks.clutter.use_cross:  # a per-class step has no frame_pos: its hook already raised
             xy, existence, po_class = record.frame_pos
@@ -239,9 +196,7 @@ class NebpPlusModule(LightningModule):
         else:
             self.tracker.detach()
         sums: dict[str, list[torch.Tensor]] = {}
-        for k, frame in enumerate(window.frames):
-            if k and self.hparams.detach_between_frames:
-                self.tracker.detach()
+        for frame in window.frames:
             enhancer = frame_hooks(self.networks, self.bev, frame, self._prev_token, record=True,
                                    patch_cache=self.patch_cache)
             tracks = self.tracker.step(frame.detections, frame.timestamp, frame.ego_xy,
@@ -251,10 +206,6 @@ class NebpPlusModule(LightningModule):
                                                        record.context.legacy.ids.device)
                 for key, value in self._losses(record, po_instance).items():
                     sums.setdefault(key, []).append(value)
-                if float(self.loss_cfg["state_weight"]) > 0.0:
-                    value = self._state_loss(record, po_instance, frame)
-                    if value is not None:
-                        sums.setdefault("L_S", []).append(value)
                 if getattr(self.networks, "clutter", None) is not None:
                     value = self._clutter_loss(record, frame)
                     if value is not None:
@@ -265,8 +216,7 @@ class NebpPlusModule(LightningModule):
         # A zero-valued term on every parameter keeps the graph (and DDP's reducer) whole on empty windows.
         total = sum(0.0 * p.sum() for p in self.parameters())
         total = total + float(self.loss_cfg["affinity_weight"]) * means.get("L_A", 0.0) \
-            + float(self.loss_cfg["false_alarm_weight"]) * (means.get("L_F", 0.0) + means.get("L_B", 0.0)) \
-            + float(self.loss_cfg["state_weight"]) * means.get("L_S", 0.0) + means.get("L_C", 0.0)
+            + float(self.loss_cfg["false_alarm_weight"]) * means.get("L_F", 0.0) + means.get("L_C", 0.0)
         means["loss"] = total
         return means
 
@@ -285,28 +235,19 @@ class NebpPlusModule(LightningModule):
             optimizer = torch.optim.Adam(groups, lr=1e-3)
         else:
             optimizer = self.optimizer_factory(params=groups)
-        for group in optimizer.param_groups:
-            group["lr"] *= group.get("lr_scale", 1.0)
         if self.scheduler_factory is None:
             return optimizer
         return {"optimizer": optimizer, "lr_scheduler": {"scheduler": self.scheduler_factory(optimizer=optimizer)}}
 
     def parameter_groups(self) -> list[dict]:
-        """The optimizer's parameter groups: the affinity network's parameters (not the shared BEV encoder)
-        train at model.optimizer.lr x model.affinity_lr_scale, the clutter network's (nn/clutter.py) at
+        """The optimizer's parameter groups: the clutter network's parameters (nn/clutter.py) train at
         model.clutter_lr, everything else at model.optimizer.lr."""
-        special = []
-        affinity = getattr(self.networks, "affinity", None)
-        if float(self.hparams.affinity_lr_scale) != 1.0 and affinity is not None:
-            special.append((affinity, {"lr_scale": float(self.hparams.affinity_lr_scale)}))
         clutter = getattr(self.networks, "clutter", None)
-        if clutter is not None:
-            special.append((clutter, {"lr": float(self.hparams.clutter_lr)}))
-        if not special:
+        if clutter is None:
             return [{"params": list(self.parameters())}]
-        own = {id(p) for module, _ in special for p in module.parameters()}
-        groups = [{"params": [p for p in self.parameters() if id(p) not in own]}]
-        groups += [{"params": list(module.parameters()), **extra} for module, extra in special]
+        own = {id(p) for p in clutter.parameters()}
+        groups = [{"params": [p for p in self.parameters() if id(p) not in own]},
+                  {"params": list(clutter.parameters()), "lr": float(self.hparams.clutter_lr)}]
         return [group for group in groups if group["params"]]
 
     # --- checkpoints --------------------------------------------------------------------------------
@@ -440,8 +381,7 @@ class EnhancerFactory:
 class CoefficientDiagnostics:
     """What validation says about the networks beside the devkit: the loss terms (L_A, L_F, ...: means over
     the (class, frame) pairs, as in training) and how well each coefficient separates its classes, as ROC AUC:
-    f_omega_auc (true detections vs false alarms), birth_auc (the birth head's, new objects' detections vs false
-    alarms), score_auc (the detection score on the same detections, the
+    f_omega_auc (true detections vs false alarms), score_auc (the detection score on the same detections, the
     separation D_Far has to beat), f_rho_auc (true vs other gated PO-measurement pairs)."""
 
     def __init__(self) -> None:
@@ -464,9 +404,6 @@ class CoefficientDiagnostics:
         self._add("score_auc", ctx.detections.score, fa_target)
         if out.f_omega_logit is not None:
             self._add("f_omega_auc", out.f_omega_logit, fa_target)
-        if out.birth_logit is not None:
-            mask, target = birth_targets(po_instance, meas_instance)
-            self._add("birth_auc", out.birth_logit[mask], target[mask])
         if affinity and bool(ctx.pair_mask.any()):
             self._add("f_rho_auc", out.f_rho[ctx.pair_mask], association_targets(po_instance, meas_instance)[ctx.pair_mask])
 
@@ -516,10 +453,10 @@ def read_checkpoint(ckpt_path: str | Path) -> dict[str, Any]:
 def load_module(ckpt_path: str | Path, bev: str | None, dataroot,
                 device: torch.device | str = "cpu") -> NebpPlusModule:
     """A trained module from a checkpoint, on `device` (its weights and its tracker), in eval mode, with the
-    BEV source of the data."""
-    read_checkpoint(ckpt_path)
+    BEV source of the data. A checkpoint that names settings removed since (`lit.retired`) loads without them."""
+    sections = current_sections(read_checkpoint(ckpt_path)["hyper_parameters"], ckpt_path)
     try:
-        module = NebpPlusModule.load_from_checkpoint(Path(ckpt_path), map_location=torch.device(device))
+        module = NebpPlusModule.load_from_checkpoint(Path(ckpt_path), map_location=torch.device(device), **sections)
     except (TypeError, KeyError, RuntimeError) as err:  # hyper-parameters or weights of another model version
         raise CheckpointError(f"ckpt_path={ckpt_path} does not fit this NebpPlusModule "
                               f"({type(err).__name__}: {(str(err).strip().splitlines() or [''])[0]})") from err

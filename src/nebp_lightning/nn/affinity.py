@@ -29,17 +29,13 @@ class AffinityNetwork(nn.Module):
 
     A switched-off feature drops its difference from Omega, its network, its R term and its weight, so D_w
     has as many inputs as the switched-on differences and as many outputs as switched-on similarities.
-
-    use_existence (not in the paper) appends the PO's predicted existence r_i to L_m (D_m and D_w then read
-    5 motion values): a young PO's prediction is uncertain by metres, an established one's by decimetres, so
-    the same motion difference means a likely pair for the one and an unlikely one for the other.
     """
 
     def __init__(self, use_motion: bool = True, use_box: bool = True, use_shape: bool = True, use_heat: bool = True,
                  use_bp: bool = True, shape_dim: int = 64, heat_dim: int = 32,
                  similarity_hidden: Sequence[int] = (64, 32), weight_hidden: Sequence[int] = (128, 64),
                  affinity_hidden: Sequence[int] = (16, 16), motion_scale: float | Sequence[float] = 1.0,
-                 box_scale: float | Sequence[float] = 1.0, negative_slope: float = 0.01, use_existence: bool = False):
+                 box_scale: float | Sequence[float] = 1.0, negative_slope: float = 0.01):
         super().__init__()
         switches = dict(motion=use_motion, box=use_box, shape=use_shape, heat=use_heat)
         self.features = tuple(name for name in FEATURES if switches[name])
@@ -47,10 +43,7 @@ class AffinityNetwork(nn.Module):
             raise ConfigError("AffinityNetwork: at least one of use_motion, use_box, use_shape, use_heat must be "
                               "on (D_w's input Omega would be empty); switch the affinity network off instead")
         self.similarities = self.features + (("bp",) if use_bp else ())
-        if use_existence and not use_motion:
-            raise ConfigError("AffinityNetwork: use_existence extends the motion difference and needs use_motion")
-        self.use_existence = bool(use_existence)
-        dims = dict(motion=4 + self.use_existence, box=3, shape=int(shape_dim), heat=int(heat_dim))
+        dims = dict(motion=4, box=3, shape=int(shape_dim), heat=int(heat_dim))
         # D_m, D_b, D_s, D_h: difference -> scalar similarity R_*.
         self.similarity_nets = nn.ModuleDict(
             {name: mlp(dims[name], similarity_hidden, 1, negative_slope) for name in self.features})
@@ -73,21 +66,15 @@ class AffinityNetwork(nn.Module):
         out = {}
         for name in self.features:
             po_value, meas_value = getattr(po, name), getattr(meas, name)
-            width = self.dims[name] - (self.use_existence and name == "motion")
             for who, value in (("PoFeatures", po_value), ("MeasurementFeatures", meas_value)):
                 if value is None:
                     raise ValueError(f"AffinityNetwork uses the {name} feature, but {who}.{name} is None")
-                if value.shape[1] != width:
+                if value.shape[1] != self.dims[name]:
                     raise ValueError(f"{who}.{name} has {value.shape[1]} columns, AffinityNetwork expects "
-                                     f"{width}")
+                                     f"{self.dims[name]}")
             diff = po_value[i] - meas_value[j]
             if name in scales:
                 diff = diff / scales[name].to(diff.dtype)
-            if name == "motion" and self.use_existence:
-                if po.existence is None:
-                    raise ValueError("AffinityNetwork uses the PO existence (use_existence), but PoFeatures.existence "
-                                     "is None")
-                diff = torch.cat([diff, po.existence.detach()[i].to(diff.dtype).unsqueeze(1)], dim=1)
             out[name] = diff.to(dtype)
         return out
 

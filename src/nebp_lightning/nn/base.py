@@ -28,7 +28,6 @@ class Enhanced(NamedTuple):
     f_rho: torch.Tensor  # [I, J], 0 outside pair_mask or with the affinity coefficient off
     f_omega: torch.Tensor  # [J], 1 with the false-alarm coefficient off
     f_omega_logit: torch.Tensor | None  # [J] pre-sigmoid f_omega, None when it is off
-    birth_logit: torch.Tensor | None = None  # [J] pre-sigmoid output of the birth head (new-PO side), or None
 
 
 def bev_switches(bev_available: bool, use_shape: bool, use_heat: bool, name: str) -> tuple[bool, bool]:
@@ -112,14 +111,13 @@ class EnhancementNetworks(nn.Module):
         return PoFeatures(motion=motion, box=box, shape=shape, heat=heat)
 
     def measurement_features(self, detections: ClassDetections, shape_patch: torch.Tensor | None = None,
-                             heat_patch: torch.Tensor | None = None, class_name: str | None = None,
-                             ego_xy=None) -> MeasurementFeatures:
-        """Measurement features from one class's detections and the patches of frame k at z_j (class_name and
-        ego_xy fill the class and the distance to ego, inputs of D_Far only when switched on)."""
+                             heat_patch: torch.Tensor | None = None,
+                             class_name: str | None = None) -> MeasurementFeatures:
+        """Measurement features from one class's detections and the patches of frame k at z_j (class_name fills
+        the class, an input of D_Far only when switched on)."""
         shape, heat = self.encode(shape_patch, heat_patch,
                                   class_indices(class_name, len(detections), detections.z.device))
-        return MeasurementFeatures.from_detections(detections, shape=shape, heat=heat, class_name=class_name,
-                                                   ego_xy=ego_xy)
+        return MeasurementFeatures.from_detections(detections, shape=shape, heat=heat, class_name=class_name)
 
     def coefficients(self, po: PoFeatures, meas: MeasurementFeatures, beta: torch.Tensor,
                      pair_mask: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:

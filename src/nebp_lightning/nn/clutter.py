@@ -23,12 +23,6 @@ says within 0.5 m of an established PO, 5 times at 2 to 3 m, 2.4 times at 3 to 4
 more from every established PO (README, "Results on the embedded data", session 16).
 A uniform clutter model makes BP prefer a detection metres from a PO's prediction to a miss.
 
-With model.networks.clutter_claim (not in the paper) y also holds d_claim (`nn.features.point_claim`): how far
-the nearest established PO's nearest other measurement lies. A detection displaced from its object is the
-object's only one in the frame, so its PO has no other measurement near it; a second object's box or a duplicate
-lies beside the PO's own. D_Clu learns that (README, session 17: at 2.5 m from an established car PO, 2.3 times
-f_FA with another measurement 0.3 m from the PO, 5.9 times with none), and AMOTA does not move.
-
 With model.networks.clutter_cross (not in the paper) y also holds (d_cross, class) of
 `nn.features.point_cross_proximity`: how far the nearest established PO of another class lies, and its class.
 A detector that reports an object as another class puts a false alarm of that class on the object's PO, so
@@ -51,22 +45,21 @@ from nebp_lightning.nn.mlp import mlp
 
 
 class ClutterNetwork(nn.Module):
-    """D_Clu: log p_FA(y) / p_ref(y) of a point from its proximity y [N, 3] (with use_claim d_claim appended,
-    with use_cross the CROSS_WIDTH columns of `point_cross_proximity` after it) and its class (module doc)."""
+    """D_Clu: log p_FA(y) / p_ref(y) of a point from its proximity y [N, 3] (with use_cross the CROSS_WIDTH
+    columns of `point_cross_proximity` appended) and its class (module doc)."""
 
-    def __init__(self, hidden: Sequence[int] = (32, 32), negative_slope: float = 0.01, use_claim: bool = False,
-                 use_cross: bool = False):
+    def __init__(self, hidden: Sequence[int] = (32, 32), negative_slope: float = 0.01, use_cross: bool = False):
         super().__init__()
-        self.use_claim, self.use_cross = bool(use_claim), bool(use_cross)
-        self.width = 3 + self.use_claim + CROSS_WIDTH * self.use_cross
+        self.use_cross = bool(use_cross)
+        self.width = 3 + CROSS_WIDTH * self.use_cross
         self.net = mlp(self.width + len(TRACKING_CLASSES), hidden, 1, negative_slope)
         last = self.net[-1]
         nn.init.zeros_(last.weight)  # m = 1 at the start: BP's uniform clutter
         nn.init.zeros_(last.bias)
 
     def logit(self, proximity: torch.Tensor, class_index: torch.Tensor) -> torch.Tensor:
-        """[N] from proximity [N, width] (d_est, d_any, r_any; with use_claim d_claim of `nn.features.point_claim`,
-        with use_cross `nn.features.point_cross_proximity` appended) and class_index [N] (into TRACKING_CLASSES)."""
+        """[N] from proximity [N, width] (d_est, d_any, r_any; with use_cross `nn.features.point_cross_proximity`
+        appended) and class_index [N] (into TRACKING_CLASSES)."""
         if proximity.dim() != 2 or proximity.shape[1] != self.width:
             raise ValueError(f"ClutterNetwork: proximity must have shape [N, {self.width}], got "
                              f"{list(proximity.shape)}")
@@ -75,7 +68,7 @@ class ClutterNetwork(nn.Module):
                              f"got {None if class_index is None else list(class_index.shape)} for "
                              f"{len(proximity)} points")
         dtype = self.net[0].weight.dtype
-        scale = ([PROXIMITY_MAX_DISTANCE, PROXIMITY_MAX_DISTANCE, 1.0] + [PROXIMITY_MAX_DISTANCE] * self.use_claim
+        scale = ([PROXIMITY_MAX_DISTANCE, PROXIMITY_MAX_DISTANCE, 1.0]
                  + ([PROXIMITY_MAX_DISTANCE] + [1.0] * (CROSS_WIDTH - 1)) * self.use_cross)
         scale = proximity.new_tensor(scale)
         inputs = torch.cat([proximity / scale, F.one_hot(class_index.long(), len(TRACKING_CLASSES))], dim=1)
@@ -94,12 +87,11 @@ def density_ratios(network: ClutterNetwork, distances: Sequence[float]) -> dict[
     """What D_Clu learned: p_FA / f_FA = exp(logit) at each of `distances` (m), per class of the point (outer
     key), from an established PO (existence ESTABLISHED_EXISTENCE) of its own class (inner key "own") and, with
     use_cross, from an established PO of each other class with no PO of its own class within
-    PROXIMITY_MAX_DISTANCE (inner key: that class). d_claim, where read, is at its cap (no other measurement)."""
+    PROXIMITY_MAX_DISTANCE (inner key: that class)."""
     d = torch.as_tensor(list(distances), dtype=torch.float64)
     cap = torch.full_like(d, PROXIMITY_MAX_DISTANCE)
     no_po = torch.stack([cap, cap, torch.zeros_like(d)], 1)
     own_po = torch.stack([d, d, torch.full_like(d, ESTABLISHED_EXISTENCE)], 1)
-    claim = [cap[:, None]] if network.use_claim else []
 
     def cross(other: str | None) -> list[torch.Tensor]:
         if not network.use_cross:
@@ -113,7 +105,7 @@ def density_ratios(network: ClutterNetwork, distances: Sequence[float]) -> dict[
     def ratio(name: str, proximity: torch.Tensor, other: str | None) -> list[float]:
         index = torch.full((len(d),), TRACKING_CLASSES.index(name))
         with torch.no_grad():
-            return network.logit(torch.cat([proximity, *claim, *cross(other)], 1), index).double().exp().tolist()
+            return network.logit(torch.cat([proximity, *cross(other)], 1), index).double().exp().tolist()
 
     table = {}
     for name in TRACKING_CLASSES:

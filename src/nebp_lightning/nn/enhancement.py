@@ -25,42 +25,8 @@ of false alarms (each term of L_F is normalised by its class count), so
     LR_j = u f_omega^j / (1 - f_omega^j) = u exp(logit_j) = p_1(y_j) / p_0(y_j).
 If y_j is independent of z_j given the origin of the detection, Bayes' rule multiplies the ratio of
 object-originated to false-alarm likelihood of measurement j by LR_j: q(x, 1, a = j) / (mu_FA f_FA(z_j)) on the
-legacy side and C_j on the new-PO side, i.e. exactly the formulas above with LR_j in place of f_omega^j
-(as `bp/score.py` does with the detection score's density ratio). LR_j > 1 also strengthens a detection the
-features vouch for, where f_omega <= 1 can only weaken.
-
-The new-PO side's own likelihood ratio (model.networks.birth_false_alarm, not in the paper). The ratio that
-Bayes' rule puts into C_j is p(y_j | j is a new object's detection) / p_0(y_j), while D_Far learns the ratio
-for any object-originated detection, mostly of objects already tracked. Where y_j carries history (the
-temporal support: data/support.py) the two differ by an order of magnitude: a new object has no box before
-it, as a false alarm has not, while almost every tracked object has. A second network of D_Far's inputs,
-trained by `birth_targets` on the new objects' detections against the false alarms, gives LR^new_j, and
-    xi_enh = 1 + LR^new_j (xi - 1),
-the legacy side keeping LR_j.
-
-The affinity's negative part as an attenuation (model.networks.affinity_attenuation, not in the paper). The
-paper's C^{ij} can only raise a pair above f_omega^j beta_hat^{ij}: relu drops f_rho < 0, so no network can
-tell BP that a gated pair is not the PO's object. With the attenuation,
-    beta_enh_i(j) = f_omega^j exp(min(f_rho^{ij}, 0)) beta_hat_i(j) + relu(f_rho^{ij}),   j >= 1,
-i.e. C^{ij} = f_omega^j exp(min(f_rho^{ij}, 0)) + relu(f_rho^{ij}) / beta_hat^{ij}: f_rho >= 0 gives the paper's
-enhancement, f_rho < 0 scales the pair's message by e^{f_rho} in (0, 1). L_A drives f_rho of the false gated
-pairs negative, so the pairs the affinity network rules out lose their weight against the miss a^i = 0 and the
-other measurements. Why it was tried: the clutter intensity mu_FA f_FA(z) of a whole region is so small that
-BP's likelihood ratio prefers a measurement metres from a PO's prediction to a miss, and on the embedded data
-the largest part of the oracle's headroom is such detections displaced from their object. Measured (README,
-"Results on the embedded data", session 15): without BEV maps the affinity row with it gains +0.011 on
-synth_test with every seed, and +0.001 and +0.003 (within the seed spread) on 32 and 64 held-out scenes.
-Default: off.
-
-A capped ratio (model.networks.false_alarm_max_ratio = c, not in the paper): min(LR_j, c) in place of LR_j
-on both sides. With c = 1 the networks can only weaken a measurement, as the paper's f_omega in (0, 1) does,
-at the calibrated strength of the ratio. Bayes' rule above needs y_j independent of z_j given the origin, and
-the temporal support (data/support.py) is not: it reports the previous frame's box that the legacy PO's
-prediction f(z_j | x) already stands for, so LR_j > 1 can count that box twice and make persistent false
-alarms (phantoms, which have support) as confident as objects. That is why the cap was tried, not a measured
-cause. Measured (README, "Results on the embedded data", session 14): without BEV maps, c = 1 at inference
-moved five checkpoints by -0.0009 to +0.0027 AMOTA on the 32-scene held-out split, and rows trained with it
-are at BP there; with BEV maps it costs. Default: no cap.
+legacy side and C_j on the new-PO side, i.e. exactly the formulas above with LR_j in place of f_omega^j.
+LR_j > 1 also strengthens a detection the features vouch for, where f_omega <= 1 can only weaken.
 """
 
 from __future__ import annotations
@@ -98,42 +64,28 @@ def _check(beta: torch.Tensor, xi: torch.Tensor | None, f_rho: torch.Tensor, f_o
 
 
 def enhance_messages(beta: torch.Tensor, xi: torch.Tensor, f_rho: torch.Tensor, f_omega: torch.Tensor,
-                     pair_mask: torch.Tensor | None = None, f_omega_new: torch.Tensor | None = None,
-                     attenuation: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
+                     pair_mask: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """The enhanced messages (beta_enh [I, J+1], xi_enh [J]) of Sec. III-C (derivation in the module doc).
 
     beta [I, J+1] (column 0: a^i = 0), xi [J] (ratio >= 1), f_rho [I, J], f_omega [J]; pair_mask [I, J]
     bool marks the pairs inside the gate (default all): outside it relu(f_rho) does not contribute, so a
-    gated-out pair (beta = 0) keeps beta_enh = 0. f_omega_new [J] scales the new-PO side instead of f_omega
-    (the birth head, module doc; None: f_omega). attenuation: f_rho < 0 scales the pair by e^{f_rho} (the
-    affinity's negative part, module doc). Results have beta's dtype; differentiable in every input.
+    gated-out pair (beta = 0) keeps beta_enh = 0. Results have beta's dtype; differentiable in every input.
     """
     mask = _check(beta, xi, f_rho, f_omega, pair_mask)
-    if f_omega_new is not None and f_omega_new.shape != f_omega.shape:
-        raise ValueError(f"f_omega_new must have the shape of f_omega {list(f_omega.shape)}, got "
-                         f"{list(f_omega_new.shape)}")
     f_rho, f_omega = f_rho.to(beta.dtype), f_omega.to(beta.dtype)
     beta_hat = normalise_beta(beta)
-    scale = f_omega * torch.exp(torch.clamp(f_rho * mask, max=0.0)) if attenuation else f_omega
-    legacy = scale * beta_hat[:, 1:] + torch.relu(f_rho) * mask
+    legacy = f_omega * beta_hat[:, 1:] + torch.relu(f_rho) * mask
     beta_enh = torch.cat([beta_hat[:, :1], legacy], dim=1)
     xi = xi.to(beta.dtype)
-    f_omega_new = f_omega if f_omega_new is None else f_omega_new.to(beta.dtype)
-    xi_enh = xi + (f_omega_new - 1.0) * (xi - 1.0)
+    xi_enh = xi + (f_omega - 1.0) * (xi - 1.0)
     return beta_enh, xi_enh
 
 
-def false_alarm_likelihood_ratio(logit: torch.Tensor, u: float, max_ratio: float | None = None) -> torch.Tensor:
-    """LR_j = u exp(logit_j) (module docstring) from D_Far's pre-sigmoid output, |log LR| clamped at 20;
-    with max_ratio = c, min(LR_j, c) (the capped ratio, module docstring)."""
+def false_alarm_likelihood_ratio(logit: torch.Tensor, u: float) -> torch.Tensor:
+    """LR_j = u exp(logit_j) (module docstring) from D_Far's pre-sigmoid output, |log LR| clamped at 20."""
     if not 0.0 < float(u) <= 1.0:
         raise ValueError(f"the likelihood-ratio form of f_omega needs u in (0, 1], got {u!r}")
-    upper = _MAX_LOG_RATIO
-    if max_ratio is not None:
-        if not float(max_ratio) > 0.0:
-            raise ValueError(f"the likelihood ratio's cap must be positive, got {max_ratio!r}")
-        upper = min(upper, math.log(float(max_ratio)))
-    return torch.exp((logit + math.log(float(u))).clamp(-_MAX_LOG_RATIO, upper))
+    return torch.exp((logit + math.log(float(u))).clamp(-_MAX_LOG_RATIO, _MAX_LOG_RATIO))
 
 
 def enhancement_factor(beta: torch.Tensor, f_rho: torch.Tensor, f_omega: torch.Tensor,

@@ -6,6 +6,7 @@ differences first and cast afterwards, so that positions of hundreds of metres l
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Sequence
 
@@ -13,7 +14,6 @@ import torch
 
 from nebp_lightning.data.classes import TRACKING_CLASSES
 from nebp_lightning.data.frames import ClassDetections
-from nebp_lightning.data.support import nearest_within
 
 
 def feature_scale(value: float | Sequence[float], size: int, name: str) -> torch.Tensor:
@@ -69,8 +69,7 @@ class PoFeatures:
     shape: [I, D_s] and heat: [I, D_h] from `BevEncoder` on the BEV patches of frame k-1 taken at the PO's
         estimate at k-1 (eq. D1); None when the data set has no BEV maps or the features are switched off.
     existence: [I] the predicted existence probability r (detached) and class_index: [I] long, the POs'
-        class; needed only for D_Far's legacy-PO proximity (`legacy_proximity`) and, existence, for the
-        affinity network's use_existence.
+        class; needed only for the clutter network's inputs (`legacy_proximity`, `legacy_cross_proximity`).
     """
 
     motion: torch.Tensor
@@ -95,10 +94,7 @@ class MeasurementFeatures:
     motion: [J, 4] the measurement z_j = (x, y, vx, vy) itself; box: [J, 3] (width, length, height) from
     the detector; shape: [J, D_s], heat: [J, D_h] from `BevEncoder` on patches of frame k at z_j (eq. D2)
     or None; score: [J] detection score; class_index: [J] long, the detection's class (index into
-    TRACKING_CLASSES); ego_distance: [J] centre distance to the ego vehicle in metres; support: [J, 4] the
-    temporal support (distance in m, score, against the class and the other classes; `data.support`);
-    proximity: [J, 3] the legacy-PO proximity (`legacy_proximity`). The last five are inputs of
-    `FalseAlarmNetwork` only with use_score / use_class / use_range / use_support / use_proximity.
+    TRACKING_CLASSES). The last two are inputs of `FalseAlarmNetwork` only with use_score / use_class.
     """
 
     motion: torch.Tensor
@@ -107,36 +103,36 @@ class MeasurementFeatures:
     heat: torch.Tensor | None = None
     score: torch.Tensor | None = None
     class_index: torch.Tensor | None = None
-    ego_distance: torch.Tensor | None = None
-    support: torch.Tensor | None = None
-    proximity: torch.Tensor | None = None
 
     def __post_init__(self) -> None:
         self._n = _check(self, "MeasurementFeatures", {"motion": 4, "box": 3, "shape": 0, "heat": 0, "score": None,
-                                                       "class_index": None, "ego_distance": None, "support": 4,
-                                                       "proximity": 3},
-                         ("shape", "heat", "score", "class_index", "ego_distance", "support", "proximity"))
+                                                       "class_index": None}, ("shape", "heat", "score", "class_index"))
 
     def __len__(self) -> int:
         return self._n
 
     @classmethod
     def from_detections(cls, detections: ClassDetections, shape: torch.Tensor | None = None,
-                        heat: torch.Tensor | None = None, class_name: str | None = None,
-                        ego_xy=None) -> "MeasurementFeatures":
-        """The features of one class's detections; class_name and ego_xy (x, y) fill class_index and
-        ego_distance (None: left empty)."""
+                        heat: torch.Tensor | None = None, class_name: str | None = None) -> "MeasurementFeatures":
+        """The features of one class's detections; class_name fills class_index (None: left empty)."""
         z = detections.z
-        class_index, ego_distance = class_indices(class_name, len(z), z.device), None
-        if ego_xy is not None:
-            ego = torch.as_tensor(ego_xy, dtype=z.dtype, device=z.device)
-            ego_distance = (z[:, :2] - ego).norm(dim=1)
         return cls(motion=z, box=detections.size, shape=shape, heat=heat, score=detections.score,
-                   class_index=class_index, ego_distance=ego_distance, support=detections.support)
+                   class_index=class_indices(class_name, len(z), z.device))
 
 
-PROXIMITY_MAX_DISTANCE = 10.0  # metres; further POs count as none (and D_Far reads d / this)
+PROXIMITY_MAX_DISTANCE = 10.0  # metres; further POs count as none (and the clutter network reads d / this)
 PROXIMITY_EXISTENCE = 0.5  # a PO at least this likely to exist counts as established (the declaration threshold)
+
+
+def nearest_within(distance: torch.Tensor, allowed: torch.Tensor, value: torch.Tensor,
+                   cap: float = PROXIMITY_MAX_DISTANCE) -> torch.Tensor:
+    """[N, 2] (d, v) from distances [N, P] to the items `allowed` [N, P] (bool) with values [P]: the distance to
+    the nearest allowed item, capped at `cap`, and its value (0 when none lies within the cap)."""
+    distance = torch.where(allowed, distance, torch.full_like(distance, math.inf))
+    nearest_distance, nearest = distance.min(dim=1)
+    within = nearest_distance <= cap
+    nearest_value = torch.where(within, torch.index_select(value, 0, nearest), torch.zeros_like(nearest_distance))
+    return torch.stack([nearest_distance.clamp(max=cap), nearest_value], 1)
 
 
 def legacy_proximity(po: PoFeatures, meas: MeasurementFeatures) -> torch.Tensor:
@@ -144,11 +140,8 @@ def legacy_proximity(po: PoFeatures, meas: MeasurementFeatures) -> torch.Tensor:
 
     d_est: distance from z_j to the nearest predicted position of a PO with existence >= PROXIMITY_EXISTENCE,
     d_any: to the nearest PO of any existence, r_any: that PO's existence; distances capped at
-    PROXIMITY_MAX_DISTANCE (also the value without such a PO, with r_any = 0). Why: a detection displaced from its
-    object beyond the devkit's 2 m is a false alarm for the labels, and only its place against the object's PO
-    shows it (BP's Gaussian likelihood still prefers it to a miss). Measured (README, session 15): on the
-    embedded data the detections 2 to 6 m from an established PO are half true, and NEBP+ without BEV maps with
-    this input is below BP. Classes are compared when both sides carry class_index.
+    PROXIMITY_MAX_DISTANCE (also the value without such a PO, with r_any = 0): the clutter network's input
+    (nn/clutter.py). Classes are compared when both sides carry class_index.
     """
     return point_proximity(meas.motion[:, :2], po.motion[:, :2], po.existence,
                            _same_class(po, meas, "legacy_proximity"))
@@ -178,38 +171,6 @@ def point_proximity(z: torch.Tensor, x: torch.Tensor, existence: torch.Tensor,
     established = same & (existence[None] >= PROXIMITY_EXISTENCE)
     d_est = nearest_within(distance, established, existence, PROXIMITY_MAX_DISTANCE)[:, :1]
     return torch.cat([d_est, nearest_within(distance, same, existence, PROXIMITY_MAX_DISTANCE)], dim=1)
-
-
-def point_claim(z: torch.Tensor, x: torch.Tensor, existence: torch.Tensor, measured: torch.Tensor,
-                self_index: torch.Tensor | None = None, same: torch.Tensor | None = None) -> torch.Tensor:
-    """[N, 1] d_claim of points z [N, 2]: the distance from the nearest established PO (predicted at x [I, 2],
-    existence [I] >= PROXIMITY_EXISTENCE, among `same` [N, I] as in `point_proximity`) to its nearest measurement
-    of the frame, measured [J, 2], other than the point itself (self_index [N]: the point's row in measured, -1
-    for a point that is no measurement; None: none is). PROXIMITY_MAX_DISTANCE without such a PO or
-    measurement within it. In z's dtype (not in the paper).
-
-    Why: a detection displaced metres from its object is the object's only detection in the frame, so its
-    PO has no other measurement near it (d_claim large), while a second object's detection or a duplicate
-    lies beside the PO's own detection (d_claim small). Measured (README, session 17): such displaced
-    detections of the embedded test split carry 0.0088 of the 0.012 AMOTA between BP and the oracle.
-    """
-    x, measured = x.to(z.dtype), measured.to(z.dtype)
-    cap = z.new_full((len(z), 1), PROXIMITY_MAX_DISTANCE)
-    if not len(x) or not len(z) or not len(measured):
-        return cap
-    distance = (z[:, None] - x[None]).norm(dim=2)  # [N, I]
-    established = (existence.detach().to(z.dtype)[None] >= PROXIMITY_EXISTENCE).expand_as(distance)
-    if same is not None:
-        established = established & same
-    distance = torch.where(established, distance, torch.full_like(distance, float("inf")))
-    nearest_distance, nearest = distance.min(dim=1)  # [N]
-    to_measured = (x[nearest][:, None] - measured[None]).norm(dim=2)  # [N, J]
-    if self_index is not None:
-        own = torch.arange(len(measured), device=z.device)[None] == self_index[:, None]
-        to_measured = torch.where(own, torch.full_like(to_measured, float("inf")), to_measured)
-    claim = to_measured.min(dim=1).values
-    claim = torch.where(nearest_distance <= PROXIMITY_MAX_DISTANCE, claim, torch.full_like(claim, float("inf")))
-    return claim.clamp(max=PROXIMITY_MAX_DISTANCE)[:, None]
 
 
 CROSS_WIDTH = 1 + len(TRACKING_CLASSES)  # d_cross and the one-hot class of that PO
@@ -249,11 +210,3 @@ def legacy_cross_proximity(po: PoFeatures, meas: MeasurementFeatures) -> torch.T
                          "sees one class only)")
     return point_cross_proximity(meas.motion[:, :2], meas.class_index, po.motion[:, :2], po.existence,
                                  po.class_index)
-
-
-def legacy_claim(po: PoFeatures, meas: MeasurementFeatures) -> torch.Tensor:
-    """[J, 1] d_claim (`point_claim`) of each measurement against the legacy POs of its class and the other
-    measurements (not in the paper)."""
-    same = _same_class(po, meas, "legacy_claim")
-    z = meas.motion[:, :2]
-    return point_claim(z, po.motion[:, :2], po.existence, z, torch.arange(len(z), device=z.device), same)

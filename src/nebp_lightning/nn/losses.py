@@ -1,5 +1,5 @@
-"""The class-balanced binary cross-entropy losses L_A and L_F (paper Sec. III-D); not in the paper, the state
-loss L_S and the clutter loss L_C (nn/clutter.py)."""
+"""The class-balanced binary cross-entropy losses L_A and L_F (paper Sec. III-D); not in the paper, the clutter
+loss L_C (nn/clutter.py)."""
 
 from __future__ import annotations
 
@@ -75,36 +75,6 @@ def false_alarm_loss(f_omega: torch.Tensor, target: torch.Tensor, u: float,
     l_f1 = _balanced(log_true, target)
     l_f2 = float(u) * _balanced(log_false, 1.0 - target)
     return FalseAlarmLoss(l_f1 + l_f2, l_f1, l_f2)
-
-
-STATE_HUBER_DELTA = 1.0  # metres: quadratic within, linear beyond (a lost PO should not dominate the mean)
-
-
-def state_loss(p_legacy: torch.Tensor, candidates: torch.Tensor, existence: torch.Tensor, po_instance: torch.Tensor,
-               gt_instance: torch.Tensor, gt_xy: torch.Tensor) -> torch.Tensor | None:
-    """L_S (not in the paper): the expected distance, over the association a^i, between what updates each legacy
-    PO and the object it carries.
-
-    p_legacy [I, J+1] the association marginals p(a^i = j) of the enhanced messages (column 0: a^i = 0),
-    candidates [I, J+1, 2] the positions a^i = j stands for (column 0 the PO's prediction, column j the
-    measurement z_j), existence [I], po_instance [I] the object each PO carries (-1: none), gt_instance [G] and
-    gt_xy [G, 2] the frame's annotations of the class. Per PO, sum_j p(a^i = j) h(candidate_ij - object_i) with h
-    the Huber loss (delta STATE_HUBER_DELTA, per axis, summed); the existence-weighted (detached) mean over the
-    POs whose object is annotated; None when there is none. L_A and L_F score the coefficients against labels
-    one pair or one detection at a time; L_S scores them by where they send the PO: a displaced detection costs
-    its distance from the object, the miss costs the prediction's.
-    """
-    match = (po_instance[:, None] == gt_instance[None, :]) & (po_instance[:, None] >= 0)
-    has_object = match.any(1)
-    if not bool(has_object.any()):
-        return None
-    target = torch.index_select(gt_xy.to(candidates.dtype), 0, match.float().argmax(1))  # [I, 2]
-    error = F.huber_loss(candidates, target[:, None, :].expand_as(candidates), reduction="none",
-                         delta=STATE_HUBER_DELTA).sum(2)  # [I, J+1]
-    per_po = (p_legacy.to(error.dtype) * error).sum(1)
-    weight = existence.detach().to(per_po.dtype) * has_object.to(per_po.dtype)
-    total = weight.sum()
-    return (weight * per_po).sum() / torch.where(total > 0, total, torch.ones_like(total))
 
 
 def clutter_loss(logit_false_alarms: torch.Tensor, logit_reference: torch.Tensor) -> torch.Tensor:

@@ -5,8 +5,7 @@
 # window: 80 per epoch on the embedded data), and the BEV encoder sees each patch channel's max and mean with
 # the heat channel groups aligned to the box's class (encoder_statistics, heat_class_aligned; session 11:
 # D_Far's held-out AUC 0.965 -> 0.980 offline). NEBP+ and the false-alarm row (model.networks.use_affinity=false)
-# then beat BP on synth_test with every seed. model.networks.false_alarm_shape=false keeps the shape feature
-# out of D_Far.
+# then beat BP on synth_test with every seed.
 defaults:
   - nebp_plus
 

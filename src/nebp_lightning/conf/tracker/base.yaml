@@ -11,7 +11,6 @@ motion_model: constant_acceleration   # or constant_velocity
 params_file: null                     # a parameter file (YAML/JSON): OUT/class_params.yaml (estimator), SWEEP/best_params.yaml (sweep)
 estimate: true                        # estimate per-class parameters from data.train_split when it is given
 estimate_outliers: false              # not in the paper: also estimate outlier_prob / outlier_scale (data/estimate.py)
-score_likelihood: false               # not in the paper: the detection score in the measurement model (bp/score.py)
 params:
   survival_prob: 0.999
   detection_prob: 0.9
