@@ -322,7 +322,7 @@ class BevStoreWriter:
 
 @dataclass
 class _Sample:
-    """One sample's chunk ready to read: cells [kept, C] float16 (a view of the memory map), rank [H + 2,
+    """One sample's chunk ready to read: cells [kept, C] float16 (a view of the chunk read), rank [H + 2,
     W + 2] the row of each map cell in cells, kept (the zero row) at cells not kept and on a border around the
     map, and the map geometry."""
 
@@ -335,7 +335,7 @@ class _Sample:
 
 class BevStore(BevSource):
     """A BEV store (module docstring) as a BevSource: `patches(sample_token, xy)` reads the sample's chunk
-    from cells.bin through a memory map, checks its crc32, and samples the patches bilinearly with zeros
+    from cells.bin (one positioned read), checks its crc32, and samples the patches bilinearly with zeros
     outside the map and at cells not kept (what MapBev gives from the full maps wherever the store covers the
     query). Patch size and resolution are the store's (meta.json); the last cache_size samples read stay
     decoded. shape_channels, heat_channels and heat_layout are the store's."""
@@ -354,7 +354,7 @@ class BevStore(BevSource):
         self._row = {str(token): k for k, token in enumerate(self.index["sample_token"])}
         if len(self._row) != len(self.index["sample_token"]):
             raise _error(self.path, None, INDEX, "sample_token: a sample appears twice")
-        self._cells = self._map_cells()
+        self._cells = self._open_cells()
         self._cache: OrderedDict[str, _Sample] = OrderedDict()
         self._cache_size = int(cache_size)
         self._scratch: torch.Tensor | None = None
@@ -364,12 +364,12 @@ class BevStore(BevSource):
         return len(self._row)
 
     def __getstate__(self) -> dict:
-        # pickled (for a spawned process, a deepcopy): the memory map is opened again there, never copied
+        # pickled (for a spawned process, a deepcopy): the cells file is opened again there, never copied
         return {**self.__dict__, "_cells": None, "_cache": OrderedDict(), "_scratch": None}
 
     def __setstate__(self, state: dict) -> None:
         self.__dict__.update(state)
-        self._cells = self._map_cells()
+        self._cells = self._open_cells()
 
     def __contains__(self, sample_token: object) -> bool:
         return sample_token in self._row
@@ -436,7 +436,7 @@ class BevStore(BevSource):
             raise _error(self.path, None, f"{INDEX} origin", f"must be [samples, 2], got {index['origin'].shape}")
         return index
 
-    def _map_cells(self) -> np.ndarray:
+    def _open_cells(self):
         path = self.path / CELLS
         if not path.is_file():
             raise _error(self.path, None, CELLS, "is missing")
@@ -449,8 +449,17 @@ class BevStore(BevSource):
             k = int(short[0])
             raise _error(self.path, str(index["sample_token"][k]), CELLS,
                          f"is truncated: {size} bytes, the sample's chunk ends at byte {int(ends[k])}")
-        # copy-on-write: torch takes a view of it without a warning, and nothing ever writes to it
-        return np.memmap(path, dtype=np.uint8, mode="c") if size else np.zeros(0, dtype=np.uint8)
+        # read a chunk at a time into memory of its own (`_read_chunk`), not through a memory map: pages of a
+        # map touched by every epoch's reads would count as the process's resident memory, the whole store's size
+        return open(path, "rb")  # noqa: SIM115 (open while the store is)
+
+    def _read_chunk(self, sample_token: str, offset: int, size: int) -> np.ndarray:
+        chunk = np.empty(size, dtype=np.uint8)
+        self._cells.seek(offset)
+        if self._cells.readinto(memoryview(chunk)) != size:
+            raise _error(self.path, sample_token, CELLS, f"is truncated: the sample's chunk at byte {offset} is "
+                                                         f"{size} bytes")
+        return chunk
 
     def load(self, sample_token: str) -> _Sample:
         """The sample's chunk, checked against its crc32 when it is read from cells.bin (the last cache_size
@@ -465,7 +474,7 @@ class BevStore(BevSource):
         index = self.index
         height, width, kept = int(index["height"][k]), int(index["width"][k]), int(index["kept"][k])
         offset = int(index["offset"][k])
-        chunk = self._cells[offset:offset + chunk_bytes(height, width, kept, self.channels)]
+        chunk = self._read_chunk(sample_token, offset, chunk_bytes(height, width, kept, self.channels))
         crc = int(index["crc32"][k]) if self._verified[k] else zlib.crc32(chunk)
         if crc != int(index["crc32"][k]):
             raise _error(self.path, sample_token, CELLS, f"the chunk at byte {offset} fails its crc32 check "
