@@ -8,7 +8,8 @@ and the enhanced messages. With `record=True` it keeps what the losses need.
 The shape and heat features of every class of a frame are encoded in one batch before the hooks run
 (`prepare`, called by `MultiClassTracker.step` once every class has its messages): one call on all patches
 is much cheaper than one per class. Only the POs inside the gate of some measurement get a patch: the
-networks read a PO's shape and heat in its gated pairs only, so the others' rows are left at zero. The
+networks read a PO's shape and heat in its gated pairs only, so the others' rows are left at zero (every PO
+gets one when the affinity coefficient is scored on every pair, `affinity_pairs=all`). The
 measurements' patches of a sample (fixed detections) are kept across epochs in a `PatchCache`.
 
 Networks that treat every pair and measurement on its own (`all_classes_at_once`, NEBP+) get the `joint`
@@ -114,7 +115,7 @@ class FrameEnhancer:
         if not self.uses_bev or not contexts:
             return
         names = list(contexts)
-        rows = {n: torch.nonzero(contexts[n].pair_mask.any(1)).squeeze(1) for n in names}
+        rows = {n: self._patch_rows(contexts[n].pair_mask) for n in names}
         po_xy = torch.cat([contexts[n].legacy.estimate[rows[n], :2] for n in names])
         meas_xy = torch.cat([contexts[n].detections.z[:, :2] for n in names])
         counts = [len(rows[n]) for n in names] + [len(contexts[n].detections) for n in names]
@@ -127,6 +128,13 @@ class FrameEnhancer:
             size = len(contexts[name].legacy)
             self._encoded[name] = (_rows(shapes[i], rows[name], size), _rows(heats[i], rows[name], size),
                                    shapes[k + i], heats[k + i])
+
+    def _patch_rows(self, pair_mask: torch.Tensor) -> torch.Tensor:
+        """The legacy POs whose BEV patches the networks read: those with a gated pair, every PO when the
+        affinity coefficient is scored on every pair of a class (`EnhancementNetworks.affinity_pairs`)."""
+        if self.networks.affinity_pairs == "all":
+            return torch.arange(pair_mask.shape[0], device=pair_mask.device)
+        return torch.nonzero(pair_mask.any(1)).squeeze(1)
 
     def _features(self, class_name: str, ctx: StepContext):
         """(po shape, po heat, measurement shape, measurement heat) of a class, None where a feature is off."""
@@ -165,7 +173,7 @@ class FrameEnhancer:
         po_class, meas_class = torch.index_select(classes, 0, cls), torch.index_select(classes, 0, zcls)
         po_shape = po_heat = meas_shape = meas_heat = None
         if self.uses_bev:
-            rows = torch.nonzero(ctx.pair_mask.any(1)).squeeze(1)
+            rows = self._patch_rows(ctx.pair_mask)
             shape, heat = self._encode_at(torch.index_select(ctx.legacy.estimate, 0, rows)[:, :2],
                                           ctx.detections.z[:, :2],
                                           torch.cat([torch.index_select(po_class, 0, rows), meas_class]))
@@ -192,7 +200,8 @@ class FrameEnhancer:
                     torch.index_select(torch.index_select(out.beta_enh, 0, rows), 1,
                                        torch.cat([cols.new_zeros(1), cols + 1])),
                     pick(out.xi_enh), torch.index_select(torch.index_select(out.f_rho, 0, rows), 1, cols),
-                    pick(out.f_omega), pick(out.f_omega_logit)), frame_pos))
+                    pick(out.f_omega), pick(out.f_omega_logit),
+                    None if out.f_rho_missed is None else torch.index_select(out.f_rho_missed, 0, rows)), frame_pos))
         return out.beta_enh, out.xi_enh
 
     def hooks(self, class_names) -> FrameHooks:

@@ -38,7 +38,8 @@ from nebp_lightning.lit.retired import current_sections
 from nebp_lightning.nn.clutter import reference_points
 from nebp_lightning.nn.features import class_indices, point_cross_proximity, point_proximity
 from nebp_lightning.nn.losses import affinity_loss, clutter_loss, false_alarm_loss
-from nebp_lightning.nn.base import EnhancementNetworks, build_networks
+from nebp_lightning.nn.architectures import build_networks
+from nebp_lightning.nn.base import EnhancementNetworks
 from nebp_lightning.eval.output_policy import OutputPolicy
 from nebp_lightning.tracking import build_class_params, make_tracker
 
@@ -90,13 +91,13 @@ class NebpPlusModule(LightningModule):
                               f"{self.loss_cfg['clutter_reference_points']!r}")
         if not 0.0 <= float(self.loss_cfg["u"]) <= 1.0:
             raise ConfigError(f"model.loss.u must lie in [0, 1] (paper Sec. III-D), got {self.loss_cfg['u']!r}")
-        self.networks = build_networks(architecture, {"false_alarm_u": float(self.loss_cfg["u"]), **dict(networks),
-                                                      "shape_channels": shape_channels, "heat_channels": heat_channels},
-                                       bev_available=bev_available)
-        self.networks.set_heat_layout(heat_layout)
         if dict(networks).get("clutter_intensity") and architecture != "nebp_plus":
             raise ConfigError(f"model.networks.clutter_intensity=true is a setting of NEBP+ (model.architecture="
                               f"nebp_plus); model.architecture={architecture!r} has no clutter network")
+        self.networks = build_networks(architecture, {**dict(networks), "shape_channels": shape_channels,
+                                                      "heat_channels": heat_channels},
+                                       bev_available=bev_available, optional={"false_alarm_u": float(self.loss_cfg["u"])})
+        self.networks.set_heat_layout(heat_layout)
         init_bias = {"affinity": -3.0, "false_alarm": 3.0, **dict(init_bias or {})}
         self.networks.init_near_bp(init_bias["affinity"], init_bias["false_alarm"])
         self.tracker_cfg = dict(tracker)
@@ -154,9 +155,15 @@ class NebpPlusModule(LightningModule):
             raise ValueError("training needs labelled detections (a split with annotations): "
                              f"class {record.class_name} has gt_instance None")
         terms = {}
-        if self.networks.use_affinity and bool(ctx.pair_mask.any()):
-            target = association_targets(po_instance, meas_instance, dtype=out.f_rho.dtype)[ctx.pair_mask]
-            terms["L_A"], terms["L_A1"], terms["L_A2"] = affinity_loss(out.f_rho[ctx.pair_mask], target)
+        scored = ctx.pair_mask if self.networks.affinity_pairs == "gated" else torch.ones_like(ctx.pair_mask)
+        if self.networks.use_affinity and bool(scored.any()):
+            target = association_targets(po_instance, meas_instance, dtype=out.f_rho.dtype)
+            values, targets = [out.f_rho[scored]], [target[scored]]
+            if out.f_rho_missed is not None:  # NEBP's correction of beta_i(0): target "PO i generated no measurement"
+                rows = scored.any(1)
+                values.append(out.f_rho_missed[rows])
+                targets.append(1.0 - target.sum(1).clamp(max=1.0)[rows])
+            terms["L_A"], terms["L_A1"], terms["L_A2"] = affinity_loss(torch.cat(values), torch.cat(targets))
         if self.networks.use_false_alarm and len(ctx.detections):
             target = false_alarm_targets(meas_instance, dtype=out.f_omega.dtype)
             terms["L_F"], terms["L_F1"], terms["L_F2"] = false_alarm_loss(

@@ -1,7 +1,8 @@
 """The neural architectures in the tracker's loop: NEBP+ (paper Sec. III-B to III-D) and NEBP (Table II)."""
 
 from nebp_lightning.nn.affinity import AffinityNetwork
-from nebp_lightning.nn.base import EnhancementNetworks, build_networks
+from nebp_lightning.nn.architectures import ARCHITECTURES, build_networks
+from nebp_lightning.nn.base import EnhancementNetworks
 from nebp_lightning.nn.encoder import BevEncoder
 from nebp_lightning.nn.enhancement import enhance_messages, enhancement_factor, normalise_beta
 from nebp_lightning.nn.false_alarm import FalseAlarmNetwork
@@ -12,7 +13,7 @@ from nebp_lightning.nn.nebp import NebpNetworks
 from nebp_lightning.nn.nebp_plus import TABLE_II_ROWS, Enhanced, NebpPlusNetworks
 
 __all__ = [
-    "AffinityLoss", "AffinityNetwork", "BevEncoder", "Enhanced", "EnhancementNetworks", "FalseAlarmLoss",
+    "ARCHITECTURES", "AffinityLoss", "AffinityNetwork", "BevEncoder", "Enhanced", "EnhancementNetworks", "FalseAlarmLoss",
     "FalseAlarmNetwork", "MeasurementFeatures", "NebpNetworks", "NebpPlusNetworks", "PoFeatures", "TABLE_II_ROWS",
     "affinity_loss", "build_networks", "enhance_messages", "enhancement_factor", "false_alarm_loss", "mlp",
     "normalise_beta",

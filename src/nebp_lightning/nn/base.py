@@ -3,14 +3,13 @@
 `EnhancementNetworks` is the interface `FrameEnhancer` and `NebpPlusModule` use: `encode`, `po_features`,
 `measurement_features`, `forward(beta, xi, po, meas, pair_mask) -> Enhanced`, the switches `use_affinity` /
 `use_false_alarm`, `init_near_bp` and `fusion_weights`. NEBP+ (`NebpPlusNetworks`) and NEBP
-(`NebpNetworks`) implement it; `build_networks` picks one by the config key `model.architecture`.
+(`NebpNetworks`) implement it; `nn/architectures.py:build_networks` picks one by `model.architecture`.
 """
 
 from __future__ import annotations
 
-import inspect
 import warnings
-from typing import Any, Mapping, NamedTuple, Sequence
+from typing import NamedTuple, Sequence
 
 import torch
 from torch import nn
@@ -25,9 +24,10 @@ from nebp_lightning.nn.features import MeasurementFeatures, PoFeatures, class_in
 class Enhanced(NamedTuple):
     beta_enh: torch.Tensor  # [I, J+1]
     xi_enh: torch.Tensor  # [J]
-    f_rho: torch.Tensor  # [I, J], 0 outside pair_mask or with the affinity coefficient off
+    f_rho: torch.Tensor  # [I, J], 0 outside the scored pairs (`scored_pairs`) or with the affinity coefficient off
     f_omega: torch.Tensor  # [J], 1 with the false-alarm coefficient off
     f_omega_logit: torch.Tensor | None  # [J] pre-sigmoid f_omega, None when it is off
+    f_rho_missed: torch.Tensor | None = None  # [I] NEBP's correction of beta_i(0) (pre-relu); None for NEBP+
 
 
 def bev_switches(bev_available: bool, use_shape: bool, use_heat: bool, name: str) -> tuple[bool, bool]:
@@ -54,6 +54,28 @@ def check_messages(beta: torch.Tensor, po: PoFeatures, meas: MeasurementFeatures
     return pair_mask
 
 
+AFFINITY_PAIRS = ("gated", "all")
+
+
+def check_affinity_pairs(value: str) -> str:
+    if value not in AFFINITY_PAIRS:
+        raise ConfigError(f"model.networks.affinity_pairs must be one of {list(AFFINITY_PAIRS)}, got {value!r}")
+    return value
+
+
+def scored_pairs(affinity_pairs: str, pair_mask: torch.Tensor, po_class: torch.Tensor | None = None,
+                 meas_class: torch.Tensor | None = None) -> torch.Tensor:
+    """[I, J] bool, the pairs whose affinity coefficient is computed and trained (L_A): the gated pairs
+    (pair_mask) with affinity_pairs="gated"; with "all" every PO-measurement pair of one class (the paper's
+    sums of L_A over i = 1..I, j = 1..J; NEBP's reference scores every pair of the class), the classes
+    compared when both sides carry them (a step of all classes at once stacks them)."""
+    if affinity_pairs == "gated":
+        return pair_mask
+    if po_class is None or meas_class is None:
+        return torch.ones_like(pair_mask)
+    return po_class[:, None] == meas_class[None, :]
+
+
 def last_linear(module: nn.Module) -> nn.Linear:
     return [m for m in module.modules() if isinstance(m, nn.Linear)][-1]
 
@@ -69,6 +91,8 @@ class EnhancementNetworks(nn.Module):
     # True: the networks treat every PO-measurement pair and every measurement on its own, so one call on the
     # stacked classes of a frame equals one call per class (`MultiClassTracker` then steps all classes at once)
     all_classes_at_once: bool = False
+    # where f_rho is computed and L_A is taken (`scored_pairs`); relu(f_rho) enhances the gated pairs only
+    affinity_pairs: str = "gated"
 
     def _build_encoder(self, use_shape: bool, use_heat: bool, shape_channels: int, heat_channels: int,
                        patch_size: int, shape_dim: int, heat_dim: int, conv_channels: Sequence[int],
@@ -147,26 +171,3 @@ class EnhancementNetworks(nn.Module):
     def fusion_weights(self) -> dict[str, float]:
         """Learned weights worth logging ({} for an architecture without them)."""
         return {}
-
-
-def build_networks(architecture: str, networks: Mapping[str, Any], bev_available: bool = True
-                   ) -> EnhancementNetworks:
-    """The networks of `model.architecture` ('nebp_plus' or 'nebp') from the keys of `model.networks`.
-
-    A key that only the other architecture takes (model/nebp.yaml composes model/nebp_plus.yaml) is left out;
-    a key neither takes is a ConfigError naming it.
-    """
-    from nebp_lightning.nn.nebp import NebpNetworks
-    from nebp_lightning.nn.nebp_plus import NebpPlusNetworks
-
-    classes: dict[str, type[EnhancementNetworks]] = {"nebp_plus": NebpPlusNetworks, "nebp": NebpNetworks}
-    if architecture not in classes:
-        raise ConfigError(f"model.architecture={architecture!r} is not an architecture; known: {sorted(classes)}")
-    accepted = {name: set(inspect.signature(cls.__init__).parameters) - {"self"} for name, cls in classes.items()}
-    known = set().union(*accepted.values())
-    unknown = sorted(set(networks) - known)
-    if unknown:
-        raise ConfigError(f"model.networks.{unknown[0]} is not a setting of any architecture "
-                          f"(model.architecture={architecture!r} takes {sorted(accepted[architecture])})")
-    kwargs = {key: value for key, value in networks.items() if key in accepted[architecture]}
-    return classes[architecture](bev_available=bev_available, **kwargs)

@@ -1,231 +1,346 @@
-"""NEBP: the graph neural network of Liang and Meyer exchanging messages with BP (Table II, second row).
+"""NEBP as published: Liang and Meyer's graph neural network exchanging messages with BP (Table II, second row).
 
-M. Liang and F. Meyer, "Neural Enhanced Belief Propagation for Multiobject Tracking", IEEE TSP 2024
-(arXiv 2212.08340; FUSION-22 version arXiv 2203.09948). The GNN runs on the data-association part
-of the factor graph: one node per legacy PO i (variable (y_i, a_i)), one node per measurement j (variable
-(y_j, b_j), the new PO it may start), and one edge per PO-measurement pair (i, j) whose factor phi^{ij} is
-there, i.e. the pairs inside the gate (`pair_mask`). Per class and frame:
+M. Liang and F. Meyer, "Neural Enhanced Belief Propagation for Multiobject Tracking", IEEE TSP 2024 (arXiv
+2212.08340), and the authors' public implementation (its data-association routine `loopy_bp_da`, its loss
+`mot_loss` and the training script around them; read to understand the method, not copied). Per class and
+frame, on the data-association part of the factor graph (one node per legacy PO i, one per measurement j,
+one edge per scored PO-measurement pair):
 
-1. Node embeddings of POs and measurements from their features. Every node gets
-       h^(0) = G_motion(motion) + G_appearance(box, shape, heat),
-   the motion feature being the MMSE estimate of PO i (x, y, vx, vy) or the measurement z_j, and the
-   appearance the box and the BEV shape/heat features of eqs. (D1)/(D2) (the encoder is the one NEBP+
-   uses). G_motion and G_appearance are shared by POs and measurements: both live in the same spaces.
-2. BP messages into the GNN. BP is run first on the
-   model's messages (`association_marginals` on beta, xi); what it computed enters as
-       edge (i, j):        beta_hat^{ij} and the association probability p(a_i = j),
-       PO node i:          beta_hat^{i0} and p(a_i = 0),
-       measurement node j: log xi_j and p(b_j = 0).
-3. Iterative GNN message passing, l = 1..L, an edge update then a node update:
-       e^(l)_ij = G_e(e^(l-1)_ij, h^(l-1)_i, h^(l-1)_j, BP_ij),           e^(0) = 0,
-       h^(l)_i  = G_po(h^(l-1)_i, sum_{j in N(i)} e^(l)_ij, BP_i),
-       h^(l)_j  = G_meas(h^(l-1)_j, sum_{i in N(j)} e^(l)_ij, BP_j).
-4. Outputs that enhance BP, the legacy messages (association) and the new POs (false-alarm rejection):
-       f_rho^{ij}   = G_rho(e^(L)_ij, h^(L)_i, h^(L)_j)          (affinity, per gated pair),
-       f_omega^j    = sigmoid(G_omega(h^(L)_j [, score_j]))       (false-alarm rejection, per measurement),
-   and BP re-runs with NEBP's enhancement rule, which NEBP+ (Sec. III-C, "as in [NEBP]") restates and
-   `enhance_messages` implements: beta_enh_i(j) = f_omega^j beta_hat_i(j) + relu(f_rho^{ij}) on gated
-   pairs, beta_enh_i(0) = beta_hat_i(0), xi_enh = 1 + f_omega (xi - 1).
+1. Node embeddings from the features of eqs. (D1)/(D2): h^(0) = [G_m(motion), G_s(shape), E(class)], the
+   motion feature being the MMSE estimate of PO i or the measurement z_j (x, y, vx, vy), the shape feature the
+   BEV encoder's output at the PO's previous estimate or at z_j, E a learned embedding of the tracking class
+   (class conditioning: one network serves every class and every GNN function sees which). G_m and G_s are
+   shared by POs and measurements: both live in the same spaces.
+2. BP first: L_bp iterations of the data-association messages (`pair_messages`: mu_ij PO -> measurement,
+   nu_ij measurement -> PO) on the row-normalised beta_hat and xi.
+3. GNN message passing on the messages BP exchanges, S passes:
+       e_ij <- G_e(e_ij, h_i, h_j, mu_ij, nu_ij, beta_i(j)),   e_ij = 0 at first,
+       h_i  <- G_po(h_i, sum_j e_ij, beta_i(0)),
+       h_j  <- G_meas(h_j, sum_i e_ij, log xi_j),
+   then the learned additive correction of every PO's association row, a = 0 included:
+       f_rho^{ij} = G_rho(e_ij, h_i, h_j),   f_rho^{i0} = G_0(h_i, beta_i(0)).
+4. Enhancement (the reference's rule):
+       beta_i(0) <- beta_i(0) + relu(f_rho^{i0}),
+       beta_i(j) <- f_omega^j beta_i(j) + relu(f_rho^{ij})   (gated pairs; f_omega^j beta_i(j) elsewhere),
+       xi_j      <- 1 + f_omega^j (xi_j - 1),
+   and BP runs again on the enhanced messages (warm-started from its last nu). Steps 3-4 repeat
+   `gnn_exchanges` times; after the last the tracker's own data association (and its belief update) runs on
+   the enhanced messages, so BP iterations and GNN passes alternate on the same messages throughout.
+5. The false-alarm network, on the measurement side and outside the GNN:
+       f_omega^j = sigmoid(D_F(shape_j, score_j, E(class_j))),
+   the probability that measurement j is object-originated. It scales the new-PO message xi_j and the
+   legacy messages beta_i(j) of that measurement (step 4). At inference (eval mode) it is sharpened around a
+   threshold t: with `false_alarm_sharpness` null it is thresholded (f_omega = 1 if f_omega >= t else 0), with
+   a number s it is sigmoid(s (logit - logit(t))); training uses the raw f_omega.
 
-Trained with NEBP+'s L_A (on f_rho over the gated pairs) and L_F (on f_omega), Table II: "NEBP that makes
-use of the loss functions L_A1-L_A3". The difference to NEBP+ is the architecture: node embeddings of the
-raw features, pair information learned from the concatenated embeddings and the graph context, where NEBP+
-feeds precomputed feature differences of each pair and fuses the similarities with learned weights.
+Losses (NEBP+ Table II: "NEBP that makes use of the loss functions L_A1-L_A3", i.e. L_A and L_F of NEBP+):
+L_A on sigmoid(f_rho) of the scored pairs and, NEBP correcting the a = 0 entry as well, on sigmoid(f_rho^{i0})
+of the POs with a scored pair, with the target "PO i generated none of the frame's measurements" (the
+association target's a = 0 column, as in the reference); L_F on f_omega against true detection / false alarm
+(`lit/module.py:NebpPlusModule._losses`).
 
-Sources. NEBP+ (Sec. I, III-C, IV) says what NEBP is: a GNN exchanging messages with BP, enhancing the
-normalised BP messages by the rule above, without NEBP+'s precomputed pair differences and fusion weights.
-The NEBP paper's body could not be consulted here (only its abstract); the structure above also follows the
-authors' public NEBP reference implementation (read, not copied): node features = [motion, appearance],
-the GNN fed with BP's data-association messages, the normalised beta and xi, a few (3) GNN iterations, its
-pair output added through a relu to f_omega-scaled beta_hat on gated pairs only. Two deliberate
-differences to that implementation: BP's messages enter as the association probabilities they give
-(p(a_i = j), p(b_j = 0); functions of the phi/epsilon messages of Sec. III-A) rather than the raw
-messages; and f_omega is read out of the measurement node after the GNN, where the reference computes it
-with an MLP on the measurement's own appearance (and score) - the same input as h^(0)_j here, to which the
-GNN adds the measurement's neighbourhood (on the embedded data a phantom detection is told from a true one
-mainly by comparison with the POs near it).
-
-Where the papers are silent, the simplest choice consistent with them:
-- one BP -> GNN -> BP exchange per frame (the tracker's enhancement hook), the GNN's L iterations inside
-  it (the reference can repeat the exchange);
-- the functions G_* are MLPs with leaky ReLU hidden layers (as every network of NEBP+), shared over the L
-  iterations; aggregation is a sum over the gated neighbours; e^(0) = 0;
-- positions enter centred on the mean position of all nodes of the class and frame (the translation of
-  the scene carries no information; the mean is the same under any order of POs and measurements), then
-  divided by motion_scale; boxes divided by box_scale;
-- use_score (off by default, as for NEBP+) appends the detection score to G_omega's input;
-- f_rho's readout also sees the two end nodes, so that every node update takes part in the output.
+Where the papers leave a choice open, as the authors' code does:
+- the correction enters through a relu and is added to the row-normalised beta_hat; f_omega multiplies the
+  legacy columns (not a = 0) and xi - 1; the reference's outer relu is a no-op on these non-negative sums;
+- f_omega comes from its own network on the measurement's appearance and detection score, not from the GNN;
+- BP first, then S = 3 GNN passes on the same BP messages per exchange, then the enhancement and BP again
+  (`gnn_passes`, `gnn_exchanges`; with several exchanges the enhancement compounds, as in the reference);
+- the corrections of a pair outside the gate are not applied (the reference prunes corrections by a distance
+  mask; here the tracker's gate is that mask: outside it beta = 0 and no belief could be updated);
+- sharpening at inference only, by a threshold or a scaled sigmoid (the reference's per-class choice).
+Where the reference is not available in the form published here (its GNN module), the simplest choice
+consistent with the papers: every G_* an MLP with leaky ReLU hidden layers, shared over the passes; sums over
+the neighbours; positions centred on the mean position of the class's nodes (the translation of the scene
+carries no information) and divided by motion_scale; the class embedding concatenated to h^(0) and to D_F's
+input. NEBP+'s additions (the box and heat features) are off by default and switchable (use_box, use_heat).
 """
 
 from __future__ import annotations
 
+import math
 from typing import Sequence
 
 import torch
 from torch import nn
 
-from nebp_lightning.bp.association import association_marginals
+from nebp_lightning.data.classes import TRACKING_CLASSES
 from nebp_lightning.errors import ConfigError
-from nebp_lightning.nn.base import EnhancementNetworks, Enhanced, bev_switches, check_messages, last_linear
+from nebp_lightning.nn.base import (EnhancementNetworks, Enhanced, bev_switches, check_affinity_pairs, check_messages,
+                                    last_linear, scored_pairs)
 from nebp_lightning.nn.enhancement import enhance_messages, normalise_beta
 from nebp_lightning.nn.features import MeasurementFeatures, PoFeatures, feature_scale
 from nebp_lightning.nn.mlp import mlp
 
-BP_EDGE_INPUTS = 2  # beta_hat^{ij}, p(a_i = j)
-BP_NODE_INPUTS = 2  # PO: beta_hat^{i0}, p(a_i = 0); measurement: log xi_j, p(b_j = 0)
-
-
-def centred_motion(po_motion: torch.Tensor, meas_motion: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Positions minus the mean position of all POs and measurements; velocities as they are."""
-    xy = torch.cat([po_motion[:, :2], meas_motion[:, :2]])
-    if not len(xy):
-        return po_motion, meas_motion
-    centre = torch.cat([xy.mean(0), xy.new_zeros(2)])
-    return po_motion - centre, meas_motion - centre
-
-
-def bp_inputs(beta: torch.Tensor, xi: torch.Tensor, pair_mask: torch.Tensor, iterations: int
-              ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """What BP says about the graph: edge inputs [K, 2] (gated pairs in pair_mask.nonzero() order), PO node
-    inputs [I, 2] and measurement node inputs [J, 2] (see the module doc)."""
-    beta_hat = normalise_beta(beta)
-    p_legacy, p_new = association_marginals(beta, xi, iterations)
-    edge = torch.stack([beta_hat[:, 1:][pair_mask], p_legacy[:, 1:][pair_mask]], dim=1)
-    po = torch.stack([beta_hat[:, 0], p_legacy[:, 0]], dim=1)
-    meas = torch.stack([torch.log(xi.clamp_min(1.0)), p_new], dim=1)
-    return edge, po, meas
+BP_EDGE_INPUTS = 3  # mu_ij, nu_ij, beta_i(j)
+_TINY = torch.finfo(torch.float64).tiny
 
 
 def sum_over(values: torch.Tensor, index: torch.Tensor, size: int) -> torch.Tensor:
-    """Sum of the rows of values [K, D] by index [K] into [size, D]."""
-    return values.new_zeros(size, values.shape[1]).index_add(0, index, values)
+    """Sums of values [K, ...] by index [K] into [size, ...]."""
+    return values.new_zeros(size, *values.shape[1:]).index_add(0, index, values)
+
+
+def pair_messages(b0: torch.Tensor, b_pairs: torch.Tensor, pair_index: torch.Tensor, xi: torch.Tensor,
+                  iterations: int, nu: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """(mu [K], nu [K]) after `iterations` data-association iterations on the K pairs (scalar form of the
+    paper's varphi/epsilon messages, bp/association.py):
+        mu_ij = beta_i(j) / (beta_i(0) + sum_{j' != j} beta_i(j') nu_ij'),   nu_ij = 1 / (xi_j + sum_{i' != i} mu_i'j).
+    b0 [I] = beta_i(0), b_pairs [K] = beta_i(j) at pair_index [K, 2] (PO i, measurement j), xi [J]; nu: the
+    messages to start from (None: nu = 1, i.e. BP's neutral start). Differentiable."""
+    i, j = pair_index[:, 0], pair_index[:, 1]
+    num_po, num_meas = b0.shape[0], xi.shape[0]
+    nu = torch.ones_like(b_pairs) if nu is None else nu
+    mu = b_pairs
+    for _ in range(iterations):
+        weighted = b_pairs * nu
+        mu = b_pairs / (torch.index_select(b0 + sum_over(weighted, i, num_po), 0, i) - weighted).clamp_min(_TINY)
+        nu = 1.0 / (torch.index_select(xi + sum_over(mu, j, num_meas), 0, j) - mu)
+    return mu, nu
+
+
+def pair_marginals(b0: torch.Tensor, b_pairs: torch.Tensor, pair_index: torch.Tensor, nu: torch.Tensor
+                   ) -> tuple[torch.Tensor, torch.Tensor]:
+    """(p(a_i = 0) [I], p(a_i = j) [K]) from the messages: p(a_i = j) is proportional to beta_i(j) nu_ij."""
+    weighted = b_pairs * nu
+    total = (b0 + sum_over(weighted, pair_index[:, 0], b0.shape[0])).clamp_min(_TINY)
+    return b0 / total, weighted / torch.index_select(total, 0, pair_index[:, 0])
+
+
+def centred_motion(motion: torch.Tensor, groups: torch.Tensor, num_groups: int) -> torch.Tensor:
+    """motion [N, 4] with the positions minus the mean position of its group (groups [N] in 0..num_groups-1)."""
+    if not len(motion):
+        return motion
+    count = sum_over(torch.ones_like(motion[:, 0]), groups, num_groups).clamp_min(1.0)
+    centre = sum_over(motion[:, :2], groups, num_groups) / count[:, None]
+    return motion - torch.cat([torch.index_select(centre, 0, groups), motion.new_zeros(len(motion), 2)], 1)
 
 
 class NebpNetworks(EnhancementNetworks):
-    """The NEBP GNN (module doc) behind the interface of `NebpPlusNetworks`: forward(beta, xi, po, meas,
-    pair_mask) -> Enhanced(beta_enh, xi_enh, f_rho, f_omega, f_omega_logit).
+    """NEBP (module doc) behind the interface of `NebpPlusNetworks`: forward(beta, xi, po, meas, pair_mask) ->
+    Enhanced(beta_enh, xi_enh, f_rho, f_omega, f_omega_logit, f_rho_missed).
 
-    use_affinity / use_false_alarm switch the two outputs (both on in NEBP); use_motion, use_box, use_shape,
-    use_heat select the node features; use_bp feeds BP's messages into the GNN. node_dim and edge_dim are the
-    widths of h and e, gnn_hidden the hidden layers of every G_*, gnn_iterations L, bp_iterations the
-    iterations of the BP run whose messages enter the GNN. The remaining keys are those of NebpPlusNetworks.
+    use_affinity: the GNN and its corrections f_rho (a = 0 included); use_false_alarm: D_F and f_omega.
+    use_motion, use_shape: the node features (NEBP's); use_box, use_heat: NEBP+'s box and heat features
+    (not NEBP's, default off); use_bp: BP's messages into the GNN; use_score, use_class: D_F's detection
+    score and class embedding; class_dim: the width of the class embedding E (also part of every node state,
+    0: no class conditioning). node_dim: the width of each node-feature branch, edge_dim of e, gnn_hidden
+    the hidden layers of every G_*, false_alarm_hidden of D_F; gnn_passes S, gnn_exchanges the GNN -> BP
+    rounds, bp_iterations L_bp per BP run. affinity_pairs: the edges of the GNN and the pairs of L_A, "gated"
+    or "all" (every pair of a class). false_alarm_threshold t and false_alarm_sharpness s (null:
+    thresholding): f_omega at inference. Positions divided by motion_scale after centring, boxes by box_scale.
     """
 
+    all_classes_at_once = True  # the GNN's edges pair one class; centring and BP run per class; E gives the class
+
     def __init__(self, use_affinity: bool = True, use_false_alarm: bool = True, use_motion: bool = True,
-                 use_box: bool = True, use_shape: bool = True, use_heat: bool = True, use_bp: bool = True,
-                 use_score: bool = False, bev_available: bool = True, shape_channels: int = 64,
-                 heat_channels: int = 32, patch_size: int = 8, shape_dim: int = 64, heat_dim: int = 32,
-                 encoder_conv_channels: Sequence[int] = (32, 32), encoder_hidden: Sequence[int] = (128,),
-                 node_dim: int = 64, edge_dim: int = 32, gnn_hidden: Sequence[int] = (64,), gnn_iterations: int = 3,
-                 bp_iterations: int = 10, motion_scale: float | Sequence[float] = 1.0,
-                 box_scale: float | Sequence[float] = 1.0, negative_slope: float = 0.01,
-                 encoder_statistics: bool = False, heat_class_aligned: bool = False):
+                 use_shape: bool = True, use_box: bool = False, use_heat: bool = False, use_bp: bool = True,
+                 use_score: bool = True, use_class: bool = True, bev_available: bool = True,
+                 shape_channels: int = 64, heat_channels: int = 32, patch_size: int = 8, shape_dim: int = 64,
+                 heat_dim: int = 32, encoder_conv_channels: Sequence[int] = (32, 32),
+                 encoder_hidden: Sequence[int] = (128,), node_dim: int = 32, edge_dim: int = 32,
+                 class_dim: int = 8, gnn_hidden: Sequence[int] = (64,), false_alarm_hidden: Sequence[int] = (64, 32),
+                 gnn_passes: int = 3, gnn_exchanges: int = 1, bp_iterations: int = 10, affinity_pairs: str = "gated",
+                 false_alarm_threshold: float = 0.5, false_alarm_sharpness: float | None = None,
+                 motion_scale: float | Sequence[float] = (10.0, 10.0, 2.0, 2.0),
+                 box_scale: float | Sequence[float] = 1.0, negative_slope: float = 0.01):
         super().__init__()
         use_shape, use_heat = bev_switches(bev_available, use_shape, use_heat, "NEBP")
         self.use_affinity, self.use_false_alarm = bool(use_affinity), bool(use_false_alarm)
-        on = self.use_affinity or self.use_false_alarm
-        if on and not (use_motion or use_box or use_shape or use_heat):
-            raise ConfigError("NEBP: at least one of model.networks.use_motion, use_box, use_shape, use_heat must "
-                              "be on (the node embeddings would be empty)")
-        for key, value in (("gnn_iterations", gnn_iterations), ("bp_iterations", bp_iterations)):
+        self.affinity_pairs = check_affinity_pairs(affinity_pairs)
+        for key, value in (("gnn_passes", gnn_passes), ("gnn_exchanges", gnn_exchanges),
+                           ("bp_iterations", bp_iterations)):
             if int(value) != value or value < 1:
                 raise ConfigError(f"model.networks.{key} must be a positive integer, got {value!r}")
-        self._build_encoder(use_shape and on, use_heat and on, shape_channels, heat_channels, patch_size, shape_dim,
-                            heat_dim, encoder_conv_channels, encoder_hidden, negative_slope, encoder_statistics,
-                            heat_class_aligned)
-        self.use_motion, self.use_box, self.use_bp = bool(use_motion), bool(use_box), bool(use_bp)
+        if int(class_dim) != class_dim or class_dim < 0:
+            raise ConfigError(f"model.networks.class_dim must be a non-negative integer, got {class_dim!r}")
+        if not 0.0 < float(false_alarm_threshold) < 1.0:
+            raise ConfigError(f"model.networks.false_alarm_threshold must lie in (0, 1), got {false_alarm_threshold!r}")
+        if false_alarm_sharpness is not None and not float(false_alarm_sharpness) > 0:
+            raise ConfigError(f"model.networks.false_alarm_sharpness must be positive or null (thresholding), got "
+                              f"{false_alarm_sharpness!r}")
+        appearance = dict(box=bool(use_box), shape=use_shape, heat=use_heat)
+        node_inputs = dict(motion=bool(use_motion), **appearance)
+        if self.use_affinity and not any(node_inputs.values()):
+            raise ConfigError("NEBP: at least one of model.networks.use_motion, use_shape, use_box, use_heat must be "
+                              "on (the node embeddings would be empty)")
         self.use_score = bool(use_score) and self.use_false_alarm
-        self.gnn_iterations, self.bp_iterations = int(gnn_iterations), int(bp_iterations)
-        self.node_dim, self.edge_dim = int(node_dim), int(edge_dim)
-        appearance_dim = 3 * self.use_box + int(shape_dim) * self.use_shape + int(heat_dim) * self.use_heat
-        bp_edge, bp_node = (BP_EDGE_INPUTS, BP_NODE_INPUTS) if self.use_bp else (0, 0)
+        self.use_class = bool(use_class) and int(class_dim) > 0
+        if self.use_false_alarm and not (any(appearance.values()) or self.use_score or self.use_class):
+            raise ConfigError("NEBP: the false-alarm network needs one of model.networks.use_shape, use_box, use_heat, "
+                              "use_score, use_class")
+        on = self.use_affinity or self.use_false_alarm
+        self._build_encoder(use_shape and on, use_heat and on, shape_channels, heat_channels, patch_size, shape_dim,
+                            heat_dim, encoder_conv_channels, encoder_hidden, negative_slope)
+        self.use_motion, self.use_box, self.use_bp = bool(use_motion), bool(use_box), bool(use_bp)
+        self.gnn_passes, self.gnn_exchanges, self.bp_iterations = int(gnn_passes), int(gnn_exchanges), int(bp_iterations)
+        self.false_alarm_threshold = float(false_alarm_threshold)
+        self.false_alarm_sharpness = None if false_alarm_sharpness is None else float(false_alarm_sharpness)
+        self.edge_dim = int(edge_dim)
+        widths = dict(box=3, shape=int(shape_dim), heat=int(heat_dim))
+        self.appearance = tuple(name for name in ("box", "shape", "heat") if appearance[name])
+        appearance_dim = sum(widths[name] for name in self.appearance)
         hidden = tuple(gnn_hidden)
-        self.motion_net = mlp(4, hidden, self.node_dim, negative_slope) if on and self.use_motion else None
-        self.appearance_net = mlp(appearance_dim, hidden, self.node_dim, negative_slope) \
-            if on and appearance_dim else None
-        if on:
-            self.edge_net = mlp(self.edge_dim + 2 * self.node_dim + bp_edge, hidden, self.edge_dim, negative_slope)
-            self.po_net = mlp(self.node_dim + self.edge_dim + bp_node, hidden, self.node_dim, negative_slope)
-            self.meas_net = mlp(self.node_dim + self.edge_dim + bp_node, hidden, self.node_dim, negative_slope)
-        self.affinity_head = (mlp(self.edge_dim + 2 * self.node_dim, hidden, 1, negative_slope)
-                              if self.use_affinity else None)
-        self.false_alarm_head = (mlp(self.node_dim + self.use_score, hidden, 1, negative_slope)
-                                 if self.use_false_alarm else None)
+        self.class_embedding = nn.Embedding(len(TRACKING_CLASSES), int(class_dim)) if self.use_class else None
+        class_width = int(class_dim) if self.use_class else 0
+        self.motion_net = self.appearance_net = None
+        self.node_dim = class_width
+        if self.use_affinity:
+            if self.use_motion:
+                self.motion_net = mlp(4, hidden, int(node_dim), negative_slope)  # G_m
+            if appearance_dim:
+                self.appearance_net = mlp(appearance_dim, hidden, int(node_dim), negative_slope)  # G_s
+            self.node_dim += int(node_dim) * ((self.motion_net is not None) + (self.appearance_net is not None))
+            h, e, bp = self.node_dim, self.edge_dim, self.use_bp
+            self.edge_net = mlp(e + 2 * h + BP_EDGE_INPUTS * bp, hidden, e, negative_slope)  # G_e
+            self.po_net = mlp(h + e + bp, hidden, h, negative_slope)  # G_po
+            self.meas_net = mlp(h + e + bp, hidden, h, negative_slope)  # G_meas
+            self.affinity_head = mlp(e + 2 * h, hidden, 1, negative_slope)  # G_rho
+            self.missed_head = mlp(h + bp, hidden, 1, negative_slope)  # G_0
+        self.false_alarm_net = (mlp(appearance_dim + self.use_score + class_width, tuple(false_alarm_hidden), 1,
+                                    negative_slope) if self.use_false_alarm else None)  # D_F
         self.register_buffer("motion_scale", feature_scale(motion_scale, 4, "motion_scale"), persistent=False)
         self.register_buffer("box_scale", feature_scale(box_scale, 3, "box_scale"), persistent=False)
 
-    # --- step 1: node embeddings ------------------------------------------------------------------------
+    # --- features -----------------------------------------------------------------------------------
+    @property
+    def _dtype(self) -> torch.dtype:
+        parameter = next(iter(self.parameters()), None)
+        return parameter.dtype if parameter is not None else torch.float32
+
     def _appearance(self, features: PoFeatures | MeasurementFeatures) -> torch.Tensor:
         parts = []
-        for name, used in (("box", self.use_box), ("shape", self.use_shape), ("heat", self.use_heat)):
-            if not used:
-                continue
+        for name in self.appearance:
             value = getattr(features, name)
             if value is None:
                 raise ValueError(f"NEBP uses the {name} feature, but {type(features).__name__}.{name} is None")
             parts.append(value / self.box_scale.to(value.dtype) if name == "box" else value)
-        dtype = self.appearance_net[0].weight.dtype
-        return torch.cat([p.to(dtype) for p in parts], dim=1)
+        return torch.cat([p.to(self._dtype) for p in parts], dim=1)
+
+    @staticmethod
+    def _classes(features: PoFeatures | MeasurementFeatures, other: MeasurementFeatures | None = None) -> torch.Tensor:
+        """The class index of every PO or measurement; POs without one take the single class of the measurements
+        `other` (a per-class step labels only its measurements)."""
+        if features.class_index is not None:
+            return features.class_index.long()
+        if other is not None and other.class_index is not None and len(other.class_index.unique()) <= 1:
+            fill = int(other.class_index[0]) if len(other.class_index) else 0
+            return torch.full((len(features),), fill, dtype=torch.long, device=other.class_index.device)
+        raise ValueError(f"NEBP conditions on the class (use_class), but {type(features).__name__}.class_index is None")
 
     def node_embeddings(self, po: PoFeatures, meas: MeasurementFeatures) -> tuple[torch.Tensor, torch.Tensor]:
-        """h^(0) of the POs [I, node_dim] and of the measurements [J, node_dim]."""
-        dtype = self.edge_net[0].weight.dtype
-        h_po = torch.zeros(len(po), self.node_dim, dtype=dtype, device=self.motion_scale.device)
-        h_meas = torch.zeros(len(meas), self.node_dim, dtype=dtype, device=self.motion_scale.device)
+        """h^(0) of the POs [I, node_dim] and of the measurements [J, node_dim] (module doc, step 1)."""
+        parts_po: list[torch.Tensor] = []
+        parts_meas: list[torch.Tensor] = []
         if self.motion_net is not None:
-            po_motion, meas_motion = centred_motion(po.motion, meas.motion.to(po.motion.dtype))
-            scale = self.motion_scale.to(po_motion.dtype)
-            h_po = h_po + self.motion_net((po_motion / scale).to(dtype))
-            h_meas = h_meas + self.motion_net((meas_motion / scale).to(dtype))
+            motion = torch.cat([po.motion, meas.motion.to(po.motion.dtype)])
+            groups = self._groups(po, meas)
+            centred = centred_motion(motion, groups, int(groups.max()) + 1 if len(groups) else 1)
+            embedded = self.motion_net((centred / self.motion_scale.to(centred.dtype)).to(self._dtype))
+            parts_po.append(embedded[:len(po)])
+            parts_meas.append(embedded[len(po):])
         if self.appearance_net is not None:
-            h_po = h_po + self.appearance_net(self._appearance(po))
-            h_meas = h_meas + self.appearance_net(self._appearance(meas))
-        return h_po, h_meas
+            parts_po.append(self.appearance_net(self._appearance(po)))
+            parts_meas.append(self.appearance_net(self._appearance(meas)))
+        if self.class_embedding is not None:
+            parts_po.append(self.class_embedding(self._classes(po, meas)))
+            parts_meas.append(self.class_embedding(self._classes(meas)))
+        return torch.cat(parts_po, dim=1), torch.cat(parts_meas, dim=1)
 
-    # --- step 3: GNN message passing ------------------------------------------------------------------
-    def message_passing(self, h_po: torch.Tensor, h_meas: torch.Tensor, pair_index: torch.Tensor,
-                        bp_edge: torch.Tensor | None, bp_po: torch.Tensor | None, bp_meas: torch.Tensor | None
-                        ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """L iterations of edge update then node update; (h_po^(L), h_meas^(L), e^(L) [K, edge_dim])."""
+    @staticmethod
+    def _groups(po: PoFeatures, meas: MeasurementFeatures) -> torch.Tensor:
+        """The centring group of every PO and measurement: its class when both sides carry one, else one group."""
+        if po.class_index is None or meas.class_index is None:
+            return torch.zeros(len(po) + len(meas), dtype=torch.long, device=po.motion.device)
+        return torch.cat([po.class_index, meas.class_index]).long()
+
+    # --- the false-alarm network ----------------------------------------------------------------------
+    def false_alarm_logit(self, meas: MeasurementFeatures) -> torch.Tensor:
+        """D_F's pre-sigmoid output [J] (module doc, step 5)."""
+        parts = [self._appearance(meas)] if self.appearance else []
+        if self.use_score:
+            if meas.score is None:
+                raise ValueError("NEBP uses the detection score (use_score), but MeasurementFeatures.score is None")
+            parts.append(meas.score.to(self._dtype).unsqueeze(1))
+        if self.class_embedding is not None:
+            parts.append(self.class_embedding(self._classes(meas)))
+        return self.false_alarm_net(torch.cat(parts, dim=1)).squeeze(1)
+
+    def sharpened(self, logit: torch.Tensor) -> torch.Tensor:
+        """f_omega from D_F's logit: sigmoid(logit) in training; at inference thresholded at t, or
+        sigmoid(s (logit - logit(t))) with a sharpness s."""
+        if self.training:
+            return torch.sigmoid(logit)
+        shift = math.log(self.false_alarm_threshold / (1.0 - self.false_alarm_threshold))
+        if self.false_alarm_sharpness is None:
+            return (logit >= shift).to(logit.dtype)
+        return torch.sigmoid(self.false_alarm_sharpness * (logit - shift))
+
+    # --- GNN and BP -----------------------------------------------------------------------------------
+    def gnn_pass(self, h_po, h_meas, edge, pair_index, bp_edge, bp_po, bp_meas):
+        """One GNN pass (module doc, step 3): the edge update, then both node updates."""
         i, j = pair_index[:, 0], pair_index[:, 1]
         extra = lambda t: [] if t is None else [t]  # noqa: E731
-        edge = h_po.new_zeros(len(pair_index), self.edge_dim)
-        for _ in range(self.gnn_iterations):
-            edge = self.edge_net(torch.cat([edge, h_po[i], h_meas[j], *extra(bp_edge)], dim=1))
-            h_po = self.po_net(torch.cat([h_po, sum_over(edge, i, len(h_po)), *extra(bp_po)], dim=1))
-            h_meas = self.meas_net(torch.cat([h_meas, sum_over(edge, j, len(h_meas)), *extra(bp_meas)], dim=1))
+        edge = self.edge_net(torch.cat([edge, torch.index_select(h_po, 0, i), torch.index_select(h_meas, 0, j),
+                                        *extra(bp_edge)], dim=1))
+        h_po = self.po_net(torch.cat([h_po, sum_over(edge, i, len(h_po)), *extra(bp_po)], dim=1))
+        h_meas = self.meas_net(torch.cat([h_meas, sum_over(edge, j, len(h_meas)), *extra(bp_meas)], dim=1))
         return h_po, h_meas, edge
 
     def forward(self, beta: torch.Tensor, xi: torch.Tensor, po: PoFeatures, meas: MeasurementFeatures,
                 pair_mask: torch.Tensor | None = None) -> Enhanced:
-        """Coefficients and enhanced messages of one class and frame (module doc, steps 1-4).
+        """Corrections, f_omega and the enhanced messages of one class and frame (or of the stacked classes of a
+        frame), module doc steps 1-5.
 
         beta [I, J+1], xi [J] from the tracker; pair_mask [I, J] bool, the gated pairs (default: beta > 0).
-        With both outputs off, beta_enh is the row-normalised beta and xi_enh = xi.
+        beta_enh is returned row-normalised up to the corrections (the data association ignores row scales).
         """
         pair_mask = check_messages(beta, po, meas, pair_mask)
         num_po, num_meas = beta.shape[0], beta.shape[1] - 1
-        f_rho, f_omega, logit = beta.new_zeros(num_po, num_meas), beta.new_ones(num_meas), None
-        if self.use_affinity or self.use_false_alarm:
-            pair_index = pair_mask.nonzero()
-            dtype = self.edge_net[0].weight.dtype
+        f_omega, logit = beta.new_ones(num_meas), None
+        if self.false_alarm_net is not None:
+            logit = self.false_alarm_logit(meas)
+            f_omega = self.sharpened(logit).to(beta.dtype)
+        f_rho = beta.new_zeros(num_po, num_meas)
+        if not self.use_affinity:
+            beta_enh, xi_enh = enhance_messages(beta, xi, f_rho, f_omega, pair_mask)
+            return Enhanced(beta_enh, xi_enh, f_rho, f_omega, logit)
+        beta_hat = normalise_beta(beta)
+        pair_index = scored_pairs(self.affinity_pairs, pair_mask, po.class_index, meas.class_index).nonzero()
+        i, j = pair_index[:, 0], pair_index[:, 1]
+        gated = pair_mask[i, j].to(beta.dtype)
+        b0, b_pairs, x = beta_hat[:, 0], beta_hat[:, 1:][i, j], xi.to(beta.dtype)
+        f_omega_pairs = torch.index_select(f_omega, 0, j)
+        h_po, h_meas = self.node_embeddings(po, meas)
+        edge = h_po.new_zeros(len(pair_index), self.edge_dim)
+        mu, nu = pair_messages(b0, b_pairs, pair_index, x, self.bp_iterations)
+        for exchange in range(self.gnn_exchanges):
             bp = [None, None, None]
             if self.use_bp:
-                bp = [t.to(dtype) for t in bp_inputs(beta, xi, pair_mask, self.bp_iterations)]
-            h_po, h_meas, edge = self.message_passing(*self.node_embeddings(po, meas), pair_index, *bp)
-            if self.affinity_head is not None:
-                values = self.affinity_head(torch.cat([edge, h_po[pair_index[:, 0]], h_meas[pair_index[:, 1]]],
-                                                      dim=1)).squeeze(1).to(beta.dtype)
-                f_rho = f_rho.index_put((pair_index[:, 0], pair_index[:, 1]), values)
-            if self.false_alarm_head is not None:
-                if self.use_score and meas.score is None:
-                    raise ValueError("NEBP uses the detection score (use_score), but MeasurementFeatures.score is None")
-                head_in = [h_meas] + ([meas.score.to(dtype).unsqueeze(1)] if self.use_score else [])
-                logit = self.false_alarm_head(torch.cat(head_in, dim=1)).squeeze(1)
-                f_omega = torch.sigmoid(logit.to(beta.dtype))
-        beta_enh, xi_enh = enhance_messages(beta, xi, f_rho, f_omega, pair_mask)
-        return Enhanced(beta_enh, xi_enh, f_rho, f_omega, logit)
+                bp = [torch.stack([mu, nu, b_pairs], 1).to(self._dtype), b0.unsqueeze(1).to(self._dtype),
+                      torch.log(x).unsqueeze(1).to(self._dtype)]
+            for _ in range(self.gnn_passes):
+                h_po, h_meas, edge = self.gnn_pass(h_po, h_meas, edge, pair_index, *bp)
+            pair_correction = self.affinity_head(torch.cat([edge, torch.index_select(h_po, 0, i),
+                                                            torch.index_select(h_meas, 0, j)], dim=1))
+            missed_correction = self.missed_head(torch.cat([h_po, *([bp[1]] if self.use_bp else [])], dim=1))
+            pair_correction = pair_correction.squeeze(1).to(beta.dtype)
+            missed_correction = missed_correction.squeeze(1).to(beta.dtype)
+            b0 = b0 + torch.relu(missed_correction)
+            b_pairs = f_omega_pairs * b_pairs + torch.relu(pair_correction) * gated
+            x = x + (f_omega - 1.0) * (x - 1.0)
+            if exchange + 1 < self.gnn_exchanges:  # after the last exchange the tracker's data association runs
+                mu, nu = pair_messages(b0, b_pairs, pair_index, x, self.bp_iterations, nu)
+        legacy = (f_omega * beta_hat[:, 1:]).index_put((i, j), b_pairs)
+        beta_enh = torch.cat([b0.unsqueeze(1), legacy], dim=1)
+        f_rho = f_rho.index_put((i, j), pair_correction)
+        return Enhanced(beta_enh, x, f_rho, f_omega, logit, missed_correction)
 
     def output_layers(self) -> tuple[nn.Linear | None, nn.Linear | None]:
-        return (last_linear(self.affinity_head) if self.affinity_head is not None else None,
-                last_linear(self.false_alarm_head) if self.false_alarm_head is not None else None)
+        return (last_linear(self.affinity_head) if self.use_affinity else None,
+                last_linear(self.false_alarm_net) if self.false_alarm_net is not None else None)
+
+    def init_near_bp(self, affinity_bias: float, false_alarm_bias: float) -> None:
+        """As EnhancementNetworks.init_near_bp; the correction of beta_i(0) starts at affinity_bias too."""
+        super().init_near_bp(affinity_bias, false_alarm_bias)
+        if self.use_affinity:
+            nn.init.constant_(last_linear(self.missed_head).bias, affinity_bias)

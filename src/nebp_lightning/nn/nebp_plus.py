@@ -10,7 +10,8 @@ from torch import nn
 
 from nebp_lightning.nn.affinity import AffinityNetwork
 from nebp_lightning.errors import ConfigError
-from nebp_lightning.nn.base import EnhancementNetworks, Enhanced, bev_switches, check_messages, last_linear
+from nebp_lightning.nn.base import (EnhancementNetworks, Enhanced, bev_switches, check_affinity_pairs, check_messages,
+                                   last_linear, scored_pairs)
 from nebp_lightning.nn.clutter import ClutterNetwork
 from nebp_lightning.nn.enhancement import (FALSE_ALARM_FORMS, enhance_messages, false_alarm_likelihood_ratio,
                                           normalise_beta)
@@ -53,6 +54,10 @@ class NebpPlusNetworks(EnhancementNetworks):
     false alarms lie where a measurement is than BP's uniform clutter density scales the measurement's messages
     on both sides (trained by L_C; works with either coefficient or none); clutter_cross=True (not in the
     paper) also gives it the POs of the other classes (`nn.features.legacy_cross_proximity`).
+    affinity_pairs: "gated" (f_rho on the pairs inside the gate, L_A over them) or "all" (f_rho on every
+    PO-measurement pair of a class and L_A over them, as the paper's sums of eqs. L_A1, L_A2 run over every
+    i, j; relu(f_rho) still enhances the gated pairs only: outside the gate beta = 0 and the tracker has no
+    likelihood to update a belief with).
     bev_available=False (a data set without BEV maps) switches shape and heat off with a warning.
     Coefficients are computed in the networks' dtype (float32 by default) and returned in beta's dtype.
 
@@ -77,8 +82,9 @@ class NebpPlusNetworks(EnhancementNetworks):
                  negative_slope: float = 0.01, use_class: bool = False, false_alarm_form: str = "coefficient",
                  false_alarm_u: float = 0.5, encoder_statistics: bool = False, heat_class_aligned: bool = False,
                  clutter_intensity: bool = False, clutter_hidden: Sequence[int] = (32, 32),
-                 clutter_cross: bool = False):
+                 clutter_cross: bool = False, affinity_pairs: str = "gated"):
         super().__init__()
+        self.affinity_pairs = check_affinity_pairs(affinity_pairs)
         if false_alarm_form not in FALSE_ALARM_FORMS:
             raise ConfigError(f"model.networks.false_alarm_form must be one of {list(FALSE_ALARM_FORMS)}, got "
                               f"{false_alarm_form!r}")
@@ -122,8 +128,8 @@ class NebpPlusNetworks(EnhancementNetworks):
         num_po, num_meas = beta.shape[0], beta.shape[1] - 1
         f_rho = beta.new_zeros(num_po, num_meas)
         if self.affinity is not None:
-            pair_index = pair_mask.nonzero()
-            beta_hat_pairs = normalise_beta(beta)[:, 1:][pair_mask]
+            pair_index = scored_pairs(self.affinity_pairs, pair_mask, po.class_index, meas.class_index).nonzero()
+            beta_hat_pairs = normalise_beta(beta)[:, 1:][pair_index[:, 0], pair_index[:, 1]]
             values = self.affinity(po, meas, beta_hat_pairs, pair_index).to(beta.dtype)
             f_rho = f_rho.index_put((pair_index[:, 0], pair_index[:, 1]), values)
         f_omega, logit = beta.new_ones(num_meas), None
