@@ -104,7 +104,7 @@ def estimated_params(paths: DataPaths, tracker_cfg: Mapping, out_dir: Path, stag
         from nebp_lightning.data.nuscenes import NuScenesSource
 
         return NuScenesSource(paths.dataroot, paths.version, paths.train_split, paths.train_detections,
-                              paths.roi_half_width, progress=progress)
+                              paths.roi_half_width, progress=progress, label_gate=paths.label_gate)
 
     return estimate_or_load_params(tracker_cfg, stage_cfg, train_source, out_dir)
 
@@ -172,7 +172,7 @@ def open_split(paths: DataPaths, input_stage: InputStage | None = None, progress
     from nebp_lightning.data.nuscenes import NuScenesSource
 
     return NuScenesSource(paths.dataroot, paths.version, paths.split, paths.detections, paths.roi_half_width,
-                          input_stage, progress=progress)
+                          input_stage, progress=progress, label_gate=paths.label_gate)
 
 
 def track_and_evaluate(cfg: DictConfig, out_dir: Path, tracker: MultiClassTracker, source, enhance_for=None,
@@ -452,7 +452,7 @@ def run_eval(cfg: DictConfig, out_dir: Path, overrides: list[str] | None = None)
         if oracle:
             from nebp_lightning.oracle import OracleEnhancer
 
-            enhance_for = OracleEnhancer(tracker, **oracle, seed=int(cfg.seed))
+            enhance_for = OracleEnhancer(tracker, **oracle, seed=int(cfg.seed), label_gate=paths.label_gate)
         run = axes(features_label(None, oracle), None, None, tracker_cfg, int(cfg.seed), cfg.get("tags"))
     source.set_input_stage(stage)
     if oracle and not source.has_annotations:

@@ -22,7 +22,7 @@ import math
 import torch
 
 from nebp_lightning.bp.tracker import MultiClassTracker, StepContext
-from nebp_lightning.data.labels import SceneLabels, association_targets, false_alarm_targets
+from nebp_lightning.data.labels import DEVKIT_GATE, SceneLabels, association_targets, false_alarm_targets
 from nebp_lightning.errors import ConfigError
 from nebp_lightning.nn.enhancement import enhance_messages, false_alarm_likelihood_ratio
 
@@ -68,7 +68,8 @@ class OracleEnhancer:
     """
 
     def __init__(self, tracker: MultiClassTracker, false_alarm: bool = True, affinity: bool = True,
-                 affinity_value: float = 10.0, false_alarm_auc: float | None = None, seed: int = 0) -> None:
+                 affinity_value: float = 10.0, false_alarm_auc: float | None = None, seed: int = 0,
+                 label_gate: tuple[float, float] = DEVKIT_GATE) -> None:
         if not (false_alarm or affinity):
             raise ConfigError("oracle.false_alarm and oracle.affinity are both false: that is plain BP "
                               "(experiment=bp)")
@@ -85,11 +86,12 @@ class OracleEnhancer:
         self.false_alarm_auc = None if false_alarm_auc is None else float(false_alarm_auc)
         self.generator = torch.Generator().manual_seed(int(seed))
         self._scene, self._prev, self._labels = None, None, None
+        self.label_gate = tuple(label_gate)  # the PO identities' gate, that of the detections' labels
 
     def __call__(self, frame) -> dict:
         if frame.scene_token != self._scene:
             self._scene, self._prev = frame.scene_token, None
-            self._labels = SceneLabels(self.tracker.trackers)
+            self._labels = SceneLabels(self.tracker.trackers, self.label_gate)
         if self._prev is not None:
             self._labels.update(self._prev, {name: t.tracks() for name, t in self.tracker.trackers.items()})
         self._prev = frame

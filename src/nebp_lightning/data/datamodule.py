@@ -19,6 +19,7 @@ from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
 from nebp_lightning.data.frames import Frame
 from nebp_lightning.data.input_stage import InputStage
+from nebp_lightning.data.labels import label_gate as label_gate_of
 from nebp_lightning.data.resolve import resolve_data
 from nebp_lightning.data.nuscenes import NuScenesSource
 from nebp_lightning.errors import ConfigError
@@ -136,7 +137,8 @@ class SceneWindowDataModule(LightningDataModule):
     train_detections the training split (needed for training and for parameter estimation); test_split +
     test_detections the held-out split (`test_source`) on which train.py reports the selected checkpoint.
     window_length: frames per training window (0/None: whole scenes). shard_val: split the validation
-    scenes across DDP ranks (default: every rank gets every scene). bev is kept as given (the BEV source
+    scenes across DDP ranks (default: every rank gets every scene). label_gate: devkit | reference, the gate
+    the detections and the PO identities are labelled with (data/labels.py). bev is kept as given (the BEV source
     of the data config, for the code that builds the BEV features), so a Hydra `data` node can be passed
     as keyword arguments.
     """
@@ -147,8 +149,9 @@ class SceneWindowDataModule(LightningDataModule):
                  roi_half_width: float = 54.0, num_workers: int = 0, synthetic: Any = None,
                  synthetic_root: str | Path | None = None, shard_val: bool = False, kind: str | None = None,
                  bev: str | None = None, raw_detections: bool = False, test_split: str | None = None,
-                 test_detections: str | Path | None = None) -> None:
+                 test_detections: str | Path | None = None, label_gate: str = "devkit") -> None:
         super().__init__()
+        self.label_gate = label_gate_of(label_gate)
         kind = kind or ("synthetic" if dataroot is None else "nuscenes")
         if kind not in ("synthetic", "nuscenes"):
             raise ConfigError(f"data.kind must be 'synthetic' or 'nuscenes', got {kind!r}")
@@ -202,7 +205,7 @@ class SceneWindowDataModule(LightningDataModule):
         if self._val_source is None:
             self._resolve()
             self._val_source = NuScenesSource(self.dataroot, self.version, self.split, self.detections,
-                                              self.roi_half_width, self.input_stage)
+                                              self.roi_half_width, self.input_stage, label_gate=self.label_gate)
         return self._val_source
 
     @property
@@ -213,7 +216,8 @@ class SceneWindowDataModule(LightningDataModule):
             if self.train_split is None or self.train_detections is None:
                 return None
             self._train_source = NuScenesSource(self.dataroot, self.version, self.train_split,
-                                                self.train_detections, self.roi_half_width, self.input_stage)
+                                                self.train_detections, self.roi_half_width, self.input_stage,
+                                                label_gate=self.label_gate)
         return self._train_source
 
     @property
@@ -223,7 +227,7 @@ class SceneWindowDataModule(LightningDataModule):
         if self.test_split is None:
             return None
         return NuScenesSource(self.dataroot, self.version, self.test_split, self.test_detections, self.roi_half_width,
-                              self.input_stage)
+                              self.input_stage, label_gate=self.label_gate)
 
     @property
     def has_annotations(self) -> bool:

@@ -2,14 +2,16 @@
 
 - Detections are matched to annotations by Hungarian assignment on xy distance, only pairs within the
   annotation's gate clip(max(width, length), gate_min, gate_max) m; a matched detection is a true detection.
-  The gate is the devkit's: 2 m for every class (`DEVKIT_GATE`), the centre distance at which the tracking
+  The gate is the devkit's by default (`data.label_gate=devkit`): 2 m for every class (`DEVKIT_GATE`), the
+  centre distance at which the tracking
   evaluation counts a box as a true positive. The NEBP reference implementation's size-dependent gate
   (`REFERENCE_GATE`, 0.6 to 2.0 m) labels a detection the devkit counts as a hit a false alarm whenever it lies
   more than the object's extent away: 17 % of the true pedestrian detections of the embedded train split, which
   D_Far then learns to reject, the BP parameter estimate (data/estimate.py) counts as clutter and the input
   stage's estimate as removable. Measured with the 2 m gate against the reference's (BP, input stage and
   parameters estimated from synth_train): synth_val AMOTA 0.914 -> 0.919, synth_test 0.886 -> 0.890, and the
-  false-alarm oracle on synth_test 0.910 -> 0.915.
+  false-alarm oracle on synth_test 0.910 -> 0.915. `data.label_gate=reference` labels as NEBP does
+  (`experiment=paper`).
 - A legacy PO keeps the identity of the annotation it carries while that annotation exists and the PO's
   estimate stays inside its gate; freed annotations go to unlabelled POs by Hungarian assignment.
 - Association targets are 1 where PO and measurement carry the same identity; false-alarm targets
@@ -25,9 +27,11 @@ import torch
 from scipy.optimize import linear_sum_assignment
 
 from nebp_lightning.data.frames import ClassDetections
+from nebp_lightning.errors import ConfigError
 
 DEVKIT_GATE = (2.0, 2.0)  # (gate_min, gate_max) m: the devkit's true-positive centre distance, every class
 REFERENCE_GATE = (0.6, 2.0)  # the NEBP reference implementation's clip(max(width, length), 0.6, 2.0)
+LABEL_GATES = {"devkit": DEVKIT_GATE, "reference": REFERENCE_GATE}  # data.label_gate
 _INFEASIBLE = 1e9
 
 
@@ -39,6 +43,13 @@ def _as_numpy(x, columns: int | None = None) -> np.ndarray:
     if columns is not None:
         a = a.reshape(-1, columns)
     return a
+
+
+def label_gate(name: str) -> tuple[float, float]:
+    """(gate_min, gate_max) of a `data.label_gate` name; a ConfigError naming the known ones otherwise."""
+    if name not in LABEL_GATES:
+        raise ConfigError(f"data.label_gate must be one of {sorted(LABEL_GATES)}, got {name!r}")
+    return LABEL_GATES[name]
 
 
 def annotation_gate(gt_size, gate: tuple[float, float] = DEVKIT_GATE) -> np.ndarray:
@@ -85,11 +96,13 @@ def match_detections(det_xy, gt_xy, gt_size, gate: tuple[float, float] = DEVKIT_
 class IdentityLabeler:
     """Ground-truth identity of every legacy PO over time, for one class in one scene.
 
-    Call `update` once per frame, after the tracker's update, with the POs that exist at that frame.
+    Call `update` once per frame, after the tracker's update, with the POs that exist at that frame. gate: the
+    (gate_min, gate_max) of `annotation_gate`.
     """
 
-    def __init__(self) -> None:
+    def __init__(self, gate: tuple[float, float] = DEVKIT_GATE) -> None:
         self._instance_of_po: dict[int, int] = {}
+        self.gate = tuple(gate)
 
     def reset(self) -> None:
         self._instance_of_po.clear()
@@ -104,7 +117,7 @@ class IdentityLabeler:
         xy = _as_numpy(po_xy, 2)
         instances = [int(g) for g in _as_numpy(gt_instances).reshape(-1)]
         gt = _as_numpy(gt_xy, 2)
-        gate = annotation_gate(gt_size)
+        gate = annotation_gate(gt_size, self.gate)
         if not (len(ids) == len(xy)):
             raise ValueError(f"IdentityLabeler.update: {len(ids)} po_ids but {len(xy)} po_xy rows")
         if not (len(instances) == len(gt) == len(gate)):
@@ -137,10 +150,10 @@ class IdentityLabeler:
 class SceneLabels:
     """The ground-truth identities of the legacy POs of every class in one scene (one IdentityLabeler per
     class). `update(frame, tracks_by_class)` after a frame's tracker update; `po_instance(name, ids)` then
-    labels the next frame's legacy POs (-1: none)."""
+    labels the next frame's legacy POs (-1: none). gate: see `IdentityLabeler`."""
 
-    def __init__(self, class_names) -> None:
-        self._labelers = {name: IdentityLabeler() for name in class_names}
+    def __init__(self, class_names, gate: tuple[float, float] = DEVKIT_GATE) -> None:
+        self._labelers = {name: IdentityLabeler(gate) for name in class_names}
         self._po_instance: dict[str, dict[int, int]] = {name: {} for name in class_names}
 
     def update(self, frame, tracks_by_class) -> None:
@@ -178,13 +191,15 @@ def false_alarm_targets(meas_instance, dtype: torch.dtype | None = None) -> torc
     return (meas >= 0).to(dtype or torch.get_default_dtype())
 
 
-def label_detections(dets: ClassDetections, ground_truth: list, name: str) -> ClassDetections:
-    """A copy of `dets` (ClassDetections) with is_true and gt_instance from gated Hungarian matching to the class's annotations."""
+def label_detections(dets: ClassDetections, ground_truth: list, name: str,
+                     gate: tuple[float, float] = DEVKIT_GATE) -> ClassDetections:
+    """A copy of `dets` (ClassDetections) with is_true and gt_instance from gated Hungarian matching to the class's
+    annotations (gate: see `annotation_gate`)."""
     boxes = [b for b in ground_truth if b.tracking_name == name]
     if len(dets) and boxes:
         gt_xy = np.array([b.xy for b in boxes], dtype=np.float64)
         gt_size = np.array([b.size for b in boxes], dtype=np.float64)
-        index = match_detections(dets.z[:, :2], gt_xy, gt_size)
+        index = match_detections(dets.z[:, :2], gt_xy, gt_size, gate)
         instances = torch.tensor([b.instance for b in boxes], dtype=torch.long, device=index.device)
         gt_instance = torch.where(index >= 0, instances[index.clamp(min=0)], index)
     else:  # nothing to match: every detection is a false alarm

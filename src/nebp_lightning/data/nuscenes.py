@@ -17,7 +17,7 @@ from nebp_lightning.data.classes import TRACKING_CLASSES, tracking_class_of_cate
 from nebp_lightning.data.detections import load_detections, yaw_of_quaternion
 from nebp_lightning.data.frames import ClassDetections, Frame, GroundTruthBox
 from nebp_lightning.data.input_stage import InputStage
-from nebp_lightning.data.labels import label_detections  # noqa: F401 (the loader's labels; tests import it here)
+from nebp_lightning.data.labels import DEVKIT_GATE, label_detections  # the loader's labels; tests import it here
 from nebp_lightning.errors import ConfigError, MissingFileError, UserError
 from nebp_lightning.progress import stage
 from nebp_lightning.utf8 import check_utf8
@@ -90,15 +90,18 @@ class NuScenesSource:
     dataroot/version: the devkit's data root and table folder name; split: an official split name
     (`val`, `mini_val`, ...) or one from `<dataroot>/<version>/splits.json`; detections: a detection-results
     JSON (None: frames without detections); roi_half_width: detections outside the square of this half side
-    around the ego position are dropped.
+    around the ego position are dropped; label_gate: the (gate_min, gate_max) the detections of an annotated split
+    are labelled with (data/labels.py).
 
     Ground-truth velocities are the devkit's `box_velocity` (centred differences); they are NaN for an
     instance annotated in a single sample, as in the devkit.
     """
 
     def __init__(self, dataroot: str | Path, version: str, split: str, detections: str | Path | None,
-                 roi_half_width: float = 54.0, input_stage: InputStage | None = None, progress: bool = True) -> None:
+                 roi_half_width: float = 54.0, input_stage: InputStage | None = None, progress: bool = True,
+                 label_gate: tuple[float, float] = DEVKIT_GATE) -> None:
         self.dataroot = Path(dataroot)
+        self.label_gate = tuple(label_gate)
         self.version = version
         self.split = split
         self.roi_half_width = float(roi_half_width)
@@ -184,7 +187,8 @@ class NuScenesSource:
             for raw in self.raw_frames(scene_token):
                 detections = raw.detections if self.input_stage is None else self.input_stage.apply(raw.detections)
                 if label:
-                    detections = {name: label_detections(d, raw.ground_truth, name) for name, d in detections.items()}
+                    detections = {name: label_detections(d, raw.ground_truth, name, self.label_gate)
+                                  for name, d in detections.items()}
                 frames.append(Frame(raw.scene_token, raw.sample_token, raw.timestamp, raw.ego_xy, detections,
                                     raw.ground_truth))
             self._frames[scene_token] = frames

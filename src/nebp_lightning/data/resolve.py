@@ -24,6 +24,7 @@ class DataPaths:
     roi_half_width: float
     test_split: str | None = None
     test_detections: Path | None = None
+    label_gate: tuple[float, float] = (2.0, 2.0)  # data.label_gate resolved (data/labels.py:LABEL_GATES)
 
 
 def _synthetic_config(values):
@@ -36,13 +37,20 @@ def _synthetic_config(values):
     return SyntheticConfig.from_dict(dict(values or {}), where="data.synthetic")
 
 
+def _label_gate(cfg: Mapping[str, Any]) -> tuple[float, float]:
+    from nebp_lightning.data.labels import label_gate
+
+    return label_gate(cfg.get("label_gate") or "devkit")
+
+
 def resolve_data(cfg: Mapping[str, Any]) -> DataPaths:
     """Concrete paths for `cfg` (a plain mapping of the data config).
 
     kind=synthetic: the cached embedded data set (generated on first use) unless `dataroot` is given;
     detections default to the generated ones of each split (`raw_detections`: the raw detector files,
     500 boxes per sample). kind=nuscenes: every path must be given.
-    `test_split` (null: none) is the held-out split train.py reports the selected checkpoint on.
+    `test_split` (null: none) is the held-out split train.py reports the selected checkpoint on; `label_gate`
+    (devkit | reference) the gate the detections are labelled with.
     """
     kind = cfg.get("kind", "nuscenes")
     missing = [k for k in ("version", "split") if cfg.get(k) in (None, "???")]
@@ -65,7 +73,7 @@ def resolve_data(cfg: Mapping[str, Any]) -> DataPaths:
         return DataPaths(root, version, split, detections, train_split,
                          Path(train_detections) if train_detections else None, cfg.get("bev", "synthetic"),
                          float(cfg.get("roi_half_width", 54.0)), test_split,
-                         Path(test_detections) if test_detections else None)
+                         Path(test_detections) if test_detections else None, _label_gate(cfg))
     if kind != "nuscenes":
         raise ConfigError(f"data.kind must be 'synthetic' or 'nuscenes', got {kind!r}")
     missing += [k for k in ("dataroot", "detections") if cfg.get(k) in (None, "???")]
@@ -83,4 +91,4 @@ def resolve_data(cfg: Mapping[str, Any]) -> DataPaths:
     return DataPaths(Path(cfg["dataroot"]), cfg["version"], cfg["split"], Path(cfg["detections"]), train_split,
                      Path(train_detections) if train_detections else None, cfg.get("bev"),
                      float(cfg.get("roi_half_width", 54.0)), test_split or None,
-                     Path(test_detections) if test_detections else None)
+                     Path(test_detections) if test_detections else None, _label_gate(cfg))

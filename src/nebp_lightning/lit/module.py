@@ -25,7 +25,7 @@ from nebp_lightning.bp.params import ClassParams
 from nebp_lightning.bp.tracker import MultiClassTracker
 from nebp_lightning.data.bev import DEFAULT_HEAT_LAYOUT, BevSource, NoBev, PatchCache
 from nebp_lightning.data.datamodule import SceneWindow
-from nebp_lightning.data.labels import SceneLabels, association_targets, false_alarm_targets
+from nebp_lightning.data.labels import DEVKIT_GATE, SceneLabels, association_targets, false_alarm_targets
 from nebp_lightning.errors import CheckpointError, ConfigError, MissingFileError
 from nebp_lightning.eval.classification import roc_auc
 from nebp_lightning.eval.devkit import evaluate_tracking
@@ -108,6 +108,7 @@ class NebpPlusModule(LightningModule):
         self.tracker = self.make_tracker()
         self.bev: BevSource = NoBev()
         self._patch_cache: PatchCache | None = None
+        self.label_gate = DEVKIT_GATE  # the datamodule's data.label_gate once set up
         self.output_dir: Path | None = None
         self.final_validation = False
         self.run_hparams: dict | None = None
@@ -131,7 +132,7 @@ class NebpPlusModule(LightningModule):
     def _reset_scene(self, scene_token: str | None) -> None:
         self._scene = scene_token
         self._prev_token: str | None = None
-        self._labels = SceneLabels(self.class_params)  # PO identities (bp-mot.md, labels)
+        self._labels = SceneLabels(self.class_params, self.label_gate)  # PO identities (bp-mot.md, labels)
         self.tracker.reset()
 
     def setup(self, stage: str) -> None:
@@ -139,6 +140,8 @@ class NebpPlusModule(LightningModule):
         if datamodule is not None:
             datamodule.setup(stage)
             self.bev = make_bev_source(datamodule.bev, datamodule.dataroot)
+            self.label_gate = getattr(datamodule, "label_gate", DEVKIT_GATE)
+            self._labels = SceneLabels(self.class_params, self.label_gate)
 
     @property
     def patch_cache(self) -> PatchCache:
@@ -294,7 +297,7 @@ class NebpPlusModule(LightningModule):
         tracker = self._val_tracker
         labelled = all(d.gt_instance is not None for frame in window.frames for d in frame.detections.values())
         factory = self.enhancer_factory(tracker, record=labelled, cache_patches=True)
-        labels = SceneLabels(tracker.trackers) if labelled else None
+        labels = SceneLabels(tracker.trackers, self.label_gate) if labelled else None
         tracker.reset()
         trace = SceneTrace() if self._val_trace is None and self.global_rank == 0 else None
         for frame in window.frames:

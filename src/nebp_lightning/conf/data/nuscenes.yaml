@@ -10,5 +10,6 @@ test_split: null        # with test_detections: train.py reports the checkpoint 
 test_detections: null
 bev: none               # none | DIR of exported BEV maps (one <sample_token>.npz each)
 roi_half_width: 54.0
+label_gate: devkit      # the labels' gate: devkit (2 m, the devkit's true-positive distance) | reference (NEBP's clip(max(w, l), 0.6, 2.0) m)
 window_length: 8
 seed: ${seed}

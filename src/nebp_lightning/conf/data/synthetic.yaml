@@ -12,6 +12,7 @@ test_split: synth_test  # held-out: train.py reports the checkpoint selected on 
 test_detections: null   # null: <dataroot>/detections/<test_split>.json
 bev: synthetic          # synthetic | none | DIR of exported BEV maps (one <sample_token>.npz each)
 roi_half_width: 54.0
+label_gate: devkit      # the labels' gate: devkit (2 m, the devkit's true-positive distance) | reference (NEBP's clip(max(w, l), 0.6, 2.0) m)
 window_length: 8        # frames per training window
 seed: ${seed}
 synthetic:               # SyntheticConfig fields (any of them may be set here); a new config is a new cached data set

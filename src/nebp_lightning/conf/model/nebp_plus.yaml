@@ -29,6 +29,7 @@ networks:
   affinity_hidden: [16, 16]
   false_alarm_hidden: [128, 64]
   motion_scale: [1.0, 1.0, 2.0, 2.0]   # L_m divided by this (m, m, m/s, m/s)
+  affinity_pairs: gated     # f_rho scored and L_A taken on the gated pairs, or all (every pair of a class, the paper's sums)
   box_scale: 1.0
 loss:
   u: 0.5                    # weight of L_F2 (false alarms), u in [0, 1]
