@@ -187,11 +187,17 @@ def epoch_seconds(log_text: str) -> float | None:
     return float(sum(p * 60 ** k for k, p in enumerate(reversed(parts))))
 
 
+def bev_value(args) -> str:
+    """data.bev of the train and eval stages: the store written by the store stage, or (--bev synthetic) the
+    synthetic world's maps rendered on demand: the rest of the pipeline's cost without the store's."""
+    return str(Path(args.out) / "bev.store") if args.bev == "store" else "synthetic"
+
+
 def train(args) -> dict:
     out = Path(args.out)
     run = out / "train"
     command = [sys.executable, "train.py", "experiment=nebp_plus", *data_overrides(args),
-               f"data.bev={out / 'bev.store'}", "trainer.max_epochs=1", "eval.fast=true", "logger=none",
+               f"data.bev={bev_value(args)}", "trainer.max_epochs=1", "eval.fast=true", "logger=none",
                f"hydra.run.dir={run}"]
     result = timed_command(command, out / "train.log")
     result["epoch_seconds"] = epoch_seconds((out / "train.log").read_text())
@@ -207,7 +213,7 @@ def evaluate(args) -> dict:
     if not checkpoints:
         raise SystemExit(f"no checkpoint under {out / 'train' / 'checkpoints'}: run the train stage first")
     command = [sys.executable, "eval.py", "experiment=nebp_plus", f"ckpt_path={checkpoints[-1]}",
-               *data_overrides(args), f"data.bev={out / 'bev.store'}", "eval.fast=true", "logger=none",
+               *data_overrides(args), f"data.bev={bev_value(args)}", "eval.fast=true", "logger=none",
                f"hydra.run.dir={out / 'eval'}"]
     result = timed_command(command, out / "eval.log")
     for name in ("tracking_stats.json", "metrics_summary.json"):
@@ -248,6 +254,7 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--cells", type=int, default=180)
     parser.add_argument("--resolution", type=float, default=0.6)
     parser.add_argument("--read-samples", type=int, default=2000)
+    parser.add_argument("--bev", choices=("store", "synthetic"), default="store")
     parser.add_argument("--skip", nargs="*", choices=STAGES, default=[])
     parser.add_argument("--out", default="outputs/bench_nuscenes")
     args = parser.parse_args(argv)
