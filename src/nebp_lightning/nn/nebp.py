@@ -47,7 +47,9 @@ Where the papers leave a choice open, as the authors' code does:
   (`gnn_passes`, `gnn_exchanges`; with several exchanges the enhancement compounds, as in the reference);
 - the corrections of a pair outside the gate are not applied (the reference prunes corrections by a distance
   mask; here the tracker's gate is that mask: outside it beta = 0 and no belief could be updated);
-- sharpening at inference only, by a threshold or a scaled sigmoid (the reference's per-class choice).
+- sharpening at inference only, by a threshold or a scaled sigmoid (the reference's per-class choice); the
+  reference also drops, while training, the new POs of measurements with f_omega < 0.5, which the thresholded
+  f_omega does at inference (xi = 1: no new-object evidence) and training here leaves to the raw f_omega.
 Where the reference is not available in the form published here (its GNN module), the simplest choice
 consistent with the papers: every G_* an MLP with leaky ReLU hidden layers, shared over the passes; sums over
 the neighbours; positions centred on the mean position of the class's nodes (the translation of the scene
