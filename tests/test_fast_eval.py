@@ -1,4 +1,4 @@
-"""The fast evaluator (eval/fast.py) and the devkit speed-ups give the stock devkit's metrics, on every field of
+"""The fast evaluator (eval/fast/) and the devkit speed-ups give the stock devkit's metrics, on every field of
 metrics_summary.json and metrics_details.json, for submissions that exercise every rule of the evaluation."""
 
 import json

@@ -5,7 +5,9 @@ from nebp_lightning.bp.gaussian import GaussianClassTracker, GaussianMultiClassT
 from nebp_lightning.bp.models import ConstantAcceleration, ConstantVelocity, PositionVelocityMeasurement
 from nebp_lightning.bp.params import ClassParams, load_class_params
 from nebp_lightning.bp.table import ClassTable
-from nebp_lightning.bp.tracker import ClassTracker, MultiClassTracker, PoSet, StepContext, Tracks, bp_step
+from nebp_lightning.bp.po_set import PoSet, Tracks
+from nebp_lightning.bp.step import StepContext, bp_step
+from nebp_lightning.bp.tracker import ClassTracker, MultiClassTracker
 
 __all__ = [
     "association_marginals", "ClassParams", "load_class_params", "ClassTracker", "MultiClassTracker", "PoSet",

@@ -13,7 +13,7 @@ covariance P_i) instead of particles. The messages of the particle tracker then 
   (weight p(a_i = 0) s_i) and of the Kalman posteriors given z_j (weight p(a_i = j)); the existence is the
   mixture's mass (as in `posterior_weights`) and the belief is its moment-matched Gaussian.
 
-`GaussianBeliefs` is the representation `bp.tracker.bp_step` runs with; `GaussianClassTracker` and
+`GaussianBeliefs` is the representation `bp.step.bp_step` runs with; `GaussianClassTracker` and
 `GaussianMultiClassTracker` are the trackers with it: the same `step / tracks / reset / detach / to`
 interface and the same enhancement hook as `ClassTracker`
 (`StepContext` with `legacy`, `predicted_estimate`, `detections`, `messages.beta`, `messages.pair_index`,
@@ -35,7 +35,9 @@ from nebp_lightning.bp.messages import beta_from_likelihoods, gate, mixture_weig
 from nebp_lightning.bp.models import MotionModel
 from nebp_lightning.bp.params import ClassParams
 from nebp_lightning.bp.table import ClassTable
-from nebp_lightning.bp.tracker import BpClassTracker, MultiClassTracker, _PoFields, as_motion_model, generator_on
+from nebp_lightning.bp.noise import generator_on
+from nebp_lightning.bp.po_set import _PoFields
+from nebp_lightning.bp.tracker import BpClassTracker, MultiClassTracker, as_motion_model
 from nebp_lightning.data.frames import ClassDetections
 
 
@@ -162,7 +164,7 @@ def new_gaussian_pos(detections: ClassDetections, existence: torch.Tensor, gain:
 
 
 class GaussianBeliefs:
-    """Gaussian beliefs (module docstring): the steps of `bp.tracker.bp_step` that depend on the
+    """Gaussian beliefs (module docstring): the steps of `bp.step.bp_step` that depend on the
     representation. motions: the motion model of every class (one layout; their driving noise differs)."""
 
     generator = None  # nothing is random

@@ -1,7 +1,7 @@
 """Closed-form Gaussian beliefs of the linear-Gaussian models: the birth belief and the Kalman prediction.
 
 Shared by the Gaussian backend (`bp.gaussian`), whose beliefs are Gaussian throughout, and the particle
-backend's lazy births (`bp.tracker.ParticleBeliefs`), whose new POs stay Gaussian until first gated.
+backend's lazy births (`bp.particle_beliefs.ParticleBeliefs`), whose new POs stay Gaussian until first gated.
 """
 
 from __future__ import annotations

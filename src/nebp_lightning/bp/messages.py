@@ -15,13 +15,9 @@ from dataclasses import dataclass
 
 import torch
 
-from typing import TYPE_CHECKING
-
 from nebp_lightning.bp.association import PAIRS_MIN_ENTRIES, PairMatrix
-from nebp_lightning.bp.params import ClassParams
-
-if TYPE_CHECKING:
-    from nebp_lightning.bp.table import ClassTable
+from nebp_lightning.bp.table import ClassTable
+from nebp_lightning.bp.table import log_clutter_density  # noqa: F401  (re-exported: imported from here)
 
 LOG_MAX = 700.0  # exp(700) is still finite in float64
 GATE_SAMPLES = 256  # particles per PO from which the gate's spread is estimated
@@ -48,15 +44,8 @@ class LegacyMessages:
     missed_detection_share: torch.Tensor
 
 
-def log_clutter_density(params: ClassParams) -> float:
-    """log f_FA: uniform on the ROI square (side 2 * roi_half_width) and on [-v_max, v_max]^2 in velocity."""
-    area = (2.0 * params.roi_half_width) ** 2
-    velocity_volume = (2.0 * params.clutter_vel_max) ** 2
-    return -math.log(area) - math.log(velocity_volume)
-
-
 def gate(predicted_mean: torch.Tensor, predicted_var: torch.Tensor, cls: torch.Tensor, z: torch.Tensor,
-         zcls: torch.Tensor, table: "ClassTable", layout: str = "auto") -> torch.Tensor:
+         zcls: torch.Tensor, table: ClassTable, layout: str = "auto") -> torch.Tensor:
     """Indices [K, 2] of the (PO, measurement) pairs of the same class inside the gate, sorted by PO (then by
     measurement).
 
@@ -172,7 +161,7 @@ def centred_measurements(particles: torch.Tensor, mean: torch.Tensor, rows: torc
 
 
 def legacy_messages(particles: torch.Tensor, existence: torch.Tensor, cls: torch.Tensor, z: torch.Tensor,
-                    zcls: torch.Tensor, table: "ClassTable", predicted_mean: torch.Tensor) -> LegacyMessages:
+                    zcls: torch.Tensor, table: ClassTable, predicted_mean: torch.Tensor) -> LegacyMessages:
     """beta (eq. DA_beta with q of eq. lik_legacy_PO) of legacy POs with particles [I, d, P] (equal weights),
     predicted existence r [I] and classes cls [I], for measurements z [J] of classes zcls [J].
 
@@ -185,7 +174,7 @@ def legacy_messages(particles: torch.Tensor, existence: torch.Tensor, cls: torch
 
 
 def gated_messages(particles: torch.Tensor, mean: torch.Tensor, existence: torch.Tensor, cls: torch.Tensor,
-                   z: torch.Tensor, pair_index: torch.Tensor, table: "ClassTable",
+                   z: torch.Tensor, pair_index: torch.Tensor, table: ClassTable,
                    slot: torch.Tensor | None = None) -> LegacyMessages:
     """`legacy_messages` of the gated pairs pair_index [K, 2] (`gate`), the POs centred on mean [I, 4];
     slot [I]: the row of `particles` of each PO (default: PO i is row i). Only the POs with pairs are read."""
@@ -214,16 +203,11 @@ def outlier_mixture(offset: torch.Tensor, term: torch.Tensor, offset_out: torch.
     return offset_in, torch.logaddexp(term, gap[:, None] + term_out)
 
 
-def log_likelihood_ratio_constant(params: ClassParams) -> float:
-    """log p_d - log mu_FA - log f_FA: turns log f(z | x) into log l of eq. (DA_beta)."""
-    return math.log(params.detection_prob) - math.log(params.clutter_mean) - log_clutter_density(params)
-
-
 def particle_pair_messages(offset: torch.Tensor, term: torch.Tensor, ratio_const: float | torch.Tensor
                            ) -> tuple[torch.Tensor, torch.Tensor]:
     """(log mean_p l_ij^(p) [K] in offset's dtype, l_ij^(p) / mean_p l_ij^(p) [K, P] in term's dtype) from
     log f = offset + term (`pair_log_likelihood`) by a max-shifted exp; ratio_const is
-    `log_likelihood_ratio_constant`, a number or one per pair [K]. The sum over particles is in float64."""
+    `table.log_likelihood_ratio_constant`, a number or one per pair [K]. The sum over particles is in float64."""
     num_particles = term.shape[1]
     if term.shape[0] == 0:
         return offset.clone(), term.clone()
@@ -285,20 +269,11 @@ def mixture_weights(p_legacy: "torch.Tensor | PairMatrix", pair_index: torch.Ten
     return existence, missed.detach(), p_legacy[pair_index[:, 0], pair_index[:, 1] + 1].detach()
 
 
-def new_po_log_evidence(params: ClassParams) -> tuple[float, float]:
-    """(c, v) with log(xi_j - 1) = c - |z_j,v|^2 / (2 v): the constant and the velocity variance of eq. DA_xi."""
-    var = params.birth_vel_std**2 + params.meas_std_vel**2
-    area = (2.0 * params.roi_half_width) ** 2
-    const = (math.log(params.birth_mean) - math.log(area) - math.log(2.0 * math.pi * var)
-             - math.log(params.clutter_mean) - log_clutter_density(params))
-    return const, var
-
-
-def new_po_messages(z: torch.Tensor, zcls: torch.Tensor, table: "ClassTable") -> torch.Tensor:
+def new_po_messages(z: torch.Tensor, zcls: torch.Tensor, table: ClassTable) -> torch.Tensor:
     """xi [J] = 1 + mu_u int f_u(x) f(z_j | x) dx / (mu_FA f_FA(z_j)) (eq. DA_xi) of measurements of classes zcls.
 
     With f_u uniform on the ROI in position and N(0, s_b^2 I) in velocity, the integral is
-    N(z_v; 0, (s_b^2 + s_v^2) I) / |ROI| (position mass inside the ROI taken as 1): `new_po_log_evidence`.
+    N(z_v; 0, (s_b^2 + s_v^2) I) / |ROI| (position mass inside the ROI taken as 1): `table.new_po_log_evidence`.
     """
     const, var = torch.index_select(table.xi_const, 0, zcls), torch.index_select(table.xi_var, 0, zcls)
     return xi_from_log_evidence(z, const, var)

@@ -14,7 +14,7 @@ in two steps (or two POs' noises) coincide only when the two slices overlap at t
 (probability ~ 1 / pool size per pair); the pool holds at least 2 (at first 4) requests' worth. `tests/test_noise.py`
 checks the moments, normality and the independence of consecutive requests, and that a cloud predicted for
 many steps with pooled noise has the Kalman prediction's covariance. A served slice is read-only (a view
-of the pool), valid until the next request.
+of the pool), valid until the next request. `generator_on` puts a belief backend's random stream on a device.
 """
 
 from __future__ import annotations
@@ -84,3 +84,13 @@ class NormalPool(FreshNormals):
 def normal_source(noise: FreshNormals | torch.Generator | None) -> FreshNormals:
     """A normal source from a source, a generator or None (torch's default generator): fresh draws."""
     return noise if isinstance(noise, FreshNormals) else FreshNormals(noise)
+
+
+def generator_on(generator: torch.Generator, device: torch.device | str) -> torch.Generator:
+    """`generator` itself on its device; on another one a new generator with its initial seed (a CUDA
+    stream is not the CPU's anyway)."""
+    device = torch.device(device)
+    if generator.device.type == device.type:
+        return generator
+    return torch.Generator(device=device).manual_seed(generator.initial_seed())
+

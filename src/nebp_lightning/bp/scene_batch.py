@@ -20,13 +20,15 @@ from typing import Mapping, Sequence
 
 import torch
 
-from nebp_lightning.bp.tracker import MultiClassTracker, Tracks, bp_step, inside_roi, row_tracks, stack_detections
+from nebp_lightning.bp.po_set import Tracks
+from nebp_lightning.bp.step import bp_step, inside_roi, row_tracks
+from nebp_lightning.bp.tracker import MultiClassTracker, stack_detections
 from nebp_lightning.data.frames import Frame
 
 
 @dataclass
 class _RowIds:
-    """The identity counter of one (slot, class) row (what `bp.tracker.new_identities` advances)."""
+    """The identity counter of one (slot, class) row (what `bp.step.new_identities` advances)."""
 
     next_id: int = 0
 

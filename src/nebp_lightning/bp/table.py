@@ -1,5 +1,8 @@
 """The per-class parameters of one BP program as tensors: one row per class, gathered per PO or per measurement
-with its class index (`cls` [N], `zcls` [J]). A single-class tracker is the same program with one row."""
+with its class index (`cls` [N], `zcls` [J]). A single-class tracker is the same program with one row.
+
+The constants of the model a row holds besides the parameters themselves are computed here: log f_FA, the
+likelihood-ratio constant of beta (eq. DA_beta), the new-PO evidence of xi (eq. DA_xi) and the birth belief."""
 
 from __future__ import annotations
 
@@ -9,9 +12,29 @@ from typing import Sequence
 
 import torch
 
-from nebp_lightning.bp.messages import log_likelihood_ratio_constant, new_po_log_evidence
 from nebp_lightning.bp.models import MotionModel, PositionVelocityMeasurement
 from nebp_lightning.bp.params import ClassParams
+
+
+def log_clutter_density(params: ClassParams) -> float:
+    """log f_FA: uniform on the ROI square (side 2 * roi_half_width) and on [-v_max, v_max]^2 in velocity."""
+    area = (2.0 * params.roi_half_width) ** 2
+    velocity_volume = (2.0 * params.clutter_vel_max) ** 2
+    return -math.log(area) - math.log(velocity_volume)
+
+
+def log_likelihood_ratio_constant(params: ClassParams) -> float:
+    """log p_d - log mu_FA - log f_FA: turns log f(z | x) into log l of eq. (DA_beta)."""
+    return math.log(params.detection_prob) - math.log(params.clutter_mean) - log_clutter_density(params)
+
+
+def new_po_log_evidence(params: ClassParams) -> tuple[float, float]:
+    """(c, v) with log(xi_j - 1) = c - |z_j,v|^2 / (2 v): the constant and the velocity variance of eq. DA_xi."""
+    var = params.birth_vel_std**2 + params.meas_std_vel**2
+    area = (2.0 * params.roi_half_width) ** 2
+    const = (math.log(params.birth_mean) - math.log(area) - math.log(2.0 * math.pi * var)
+             - math.log(params.clutter_mean) - log_clutter_density(params))
+    return const, var
 
 
 def birth_belief(params: ClassParams, state_dim: int) -> tuple[float, list[float]]:

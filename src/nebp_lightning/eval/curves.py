@@ -22,19 +22,18 @@ def render_curves(output_dir: str | os.PathLike) -> list[Path]:
     """Draw OUT/plots/summary.png and OUT/plots/<metric>.png from OUT/metrics_details.json; returns the paths."""
     os.environ.setdefault("MPLBACKEND", "Agg")
     import matplotlib.pyplot as plt
-    from nuscenes.eval.common.config import config_factory
     from nuscenes.eval.tracking.constants import LEGACY_METRICS
     from nuscenes.eval.tracking.data_classes import TrackingMetricData, TrackingMetricDataList
     from nuscenes.eval.tracking.render import recall_metric_curve, summary_plot
 
-    from nebp_lightning.eval.devkit import CONFIG_NAME
+    from nebp_lightning.eval.protocol import devkit_config
 
     output_dir = Path(output_dir)
     details = output_dir / "metrics_details.json"
     if not details.is_file():
         raise MissingFileError(f"eval.render_curves: {details} does not exist (the run evaluated nothing)")
     md_list = TrackingMetricDataList.deserialize(json.loads(details.read_text()), TrackingMetricData)
-    cfg = config_factory(CONFIG_NAME)
+    cfg = devkit_config()
     plot_dir = output_dir / PLOTS_DIR
     plot_dir.mkdir(parents=True, exist_ok=True)
     paths = [plot_dir / "summary.png", *(plot_dir / f"{name}.png" for name in LEGACY_METRICS)]

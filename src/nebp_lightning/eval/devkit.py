@@ -32,18 +32,14 @@ from pathlib import Path
 from typing import Any
 
 from nebp_lightning.atomic import write_atomic
-from nebp_lightning.errors import MissingFileError, UserError
+from nebp_lightning.errors import MissingFileError
+from nebp_lightning.eval.protocol import DevkitEvaluationError, devkit_config
 from nebp_lightning.eval.submission import TrackBox, TrackingSubmission, load_submission
 
 METRIC_NAMES = ("amota", "amotp", "mota", "ids", "recall")
-CONFIG_NAME = "tracking_nips_2019"
 
 # Far beyond the largest class range (50 m) of tracking_nips_2019 around any ego pose.
 _FAR_AWAY = 1.0e6
-
-
-class DevkitEvaluationError(UserError, ValueError):
-    """The devkit refused to evaluate a submission against a data set."""
 
 
 def evaluate_tracking(
@@ -65,8 +61,8 @@ def evaluate_tracking(
     holds the classes present in the ground truth. ``output_dir/metrics_summary.json`` is the devkit's
     summary with ``"evaluator": "devkit"`` added (``"fast"`` when ``fast``).
 
-    fast: compute the metrics with ``eval.fast.evaluate_fast`` instead (same files and values; its module
-    docstring says where rounding may differ). nusc: an opened ``NuScenes`` of dataroot/version for the fast
+    fast: compute the metrics with ``eval.fast.evaluate_fast`` instead (same files and values; the docstring
+    of ``eval.fast.evaluate`` says where rounding may differ). nusc: an opened ``NuScenes`` of dataroot/version for the fast
     evaluator to reuse (the devkit opens its own). speedups: run the devkit within ``devkit_speedups()``.
     workers: the fast evaluator spreads the classes over this many forked processes.
 
@@ -177,7 +173,6 @@ def _run_devkit(
     speedups: bool = True,
 ) -> dict[str, Any]:
     os.environ.setdefault("MPLBACKEND", "Agg")
-    from nuscenes.eval.common.config import config_factory
     from nuscenes.eval.tracking.evaluate import TrackingEval
 
     from nebp_lightning.eval.devkit_speedups import devkit_speedups
@@ -187,7 +182,7 @@ def _run_devkit(
     try:
         with quiet, faster:
             evaluation = TrackingEval(
-                config=config_factory(CONFIG_NAME),
+                config=devkit_config(),
                 result_path=str(result_path),
                 eval_set=split,
                 output_dir=str(output_dir),

@@ -19,7 +19,8 @@ import contextlib
 
 import numpy as np
 
-from nebp_lightning.eval.fast import ObjectMetrics, center_distances, object_metrics
+from nebp_lightning.eval.fast.matching import center_distances
+from nebp_lightning.eval.fast.metrics import ObjectMetrics, object_metrics
 
 
 def _euclidean_distances(original):

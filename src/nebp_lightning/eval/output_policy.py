@@ -29,7 +29,7 @@ from nebp_lightning.errors import ConfigError
 from nebp_lightning.eval.submission import TrackBox, yaw_to_quaternion
 
 if TYPE_CHECKING:
-    from nebp_lightning.bp.tracker import Tracks
+    from nebp_lightning.bp.po_set import Tracks
 
 OUTPUT_POLICY_KEY = "output_policy"  # the section of a tracker parameter file (tracker.params_file)
 

@@ -40,9 +40,9 @@ class ClassMarks:
 
 
 def class_marks(scene, class_name: str, threshold: float, match_distance: float) -> ClassMarks:
-    """The matching of one class of a scene (an `eval.fast.Scene`) at one threshold, frame by frame as
-    `eval.fast.SceneRuns` does it, with every box's outcome kept."""
-    from nebp_lightning.eval.fast import class_frames, frame_events
+    """The matching of one class of a scene (an `eval.fast.loading.Scene`) at one threshold, frame by frame as
+    `eval.fast.matching.SceneRuns` does it, with every box's outcome kept."""
+    from nebp_lightning.eval.fast.matching import class_frames, frame_events
 
     marks = ClassMarks(threshold)
     last: dict[int, int] = {}
@@ -108,12 +108,13 @@ def scene_view(run: str | os.PathLike, scene: str) -> SceneView:
     """The marks of scene `scene` (a scene token or name of the run's split) of run directory `run`."""
     from nebp_lightning.data.nuscenes import load_tables
     from nebp_lightning.data.detections import yaw_of_quaternion
-    from nebp_lightning.eval.fast import _config, _split_sample_tokens, load_scenes
+    from nebp_lightning.eval.fast.loading import load_scenes, split_sample_tokens
+    from nebp_lightning.eval.protocol import devkit_config
 
     run = Path(run)
     paths = _run_data(run)
     nusc = load_tables(paths.dataroot, paths.version)
-    tokens, _ = _split_sample_tokens(nusc, paths.dataroot, paths.version, paths.split)
+    tokens, _ = split_sample_tokens(nusc, paths.dataroot, paths.version, paths.split)
     order = list(dict.fromkeys(nusc.get("sample", t)["scene_token"] for t in tokens))
     records = [nusc.get("scene", token) for token in order]
     chosen = [k for k, record in enumerate(records) if scene in (record["token"], record["name"])]
@@ -122,7 +123,7 @@ def scene_view(run: str | os.PathLike, scene: str) -> SceneView:
         raise ConfigError(f"--scene {scene}: no scene of split {paths.split!r} of {paths.dataroot / paths.version} "
                           f"has that token or name (its scenes: {names}{', ...' if len(records) > 8 else ''})")
     index = chosen[0]
-    cfg = _config()
+    cfg = devkit_config()
     scenes, _ = load_scenes(nusc, paths.dataroot, paths.version, paths.split, run / "tracking_results.json", cfg)
     thresholds = class_thresholds(json.loads((run / "metrics_details.json").read_text()))
     marks = {name: class_marks(scenes[index], name, threshold, float(cfg.dist_th_tp))
