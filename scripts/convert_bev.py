@@ -77,7 +77,7 @@ def main(argv: list[str] | None = None) -> int:
         store = convert_map_folder(args.maps, args.store, positions(args), args.margin, args.patch_size,
                                    args.patch_resolution)
     except UserError as err:
-        print(f"error: {err}", file=sys.stderr)
+        print(f"Error: {err}", file=sys.stderr)
         return 2
     print(f"BEV store: {store}")
     return 0
