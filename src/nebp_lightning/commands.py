@@ -56,23 +56,31 @@ def quote_path_values(argv: list[str]) -> list[str]:
     return out
 
 
-def _quoting_paths(main):
-    """main (a @hydra.main function) with `quote_path_values` applied to sys.argv when it reads the command line."""
+def _command_line(config_name: str):
+    """main (a @hydra.main function of `config_name`) reading the command line: `quote_path_values` applied to
+    sys.argv, then the config it composes checked (`preflight.check_command_line`: one line and exit code 2
+    for a bad value, an unknown key or a composition error, before Hydra writes the run directory)."""
 
-    @functools.wraps(main)
-    def run(*args, **kwargs):
-        if not args and not kwargs:
-            sys.argv[1:] = quote_path_values(sys.argv[1:])
-        return main(*args, **kwargs)
+    def wrap(main):
+        @functools.wraps(main)
+        def run(*args, **kwargs):
+            if not args and not kwargs:
+                from nebp_lightning.preflight import check_command_line
 
-    return run
+                sys.argv[1:] = quote_path_values(sys.argv[1:])
+                check_command_line(config_name, sys.argv[1:])
+            return main(*args, **kwargs)
+
+        return run
+
+    return wrap
 
 
 OmegaConf.register_new_resolver("resume_run_dir", resume_run_dir, replace=True)
 OmegaConf.register_new_resolver("name_suffix", name_suffix, replace=True)
 
 
-@_quoting_paths
+@_command_line("train")
 @hydra.main(version_base="1.3", config_path=CONFIG_PATH, config_name="train")
 @exit_on_user_error  # bad data, config or checkpoint: its message and exit code 2, no traceback
 def train(cfg: DictConfig) -> float:
@@ -84,13 +92,15 @@ def train(cfg: DictConfig) -> float:
             data.train_split=SPLIT data.train_detections=DETECTIONS.json data.split=SPLIT data.detections=DETECTIONS.json
     """
     from nebp_lightning.cli import run_train
+    from nebp_lightning.schema import check_config
 
+    check_config(cfg, "train")  # a sweep's drawn values (the command line was checked before the run)
     hydra_cfg = HydraConfig.get()
     metrics = run_train(cfg, Path(hydra_cfg.runtime.output_dir), list(hydra_cfg.overrides.task))
     return float(metrics["amota"])
 
 
-@_quoting_paths
+@_command_line("eval")
 @hydra.main(version_base="1.3", config_path=CONFIG_PATH, config_name="eval")
 @exit_on_user_error  # bad data, config or checkpoint: its message and exit code 2, no traceback
 def evaluate(cfg: DictConfig) -> float:
@@ -102,7 +112,9 @@ def evaluate(cfg: DictConfig) -> float:
         nebp-eval experiment=nebp_plus ckpt_path=CKPT
     """
     from nebp_lightning.cli import run_eval
+    from nebp_lightning.schema import check_config
 
+    check_config(cfg, "eval")  # a sweep's drawn values (the command line was checked before the run)
     hydra_cfg = HydraConfig.get()
     metrics = run_eval(cfg, Path(hydra_cfg.runtime.output_dir), list(hydra_cfg.overrides.task))
     return float(metrics.get("amota", "nan"))  # nan: eval.evaluate=false, nothing evaluated

@@ -30,6 +30,7 @@ from nebp_lightning.progress import bar
 # ClassParams fields that only one backend reads (the Gaussian backend has no particles); conf/tracker/base.yaml
 # has them null, the backend's own file sets them.
 BACKEND_ONLY_PARAMS = {"particle": ("num_particles", "rejuvenation_ess", "lazy_births")}
+BACKENDS = ("particle", "gaussian")  # tracker.backend (make_tracker)
 
 
 def ignored_params(backend: str | None) -> dict[str, str]:

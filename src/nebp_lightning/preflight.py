@@ -1,0 +1,165 @@
+"""The command line of train.py / eval.py composed and checked before Hydra starts the run.
+
+Hydra writes the run directory (OUT/.hydra/, OUT/train.log) before it calls the task, and reports its own
+composition errors (an unknown key, a missing group option, an override it cannot parse) in several lines
+with exit code 1. `check_command_line` composes the command line's config once with Hydra's compose API,
+checks it against the schema (`nebp_lightning.schema`), and ends a bad one with one `Error: ...` line naming
+the key, the value and what is allowed, and exit code 2, before anything is read or written. A sweep (-m,
+or an hparams_search config's hydra.mode=MULTIRUN) is checked for every value of each discrete sweep
+(`a=1,2`, `range`, `glob`), the others at their first value; values the sweeper draws (`interval`) are
+checked by the task when it gets them.
+"""
+
+from __future__ import annotations
+
+import difflib
+import os
+import sys
+from typing import Any, NoReturn
+
+from omegaconf import OmegaConf
+
+from nebp_lightning.errors import UserError
+
+CONFIG_MODULE = "nebp_lightning.conf"
+NOT_RUNS = {"-h", "--help", "--hydra-help", "--version", "-c", "--cfg", "-p", "--package", "-i", "--info",
+            "-sc", "--shell-completion", "-cp", "--config-path", "-cd", "--config-dir", "-cn", "--config-name"}
+MAX_SWEEP_JOBS = 16  # compositions checked for one sweep (each takes a fraction of a second)
+
+
+def check_command_line(config_name: str, argv: list[str]) -> None:
+    """Compose and check the config of `argv` (the arguments after the script); a problem ends the process
+    with one line and exit code 2 (HYDRA_FULL_ERROR=1: the exception propagates). Help, --cfg, --info and a
+    command line naming another config are left to Hydra."""
+    if any(arg.split("=")[0] in NOT_RUNS for arg in argv):
+        return
+    try:
+        problem = command_line_problem(config_name, argv)
+    except Exception:
+        if os.environ.get("HYDRA_FULL_ERROR") == "1":
+            raise
+        return  # not a problem of the command line: Hydra reports it as it would have
+    if problem is not None:
+        exit_with(problem)
+
+
+def exit_with(message: str) -> NoReturn:
+    sys.stderr.write(f"Error: {' '.join(message.split())}\n")
+    sys.stderr.flush()
+    raise SystemExit(2)
+
+
+def command_line_problem(config_name: str, argv: list[str]) -> str | None:
+    """The one-line description of what is wrong with the command line `argv` of `config_name`, or None."""
+    from hydra import initialize_config_module
+    from hydra.core.global_hydra import GlobalHydra
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+    from hydra.errors import HydraException
+
+    overrides = [arg for arg in argv if not arg.startswith("-")]
+    multirun = any(arg in ("-m", "--multirun") for arg in argv)
+    with initialize_config_module(config_module=CONFIG_MODULE, version_base="1.3", job_name=config_name):
+        try:
+            parsed = OverridesParser.create(config_loader=GlobalHydra.instance().config_loader()) \
+                .parse_overrides(overrides)
+        except HydraException as error:
+            return hydra_problem(error, config_name, overrides)
+        fixed = [o.input_line for o in parsed if not o.is_sweep_override()]
+        sweeps = [[f"{o.get_key_element()}={value}" for value in o.sweep_string_iterator()]
+                  for o in parsed if o.is_sweep_override() and o.is_discrete_sweep()]
+        sweep = next((o.input_line for o in parsed if o.is_sweep_override()), None)
+        for index, job in enumerate(sweep_jobs(fixed, sweeps)):
+            problem, cfg = job_problem(config_name, job)
+            if problem is not None:
+                return problem
+            mode = OmegaConf.select(cfg, "hydra.mode", default=None)
+            if index == 0 and sweep is not None and not multirun and getattr(mode, "name", mode) != "MULTIRUN":
+                return (f"{sweep}: a sweep over several values runs with -m (--multirun); a list is key=[a,b], "
+                        f"a string key='a,b'")
+    return None
+
+
+def sweep_jobs(fixed: list[str], sweeps: list[list[str]]) -> list[list[str]]:
+    """The jobs whose configs are checked: every sweep at its first value, then each value of each sweep with
+    the others at their first (not the whole product), at most MAX_SWEEP_JOBS."""
+    first = [values[0] for values in sweeps if values]
+    jobs = [fixed + first]
+    for index, values in enumerate(sweeps):
+        for value in values[1:]:
+            jobs.append(fixed + first[:index] + [value] + first[index + 1:])
+    return jobs[:MAX_SWEEP_JOBS]
+
+
+def job_problem(config_name: str, overrides: list[str]) -> tuple[str | None, Any]:
+    """(the problem of one job's config composed from `overrides` or None, the config or None)."""
+    from hydra import compose
+    from hydra.errors import HydraException
+
+    from nebp_lightning.schema import check_config
+
+    try:
+        cfg = compose(config_name, overrides=overrides, return_hydra_config=True)
+        check_config(cfg, config_name)
+    except HydraException as error:
+        return hydra_problem(error, config_name, overrides), None
+    except UserError as error:
+        return str(error), None
+    return None, cfg
+
+
+def hydra_problem(error: Exception, config_name: str, overrides: list[str]) -> str:
+    """One line for a composition error of Hydra's: an unknown key (with the closest known one), a missing
+    group option (with the closest one), an override it cannot parse; else its message on one line."""
+    from hydra.errors import MissingConfigException, OverrideParseException
+    from omegaconf.errors import ConfigAttributeError, ConfigKeyError
+
+    cause = error.__cause__
+    if isinstance(cause, (ConfigKeyError, ConfigAttributeError)) and getattr(cause, "full_key", None):
+        return missing_key_problem(str(cause.full_key), config_name, overrides)
+    if isinstance(error, MissingConfigException) and error.missing_cfg_file:
+        group, _, option = str(error.missing_cfg_file).rpartition("/")
+        options = list(error.options or [])
+        if not group:
+            return f"there is no config {option!r}"
+        close = difflib.get_close_matches(option, options, n=1, cutoff=0.6)
+        hint = f"did you mean {group}={close[0]}? " if close else ""
+        return f"{group}={option}: no such option of {group}; {hint}({group}: {', '.join(options)})"
+    if isinstance(error, OverrideParseException):
+        reason = str(error.message).splitlines()[0] if error.message else "cannot be parsed"
+        return (f"{error.override}: not an override Hydra can parse ({reason}); a value holding spaces, = or , "
+                f"is quoted: key='value'")
+    lines = [line.strip() for line in str(error).splitlines() if line.strip()]
+    lines = lines[:next((i for i, line in enumerate(lines) if line.startswith("Config search path")), len(lines))]
+    return "; ".join(lines)
+
+
+def missing_key_problem(key: str, config_name: str, overrides: list[str]) -> str:
+    """An override of a key the composed config does not have: the schema's closest key, or how to add a key
+    that its group accepts but the config file does not list (a leading +)."""
+    from hydra import compose
+
+    from nebp_lightning.schema import UNSET, Context, node_at, plain, unknown_key
+
+    given = [o for o in overrides if (o.lstrip("+~").split("=")[0] + ".").startswith(key + ".")]
+    rest = [o for o in overrides if o not in given]
+    typed, _, value = given[0].lstrip("+~").partition("=") if given else (key, "", None)
+    below = typed[len(key):]  # tracker.paramz.gate_sigma: the unknown key is tracker.paramz
+    shown = f"{typed}={value}" if value is not None else typed
+    try:
+        cfg = compose(config_name, overrides=rest, return_hydra_config=True)
+    except Exception:
+        return f"{shown}: unknown key"
+    parent, _, leaf = key.rpartition(".")
+    root = plain(cfg)
+    root.pop("hydra", None)
+    node = node_at(Context(root, config_name), parent) if not key.startswith("hydra.") else None
+    if node is not None:
+        if (leaf in node.settings or node.open) and not below:
+            return (f"{shown}: {leaf} is a setting of {node.reader} that the composed config does not list: "
+                    f"add it with a leading +: +{shown}")
+        return unknown_key(key, UNSET if value is None else value, node, Context(root, config_name), below)
+    parent_node = OmegaConf.select(cfg, parent) if parent else cfg
+    known = [str(k) for k in parent_node] if hasattr(parent_node, "keys") else []
+    close = difflib.get_close_matches(leaf, known, n=1, cutoff=0.6)
+    return f"{shown}: unknown key" + (f"; did you mean {parent + '.' if parent else ''}{close[0]}{below}?" if close
+                                      else "")

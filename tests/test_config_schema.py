@@ -1,0 +1,160 @@
+"""A bad value or an unknown key on the command line: one `Error:` line naming the key, the value and what is
+allowed (the closest known key for a typo), exit code 2, before any data is read or a file written. The
+cases run through the entry points in this process (`commands.train()` / `commands.evaluate()` with the
+command line in sys.argv); two run as the scripts users start."""
+
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from hydra import compose, initialize_config_dir
+
+from nebp_lightning import commands
+from nebp_lightning.cli import CONFIG_DIR
+from nebp_lightning.errors import ConfigError
+from nebp_lightning.schema import check_config
+
+ROOT = Path(__file__).resolve().parents[1]
+
+BAD = [  # (command, arguments, what the one line must say)
+    ("train", ["trainer.max_epochs=ten"], r"^trainer\.max_epochs=ten: expected an integer or null that is at least -1"),
+    ("train", ["model.optimizer.lr=fast"], r"^model\.optimizer\.lr=fast: expected a number that is positive$"),
+    ("train", ["data.synthetic.num_val_scenes=abc"], r"^data\.synthetic\.num_val_scenes=abc: expected an integer$"),
+    ("train", ["trainer.max_epochs=abc", "debug=fdr"], r"^trainer\.max_epochs=abc: expected an integer"),
+    ("train", ["trainer.max_epoch=3"], r"^trainer\.max_epoch=3: unknown key; did you mean trainer\.max_epochs\?$"),
+    ("train", ["model.loss.u=3"], r"^model\.loss\.u=3: must be in \[0, 1\]$"),
+    ("train", ["model.networks.use_afinity=false"],
+     r"^model\.networks\.use_afinity=false: unknown key; did you mean model\.networks\.use_affinity\?$"),
+    ("train", ["model.lr=0.1"], r"^model\.lr=0\.1: unknown key of model; did you mean model\.optimizer\.lr\?$"),
+    ("train", ["data.synthetic.scene_seconds=-1"], r"^data\.synthetic\.scene_seconds=-1: must be positive$"),
+    ("train", ["data=nuscene"],
+     r"^data=nuscene: no such option of data; did you mean data=nuscenes\? \(data: nuscenes, "),
+    ("train", ["model.architecture=gnn"], r"^model\.architecture=gnn: expected one of nebp_plus, nebp"),
+    ("train", ["+callbacks.model_checkpoint.moniter=val/amota"],
+     (r"^callbacks\.model_checkpoint\.moniter=val/amota: unknown key; "
+      r"did you mean callbacks\.model_checkpoint\.monitor\?$")),
+    ("train", ["trainer.devices=two"], r"^trainer\.devices=two: expected a count"),
+    ("train", ["data.synthetic.pos_noise_std_near=0.3"],
+     (r"^data\.synthetic\.pos_noise_std_near=0\.3: pos_noise_std_near is a setting of SyntheticConfig that the "
+      r"composed config does not list: add it with a leading \+: \+data\.synthetic\.pos_noise_std_near=0\.3$")),
+    ("train", ["+paths.out_dir=x"], r"^paths\.out_dir=x: unknown key; did you mean paths\.output_dir\?$"),
+    ("train", ["seed=-1"], r"^seed=-1: must be non-negative$"),
+    ("train", ["data.split=2024"],
+     r"^data\.split=2024: expected a string or null \(a string is quoted: data\.split='2024'\)$"),
+    ("eval", ["tracker.params.detection_prob=2"], r"^tracker\.params\.detection_prob=2: must lie in \(0, 1\]$"),
+    ("eval", ["tracker.backend=kalman"], r"^tracker\.backend=kalman: expected one of particle, gaussian$"),
+    ("eval", ["+tracker.classes.cars.detection_prob=0.5"],
+     r"^tracker\.classes\.cars: unknown key; did you mean tracker\.classes\.car\?$"),
+    ("eval", ["+tracker.classes.car.prune_threshold=0.7"],
+     r"^tracker\.classes\.car\.prune_threshold=0\.7: must not exceed declare_threshold \(0\.5\)$"),
+    ("eval", ["tracker.params.num_particles=10"],
+     r"^tracker\.params\.num_particles=10: the gaussian backend \(tracker=gaussian\) does not read it"),
+    ("eval", ["tracker.scale.meas_std_pos=-1"], r"^tracker\.scale\.meas_std_pos=-1: must be positive$"),
+    ("eval", ["tracker.output_policy.combine=mean"],
+     r"^tracker\.output_policy\.combine=mean: must be 'arithmetic' or 'geometric'$"),
+    ("eval", ["input_stage.score_threshold=2"], r"^input_stage\.score_threshold=2: must lie in \[0, 1\]$"),
+    ("eval", ["input_stage.max_boxes=many"], r"^input_stage\.max_boxes=many: expected an integer or null$"),
+    ("eval", ["eval.processes=0"], r"^eval\.processes=0: must be at least 1$"),
+    ("eval", ["eval.device=gpu"], r"^eval\.device='gpu': must be cpu, cuda, cuda:N or auto"),
+    ("eval", ["eval.meta.use_lidar=yes"], r"^eval\.meta\.use_lidar=yes: expected true or false$"),
+    ("eval", ["eval.fats=true"], r"^eval\.fats=true: unknown key; did you mean eval\.fast\?$"),
+    ("eval", ["data.roi_half_width=-5"], r"^data\.roi_half_width=-5: must be positive$"),
+    ("eval", ["a=b=c"], r"^a=b=c: not an override Hydra can parse \(.*\); a value holding spaces, = or , is quoted"),
+    ("eval", ["-m", "experiment=bp,nope"], r"^experiment=nope: no such option of experiment; \(experiment: "),
+    ("eval", ["experiment=bp", "seed=0,1"], r"^seed=0,1: a sweep over several values runs with -m \(--multirun\)"),
+]
+
+
+@pytest.fixture
+def clean_dir(tmp_path, monkeypatch):
+    """The working directory and the data cache of a command; both must stay empty. The run itself fails the
+    test at once should a bad command line get through."""
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setenv("NEBP_DATA_CACHE", str(tmp_path / "cache"))
+
+    def started(*args, **kwargs):
+        raise AssertionError("the run started")
+
+    monkeypatch.setattr("nebp_lightning.cli.run_train", started)
+    monkeypatch.setattr("nebp_lightning.cli.run_eval", started)
+    return tmp_path
+
+
+@pytest.mark.parametrize("command,args,message", BAD, ids=[" ".join(args) for _, args, _ in BAD])
+def test_a_bad_command_line_is_one_line_and_exit_code_2_before_anything_is_written(command, args, message,
+                                                                                   clean_dir, monkeypatch, capsys):
+    monkeypatch.setattr(sys, "argv", [f"{command}.py", *args])
+    with pytest.raises(SystemExit) as exit_info:
+        (commands.train if command == "train" else commands.evaluate)()
+    assert exit_info.value.code == 2
+    captured = capsys.readouterr()
+    lines = captured.err.splitlines()
+    assert len(lines) == 1 and lines[0].startswith("Error: "), captured.err
+    assert re.search(message, lines[0].removeprefix("Error: ")), lines[0]
+    assert not list(clean_dir.iterdir())
+
+
+@pytest.mark.parametrize("script,args,message", [
+    ("train.py", ["trainer.max_epochs=ten"], "Error: trainer.max_epochs=ten: expected an integer or null"),
+    ("eval.py", ["experiment=bp", "tracker.paramz.gate_sigma=3"],
+     "Error: tracker.paramz.gate_sigma=3: unknown key; did you mean tracker.params.gate_sigma?"),
+])
+def test_the_scripts_exit_2_with_the_one_line(script, args, message, tmp_path):
+    env = {**os.environ, "NEBP_DATA_CACHE": str(tmp_path / "cache")}
+    proc = subprocess.run([sys.executable, str(ROOT / script), *args], cwd=tmp_path, env=env, capture_output=True,
+                          text=True, timeout=120, check=False)
+    assert proc.returncode == 2, proc.stderr
+    (line,) = proc.stderr.splitlines()
+    assert line.startswith(message), proc.stderr
+    assert not list(tmp_path.iterdir())
+
+
+def composed(command, overrides):
+    with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
+        return compose(command, overrides=overrides, return_hydra_config=True)
+
+
+def _options(group):
+    return sorted(path.stem for path in (CONFIG_DIR / group).glob("*.yaml"))
+
+
+@pytest.mark.parametrize("command,overrides", [
+    *[("train", [f"experiment={name}"]) for name in _options("experiment") if not name.startswith(("bp", "oracle"))],
+    *[("eval", [f"experiment={name}"]) for name in _options("experiment")],
+    *[("train", [f"debug={name}"]) for name in _options("debug")],
+    *[("train", [f"data={name}"]) for name in _options("data")],
+    *[("eval", [f"hparams_search={name}"]) for name in ("bp_optuna", "bp_policy")],
+    *[("train", [f"hparams_search={name}"]) for name in ("loss_u", "nebp_optuna")],
+    ("train", ["trainer=ddp", "model/scheduler=cosine", "callbacks=[default,early_stopping]", "logger=csv"]),
+    ("train", ["trainer=ddp_multinode", "model/scheduler=step", "callbacks=[default,rich_progress_bar]"]),
+    ("eval", ["experiment=nebp_plus", "ckpt_path=CKPT", "tracker.params.num_particles=500"]),
+    ("eval", ["tracker=particle", "+tracker.classes.car.num_particles=50", "tracker.scale.survival_prob=2",
+              "input_stage=off", "+input_stage.classes.car.nms_radius=1.0", "eval.scene_batch=4", "eval.device=auto",
+              "logger=none", "+data.synthetic.pos_noise_std_near=0.3", "tracker.params.num_particles=1e4"]),
+    ("train", ["+trainer.precision=bf16-mixed", "+trainer.accumulate_grad_batches=2", "trainer.devices=1",
+               "model.optimizer._target_=torch.optim.SGD", "+model.optimizer.momentum=0.9", "data.window_length=null"]),
+])
+def test_every_package_config_and_valid_overrides_pass_the_check(command, overrides):
+    check_config(composed(command, overrides), command)
+
+
+def test_the_networks_take_the_constructor_arguments_of_the_architecture_class(monkeypatch):
+    """A network class added later needs no schema: model.networks accepts its constructor's arguments."""
+    from nebp_lightning.nn.architectures import ARCHITECTURES
+
+    class Later(ARCHITECTURES["nebp_plus"]):
+        def __init__(self, use_affinity: bool = True, hops: int = 2, bev_available: bool = True) -> None:
+            pass
+
+    monkeypatch.setitem(ARCHITECTURES, "later", Later)
+    cfg = composed("train", ["model.architecture=later", "~model.networks", "+model.networks.hops=3"])
+    check_config(cfg, "train")
+    with pytest.raises(ConfigError, match=r"^model\.networks\.hops=three: expected an integer$"):
+        check_config(composed("train", ["model.architecture=later", "~model.networks", "+model.networks.hops=three"]),
+                     "train")
+    with pytest.raises(ConfigError, match=r"^model\.networks\.use_false_alarm=true: unknown key; model\.networks "
+                                          r"\(Later \(model\.architecture=later\)\) takes hops, use_affinity$"):
+        check_config(composed("train", ["model.architecture=later"]), "train")
