@@ -14,9 +14,9 @@ one edge per scored PO-measurement pair):
 2. BP first: L_bp iterations of the data-association messages (`pair_messages`: mu_ij PO -> measurement,
    nu_ij measurement -> PO) on the row-normalised beta_hat and xi.
 3. GNN message passing on the messages BP exchanges, S passes:
-       e_ij <- G_e(e_ij, h_i, h_j, mu_ij, nu_ij, beta_i(j)),   e_ij = 0 at first,
+       e_ij <- G_e(e_ij, h_i, h_j, mu_ij / (1 + mu_ij), nu_ij, beta_i(j)),   e_ij = 0 at first,
        h_i  <- G_po(h_i, sum_j e_ij, beta_i(0)),
-       h_j  <- G_meas(h_j, sum_i e_ij, log xi_j),
+       h_j  <- G_meas(h_j, sum_i e_ij, (xi_j - 1) / xi_j),
    then the learned additive correction of every PO's association row, a = 0 included:
        f_rho^{ij} = G_rho(e_ij, h_i, h_j),   f_rho^{i0} = G_0(h_i, beta_i(0)).
 4. Enhancement (the reference's rule):
@@ -52,8 +52,11 @@ Where the papers leave a choice open, as the authors' code does:
   f_omega does at inference (xi = 1: no new-object evidence) and training here leaves to the raw f_omega.
 Where the reference is not available in the form published here (its GNN module), the simplest choice
 consistent with the papers: every G_* an MLP with leaky ReLU hidden layers, shared over the passes; sums over
-the neighbours; positions centred on the mean position of the class's nodes (the translation of the scene
-carries no information) and divided by motion_scale; the class embedding concatenated to h^(0) and to D_F's
+the neighbours; BP's quantities enter bounded, in [0, 1] (mu_ij reaches 1 / beta_hat_i(0), 10^5 and more for
+a PO that exists for sure, and would saturate every function it enters: mu / (1 + mu) is measurement j's share
+of PO i's options; nu_ij, the normalised beta and (xi - 1) / xi, the new-object share of xi, are in [0, 1]
+already); positions centred on the mean position of the class's nodes (the translation of the scene carries no
+information) and divided by motion_scale; the class embedding concatenated to h^(0) and to D_F's
 input. NEBP+'s additions (the box and heat features) are off by default and switchable (use_box, use_heat).
 """
 
@@ -318,8 +321,8 @@ class NebpNetworks(EnhancementNetworks):
         for exchange in range(self.gnn_exchanges):
             bp = [None, None, None]
             if self.use_bp:
-                bp = [torch.stack([mu, nu, b_pairs], 1).to(self._dtype), b0.unsqueeze(1).to(self._dtype),
-                      torch.log(x).unsqueeze(1).to(self._dtype)]
+                bp = [torch.stack([mu / (1.0 + mu), nu, b_pairs], 1).to(self._dtype),
+                      b0.unsqueeze(1).to(self._dtype), ((x - 1.0) / x).unsqueeze(1).to(self._dtype)]
             for _ in range(self.gnn_passes):
                 h_po, h_meas, edge = self.gnn_pass(h_po, h_meas, edge, pair_index, *bp)
             pair_correction = self.affinity_head(torch.cat([edge, torch.index_select(h_po, 0, i),

@@ -44,6 +44,7 @@ init_bias:                  # start near plain BP: relu(f_rho) ~ 0 (a = 0 includ
 optimizer:
   _target_: torch.optim.Adam
   _partial_: true
-  lr: 1.0e-4                # the reference's
+  lr: 3.0e-4                # NEBP+'s, so that the rows differ in their networks only (the reference's 1e-4 goes with
+                            # an optimizer step per class and frame of nuScenes, far more steps than an epoch here)
   weight_decay: 0.0
 seed: ${seed}
