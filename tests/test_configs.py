@@ -137,10 +137,12 @@ def test_one_file_per_callback_composed_by_default(tmp_path):
 
 
 @pytest.mark.parametrize("debug", ["fdr", "limit", "overfit", "profiler"])
-def test_debug_runs_have_their_own_task_name_and_logger(debug, tmp_path):
+def test_debug_runs_keep_the_experiment_apart_from_the_real_runs_with_their_own_logger(debug, tmp_path):
     cfg = composed("train", ["experiment=nebp_plus", f"debug={debug}"], tmp_path, hydra=True)
-    assert cfg.task_name == "debug" and list(cfg.logger) == ["csv"]
-    assert OmegaConf.select(cfg, "hydra.run.dir").startswith("outputs/debug/")  # not beside the real runs
+    assert cfg.task_name == "nebp_plus" and list(cfg.logger) == ["csv"]
+    run_dir = OmegaConf.select(cfg, "hydra.run.dir")
+    assert run_dir.startswith("outputs/debug/nebp_plus/runs/") and run_dir.endswith(f"_debug={debug}")
+    assert OmegaConf.select(cfg, "hydra.sweep.dir").startswith("outputs/debug/multiruns/")  # not beside the real runs
     cfg = composed("train", ["experiment=nebp_plus", f"debug={debug}", "task_name=mine", "logger=tensorboard"],
                    tmp_path)
     assert cfg.task_name == "mine" and list(cfg.logger) == ["tensorboard"]  # the command line wins

@@ -416,14 +416,14 @@ def hparams_table(directory):
 
 
 def test_eval_logs_metrics_and_hparams_led_by_the_ablation_axes(data_cache, tmp_path):
-    from nebp_lightning.hparams import AXES, METRIC_TAGS, run_label
+    from nebp_lightning.hparams import AXES, LEADING, METRIC_TAGS, run_label
 
     out = tmp_path / "bp"
     cfg = compose_eval(["experiment=bp", *SMALL_DATA, "data.split=synth_test", "progress=false", "eval.fast=true"],
                        out)
     metrics = run_eval(cfg, out)
     columns, values, metric_columns, tags = hparams_table(out / "tensorboard")
-    assert columns[:len(AXES)] == sorted(AXES) and "tracker.params.gate_sigma" in columns
+    assert columns[:len(LEADING)] == list(LEADING) and "tracker.params.gate_sigma" in columns
     assert {k: values.get(k) for k in AXES} == {"features": "none", "u": None, "lr": None, "backend": "gaussian",
                                                 "particles": None, "seed": 0, "tags": "bp"}
     assert values["task"] == "bp" and metric_columns == list(METRIC_TAGS)
@@ -435,7 +435,7 @@ def test_eval_logs_metrics_and_hparams_led_by_the_ablation_axes(data_cache, tmp_
                     "tracker.params.num_particles=100", "seed=2"]
     run_eval(compose_eval(command_line, out), out, command_line)
     columns, values, _, tags = hparams_table(out / "tensorboard")
-    assert columns[:len(AXES)] == sorted(AXES)
+    assert columns[:len(LEADING)] == list(LEADING)
     assert values["run"] == run_label("bp", command_line)  # the row label of collect_results.py
     assert (values["backend"], values["particles"], values["seed"]) == ("particle", 100, 2)
     assert "hp/amota" in tags and "test/amota" not in tags  # synth_val is not the held-out split

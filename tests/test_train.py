@@ -13,7 +13,7 @@ from hydra import compose, initialize_config_dir
 
 from nebp_lightning.cli import CONFIG_DIR, make_datamodule, run_train, to_plain
 from nebp_lightning.data.classes import TRACKING_CLASSES
-from nebp_lightning.hparams import AXES, METRIC_TAGS
+from nebp_lightning.hparams import AXES, LEADING, METRIC_TAGS
 from test_eval_cli import hparams_table
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -189,7 +189,7 @@ def test_multirun_trains_checkpoints_reports_held_out_and_eval_and_resume_reprod
         assert tag in tags, f"{tag} not logged to TensorBoard"
     # the HPARAMS tab: the same leading columns and metric columns as eval.py's runs (one table with BP)
     columns, values, metric_columns, _ = hparams_table(out / "tensorboard")
-    assert columns[:len(AXES)] == sorted(AXES) and metric_columns == list(METRIC_TAGS)
+    assert columns[:len(LEADING)] == list(LEADING) and metric_columns == list(METRIC_TAGS)
     proposed = {"features": "affinity[motion,box,shape,heat,bp]+false_alarm", "u": 0.5, "lr": 3e-4,
                 "backend": "gaussian", "particles": None, "seed": 0, "tags": "nebp_plus"}
     assert {k: values.get(k) for k in AXES} == proposed
@@ -224,7 +224,7 @@ def test_multirun_trains_checkpoints_reports_held_out_and_eval_and_resume_reprod
     stats = json.loads((evaluated / "tracking_stats.json").read_text())
     assert stats["frames"] == 12 and stats["frames_per_second"] > 0
     columns, values, _, tags = hparams_table(evaluated / "tensorboard")  # the checkpoint's settings, test/* columns
-    assert columns[:len(AXES)] == sorted(AXES) and {k: values.get(k) for k in AXES} == proposed
+    assert columns[:len(LEADING)] == list(LEADING) and {k: values.get(k) for k in AXES} == proposed
     assert values["task"] == "nebp_plus" and "test/amota" in tags
 
     resumed = tmp_path / "resumed"  # in this process (a process start costs more than the epoch)

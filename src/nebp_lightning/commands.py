@@ -1,7 +1,7 @@
 """The command lines: `nebp-train` (= `python train.py`) and `nebp-eval` (= `python eval.py`).
 
 Both read the Hydra configs inside the package (`pkg://nebp_lightning.conf`), so an installed package runs
-from any directory; run directories go to `outputs/` under the working directory, as before.
+from any directory; run directories go to `outputs/` under the working directory (`paths.root`).
 """
 
 import functools

@@ -2,28 +2,34 @@
 
 `tensorboard --logdir outputs` shows one table of every run under `outputs/`: BP and the oracles (eval.py),
 the ablations and NEBP+ (train.py). TensorBoard takes the table's columns from the experiment summary of one
-run, chosen arbitrarily, and sorts them by name, those marked `differs` first. So every run writes the same
-leading columns, the ablation axes and the tags (`AXES`, marked `differs`, present even where a run has no
-value), then its flattened config, and the same metric columns (`METRIC_TAGS`): `hp/*`, the metrics of
-`data.split` (training: the final validation of the selected checkpoint), and `test/*`, those of the
+run, chosen arbitrarily, and sorts them by name, those marked `differs` first. So every run writes one schema
+(`columns`): the leading columns, the ablation axes, the tags, the run's label and its task (`LEADING`,
+marked `differs`, present even where a run has no value), then the flattened config keys of every package
+config file of the model, tracker, data and input-stage groups (`config_columns`: a training run's columns
+and an eval run's alike) and the run's own; and the same metric columns (`METRIC_TAGS`): `hp/*`, the metrics
+of `data.split` (training: the final validation of the selected checkpoint), and `test/*`, those of the
 held-out `data.test_split` (training: OUT/test/; eval.py when it evaluates that split).
 """
 
 from __future__ import annotations
 
-from typing import Any, Iterable, Mapping
-
+import functools
 import hashlib
+from pathlib import Path
+from typing import Any, Iterable, Mapping
 
 METRIC_KEYS = ("amota", "amotp", "mota", "ids", "recall")
 METRIC_TAGS = tuple(f"{prefix}/{key}" for prefix in ("hp", "test") for key in METRIC_KEYS)
 AXES = ("features", "u", "lr", "backend", "particles", "seed", "tags")
-_STRING_AXES = ("features", "backend", "tags")
+LEADING = tuple(sorted((*AXES, "run", "task")))  # the first columns of the tab (marked differs, sorted by name)
+_STRING_AXES = ("features", "backend", "tags", "run", "task")
+CONFIG_GROUPS = ("model", "tracker", "data", "input_stage")  # the config sections a run's columns flatten
 
 
 # Overrides left out of a run's label (`run_label`): what does not change what is measured, and the seed and
 # split, over which collect_results.py averages or which it shows in a column of its own.
-LABEL_IGNORED = ("seed", "ckpt_path", "data.split", "progress", "trainer.enable_progress_bar", "experiment")
+LABEL_IGNORED = ("seed", "ckpt_path", "data.split", "progress", "trainer.enable_progress_bar", "experiment",
+                 "paths.root")
 MAX_NAME = 120  # characters of a directory name made of overrides (a file system allows 255 bytes)
 
 
@@ -106,9 +112,36 @@ def flatten(sections: Mapping[str, Any]) -> dict[str, Any]:
     return flat
 
 
+@functools.cache
+def config_columns() -> dict[str, Any]:
+    """Every flattened key of the package's config files of CONFIG_GROUPS (conf/model/*.yaml as model.*,
+    conf/tracker/output_policy/default.yaml as tracker.output_policy.*, ...) -> an example value of it (None
+    where every file leaves it null or interpolated): the columns any run of train.py or eval.py may have."""
+    from omegaconf import OmegaConf
+
+    conf = Path(__file__).resolve().parent / "conf"
+    columns: dict[str, Any] = {}
+    for group in CONFIG_GROUPS:
+        for path in sorted((conf / group).rglob("*.yaml")):
+            node = OmegaConf.to_container(OmegaConf.load(path), resolve=False) or {}
+            node.pop("defaults", None)
+            prefix = ".".join((group, *path.parent.relative_to(conf / group).parts))
+            for name, value in flatten({prefix: node}).items():
+                known = not (isinstance(value, str) and (value in ("null", "???") or "${" in value))
+                if known or name not in columns:
+                    columns[name] = value if known else columns.get(name)
+    return columns
+
+
+def columns(hparams: Mapping[str, Any]) -> list[str]:
+    """The HPARAMS schema every run writes: LEADING, then the config columns and this run's own, by name."""
+    return [*LEADING, *sorted((set(config_columns()) | set(hparams)) - set(LEADING))]
+
+
 def summaries(hparams: Mapping[str, Any]) -> list:
     """The three HPARAMS summaries of one run (experiment, session start, session end) of `hparams`, whose
-    first entries are `AXES` (built as torch.utils.tensorboard.summary.hparams does, without TensorFlow)."""
+    experiment lists `columns(hparams)` (built as torch.utils.tensorboard.summary.hparams does, without
+    TensorFlow)."""
     import time
 
     from tensorboard.compat.proto.summary_pb2 import Summary, SummaryMetadata
@@ -119,14 +152,15 @@ def summaries(hparams: Mapping[str, Any]) -> list:
         plugin = SummaryMetadata.PluginData(plugin_name=metadata.PLUGIN_NAME, content=data.SerializeToString())
         return Summary(value=[Summary.Value(tag=tag, metadata=SummaryMetadata(plugin_data=plugin))])
 
-    def data_type(name: str, value: Any) -> int:
+    def data_type(name: str) -> int:
+        value = hparams.get(name, config_columns().get(name))
         if name in _STRING_AXES or isinstance(value, str):
             return api_pb2.DATA_TYPE_STRING
         return api_pb2.DATA_TYPE_BOOL if isinstance(value, bool) else api_pb2.DATA_TYPE_FLOAT64
 
     experiment = api_pb2.Experiment(
-        hparam_infos=[api_pb2.HParamInfo(name=name, type=data_type(name, value), differs=name in AXES)
-                      for name, value in hparams.items()],
+        hparam_infos=[api_pb2.HParamInfo(name=name, type=data_type(name), differs=name in LEADING)
+                      for name in columns(hparams)],
         metric_infos=[api_pb2.MetricInfo(name=api_pb2.MetricName(tag=tag)) for tag in METRIC_TAGS])
     start = plugin_data_pb2.SessionStartInfo(start_time_secs=time.time())
     for name, value in hparams.items():

@@ -281,7 +281,7 @@ HYDRA_KEYS = {"_target_": Setting(str), "_partial_": Setting(bool), "_recursive_
 class RunSettings:
     """The top-level keys of train.py and eval.py.
 
-    task_name: names the run directory (outputs/<task_name>/...) and the run's row. tags: labels of the run.
+    task_name: names the run directory (<paths.root>/<task_name>/...) and the run's row. tags: labels of the run.
     seed: every random stream of the run. ckpt_path: train.py resumes from it, eval.py tracks with it.
     torch_threads: torch's intra-op threads (null or 0: torch's default). progress: progress bars and lines.
     """
@@ -340,8 +340,12 @@ class EvalSettings:
 
 @dataclass
 class PathsSettings:
-    """paths.*: root_dir, the working directory the run was started in; output_dir, the run directory."""
+    """paths.*: root, under which every run and sweep directory lies; run_root, that of this kind of run
+    (root, or root/debug for a debug config); root_dir, the working directory the run was started in;
+    output_dir, the run directory."""
 
+    root: str = "outputs"
+    run_root: str = "outputs"
     root_dir: str = "."
     output_dir: str = "."
 

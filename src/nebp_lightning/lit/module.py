@@ -289,12 +289,13 @@ class NebpPlusModule(LightningModule):
                                record=record)
 
     def on_validation_epoch_start(self) -> None:
-        self._val_boxes, self._val_trace = [], None
+        self._val_boxes, self._val_trace, self._val_scenes = [], None, []
         self._val_tracker = self.make_tracker()
         self._val_diagnostics = CoefficientDiagnostics()
 
     def validation_step(self, window: SceneWindow, batch_idx: int) -> None:
         tracker = self._val_tracker
+        self._val_scenes.append(window.scene_token)
         labelled = all(d.gt_instance is not None for frame in window.frames for d in frame.detections.values())
         factory = self.enhancer_factory(tracker, record=labelled, cache_patches=True)
         labels = SceneLabels(tracker.trackers, self.label_gate) if labelled else None
@@ -319,22 +320,33 @@ class NebpPlusModule(LightningModule):
             self._val_trace = trace
             self._val_trace_scene = window.scene_token
 
-    def _gather_boxes(self) -> list:
+    def _gathered(self, items: list) -> list:
+        """`items` of every rank (DDP), in rank order."""
         if self.trainer.world_size <= 1 or not torch.distributed.is_initialized():
-            return self._val_boxes
+            return items
         gathered = [None] * self.trainer.world_size
-        torch.distributed.all_gather_object(gathered, self._val_boxes)
-        return [box for part in gathered for box in part]
+        torch.distributed.all_gather_object(gathered, items)
+        return [item for part in gathered for item in part]
+
+    def _warn_untracked_scenes(self, source, tracked: list[str]) -> None:
+        """Say loudly when validation tracked part of the split (trainer.limit_val_batches, debug=limit): the
+        evaluation counts the objects of the other scenes as missed, so val/amota is not the split's."""
+        count, total = len(set(tracked)), len(source.scene_tokens)
+        if count < total:
+            log.warning("validation tracked %d of the %d scenes of split %r (trainer.limit_val_batches=%s): the "
+                        "objects of the other %d count as missed, so val/* is not the metric of the split",
+                        count, total, source.split, self.trainer.limit_val_batches, total - count)
 
     def _validation_dir(self) -> Path:
         root = self.output_dir or Path(self.trainer.default_root_dir)
         return root if self.final_validation else root / "val" / f"epoch_{self.current_epoch:03d}"
 
     def on_validation_epoch_end(self) -> None:
-        boxes = self._gather_boxes()
+        boxes, scenes = self._gathered(self._val_boxes), self._gathered(self._val_scenes)
         metrics = None
         if self.global_rank == 0:
             source = self.trainer.datamodule.val_source
+            self._warn_untracked_scenes(source, scenes)
             submission = TrackingSubmission(source.sample_tokens())
             submission.add(boxes)
             out_dir = self._validation_dir()

@@ -3,4 +3,4 @@
 defaults:
   - default
 run:
-  dir: ${resume_run_dir:${ckpt_path},outputs/${task_name}/runs/${now:%Y-%m-%d_%H-%M-%S}${name_suffix:${hydra.job.override_dirname}}}
+  dir: ${resume_run_dir:${ckpt_path},${paths.run_root}/${task_name}/runs/${now:%Y-%m-%d_%H-%M-%S}${name_suffix:${hydra.job.override_dirname}}}
