@@ -14,6 +14,7 @@ from nebp_lightning.data.classes import TRACKING_CLASSES
 from nebp_lightning.errors import ConfigError
 from nebp_lightning.nn import (ARCHITECTURES, MeasurementFeatures, NebpNetworks, NebpPlusNetworks, PoFeatures,
                                affinity_loss, build_networks, false_alarm_loss, normalise_beta)
+from nebp_lightning.nn.losses import association_loss
 from nebp_lightning.nn.base import last_linear
 from nebp_lightning.nn.nebp import pair_marginals, pair_messages
 from test_nn_networks import D, inputs
@@ -105,6 +106,22 @@ def test_the_correction_of_beta_0_moves_the_association_marginals_as_computed_by
     torch.testing.assert_close(run(nets, data).beta_enh, torch.tensor([[b0, b1]], dtype=D))
 
 
+def test_l_r_is_the_cross_entropy_of_the_true_associations_with_the_missed_pos_down_weighted():
+    """Two POs, two measurements: PO 0 generated measurement 1 (gated), PO 1 none; a true pair outside the gate
+    is left out."""
+    p_legacy = torch.tensor([[0.2, 0.3, 0.5], [0.6, 0.1, 0.3]], dtype=D)
+    target = torch.tensor([[0.0, 1.0], [0.0, 0.0]], dtype=D)
+    mask = torch.tensor([[True, True], [True, False]])
+    expected = -(math.log(0.5) + 0.01 * math.log(0.6)) / 2
+    assert float(association_loss(p_legacy, target, mask)) == pytest.approx(expected, rel=1e-12)
+    assert float(association_loss(p_legacy, target, mask, missed_weight=1.0)) == pytest.approx(
+        -(math.log(0.5) + math.log(0.6)) / 2, rel=1e-12)
+    assert float(association_loss(p_legacy, target, torch.tensor([[True, False], [True, True]]))) == pytest.approx(
+        -0.01 * math.log(0.6) / 2, rel=1e-12)
+    with pytest.raises(ValueError, match="association_loss"):
+        association_loss(p_legacy[:, :2], target, mask)
+
+
 def test_the_false_alarm_network_reads_the_score_and_scales_the_new_po_and_legacy_messages_of_its_measurement():
     data = inputs(4, 5, seed=2)
     nets = nebp()
@@ -138,23 +155,24 @@ def test_the_false_alarm_network_reads_the_score_and_scales_the_new_po_and_legac
     torch.testing.assert_close(sharp.f_omega_logit, out.f_omega_logit)  # L_F reads the raw logit
 
 
-def test_the_class_conditions_every_output_and_l_a_and_l_f_train_the_class_embedding():
+def test_the_class_conditions_every_output_and_the_losses_train_the_class_embedding():
     data = inputs(4, 5, seed=5)
     nets = nebp()
+    nets.init_near_bp(affinity_bias=0.5, false_alarm_bias=0.0)  # relu(f_rho) > 0: the corrections pass gradients
     car, truck = run(nets, data, "car"), run(nets, data, "truck")
     for field in ("f_rho", "f_rho_missed", "f_omega_logit"):
         assert not torch.equal(getattr(car, field), getattr(truck, field)), field
     mask = data["beta"][:, 1:] > 0
     target = torch.rand(mask.shape, generator=torch.Generator().manual_seed(5)) > 0.7
-    loss = affinity_loss(torch.cat([car.f_rho[mask], car.f_rho_missed]),
-                         torch.cat([target[mask], torch.zeros(4, dtype=torch.bool)])).total \
+    p_legacy, _ = association_marginals(car.beta_enh, car.xi_enh)
+    loss = affinity_loss(car.f_rho[mask], target[mask]).total + association_loss(p_legacy, target, mask) \
         + false_alarm_loss(car.f_omega, data["det"].score > 0.5, u=0.5, logit=car.f_omega_logit).total
     loss.backward()
     grad = nets.class_embedding.weight.grad
     used = TRACKING_CLASSES.index("car")
     assert float(grad[used].abs().sum()) > 0
     assert float(grad[[k for k in range(len(TRACKING_CLASSES)) if k != used]].abs().sum()) == 0
-    for name, parameter in nets.named_parameters():  # every parameter learns from L_A and L_F
+    for name, parameter in nets.named_parameters():  # every parameter learns from L_A, L_F and L_R
         assert parameter.grad is not None and float(parameter.grad.abs().sum()) > 0, name
     assert {"motion_net", "appearance_net", "edge_net", "po_net", "meas_net", "affinity_head", "missed_head",
             "false_alarm_net", "class_embedding", "encoder"} <= {n.split(".")[0] for n, _ in nets.named_parameters()}
@@ -249,9 +267,9 @@ def test_the_architecture_comes_from_the_config_and_bad_keys_name_themselves(tmp
             NebpNetworks(**{key: value})
 
 
-def test_the_training_step_of_model_nebp_trains_l_a_with_the_a_0_entries_and_l_f(data_cache, tmp_path):
-    """One window of experiment=nebp, as train.py builds it: L_A over the gated pairs and the a = 0 entries of the
-    POs with one, L_F over the measurements, and gradients into every network."""
+def test_the_training_step_of_model_nebp_trains_l_a_l_f_and_the_row_through_l_r(data_cache, tmp_path):
+    """One window of experiment=nebp, as train.py builds it: L_A over the gated pairs, L_F over the measurements,
+    L_R over the association marginals, which trains the correction of beta_i(0)."""
     import hydra
 
     from nebp_lightning.cli import make_datamodule, to_plain
@@ -264,11 +282,18 @@ def test_the_training_step_of_model_nebp_trains_l_a_with_the_a_0_entries_and_l_f
     module.bev = make_bev_source(datamodule.bev, datamodule.dataroot)
     window = next(iter(datamodule.train_dataloader()))
     terms = module.unroll(window)
-    assert {"L_A", "L_A1", "L_A2", "L_F", "L_F1", "L_F2", "loss"} <= set(terms)
-    terms["loss"].backward()
-    for part in ("affinity_head", "missed_head", "false_alarm_net", "class_embedding", "encoder"):
+    assert {"L_A", "L_A1", "L_A2", "L_F", "L_F1", "L_F2", "L_R", "loss"} <= set(terms)
+    torch.testing.assert_close(terms["loss"], terms["L_A"] + terms["L_F"] + terms["L_R"])
+
+    def gradient(term, part):
+        module.zero_grad()
+        term.backward(retain_graph=True)
         grads = [p.grad for n, p in module.networks.named_parameters() if n.startswith(part)]
-        assert grads and all(g is not None for g in grads) and sum(float(g.abs().sum()) for g in grads) > 0, part
+        return sum(0.0 if g is None else float(g.abs().sum()) for g in grads)
+
+    assert gradient(terms["L_R"], "missed_head") > 0  # (L_A reaches it only across frames, through the beliefs)
+    for part in ("affinity_head", "missed_head", "false_alarm_net", "class_embedding", "encoder"):
+        assert gradient(terms["loss"], part) > 0, part
 
 
 @pytest.mark.slow

@@ -33,11 +33,13 @@ from nebp_lightning.eval.submission import TrackingSubmission
 from nebp_lightning.hparams import METRIC_KEYS as METRICS
 from nebp_lightning.hparams import log_run
 from nebp_lightning.lit.enhancer import FrameEnhancer, frame_hooks, make_bev_source
+from nebp_lightning.logs import to_run_log
 from nebp_lightning.lit.plots import SceneTrace
 from nebp_lightning.lit.retired import current_sections
 from nebp_lightning.nn.clutter import reference_points
 from nebp_lightning.nn.features import class_indices, point_cross_proximity, point_proximity
-from nebp_lightning.nn.losses import affinity_loss, clutter_loss, false_alarm_loss
+from nebp_lightning.bp.association import association_marginals
+from nebp_lightning.nn.losses import affinity_loss, association_loss, clutter_loss, false_alarm_loss
 from nebp_lightning.nn.architectures import build_networks
 from nebp_lightning.nn.base import EnhancementNetworks
 from nebp_lightning.eval.output_policy import OutputPolicy
@@ -54,7 +56,8 @@ class NebpPlusModule(LightningModule):
     networks: keyword arguments of the architecture's networks (feature switches and sizes). tracker: the tracker
     config (`params` defaults, `classes` overrides, `scale`, motion_model, `output_policy`). class_params: per-class
     values estimated from the training split (they sit between defaults and overrides). loss: `u` (the
-    weight of L_F2), `affinity_weight`, `false_alarm_weight`. optimizer / scheduler: factories
+    weight of L_F2), `affinity_weight`, `false_alarm_weight`, and for NEBP's correction of beta_i(0)
+    `association_weight`, `missed_weight` (L_R, `nn/losses.py:association_loss`). optimizer / scheduler: factories
     (Hydra `_partial_` configs). bev_available: False for a data set without BEV maps. fast_eval: validate
     with the fast devkit-exact evaluator (config eval.fast) instead of the devkit's TrackingEval.
     input_stage: the per-class input-stage settings the detections were filtered with (kept in the
@@ -85,6 +88,7 @@ class NebpPlusModule(LightningModule):
         self.save_hyperparameters(ignore=["optimizer", "scheduler"])
         self.optimizer_factory, self.scheduler_factory = optimizer, scheduler
         self.loss_cfg = {"u": 0.5, "affinity_weight": 1.0, "false_alarm_weight": 1.0, "clutter_reference_points": 64,
+                         "association_weight": 1.0, "missed_weight": 0.01,
                          **dict(loss or {})}
         if not int(self.loss_cfg["clutter_reference_points"]) >= 1:
             raise ConfigError(f"model.loss.clutter_reference_points must be a positive count, got "
@@ -161,12 +165,14 @@ class NebpPlusModule(LightningModule):
         scored = ctx.pair_mask if self.networks.affinity_pairs == "gated" else torch.ones_like(ctx.pair_mask)
         if self.networks.use_affinity and bool(scored.any()):
             target = association_targets(po_instance, meas_instance, dtype=out.f_rho.dtype)
-            values, targets = [out.f_rho[scored]], [target[scored]]
-            if out.f_rho_missed is not None:  # NEBP's correction of beta_i(0): target "PO i generated no measurement"
-                rows = scored.any(1)
-                values.append(out.f_rho_missed[rows])
-                targets.append(1.0 - target.sum(1).clamp(max=1.0)[rows])
-            terms["L_A"], terms["L_A1"], terms["L_A2"] = affinity_loss(torch.cat(values), torch.cat(targets))
+            terms["L_A"], terms["L_A1"], terms["L_A2"] = affinity_loss(out.f_rho[scored], target[scored])
+        weight = float(self.loss_cfg["association_weight"])
+        if out.f_rho_missed is not None and weight > 0 and len(ctx.legacy) and len(ctx.detections):
+            # NEBP corrects beta_i(0) too: trained, with the whole row, through the association marginals
+            p_legacy, _ = association_marginals(out.beta_enh, out.xi_enh,
+                                                self.class_params[record.class_name].num_iterations)
+            target = association_targets(po_instance, meas_instance, dtype=p_legacy.dtype)
+            terms["L_R"] = association_loss(p_legacy, target, ctx.pair_mask, float(self.loss_cfg["missed_weight"]))
         if self.networks.use_false_alarm and len(ctx.detections):
             target = false_alarm_targets(meas_instance, dtype=out.f_omega.dtype)
             terms["L_F"], terms["L_F1"], terms["L_F2"] = false_alarm_loss(
@@ -226,7 +232,8 @@ class NebpPlusModule(LightningModule):
         # A zero-valued term on every parameter keeps the graph (and DDP's reducer) whole on empty windows.
         total = sum(0.0 * p.sum() for p in self.parameters())
         total = total + float(self.loss_cfg["affinity_weight"]) * means.get("L_A", 0.0) \
-            + float(self.loss_cfg["false_alarm_weight"]) * means.get("L_F", 0.0) + means.get("L_C", 0.0)
+            + float(self.loss_cfg["false_alarm_weight"]) * means.get("L_F", 0.0) + means.get("L_C", 0.0) \
+            + float(self.loss_cfg["association_weight"]) * means.get("L_R", 0.0)
         means["loss"] = total
         return means
 
@@ -287,6 +294,16 @@ class NebpPlusModule(LightningModule):
         sees the same samples every epoch; a single pass such as eval.py would only fill it)."""
         return EnhancerFactory(self.networks, self.bev, tracker, self.patch_cache if cache_patches else None,
                                record=record)
+
+    def on_train_epoch_end(self) -> None:
+        """The epoch's line in the run's log (the console has the progress bar's): its losses and validation."""
+        if self.global_rank == 0:
+            logged = self.trainer.callback_metrics
+            metrics = {key: float(value) for key, value in sorted(logged.items())
+                       if key.startswith(("train/", "val/")) and not key.endswith("_step") and value.numel() == 1
+                       and not (key.endswith("_epoch") and key.removesuffix("_epoch") in logged)}
+            to_run_log(f"epoch {self.current_epoch}: step {self.global_step}, "
+                       + ", ".join(f"{key}={value:.4g}" for key, value in metrics.items()))
 
     def on_validation_epoch_start(self) -> None:
         self._val_boxes, self._val_trace, self._val_scenes = [], None, []

@@ -1,5 +1,5 @@
 """The class-balanced binary cross-entropy losses L_A and L_F (paper Sec. III-D); not in the paper, the clutter
-loss L_C (nn/clutter.py)."""
+loss L_C (nn/clutter.py) and NEBP's association loss L_R (nn/nebp.py)."""
 
 from __future__ import annotations
 
@@ -75,6 +75,23 @@ def false_alarm_loss(f_omega: torch.Tensor, target: torch.Tensor, u: float,
     l_f1 = _balanced(log_true, target)
     l_f2 = float(u) * _balanced(log_false, 1.0 - target)
     return FalseAlarmLoss(l_f1 + l_f2, l_f1, l_f2)
+
+
+def association_loss(p_legacy: torch.Tensor, target: torch.Tensor, pair_mask: torch.Tensor,
+                     missed_weight: float = 0.01) -> torch.Tensor:
+    """L_R, the association term of NEBP's reference loss, on the association marginals p_legacy [I, J+1] that BP
+    gives after the enhancement:
+        L_R = -(sum_{i, j true, gated} log p(a_i = j) + missed_weight sum_{i without a true measurement} log p(a_i = 0)) / I.
+    target [I, J]: 1 where PO i and measurement j carry the same identity; pair_mask [I, J]: the gated pairs (a
+    true pair outside the gate cannot be associated and is left out). 0 (on the graph) without POs."""
+    if target.shape != pair_mask.shape or p_legacy.shape != (target.shape[0], target.shape[1] + 1):
+        raise ValueError(f"association_loss: p_legacy {list(p_legacy.shape)}, target {list(target.shape)} and "
+                         f"pair_mask {list(pair_mask.shape)} do not describe one [I, J] graph")
+    target = target.to(p_legacy.dtype)
+    log_p = torch.log(p_legacy.clamp_min(1e-12))
+    matched = (target * pair_mask.to(target.dtype) * log_p[:, 1:]).sum()
+    missed = ((target.sum(1) == 0).to(target.dtype) * log_p[:, 0]).sum()
+    return -(matched + float(missed_weight) * missed) / max(p_legacy.shape[0], 1)
 
 
 def clutter_loss(logit_false_alarms: torch.Tensor, logit_reference: torch.Tensor) -> torch.Tensor:

@@ -34,10 +34,13 @@ one edge per scored PO-measurement pair):
    a number s it is sigmoid(s (logit - logit(t))); training uses the raw f_omega.
 
 Losses (NEBP+ Table II: "NEBP that makes use of the loss functions L_A1-L_A3", i.e. L_A and L_F of NEBP+):
-L_A on sigmoid(f_rho) of the scored pairs and, NEBP correcting the a = 0 entry as well, on sigmoid(f_rho^{i0})
-of the POs with a scored pair, with the target "PO i generated none of the frame's measurements" (the
-association target's a = 0 column, as in the reference); L_F on f_omega against true detection / false alarm
-(`lit/module.py:NebpPlusModule._losses`).
+L_A on sigmoid(f_rho^{ij}) of the scored pairs, L_F on f_omega against true detection / false alarm. The
+correction of beta_i(0) has no term in them; it is trained, with the whole row, as the reference trains its
+corrections: L_R (`nn/losses.py:association_loss`), the cross-entropy of the association marginals BP gives
+after the enhancement, -log p(a_i = j) for the true pair and 0.01 (-log p(a_i = 0)) for a PO without a true
+measurement (`lit/module.py:NebpPlusModule._losses`). A supervised target for sigmoid(f_rho^{i0}) alone would
+not do: relu(f_rho^{i0}) of a PO that is probably missed outweighs every beta_hat(j) <= 1 of its row, and such a
+correction unlearns the association of most POs.
 
 Where the papers leave a choice open, as the authors' code does:
 - the correction enters through a relu and is added to the row-normalised beta_hat; f_omega multiplies the

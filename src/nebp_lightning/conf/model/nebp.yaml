@@ -38,6 +38,8 @@ loss:
   u: 0.5                    # weight of L_F2 (false alarms), u in [0, 1]
   affinity_weight: 1.0
   false_alarm_weight: 1.0
+  association_weight: 1.0   # L_R, the reference's loss on the association marginals after the enhancement: it trains
+  missed_weight: 0.01       # the correction of beta_i(0) (with the row); missed_weight on the a = 0 term, as the reference
 init_bias:                  # start near plain BP: relu(f_rho) ~ 0 (a = 0 included), f_omega ~ 1
   affinity: -3.0
   false_alarm: 3.0
