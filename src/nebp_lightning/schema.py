@@ -9,12 +9,12 @@ Each group's keys are declared once, by the class that reads them: `data` by the
 `data.synthetic` by `SyntheticConfig`, `tracker.params` / `tracker.classes.<class>` / `tracker.scale` by
 `ClassParams`, `tracker.output_policy` by `OutputPolicy`, `input_stage` by `ClassInputStage`, `model` by its
 `_target_` and `model.networks` by the constructor of the class `model.architecture` names
-(`nn.architectures.ARCHITECTURES`), `model.optimizer`, `model.scheduler`, `trainer`, `callbacks.*` and
-`logger.*` by their `_target_` (`nebp_lightning.signatures`). The dataclasses below declare what no class
-does: `eval.*`, `paths`, the top-level keys, `model.loss` and `model.init_bias`. Ranges come from the
-classes' own checks (a dataclass is built from the node and its ConfigError renamed to the key) or from a
-`Limit` declared here. `???` and interpolations that only resolve in a run (`${hydra:runtime.output_dir}`)
-are not checked.
+(`nn.architectures.ARCHITECTURES`), `model.loss` by the module's `LOSS_DEFAULTS`, `model.optimizer`,
+`model.scheduler`, `trainer`, `callbacks.*` and `logger.*` by their `_target_` (`nebp_lightning.signatures`).
+The dataclasses below declare what no class does: `eval.*`, `paths`, the top-level keys and
+`model.init_bias`. Ranges come from the classes' own checks (a dataclass is built from the node and its
+ConfigError renamed to the key) or from a `Limit` declared here. `???` and interpolations that only resolve
+in a run (`${hydra:runtime.output_dir}`) are not checked.
 """
 
 from __future__ import annotations
@@ -40,7 +40,7 @@ from typing import (
 from omegaconf import DictConfig, ListConfig, OmegaConf
 
 from nebp_lightning.errors import ConfigError
-from nebp_lightning.signatures import class_parameters, parameters_of
+from nebp_lightning.signatures import class_parameters, module_constant, parameters_of
 
 UNSET = object()  # a value not checked: ??? or an interpolation that resolves only in a run
 
@@ -351,22 +351,23 @@ class PathsSettings:
 
 
 @dataclass
-class LossSettings:
-    """model.loss.* (NebpPlusModule): u, the weight of L_F2 (paper Sec. III-D); the weights of L_A and L_F;
-    clutter_reference_points, points drawn from BP's clutter density per class and frame for L_C."""
-
-    u: float = limited(0.5, UNIT)
-    affinity_weight: float = limited(1.0, NON_NEGATIVE)
-    false_alarm_weight: float = limited(1.0, NON_NEGATIVE)
-    clutter_reference_points: int = limited(64, AT_LEAST_ONE)
-
-
-@dataclass
 class InitBiasSettings:
     """model.init_bias.*: the output biases the networks start from (near plain BP)."""
 
     affinity: float = -3.0
     false_alarm: float = 3.0
+
+
+LOSS_LIMITS = {"u": UNIT, "clutter_reference_points": AT_LEAST_ONE}  # u: paper Sec. III-D; the others: weights
+
+
+def loss_node(value: dict, ctx: Context) -> Node:
+    """model.loss.*: the keys NebpPlusModule reads (its LOSS_DEFAULTS): u, the weight of L_F2 in [0, 1], the
+    loss weights (non-negative), L_C's reference points per class and frame."""
+    defaults = module_constant("nebp_lightning.lit.module", "LOSS_DEFAULTS") or {}
+    return Node("model.loss (NebpPlusModule's LOSS_DEFAULTS)", {
+        name: Setting(int if isinstance(default, int) else float, LOSS_LIMITS.get(name, NON_NEGATIVE))
+        for name, default in defaults.items()})
 
 
 def _dataclass_node(cls: type, reader: str | None = None) -> NodeOf:
@@ -500,7 +501,7 @@ def model_node(value: dict, ctx: Context) -> Node | None:
     return target_node({
         "architecture": Setting(Literal[tuple(ARCHITECTURES)]),
         "networks": Setting(dict, node=networks_node),
-        "loss": Setting(dict | None, node=_dataclass_node(LossSettings, "model.loss")),
+        "loss": Setting(dict | None, node=loss_node),
         "init_bias": Setting(dict | None, node=_dataclass_node(InitBiasSettings, "model.init_bias")),
         "optimizer": Setting(dict | None, node=target_node(OPTIMIZER_SETTINGS, omit=("params",))),
         "scheduler": Setting(dict | None, node=target_node(omit=("optimizer",))),

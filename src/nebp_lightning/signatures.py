@@ -65,6 +65,26 @@ def parameters_of(obj: Any) -> Parameters | None:
     return Parameters(annotations, open_)
 
 
+def module_constant(module_name: str, name: str) -> Any:
+    """A module-level constant (a literal: dict, tuple, number, string) of a module, read from its source when
+    the module is not imported; None when there is none."""
+    module = sys.modules.get(module_name)
+    if module is not None:
+        return getattr(module, name, None)
+    path = module_file(module_name)
+    if path is None:
+        return None
+    for node in ast.parse(path.read_text(encoding="utf-8")).body:
+        targets = node.targets if isinstance(node, ast.Assign) else [node.target] if isinstance(node, ast.AnnAssign) \
+            else []
+        if any(isinstance(target, ast.Name) and target.id == name for target in targets) and node.value is not None:
+            try:
+                return ast.literal_eval(node.value)
+            except ValueError:
+                return None
+    return None
+
+
 def module_file(module_name: str) -> Path | None:
     """The source file of a module, found without importing it or its packages."""
     top, *rest = module_name.split(".")

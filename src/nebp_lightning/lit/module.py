@@ -46,6 +46,9 @@ from nebp_lightning.eval.output_policy import OutputPolicy
 from nebp_lightning.tracking import build_class_params, make_tracker
 
 log = logging.getLogger(__name__)
+# model.loss: the keys the module reads and their defaults (the config check takes its keys from here)
+LOSS_DEFAULTS = {"u": 0.5, "affinity_weight": 1.0, "false_alarm_weight": 1.0, "clutter_reference_points": 64,
+                 "association_weight": 1.0, "missed_weight": 0.01}
 
 
 class NebpPlusModule(LightningModule):
@@ -87,9 +90,7 @@ class NebpPlusModule(LightningModule):
             raise ConfigError(f"model.clutter_lr must be positive, got {clutter_lr!r}")
         self.save_hyperparameters(ignore=["optimizer", "scheduler"])
         self.optimizer_factory, self.scheduler_factory = optimizer, scheduler
-        self.loss_cfg = {"u": 0.5, "affinity_weight": 1.0, "false_alarm_weight": 1.0, "clutter_reference_points": 64,
-                         "association_weight": 1.0, "missed_weight": 0.01,
-                         **dict(loss or {})}
+        self.loss_cfg = {**LOSS_DEFAULTS, **dict(loss or {})}
         if not int(self.loss_cfg["clutter_reference_points"]) >= 1:
             raise ConfigError(f"model.loss.clutter_reference_points must be a positive count, got "
                               f"{self.loss_cfg['clutter_reference_points']!r}")
