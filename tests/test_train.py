@@ -3,6 +3,7 @@ association, train -> checkpoint -> eval.py, resume, a two-value multirun and a 
 
 import json
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -170,6 +171,8 @@ def test_multirun_trains_checkpoints_reports_held_out_and_eval_and_resume_reprod
     epoch_ends = [line for line in proc.stderr.splitlines()
                   if line.startswith("Epoch 0: step 6/6, ") and "val/amota=" in line]
     assert "\r" not in proc.stderr and len(epoch_ends) == 2, proc.stderr[-3000:]
+    # every Lightning message once (its own console handler dropped: one line per trainer and job)
+    assert (proc.stdout + proc.stderr).count("GPU available: False") == 2, proc.stdout[-3000:]
     runs = sorted(p for p in sweep.iterdir() if p.is_dir() and p.name[0].isdigit())
     # <n>_<task>_<overrides> (this many overrides are cut to 120 characters and a hash)
     assert [p.name[:12] for p in runs] == ["0_nebp_plus_", "1_nebp_plus_"] and runs[0].name != runs[1].name
@@ -180,6 +183,13 @@ def test_multirun_trains_checkpoints_reports_held_out_and_eval_and_resume_reprod
         assert list((run / "val").glob("epoch_*/metrics_summary.json"))
 
     out = runs[0]  # model.loss.u=0.5 is the default: the run of `train.py experiment=nebp_plus`
+    # the run's log: the epoch's line, each stage with its time, the metrics tables (what the console shows)
+    run_log = (out / "train.log").read_text()
+    assert re.search(r"epoch 0: step 6, .*train/loss=\d\.\d+.*, val/amota=0\.\d+", run_log), run_log[-3000:]
+    assert re.search(r"estimating per-class BP parameters from split 'synth_train' .*: done in \d+\.\d s", run_log)
+    assert re.search(r"held-out test split 'synth_test':\nclass +amota +amotp +mota +ids +recall\noverall +0\.\d{3} ",
+                     run_log), run_log[-3000:]
+    assert "validation split 'synth_val' (checkpoint selection):\nclass" in run_log and "results in " in run_log
     for name in ("tracking_results.json", "metrics_summary.json", "class_params.yaml"):
         assert (out / name).is_file(), name
     tags = event_tags(out / "tensorboard")
@@ -218,6 +228,9 @@ def test_multirun_trains_checkpoints_reports_held_out_and_eval_and_resume_reprod
         assert line in proc.stdout, (line, proc.stdout[-3000:])
     for name in ("tracking_results.json", "metrics_summary.json", "tracking_stats.json"):
         assert (evaluated / name).is_file(), name
+    eval_log = (evaluated / "eval.log").read_text()
+    assert re.search(r"evaluating split 'synth_test' with the fast devkit-exact evaluator: done in \d+\.\d s", eval_log)
+    assert "metrics of split 'synth_test':\nclass" in eval_log
     assert json.loads((evaluated / "metrics_summary.json").read_text())["evaluator"] == "fast"
     assert json.loads((evaluated / "metrics_summary.json").read_text())["amota"] == held_out["amota"]
     assert set(json.loads((evaluated / "tracking_results.json").read_text())["results"]) == test_tokens

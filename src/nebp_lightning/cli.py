@@ -23,6 +23,7 @@ from nebp_lightning.eval.devkit import evaluate_tracking
 from nebp_lightning.eval.output_policy import OUTPUT_POLICY_KEY, OutputPolicy
 from nebp_lightning.eval.submission import TrackingSubmission, submission_meta
 from nebp_lightning.hparams import METRIC_KEYS, axes, features_label, flatten, log_run, run_label
+from nebp_lightning.logs import report, to_run_log
 from nebp_lightning.progress import stage as progress_stage
 from nebp_lightning.tracking import (BACKEND_ONLY_PARAMS, TrackingStats, build_class_params, check_backend_params,
                                      check_processes, check_scene_batch, ignored_params, make_tracker,
@@ -189,15 +190,21 @@ def track_and_evaluate(cfg: DictConfig, out_dir: Path, tracker: MultiClassTracke
     start = time.perf_counter()
     stats: TrackingStats = track_split(source, tracker, submission, policy, enhance_for, progress, processes,
                                        scene_batch)
+    over = f" over {processes} processes" if processes != 1 else ""
+    tracked = f"frames built and tracked in {time.perf_counter() - start:.1f} s{over}"
     if progress:
-        over = f" over {processes} processes" if processes != 1 else ""
-        print(f"frames built and tracked in {time.perf_counter() - start:.1f} s{over}", file=sys.stderr, flush=True)
+        print(tracked, file=sys.stderr, flush=True)
+    to_run_log(tracked)
     result_path = submission.write(out_dir / "tracking_results.json")
     write_json(out_dir / "tracking_stats.json", stats.as_dict())
     if not eval_evaluate(cfg):
         return None, stats.as_dict()
-    metrics = evaluate_tracking(result_path, source.dataroot, source.version, source.split, out_dir,
-                                verbose=bool(cfg.get("verbose_devkit", False)), fast=eval_fast(cfg), nusc=source.nusc)
+    evaluator = ("the fast devkit-exact evaluator" if eval_fast(cfg) else
+                 "the devkit's TrackingEval (eval.fast=true gives the same counts in a fraction of the time)")
+    with progress_stage(f"evaluating split {source.split!r} with {evaluator}", enabled=progress):
+        metrics = evaluate_tracking(result_path, source.dataroot, source.version, source.split, out_dir,
+                                    verbose=bool(cfg.get("verbose_devkit", False)), fast=eval_fast(cfg),
+                                    nusc=source.nusc)
     return metrics, stats.as_dict()
 
 
@@ -463,8 +470,8 @@ def run_eval(cfg: DictConfig, out_dir: Path, overrides: list[str] | None = None)
     if metrics is None:
         log.info("submission %s written, not evaluated (eval.evaluate=false): %d samples of split %r, meta %s",
                  out_dir / "tracking_results.json", len(source.sample_tokens()), paths.split, eval_meta(cfg))
-        print(tracking_line)
-        print(f"results in {out_dir}")
+        report(tracking_line)
+        report(f"results in {out_dir}")
         return {}
     if eval_render_curves(cfg):
         from nebp_lightning.eval.curves import render_curves
@@ -479,9 +486,9 @@ def run_eval(cfg: DictConfig, out_dir: Path, overrides: list[str] | None = None)
                       **flatten({"tracker": tracker_cfg, "data": to_plain(cfg.data), "input_stage": stage_cfg})}, values)
     for logger in loggers:
         logger.finalize("success")
-    print(format_metrics(metrics))
-    print(tracking_line)
-    print(f"results in {out_dir}")
+    report(format_metrics(metrics), f"metrics of split {paths.split!r}")
+    report(tracking_line)
+    report(f"results in {out_dir}")
     return metrics
 
 
@@ -659,10 +666,8 @@ def run_train(cfg: DictConfig, out_dir: Path, overrides: list[str] | None = None
         test_metrics = report_held_out(cfg, selected, test_source, out_dir / "test", trainer.loggers,
                                        trainer.global_step)
     if trainer.is_global_zero:
-        print(f"validation split {datamodule.split!r} (checkpoint selection):")
-        print(format_metrics(metrics))
+        report(f"validation split {datamodule.split!r} (checkpoint selection):\n{format_metrics(metrics)}")
         if test_metrics is not None:
-            print(f"held-out test split {test_source.split!r}:")
-            print(format_metrics(test_metrics))
-        print(f"results in {out_dir}")
+            report(f"held-out test split {test_source.split!r}:\n{format_metrics(test_metrics)}")
+        report(f"results in {out_dir}")
     return metrics

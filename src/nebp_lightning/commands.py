@@ -19,6 +19,7 @@ from hydra.core.hydra_config import HydraConfig  # noqa: E402
 from omegaconf import DictConfig, OmegaConf  # noqa: E402
 
 from nebp_lightning.errors import exit_on_user_error  # noqa: E402
+from nebp_lightning.logs import lightning_messages_once  # noqa: E402
 
 CONFIG_PATH = "pkg://nebp_lightning.conf"
 
@@ -95,6 +96,7 @@ def train(cfg: DictConfig) -> float:
     from nebp_lightning.schema import check_config
 
     check_config(cfg, "train")  # a sweep's drawn values (the command line was checked before the run)
+    lightning_messages_once()
     hydra_cfg = HydraConfig.get()
     metrics = run_train(cfg, Path(hydra_cfg.runtime.output_dir), list(hydra_cfg.overrides.task))
     return float(metrics["amota"])
@@ -115,6 +117,8 @@ def evaluate(cfg: DictConfig) -> float:
     from nebp_lightning.schema import check_config
 
     check_config(cfg, "eval")  # a sweep's drawn values (the command line was checked before the run)
+    if cfg.get("ckpt_path"):  # a checkpoint loads Lightning (BP alone imports it only to log at the end)
+        lightning_messages_once()
     hydra_cfg = HydraConfig.get()
     metrics = run_eval(cfg, Path(hydra_cfg.runtime.output_dir), list(hydra_cfg.overrides.task))
     return float(metrics.get("amota", "nan"))  # nan: eval.evaluate=false, nothing evaluated

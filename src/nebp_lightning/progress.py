@@ -15,6 +15,8 @@ from typing import Iterable, Iterator, TypeVar
 
 from tqdm.auto import tqdm
 
+from nebp_lightning.logs import to_run_log
+
 T = TypeVar("T")
 LOG_INTERVAL = 30.0  # seconds between two lines of progress when stderr is not a terminal
 
@@ -34,10 +36,13 @@ def bar(iterable: Iterable[T], desc: str, total: int | None = None, unit: str = 
 
 @contextlib.contextmanager
 def stage(name: str, enabled: bool = True) -> Iterator[None]:
-    """Print `name ...` before and `name: done in S s` after the block (to stderr, flushed)."""
+    """Print `name ...` before and `name: done in S s` after the block (to stderr, flushed); the done line also
+    goes to the run's log file (`logs.to_run_log`), also with `enabled` false."""
     start = time.perf_counter()
     if enabled:
         print(f"{name} ...", file=sys.stderr, flush=True)
     yield
+    done = f"{name}: done in {time.perf_counter() - start:.1f} s"
     if enabled:
-        print(f"{name}: done in {time.perf_counter() - start:.1f} s", file=sys.stderr, flush=True)
+        print(done, file=sys.stderr, flush=True)
+    to_run_log(done)
