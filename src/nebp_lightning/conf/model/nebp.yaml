@@ -1,7 +1,8 @@
 # NEBP as published (Liang & Meyer, IEEE TSP 2024, arXiv 2212.08340; Table II, second row): a GNN on the
 # data-association graph interleaved with BP, the learned correction of every PO's association row (a = 0
 # included), a false-alarm network on appearance, score and class, sharpened at inference
-# (src/nebp_lightning/nn/nebp.py); trained with NEBP+'s L_A and L_F (Table II). Open choices as the authors' code.
+# (src/nebp_lightning/nn/nebp.py); trained with NEBP+'s L_A and L_F (Table II) and, for the correction of beta_i(0),
+# the reference's loss on the association marginals (L_R). Open choices as the authors' code.
 defaults:
   - scheduler: null        # model/scheduler=cosine or step
 
