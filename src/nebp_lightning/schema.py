@@ -604,28 +604,23 @@ def root_node(command: str) -> Node:
 
 
 def plain(node: Any) -> Any:
-    """A composed config as plain values, each interpolation resolved where it can be before the run (UNSET
-    where it cannot, and for ???)."""
-    if isinstance(node, DictConfig):
-        out = {}
-        for key in node:
-            if OmegaConf.is_missing(node, key):
-                out[key] = UNSET
-                continue
-            try:
-                out[key] = plain(node[key])
-            except Exception:  # an interpolation of the run (${hydra:runtime.output_dir}) or a bad one
-                out[key] = UNSET
-        return out
-    if isinstance(node, ListConfig):
-        out = []
-        for index in range(len(node)):
-            try:
-                out.append(UNSET if OmegaConf.is_missing(node, index) else plain(node[index]))
-            except Exception:
-                out.append(UNSET)
-        return out
-    return node
+    """A composed config as plain values, each interpolation resolved where it can be before the run; UNSET
+    for ???, for one that does not resolve, and for one of Hydra's run (`${hydra:runtime.output_dir}`: known
+    only in the run, and in a process that ran a job before, left from that job)."""
+    if not isinstance(node, (DictConfig, ListConfig)):
+        return node
+    raw = OmegaConf.to_container(node, resolve=False)
+    keys = list(node) if isinstance(node, DictConfig) else range(len(node))
+    out = [None] * len(node) if isinstance(node, ListConfig) else {}
+    for key in keys:
+        if OmegaConf.is_missing(node, key) or (isinstance(raw[key], str) and "${hydra:" in raw[key]):
+            out[key] = UNSET
+            continue
+        try:
+            out[key] = plain(node[key])
+        except Exception:  # an interpolation that does not resolve
+            out[key] = UNSET
+    return out
 
 
 def check_config(cfg: Any, command: str) -> None:
