@@ -333,7 +333,8 @@ def test_eval_py_on_cuda_without_a_gpu_is_one_line_before_any_data_is_read(tmp_p
     assert "Traceback" not in proc.stderr
     assert [line for line in proc.stderr.splitlines() if line.startswith("Error: ")] == [NO_GPU_MESSAGES["eval"]]
     assert not any(cache.iterdir())
-    assert not [p.name for p in out.iterdir() if p.is_file() and p.suffix != ".log"]
+    written = [p.name for p in out.iterdir() if p.is_file() and p.suffix != ".log"] if out.exists() else []
+    assert not written  # the config check may refuse it before the run directory exists
 
 
 @NO_GPU
