@@ -8,7 +8,7 @@ train_split: null       # with train_detections: estimate the BP parameters / tr
 train_detections: null
 test_split: null        # with test_detections: train.py reports the checkpoint selected on `split` on this split
 test_detections: null
-bev: none               # none | DIR of exported BEV maps (one <sample_token>.npz each)
+bev: none               # none | STORE (scripts/export_bev.py, docs/bev-store.md) | DIR of per-sample <sample_token>.npz maps
 roi_half_width: 54.0
 label_gate: devkit      # the labels' gate: devkit (2 m, the devkit's true-positive distance) | reference (NEBP's clip(max(w, l), 0.6, 2.0) m)
 window_length: 8

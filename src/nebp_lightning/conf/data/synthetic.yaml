@@ -10,7 +10,7 @@ train_split: synth_train # learning split; also the split the BP parameters are 
 train_detections: null  # null: <dataroot>/detections/<train_split>.json
 test_split: synth_test  # held-out: train.py reports the checkpoint selected on `split` here (null: none)
 test_detections: null   # null: <dataroot>/detections/<test_split>.json
-bev: synthetic          # synthetic | none | DIR of exported BEV maps (one <sample_token>.npz each)
+bev: synthetic          # synthetic | none | STORE (docs/bev-store.md) | DIR of per-sample <sample_token>.npz maps
 roi_half_width: 54.0
 label_gate: devkit      # the labels' gate: devkit (2 m, the devkit's true-positive distance) | reference (NEBP's clip(max(w, l), 0.6, 2.0) m)
 window_length: 8        # frames per training window
