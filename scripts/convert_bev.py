@@ -21,7 +21,8 @@ from pathlib import Path
 
 from nebp_lightning.bp.params import load_class_params
 from nebp_lightning.data.bev.positions import detection_positions, file_positions
-from nebp_lightning.data.bev.store import DEFAULT_MARGIN, convert_map_folder
+from nebp_lightning.data.bev.store import DEFAULT_MARGIN
+from nebp_lightning.data.bev.store_writer import convert_map_folder
 from nebp_lightning.data.input_stage import INPUT_STAGE_KEY, InputStage
 from nebp_lightning.errors import ConfigError, UserError
 

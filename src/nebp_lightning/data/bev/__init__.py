@@ -5,7 +5,8 @@ square patch of S x S cells around query positions (a PO's previous estimate, a 
 - `source`: the BevSource interface and patch layout, NoBev, the PatchCache, class-aligned heat;
 - `maps`: exported maps, one `.npz` per sample (MapBev, write_map);
 - `synthetic`: the synthetic world's maps, rendered on demand (SyntheticBev);
-- `store`: a split's maps, written once, only the cells the patches can read (BevStore, BevStoreWriter);
+- `store`, `store_writer`: a split's maps, written once, only the cells the patches can read (BevStore,
+  BevStoreWriter);
 - `positions`: where the networks will query each sample (the store's positions, detection_positions);
 - `export`: a detector backbone's maps of every LiDAR sweep of nuScenes splits into a store (scripts/export_bev.py);
 - `standin`: a randomly initialised stand-in for such a backbone (StandInBackbone).
@@ -27,14 +28,8 @@ from nebp_lightning.data.bev.source import (
                                             class_aligned_heat,
                                             synthetic_heat_layout,
 )
-from nebp_lightning.data.bev.store import (
-                                            BevStore,
-                                            BevStoreError,
-                                            BevStoreWriter,
-                                            convert_map_folder,
-                                            coverage_mask,
-                                            is_bev_store,
-)
+from nebp_lightning.data.bev.store import BevStore, BevStoreError, coverage_mask, is_bev_store
+from nebp_lightning.data.bev.store_writer import BevStoreWriter, convert_map_folder
 from nebp_lightning.data.bev.synthetic import SyntheticBev
 
 __all__ = ["CPU", "DEFAULT_HEAT_LAYOUT", "HEAT_CHANNELS", "HEAT_GROUP", "SHAPE_CHANNELS", "BevMapError", "BevSource",

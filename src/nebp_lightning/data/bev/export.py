@@ -26,7 +26,7 @@ from torch import nn
 
 from nebp_lightning.data.bev.positions import detection_positions
 from nebp_lightning.data.bev.source import BevMapError
-from nebp_lightning.data.bev.store import BevStoreWriter
+from nebp_lightning.data.bev.store_writer import BevStoreWriter
 from nebp_lightning.errors import ConfigError, MissingFileError
 from nebp_lightning.progress import bar
 
