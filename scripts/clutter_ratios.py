@@ -1,7 +1,7 @@
 """What the clutter network D_Clu of a checkpoint learned: how much denser than BP's uniform clutter density f_FA
 the false alarms of each class lie at a distance from an established PO of its own class and, with
-model.networks.clutter_cross, of each other class (`nn/clutter.py density_ratios`; README, "Results on the
-embedded data", session 20). Prints one table per class; --plot also draws them.
+model.networks.clutter_cross, of each other class (`nn/clutter.py density_ratios`; docs/results.md, "What the
+clutter network learns"). Prints one table per class; --plot also draws them.
 
     python scripts/clutter_ratios.py --ckpt RUN/checkpoints/epoch_E.ckpt [--plot ratios.png]
 """

@@ -1,6 +1,6 @@
 """Where the oracle's headroom lies: the false detections of a split by kind, and one detection file per kind
-with that kind removed, for `eval.py experiment=bp data.detections=FILE` (README, "Results on the embedded
-data", session 17).
+with that kind removed, for `eval.py experiment=bp data.detections=FILE` (docs/results.md, "Where the gap
+lies").
 
     python scripts/false_alarm_kinds.py --dataroot DIR --version VERSION --detections DETECTIONS.json --out OUT
 

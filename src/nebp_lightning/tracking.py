@@ -129,7 +129,7 @@ class TrackingStats:
                 "peak_rss_mb": self.peak_rss_mb}
 
 
-AUTO_SCENE_BATCH = 32  # eval.scene_batch=auto with the Gaussian backend (scripts/bench_scale.py, README)
+AUTO_SCENE_BATCH = 32  # eval.scene_batch=auto with the Gaussian backend (scripts/bench_scale.py, docs/benchmark.md)
 
 
 def check_scene_batch(scene_batch, networks: bool = False, backend: str | None = "gaussian") -> int:

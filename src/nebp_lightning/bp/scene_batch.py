@@ -1,7 +1,7 @@
 """Several scenes tracked as one BP program (`eval.scene_batch`): more frames per second, the same tracks.
 
 At a frame's sizes (a hundred POs, twenty measurements) a BP step is a few hundred small tensor operations,
-and their per-operation overhead, not the arithmetic, is its cost (README, Benchmark). Scenes are
+and their per-operation overhead, not the arithmetic, is its cost (docs/benchmark.md). Scenes are
 independent, so B scenes can step together: scene slot b and class k are row b * C + k of one `ClassTable`
 (the classes' rows repeated B times). The gate never pairs different rows, so the one data association runs
 on a block-diagonal beta (held as its pairs, `association.PairMatrix`, and gated over the same-row pairs

@@ -17,10 +17,10 @@ pointwise to log p_FA(y) / p_ref(y), p_ref the density of y under f_FA, which is
 p_FA depends on z through y. So m_j = exp(-logit_j). D_Clu is trained by L_C alone: m enters the messages
 detached.
 
-Why: on the embedded train split, tracked by BP, the false alarms (detections the devkit's 2 m gate leaves
-unmatched: clutter, duplicates and detections displaced from their object) lie 190 times as densely as f_FA
-says within 0.5 m of an established PO, 5 times at 2 to 3 m, 2.4 times at 3 to 4 m and 0.8 times 10 m or
-more from every established PO (README, "Results on the embedded data", session 16).
+Why: the false alarms of a detector (detections the devkit's 2 m gate leaves unmatched: clutter, duplicates
+and detections displaced from their object) lie far more densely than f_FA says close to an established PO
+and at about f_FA's density far from every PO (`scripts/clutter_ratios.py` prints what a checkpoint learned;
+docs/results.md, "What the clutter network learns").
 A uniform clutter model makes BP prefer a detection metres from a PO's prediction to a miss.
 
 With model.networks.clutter_cross (not in the paper) y also holds (d_cross, class) of

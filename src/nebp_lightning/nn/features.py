@@ -185,9 +185,8 @@ def point_cross_proximity(z: torch.Tensor, z_class: torch.Tensor, x: torch.Tenso
     the paper).
 
     Why: a detector that reports an object as another class (a car as a truck) puts a false alarm of that
-    class on the object's established PO of its own class. Measured (README, sessions 18 and 20): on the
-    embedded test split such confused boxes hold 0.0016 of the 0.0052 AMOTA between BP and the oracle, and the
-    class's own POs do not show them.
+    class on the object's established PO of its own class, which the class's own POs do not show (what such
+    boxes cost BP: docs/results.md, "Where the gap lies").
     """
     x = x.to(z.dtype)
     if not len(x) or not len(z):

@@ -1,5 +1,5 @@
-# A harder embedded world for the association (the affinity network's study, README "Results on the embedded
-# data"): three times the objects per scene, about three times the detector's position noise and twice its
+# A harder embedded world for the association (the affinity network's study, docs/results.md, "A crowded
+# world"): three times the objects per scene, about three times the detector's position noise and twice its
 # outliers. On the default world BP's own association is right for almost every true pair and the f_rho
 # oracle gains nothing; here it gains on the held-out split.
 #   python eval.py experiment=oracle_affinity data=synthetic_crowded data.split=synth_test

@@ -1,11 +1,10 @@
 # @package _global_
-# NEBP+ trained so that D_Far converges and holds on unseen scenes (not the paper's row; README, "Results on
-# the embedded data"): D_Far also sees the detection score and class, its output scales the messages as a
+# NEBP+ trained so that D_Far converges and holds on unseen scenes (not the paper's row; docs/results.md,
+# Table II): D_Far also sees the detection score and class, its output scales the messages as a
 # likelihood ratio, training runs long enough for D_Far to converge (the unroll makes one optimizer step per
 # window: 80 per epoch on the embedded data), and the BEV encoder sees each patch channel's max and mean with
-# the heat channel groups aligned to the box's class (encoder_statistics, heat_class_aligned; session 11:
-# D_Far's held-out AUC 0.965 -> 0.980 offline). NEBP+ and the false-alarm row (model.networks.use_affinity=false)
-# then beat BP on synth_test with every seed.
+# the heat channels aligned to the box's class (encoder_statistics, heat_class_aligned: both raise D_Far's
+# held-out AUC).
 defaults:
   - nebp_plus
 

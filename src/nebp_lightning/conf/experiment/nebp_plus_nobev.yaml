@@ -1,9 +1,9 @@
 # @package _global_
 # NEBP+ for detections without BEV maps (a detector's nuScenes detection JSON as it comes; not the paper's row;
-# README, "Results on the embedded data", session 20): the paper's recipe with the motion, box and BP features,
+# docs/results.md, Table II): the paper's recipe with the motion, box and BP features,
 # BP's measurement noise as the estimated scale mixture (displaced boxes), and the clutter network D_Clu with
 # the cross-class proximity (boxes reported as the wrong class lie on their object's PO of the right class).
-# On the embedded held-out protocol it closes a third of the gap between BP and the oracle:
+# Its held-out figure (docs/results.md) comes from:
 #   python train.py experiment=nebp_plus_nobev data=synthetic_heldout eval.fast=true
 defaults:
   - nebp_plus

@@ -1,5 +1,5 @@
 # @package _global_
-# Tune BP's parameters and output policy on a train split (README, "Tuning for your detector"):
+# Tune BP's parameters and output policy on a train split (docs/tuning.md):
 #   python eval.py -m experiment=bp hparams_search=bp_optuna data.split=synth_train [hydra.sweeper.n_trials=N]
 # TPE (Optuna) over the factors of tracker.scale (on each class's estimate), thresholds and the output
 # policy, trial 0 being the estimate; the objective is the AMOTA of data.split (the fast devkit-exact evaluator). Two trials run at a

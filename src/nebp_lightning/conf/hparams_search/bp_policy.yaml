@@ -1,5 +1,5 @@
 # @package _global_
-# Tune BP's output policy only (README, "Tuning for your detector"): bp_optuna with the estimate and the
+# Tune BP's output policy only (docs/tuning.md): bp_optuna with the estimate and the
 # configured thresholds kept, TPE over which POs are submitted and how a missed PO is scored:
 #   python eval.py -m experiment=bp hparams_search=bp_policy data.split=synth_train [hydra.sweeper.n_trials=N]
 # Four searched keys instead of eleven: on the embedded data the 16 tuning scenes then pick settings that win on

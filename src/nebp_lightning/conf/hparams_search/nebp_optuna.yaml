@@ -1,5 +1,5 @@
 # @package _global_
-# Tune NEBP+ training on the validation split (README, "Tuning for your detector"):
+# Tune NEBP+ training on the validation split (docs/tuning.md):
 #   python train.py -m hparams_search=nebp_optuna [experiment=nebp_plus] [hydra.sweeper.n_trials=N]
 # TPE (Optuna) over the L_F2 weight u, the learning rate and the training window length; the objective is
 # the validation AMOTA of data.split that train.py returns (the checkpoint selected on it). Each trial still

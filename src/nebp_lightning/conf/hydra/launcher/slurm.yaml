@@ -11,4 +11,4 @@ cpus_per_task: 4          # data loading and the devkit's evaluation run on the 
 tasks_per_node: 1
 nodes: 1
 mem_gb: 16                # a nuScenes-sized split: 150 scenes x 500 boxes peaks at about 2.2 GB in eval.py
-max_num_timeout: 2        # requeue a run that hit the time limit (resume: README, "Resume, interruptions")
+max_num_timeout: 2        # requeue a run that hit the time limit (resume: docs/configuration.md)
