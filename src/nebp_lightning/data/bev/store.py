@@ -33,6 +33,7 @@ import zlib
 from collections import OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -107,6 +108,12 @@ def coverage_mask(height: int, width: int, resolution: float, origin: np.ndarray
 def chunk_bytes(height: int, width: int, kept: int, channels: int) -> int:
     """Bytes of one sample's chunk in cells.bin: the padded mask and the padded float16 cells."""
     return _padded(-(-height * width // 8)) + _padded(2 * kept * channels)
+
+
+def _is_number(value: Any) -> bool:
+    """A finite real number (numpy scalars too), not a bool."""
+    return isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool) \
+        and math.isfinite(value)
 
 
 def _padded(size: int) -> int:
@@ -190,16 +197,13 @@ class BevStore(BevSource):
         def integer(value):
             return isinstance(value, int) and not isinstance(value, bool) and value >= 1
 
-        def number(value):
-            return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
-
         checks = {"shape_channels": (integer, "a positive integer"), "heat_channels": (integer, "a positive integer"),
                   "patch_size": (integer, "a positive integer"),
-                  "patch_resolution": (lambda v: number(v) and v > 0, "a positive number"),
+                  "patch_resolution": (lambda v: _is_number(v) and v > 0, "a positive number"),
                   "samples": (lambda v: integer(v) or v == 0, "a non-negative integer"),
                   "dtype": (lambda v: v == "float16", "'float16'"),
                   "coverage": (lambda v: v in ("positions", "full"), "'positions' or 'full'"),
-                  "margin": (lambda v: v is None or (number(v) and v >= 0), "null or a non-negative number"),
+                  "margin": (lambda v: v is None or (_is_number(v) and v >= 0), "null or a non-negative number"),
                   "heat_layout": (lambda v: v is None or (isinstance(v, list) and all(isinstance(s, str) for s in v)
                                                          and len(v) == meta.get("heat_channels")),
                                   "null or one string per heat channel")}

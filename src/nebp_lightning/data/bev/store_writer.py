@@ -18,15 +18,9 @@ import torch
 
 from nebp_lightning.data.bev.maps import MapBev
 from nebp_lightning.data.bev.store import (CELLS, DEFAULT_MARGIN, FORMAT, INDEX, META, VERSION, _INDEX_FIELDS, _error,
-                                           _padded, coverage_mask)
+                                           _is_number, _padded, coverage_mask)
 from nebp_lightning.errors import MissingFileError
 from nebp_lightning.progress import bar
-
-def _is_number(value: Any) -> bool:
-    """A finite real number (numpy scalars too), not a bool."""
-    return isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool) \
-        and math.isfinite(value)
-
 
 def _as_numpy(value: Any, store: Path, sample_token: str, field: str) -> np.ndarray:
     """A map given as a numpy array or a torch tensor (any device, any real dtype) as a numpy array."""
