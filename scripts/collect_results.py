@@ -5,6 +5,11 @@ deviation over its seeds, and the paired difference to BP.
     python scripts/collect_results.py --split val outputs/*/runs/* outputs/multiruns/*/*  # validation split
     python scripts/collect_results.py --classes outputs/*/runs/* outputs/multiruns/*/*     # with each class's AMOTA
     python scripts/collect_results.py --plot amota.png outputs/*/runs/* outputs/multiruns/*/*  # and as a figure
+    python scripts/collect_results.py --markdown docs/results.md README.md --table table2-gaussian RUNS...
+
+--markdown FILE... --table NAME writes the paper's Table II (its rows in the paper's order, each seed's AMOTA,
+the 95 % intervals, the run time, the commands that made the runs) into the region of each FILE between
+`<!-- table:NAME -->` and `<!-- /table -->`; the rest of each file stays byte for byte.
 
 A run directory holds `.hydra/config.yaml`, `.hydra/overrides.yaml` and its metrics. A training run: the
 validation split's `metrics_summary.json` (data.split, where its checkpoint was selected) and the held-out
@@ -28,12 +33,15 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import shlex
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import yaml
 
+from nebp_lightning.atomic import write_atomic
+from nebp_lightning.errors import MissingFileError, UserError
 from nebp_lightning.hparams import flatten, run_label
 
 
@@ -54,6 +62,8 @@ class Run:
     recall: float
     minutes: float
     class_amota: dict[str, float] = field(default_factory=dict)  # the devkit's per-class AMOTA (label_metrics)
+    script: str = "train"  # the config the run composed: train (train.py) or eval (eval.py)
+    overrides: tuple[str, ...] = ()  # its command line (.hydra/overrides.yaml)
 
 
 def load_run(run: Path, split: str) -> Run | None:
@@ -82,7 +92,19 @@ def load_run(run: Path, split: str) -> Run | None:
                amotp=float(summary["amotp"]), ids=float(summary["ids"]), recall=float(summary["recall"]),
                minutes=(max(files) - min(files)) / 60.0 if files else 0.0,
                class_amota={name: float(value) for name, value in
-                            ((summary.get("label_metrics") or {}).get("amota") or {}).items() if value is not None})
+                            ((summary.get("label_metrics") or {}).get("amota") or {}).items() if value is not None},
+               script=run_script(run), overrides=tuple(map(str, overrides)))
+
+
+def run_script(run: Path) -> str:
+    """`train` or `eval`: the config Hydra composed (.hydra/hydra.yaml's hydra.job.config_name); without that
+    file, a run with checkpoints or test metrics is a training run."""
+    hydra_file = run / ".hydra" / "hydra.yaml"
+    if hydra_file.is_file():
+        name = ((yaml.safe_load(hydra_file.read_text()) or {}).get("hydra") or {}).get("job", {}).get("config_name")
+        if name in ("train", "eval"):
+            return name
+    return "train" if (run / "checkpoints").is_dir() or (run / "test" / "metrics_summary.json").is_file() else "eval"
 
 
 def mean_std(values: list[float]) -> tuple[float, float]:
@@ -137,9 +159,13 @@ class Row:
     amotp: float
     ids: float
     recall: float
-    minutes: float
+    minutes: float  # the mean over the row's runs
     delta: list[float]  # paired AMOTA differences to the baseline
     class_amota: dict[str, float] = field(default_factory=dict)  # per class, the mean over the row's runs
+    task: str = ""
+    seed_amota: list[float] = field(default_factory=list)  # in the order of seeds
+    total_minutes: float = 0.0  # the sum over the row's runs
+    command: str = ""  # the command line that makes the row's runs (`row_command`)
 
 
 def table_rows(runs: list[Run], baseline_task: str = "bp") -> list[Row]:
@@ -156,8 +182,24 @@ def table_rows(runs: list[Run], baseline_task: str = "bp") -> list[Row]:
                         amotp=mean_std([r.amotp for r in members])[0], ids=mean_std([r.ids for r in members])[0],
                         recall=mean_std([r.recall for r in members])[0],
                         minutes=mean_std([r.minutes for r in members])[0], delta=delta,
-                        class_amota=_class_means(members)))
+                        class_amota=_class_means(members), task=task, seed_amota=[r.amota for r in members],
+                        total_minutes=sum(r.minutes for r in members), command=row_command(members)))
     return sorted(rows, key=lambda r: (r.label != baseline_task, r.label, r.split))
+
+
+def row_command(members: list[Run]) -> str:
+    """The command line of a row's runs as typed: the script, the first run's overrides but the seed and
+    hydra.*, and the seeds (`-m ... seed=0,1,2` for several), each argument shell-quoted where it needs it."""
+    def key(override: str) -> str:
+        return override.split("=", 1)[0].lstrip("+~")
+
+    first = members[0]
+    kept = [o for o in first.overrides if key(o) != "seed" and not key(o).startswith("hydra.")]
+    seeded = any(key(o) == "seed" for run in members for o in run.overrides)
+    if seeded:
+        kept.append(f"seed={','.join(str(r.seed) for r in members)}")
+    multirun = ["-m"] if len(members) > 1 else []
+    return " ".join(["python", f"{first.script}.py", *multirun, *map(shlex.quote, kept)])
 
 
 def _class_means(members: list[Run]) -> dict[str, float]:
@@ -184,8 +226,8 @@ def format_table(rows: list[Row], times: bool = False, classes: bool = False) ->
     """The Markdown table; times adds the minutes column, classes one AMOTA column per class (the mean over the
     row's seeds; "-" where a row's runs do not report the class)."""
     names = sorted({name for row in rows for name in row.class_amota}) if classes else []
-    head = ("| row | split | seeds | AMOTA | dAMOTA to BP [95 % CI] | AMOTP | IDS | recall |" + (" minutes |" if times else "")
-            + "".join(f" {name} |" for name in names))
+    head = ("| row | split | seeds | AMOTA | dAMOTA to BP [95 % CI] | AMOTP | IDS | recall |"
+            + (" minutes |" if times else "") + "".join(f" {name} |" for name in names))
     lines = [head, "|" + "---|" * (head.count("|") - 1)]
     for row in rows:
         line = (f"| {row.label} | {row.split} | {','.join(map(str, row.seeds))} | {_pm(*row.amota)} | "
@@ -194,6 +236,91 @@ def format_table(rows: list[Row], times: bool = False, classes: bool = False) ->
         line += "".join(f" {row.class_amota[n]:.3f} |" if n in row.class_amota else " - |" for n in names)
         lines.append(line)
     return "\n".join(lines)
+
+
+# The paper's Table II: (task, row name) in the paper's order; rows of other tasks follow, named by their task.
+TABLE_II_ROWS = (
+    ("bp", "BP"),
+    ("nebp", "NEBP"),
+    ("ablation_affinity_motion_bp", "NEBP+, only affinity, motion and BP features"),
+    ("ablation_affinity_shape_bp", "NEBP+, only affinity, shape (and heat) and BP features"),
+    ("ablation_affinity_only", "NEBP+, only affinity"),
+    ("ablation_false_alarm_only", "NEBP+, only false-alarm rejection"),
+    ("nebp_plus_heldout", "NEBP+"),
+    ("nebp_plus", "NEBP+"),
+)
+REGION_END = "<!-- /table -->"
+
+
+class MarkdownRegionError(UserError):
+    """A Markdown file lacks the marker comments of the region to write."""
+
+
+def table_ii_rows(rows: list[Row]) -> list[tuple[str, Row]]:
+    """(row name, row) in the paper's order, the rows of other tasks after them; within a task, by label."""
+    order = {task: k for k, (task, _) in enumerate(TABLE_II_ROWS)}
+    names = dict(TABLE_II_ROWS)
+    ranked = sorted(rows, key=lambda r: (order.get(r.task, len(order)), r.label, r.split))
+    return [(names.get(row.task, row.task), row) for row in ranked]
+
+
+def mean_interval(values: list[float], sign: bool = False) -> str:
+    """`mean [low, high]`: the mean and its 95 % t interval (the mean alone for one value)."""
+    mean, std = mean_std(values)
+    half = t_half_width(std, len(values))
+    spec = "+.4f" if sign else ".4f"
+    text = format(mean, spec)
+    return text if math.isnan(half) else f"{text} [{format(mean - half, spec)}, {format(mean + half, spec)}]"
+
+
+def format_table_ii(rows: list[Row], commands: list[str] | None = None) -> str:
+    """The Table II region: the table, a line saying what its columns are, and the commands that make its
+    runs (`commands`, else each row's `row_command`)."""
+    head = ("| row | run | seeds | AMOTA per seed | AMOTA [95 % CI] | vs BP [95 % CI] | AMOTP | IDS | recall "
+            "| wall-hours |")
+    lines = [head, "|" + "---|" * (head.count("|") - 1)]
+    for name, row in table_ii_rows(rows):
+        delta = "-" if not row.delta else mean_interval(row.delta, sign=True) + (
+            f" (n={len(row.delta)})" if len(row.delta) != len(row.seeds) else "")
+        lines.append(f"| {name} | `{row.label}` | {','.join(map(str, row.seeds))} | "
+                     f"{', '.join(f'{a:.4f}' for a in row.seed_amota)} | {mean_interval(row.seed_amota)} | {delta} | "
+                     f"{row.amotp:.3f} | {row.ids:.1f} | {row.recall:.3f} | {row.total_minutes / 60.0:.2f} |")
+    splits = ", ".join(f"`{split}`" for split in sorted({row.split for row in rows}))
+    legend = (f"Split {splits}; written by `scripts/collect_results.py --markdown` from the run directories. AMOTA "
+              "and its difference to BP (paired: the same split, seed and tracker settings): the mean over seeds "
+              "and its 95 % t interval. AMOTP, IDS, recall: means over seeds. wall-hours: the sum over the row's "
+              "runs of each run's wall time (the span of its run directory's file times).")
+    if commands is None:
+        commands = list(dict.fromkeys(row.command for _, row in table_ii_rows(rows)))
+    return "\n".join([*lines, "", legend, "", "```bash", *commands, "```"])
+
+
+def replace_region(text: str, name: str, content: str, path: str) -> str:
+    """`text` with the lines between `<!-- table:NAME -->` and the next `<!-- /table -->` replaced by content."""
+    start = f"<!-- table:{name} -->"
+    found = text.count(start)
+    if found != 1:
+        problem = f"no marker `{start}`" if found == 0 else f"the marker `{start}` occurs {found} times"
+        raise MarkdownRegionError(f"{path}: {problem} (the region to write lies between `{start}` and "
+                                  f"`{REGION_END}`, each once in the file)")
+    head, rest = text.split(start, 1)
+    if REGION_END not in rest:
+        raise MarkdownRegionError(f"{path}: no `{REGION_END}` after the marker `{start}`")
+    tail = rest[rest.index(REGION_END):]
+    body = content.rstrip("\n")
+    return f"{head}{start}\n{body}\n{tail}"
+
+
+def write_markdown(paths: list[Path], name: str, content: str) -> None:
+    """Replace the region `name` of every file in `paths` (each written atomically); a file without the region
+    raises MarkdownRegionError before any file is written."""
+    for path in paths:
+        if not path.is_file():
+            raise MissingFileError(f"--markdown {path}: no such file")
+    updated = {path: replace_region(path.read_bytes().decode("utf-8"), name, content, str(path)) for path in paths}
+    for path, text in updated.items():
+        if text.encode("utf-8") != path.read_bytes():
+            write_atomic(path, text)
 
 
 def plot_class_amota(rows: list[Row], path: Path):
@@ -240,7 +367,18 @@ def main(argv: list[str] | None = None) -> str:
                              "can sit in the few tracks of one rare class")
     parser.add_argument("--plot", type=Path, default=None, metavar="PNG",
                         help="also draw each row's per-class AMOTA side by side into PNG")
+    parser.add_argument("--markdown", type=Path, nargs="+", default=None, metavar="FILE",
+                        help="write Table II into the region --table of each FILE (`<!-- table:NAME -->` to "
+                             "`<!-- /table -->`); the rest of each file stays as it is")
+    parser.add_argument("--table", default=None, metavar="NAME", help="the region --markdown writes")
+    parser.add_argument("--command", action="append", default=None, metavar="LINE",
+                        help="with --markdown: a command line shown under the table (repeatable; default: each "
+                             "row's command line, from its run directories' overrides)")
     args = parser.parse_args(argv)
+    if (args.markdown is None) != (args.table is None):
+        parser.error("--markdown and --table go together")
+    if args.markdown is not None and args.classes:
+        parser.error("--classes is not a column of Table II (--markdown)")
     runs, skipped = [], []
     for path in args.runs:
         run = load_run(path, args.split)
@@ -250,8 +388,18 @@ def main(argv: list[str] | None = None) -> str:
     if not runs:
         raise SystemExit(f"no run directory with metrics of the {args.split} split among the arguments")
     rows = table_rows(runs, args.baseline)
-    table = format_table(rows, args.times, args.classes)
-    print(table)
+    if args.markdown is not None:
+        table = format_table_ii(rows, args.command)
+        try:
+            write_markdown(args.markdown, args.table, table)
+        except UserError as error:
+            print(f"Error: {error}", file=sys.stderr)
+            raise SystemExit(2) from None
+        print(table)
+        print(f"{args.table}: {' '.join(map(str, args.markdown))}", file=sys.stderr)
+    else:
+        table = format_table(rows, args.times, args.classes)
+        print(table)
     if args.plot is not None:
         import matplotlib.pyplot as plt
 
