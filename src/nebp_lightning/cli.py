@@ -15,6 +15,7 @@ from omegaconf import DictConfig, OmegaConf
 from nebp_lightning.atomic import write_atomic
 from nebp_lightning.bp.params import ClassParams, load_class_params
 from nebp_lightning.bp.tracker import MultiClassTracker
+from nebp_lightning.configs import config_dir
 from nebp_lightning.data.input_stage import INPUT_STAGE_KEY, InputStage, estimate_input_stage
 from nebp_lightning.data.resolve import DataPaths, resolve_data
 from nebp_lightning.device import check_trainer_device, resolve_device
@@ -34,7 +35,7 @@ TUNING_KEY = "tuning"  # the section of a sweep's best_params.yaml naming the sp
 SELECTED_CHECKPOINT_FILE = "selected_checkpoint.json"  # train.py's OUT/: the checkpoint selected on validation
 
 
-CONFIG_DIR = Path(__file__).resolve().parent / "conf"  # the Hydra configs of train.py and eval.py (pkg://nebp_lightning.conf)
+CONFIG_DIR = config_dir()  # the Hydra configs of train.py and eval.py (the repository's conf/)
 
 
 def tracker_config(backend: str, roi_half_width: float) -> dict[str, Any]:

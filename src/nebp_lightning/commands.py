@@ -1,7 +1,8 @@
 """The command lines: `nebp-train` (= `python train.py`) and `nebp-eval` (= `python eval.py`).
 
-Both read the Hydra configs inside the package (`pkg://nebp_lightning.conf`), so an installed package runs
-from any directory; run directories go to `outputs/` under the working directory (`paths.root`).
+Both read the Hydra configs of the package (`nebp_lightning.configs.config_dir`: the checkout's conf/, shipped
+inside an installed package), so they run from any directory; user configs come from `user_conf/` of the working
+directory and run directories go to `outputs/` under it (`paths.root`).
 """
 
 import functools
@@ -11,17 +12,18 @@ import warnings
 from pathlib import Path
 
 os.environ.setdefault("MPLBACKEND", "Agg")
-# hydra.searchpath holds the working directory's conf/ (conf/local/default.yaml): optional, so no warning
-warnings.filterwarnings("ignore", message="provider=hydra.searchpath in main, path=conf is not available")
+# hydra.searchpath holds the working directory's user_conf/ (user_conf/local/default.yaml): optional, so no warning
+warnings.filterwarnings("ignore", message="provider=hydra.searchpath in main, path=user_conf is not available")
 
 import hydra  # noqa: E402
 from hydra.core.hydra_config import HydraConfig  # noqa: E402
 from omegaconf import DictConfig, OmegaConf  # noqa: E402
 
+from nebp_lightning.configs import config_dir  # noqa: E402
 from nebp_lightning.errors import exit_on_user_error  # noqa: E402
 from nebp_lightning.logs import lightning_messages_once  # noqa: E402
 
-CONFIG_PATH = "pkg://nebp_lightning.conf"
+CONFIG_PATH = str(config_dir())  # an absolute path: Hydra reads it as is
 
 
 def resume_run_dir(ckpt_path: str | None, new_run_dir: str) -> str:

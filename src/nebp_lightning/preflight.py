@@ -19,9 +19,9 @@ from typing import Any, NoReturn
 
 from omegaconf import OmegaConf
 
+from nebp_lightning.configs import config_dir
 from nebp_lightning.errors import UserError
 
-CONFIG_MODULE = "nebp_lightning.conf"
 NOT_RUNS = {"-h", "--help", "--hydra-help", "--version", "-c", "--cfg", "-p", "--package", "-i", "--info",
             "-sc", "--shell-completion", "-cp", "--config-path", "-cd", "--config-dir", "-cn", "--config-name"}
 MAX_SWEEP_JOBS = 16  # compositions checked for one sweep (each takes a fraction of a second)
@@ -51,14 +51,14 @@ def exit_with(message: str) -> NoReturn:
 
 def command_line_problem(config_name: str, argv: list[str]) -> str | None:
     """The one-line description of what is wrong with the command line `argv` of `config_name`, or None."""
-    from hydra import initialize_config_module
+    from hydra import initialize_config_dir
     from hydra.core.global_hydra import GlobalHydra
     from hydra.core.override_parser.overrides_parser import OverridesParser
     from hydra.errors import HydraException
 
     overrides = [arg for arg in argv if not arg.startswith("-")]
     multirun = any(arg in ("-m", "--multirun") for arg in argv)
-    with initialize_config_module(config_module=CONFIG_MODULE, version_base="1.3", job_name=config_name):
+    with initialize_config_dir(config_dir=str(config_dir()), version_base="1.3", job_name=config_name):
         try:
             parsed = OverridesParser.create(config_loader=GlobalHydra.instance().config_loader()) \
                 .parse_overrides(overrides)
