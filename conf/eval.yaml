@@ -9,7 +9,7 @@ defaults:
   - hydra: default
   - experiment: null
   - hparams_search: null   # bp_optuna: tune BP's parameters and output policy (eval.py -m ...)
-  - optional local: default   # conf/local/default.yaml of the working directory (git-ignored): this machine's settings
+  - optional local: default   # user_conf/local/default.yaml of the working directory: this machine's settings
 
 task_name: eval
 seed: 0
@@ -38,6 +38,6 @@ eval:
     use_external: false
 hydra:
   searchpath:
-    - file://conf   # the working directory's conf/: conf/local/default.yaml, or a config of your own (e.g. conf/data/mine.yaml)
+    - file://user_conf   # user configs: user_conf/ of the working directory (user_conf/data/mine.yaml, ...)
   job:
     name: eval   # the log file OUT/eval.log (the task function lives in nebp_lightning.commands)

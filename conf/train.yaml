@@ -11,7 +11,7 @@ defaults:
   - hydra: train       # hydra/default, and a resumed run continues in its own directory
   - experiment: null
   - hparams_search: null
-  - optional local: default   # conf/local/default.yaml of the working directory (git-ignored): this machine's settings
+  - optional local: default   # user_conf/local/default.yaml of the working directory: this machine's settings
   - debug: null
 
 task_name: train
@@ -25,6 +25,6 @@ eval:
   fast: true             # validation during training with the fast devkit-exact evaluator (eval/fast.py)
 hydra:
   searchpath:
-    - file://conf   # the working directory's conf/: conf/local/default.yaml, or a config of your own (e.g. conf/data/mine.yaml)
+    - file://user_conf   # user configs: user_conf/ of the working directory (user_conf/data/mine.yaml, ...)
   job:
     name: train   # the log file OUT/train.log (the task function lives in nebp_lightning.commands)

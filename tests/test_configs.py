@@ -91,18 +91,23 @@ def test_sweeps_compose_over_either_backend(config, overrides, tmp_path):
 
 
 @pytest.mark.parametrize("config", ["eval", "train"])
-def test_conf_local_of_the_working_directory_sets_this_machines_defaults(config, tmp_path, monkeypatch):
+def test_user_conf_of_the_working_directory_sets_this_machines_defaults(config, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
-    assert composed(config, [], tmp_path).torch_threads == 1  # no conf/local: nothing changes
-    (tmp_path / "conf" / "local").mkdir(parents=True)
-    (tmp_path / "conf" / "local" / "default.yaml").write_text("# @package _global_\ntorch_threads: 3\n")
+    assert composed(config, [], tmp_path).torch_threads == 1  # no user_conf/local: nothing changes
+    (tmp_path / "user_conf" / "local").mkdir(parents=True)
+    (tmp_path / "user_conf" / "local" / "default.yaml").write_text("# @package _global_\ntorch_threads: 3\n")
     assert composed(config, [], tmp_path).torch_threads == 3
     assert composed(config, ["torch_threads=2"], tmp_path).torch_threads == 2  # the command line still wins
-    # a config of one's own in the working directory's conf/, extending the package's
-    (tmp_path / "conf" / "data").mkdir()
-    (tmp_path / "conf" / "data" / "mine.yaml").write_text("defaults:\n  - nuscenes\n  - _self_\nversion: v1.0-mini\n")
+    # a config of one's own in the working directory's user_conf/, extending the package's
+    (tmp_path / "user_conf" / "data").mkdir()
+    (tmp_path / "user_conf" / "data" / "mine.yaml").write_text(
+        "defaults:\n  - nuscenes\n  - _self_\nversion: v1.0-mini\n")
     data = composed(config, ["data=mine", "data.dataroot=/d"], tmp_path).data
     assert (data.kind, data.version, data.dataroot) == ("nuscenes", "v1.0-mini", "/d")
+    # a conf/ of the working directory is not read: that name is the package's configs (the repository's conf/)
+    (tmp_path / "conf" / "local").mkdir(parents=True)
+    (tmp_path / "conf" / "local" / "default.yaml").write_text("# @package _global_\ntorch_threads: 4\n")
+    assert composed(config, [], tmp_path).torch_threads == 3
 
 
 def test_nuscenes_dataroot_from_the_environment(tmp_path, monkeypatch):
