@@ -20,7 +20,7 @@ from nebp_lightning.configs import config_dir
 ROOT = Path(__file__).resolve().parents[1]
 SMALL_DATA = ["data.synthetic.num_train_scenes=2", "data.synthetic.num_val_scenes=1",
               "data.synthetic.num_test_scenes=1", "data.synthetic.scene_seconds=6"]
-PIP_OFFLINE = ["-m", "pip", "-q", "--no-deps", "--no-build-isolation", "--no-index"]
+OFFLINE = ["-q", "--no-deps", "--no-build-isolation", "--no-index"]  # pip options: no index, no downloads
 
 
 def run(args, cwd, env, timeout=600):
@@ -70,7 +70,7 @@ def source(tmp_path_factory):
 @pytest.fixture(scope="module")
 def wheel(source, tmp_path_factory):
     dist = tmp_path_factory.mktemp("dist")
-    run([sys.executable, *PIP_OFFLINE, "wheel", "-w", str(dist), str(source)], dist, os.environ)
+    run([sys.executable, "-m", "pip", "wheel", *OFFLINE, "-w", str(dist), str(source)], dist, os.environ)
     (built,) = dist.glob("nebp_lightning-*.whl")
     return built
 
@@ -79,7 +79,7 @@ def wheel(source, tmp_path_factory):
 def installed(wheel, tmp_path_factory):
     """The wheel installed into a fresh directory (no editable link, no index): (site dir, environment)."""
     site = tmp_path_factory.mktemp("install") / "site"
-    run([sys.executable, *PIP_OFFLINE, "install", "--target", str(site), str(wheel)], site.parent, os.environ)
+    run([sys.executable, "-m", "pip", "install", *OFFLINE, "--target", str(site), str(wheel)], site.parent, os.environ)
     env = {key: value for key, value in os.environ.items() if key != "NEBP_DATA_CACHE"}
     env.update(PYTHONPATH=str(site), MPLBACKEND="Agg")
     return site, env
@@ -141,7 +141,8 @@ def test_an_editable_install_reads_the_checkouts_conf_and_finds_the_sweeper_plug
     """setuptools' default editable mode serves the conf/ mapping through an import hook; the Hydra sweeper
     plugin under src/hydra_plugins must still be on the namespace's path, where Hydra's plugin scan looks."""
     site = tmp_path / "editable"
-    run([sys.executable, *PIP_OFFLINE, "install", "--target", str(site), "-e", str(source)], tmp_path, os.environ)
+    run([sys.executable, "-m", "pip", "install", *OFFLINE, "--target", str(site), "-e", str(source)], tmp_path,
+        os.environ)
     # the interpreter without its own site (whose .pth files may link another checkout), the editable site added
     purelib = sysconfig.get_paths()["purelib"]
     probe = (f"import site, sys; sys.path.append({purelib!r}); site.addsitedir({str(site)!r})\n"
