@@ -141,7 +141,7 @@ def test_debug_runs_keep_the_experiment_apart_from_the_real_runs_with_their_own_
     cfg = composed("train", ["experiment=nebp_plus", f"debug={debug}"], tmp_path, hydra=True)
     assert cfg.task_name == "nebp_plus" and list(cfg.logger) == ["csv"]
     run_dir = OmegaConf.select(cfg, "hydra.run.dir")
-    assert run_dir.startswith("outputs/debug/nebp_plus/runs/") and run_dir.endswith(f"_debug={debug}")
+    assert run_dir.startswith("outputs/debug/nebp_plus/runs/") and run_dir.endswith(f"_debug@{debug}")
     assert OmegaConf.select(cfg, "hydra.sweep.dir").startswith("outputs/debug/multiruns/")  # not beside the real runs
     cfg = composed("train", ["experiment=nebp_plus", f"debug={debug}", "task_name=mine", "logger=tensorboard"],
                    tmp_path)
@@ -155,9 +155,9 @@ def test_run_and_sweep_directories_are_named_by_their_overrides(tmp_path):
     run_dir = OmegaConf.select(cfg, "hydra.run.dir")
     # experiment (the task names it), the paths and progress are left out of the name
     assert run_dir.startswith("outputs/ablation_false_alarm_only/runs/")
-    assert run_dir.endswith("_model.loss.u=0.1,seed=1,tracker=particle"), run_dir
+    assert run_dir.endswith("_model.loss.u@0.1+seed@1+tracker@particle"), run_dir
     OmegaConf.update(cfg, "hydra.job.num", 3)
-    assert cfg.hydra.sweep.subdir == "3_ablation_false_alarm_only_model.loss.u=0.1,seed=1,tracker=particle"
+    assert cfg.hydra.sweep.subdir == "3_ablation_false_alarm_only_model.loss.u@0.1+seed@1+tracker@particle"
     # one sweep root whatever the task: -m 'experiment=glob(ablation_*)' gathers its jobs in one directory
     other = composed("train", ["experiment=nebp_plus"], tmp_path, hydra=True)
     for sweep_dir in (cfg.hydra.sweep.dir, other.hydra.sweep.dir):
@@ -221,19 +221,43 @@ def test_logger_none_composes_to_no_logger(config, tmp_path):
     assert not cfg.logger and _instantiate_group(cfg.get("logger")) == []
 
 
-def test_a_path_with_the_overrides_of_its_run_directory_is_quoted_for_hydra():
-    from nebp_lightning.commands import quote_path_values
+@pytest.mark.parametrize("overrides,name", [
+    (["model.loss.u=-0.5", "seed=1"], "model.loss.u@-0.5+seed@1"),
+    (["data.version=v1.0-mini", "model/scheduler=cosine"], "data.version@v1.0-mini+model-scheduler@cosine"),
+    (["tags=[a,b]", "++trainer.gradient_clip_val=1.0"], "++trainer.gradient_clip_val@1.0+tags@a-b"),
+    (["~callbacks.learning_rate_monitor", "model.loss.u=1e+3"], "model.loss.u@1e+3+-callbacks.learning_rate_monitor"),
+])
+def test_a_path_into_a_run_directory_is_a_plain_hydra_value_and_shell_word(overrides, name, tmp_path):
+    """Run directories are named key@value+key@value: no `=` nor `,` (Hydra's override grammar reads them only
+    in a quoted value), no character a shell expands or a file system refuses; ckpt_path into one as typed."""
+    import shlex
 
-    run = "outputs/multiruns/T/0_nebp_plus_model.loss.u=0.5,seed=1/checkpoints/last.ckpt"
-    assert quote_path_values(["-m", f"ckpt_path={run}", "seed=0,1", "experiment=glob(ablation_*)",
-                              "tracker.params_file='a=b/c.yaml'", "data.dataroot=/data/nuscenes",
-                              "+paths.extra=[a/b=1,c]"]) == [
-        "-m", f"ckpt_path='{run}'", "seed=0,1", "experiment=glob(ablation_*)", "tracker.params_file='a=b/c.yaml'",
-        "data.dataroot=/data/nuscenes", "+paths.extra=[a/b=1,c]"]
     from hydra.core.override_parser.overrides_parser import OverridesParser
 
-    parsed = OverridesParser.create().parse_overrides(quote_path_values([f"ckpt_path={run}"]))
-    assert parsed[0].value() == run
+    from nebp_lightning.preflight import command_line_problem
+
+    cfg = composed("train", ["experiment=nebp_plus", *overrides], tmp_path, hydra=True)
+    OmegaConf.update(cfg, "hydra.job.num", 0)
+    assert cfg.hydra.sweep.subdir == f"0_nebp_plus_{name}"
+    ckpt = f"{tmp_path}/multiruns/2026-12-16_10-40-00/{cfg.hydra.sweep.subdir}/checkpoints/last.ckpt"
+    assert not set(ckpt) & set("=,:\\*?\"'<>|[]{}()~$ ") and shlex.quote(ckpt) == ckpt
+    (parsed,) = OverridesParser.create().parse_overrides([f"ckpt_path={ckpt}"])
+    assert parsed.value() == ckpt
+    assert command_line_problem("eval", ["experiment=nebp_plus", f"ckpt_path={ckpt}"]) is None
+
+
+def test_a_path_holding_equals_signs_is_one_error_line_saying_how_to_quote_it(tmp_path, capsys):
+    from nebp_lightning.preflight import check_command_line
+
+    old = f"{tmp_path}/multiruns/T/0_nebp_plus_model.loss.u=0.5,seed=1/checkpoints/last.ckpt"
+    with pytest.raises(SystemExit) as exit_info:
+        check_command_line("eval", ["experiment=nebp_plus", f"ckpt_path={old}"])
+    assert exit_info.value.code == 2
+    assert capsys.readouterr().err == (f"Error: ckpt_path={old}: Hydra reads = and , in a path only inside quotes, "
+                                       f"and the shell takes off the outer ones: type \"ckpt_path='{old}'\"\n")
+    from nebp_lightning.preflight import command_line_problem
+
+    assert command_line_problem("eval", ["experiment=nebp_plus", f"ckpt_path='{old}'"]) is None  # as it says
 
 
 def test_the_crowded_world_differs_from_the_default_in_its_four_detector_and_density_fields(tmp_path):

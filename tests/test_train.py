@@ -176,6 +176,7 @@ def test_multirun_trains_checkpoints_reports_held_out_and_eval_and_resume_reprod
     runs = sorted(p for p in sweep.iterdir() if p.is_dir() and p.name[0].isdigit())
     # <n>_<task>_<overrides> (this many overrides are cut to 120 characters and a hash)
     assert [p.name[:12] for p in runs] == ["0_nebp_plus_", "1_nebp_plus_"] and runs[0].name != runs[1].name
+    assert not any(set(p.name) & set("=,") for p in runs), [p.name for p in runs]  # key@value+key@value
     for run, u in zip(runs, (0.5, 1.0)):
         overrides = (run / ".hydra" / "overrides.yaml").read_text()
         assert f"model.loss.u={u}" in overrides
@@ -219,7 +220,7 @@ def test_multirun_trains_checkpoints_reports_held_out_and_eval_and_resume_reprod
 
     # eval.py reports any split; on synth_test with the selected checkpoint it is train.py's held-out report.
     evaluated = tmp_path / "eval"
-    # a sweep's run directory names its overrides (`=` and `,`): the path works as typed (quote_path_values)
+    # a sweep's job directory names its overrides without `=` or `,`: a path into it works as typed, unquoted
     proc = run_cli("eval.py", ["experiment=nebp_plus", f"ckpt_path={best}", *TINY[:5], "data.split=synth_test",
                                "progress=false", "eval.fast=true", f"hydra.run.dir={evaluated}"], data_cache)
     # the settings a trained model keeps, and where each came from, one line each

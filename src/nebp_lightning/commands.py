@@ -36,31 +36,15 @@ def resume_run_dir(ckpt_path: str | None, new_run_dir: str) -> str:
 
 def name_suffix(override_dirname: str) -> str:
     """hydra.run.dir / hydra.sweep.subdir (conf/hydra/default.yaml): `_` and the overrides, or nothing."""
-    from nebp_lightning.hparams import short_name
+    from nebp_lightning.hparams import directory_name
 
-    return f"_{short_name(override_dirname)}" if override_dirname else ""
-
-
-def quote_path_values(argv: list[str]) -> list[str]:
-    """The command line with every path value that holds `=` quoted. Run and sweep directories are named by
-    their overrides (outputs/multiruns/T/0_nebp_plus_model.loss.u=0.5,seed=1/...), and Hydra's override
-    grammar refuses `=` in an unquoted value, so `ckpt_path=RUN/checkpoints/last.ckpt` of such a run would
-    be a parse error as typed. Values already quoted, flags, lists, dicts and sweep functions (`glob(...)`)
-    are left alone."""
-    out = []
-    for arg in argv:
-        key, sep, value = arg.partition("=")
-        if (sep and not arg.startswith("-") and "/" in value and "=" in value and "(" not in value
-                and value[:1] not in "[{" and not any(quote in value for quote in "'\"")):
-            arg = f"{key}='{value}'"
-        out.append(arg)
-    return out
+    return f"_{directory_name(override_dirname)}" if override_dirname else ""
 
 
 def _command_line(config_name: str):
-    """main (a @hydra.main function of `config_name`) reading the command line: `quote_path_values` applied to
-    sys.argv, then the config it composes checked (`preflight.check_command_line`: one line and exit code 2
-    for a bad value, an unknown key or a composition error, before Hydra writes the run directory)."""
+    """main (a @hydra.main function of `config_name`) reading the command line: the config it composes checked
+    first (`preflight.check_command_line`: one line and exit code 2 for a bad value, an unknown key or a
+    composition error, before Hydra writes the run directory)."""
 
     def wrap(main):
         @functools.wraps(main)
@@ -68,7 +52,6 @@ def _command_line(config_name: str):
             if not args and not kwargs:
                 from nebp_lightning.preflight import check_command_line
 
-                sys.argv[1:] = quote_path_values(sys.argv[1:])
                 check_command_line(config_name, sys.argv[1:])
             return main(*args, **kwargs)
 

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import functools
 import hashlib
+import re
 from pathlib import Path
 from typing import Any, Iterable, Mapping
 
@@ -33,8 +34,12 @@ LABEL_IGNORED = ("seed", "ckpt_path", "data.split", "progress", "trainer.enable_
 MAX_NAME = 120  # characters of a directory name made of overrides (a file system allows 255 bytes)
 
 
+NAME_CHARS = re.compile(r"[^A-Za-z0-9._@+-]")  # what a run directory's name holds besides (Hydra, shells, Windows)
+DROPPED = re.compile(r"[\[\](){}'\"\s]")  # brackets and quotes of list and string values: left out
+
+
 def short_name(text: str) -> str:
-    """`text` (e.g. Hydra's override_dirname `model.loss.u=0.1,seed=1`) as a directory name: `/` becomes `-`,
+    """`text` (the overrides of a run label, e.g. `model.loss.u=0.1,seed=1`) cut for a name: `/` becomes `-`,
     and beyond MAX_NAME characters it is cut and ended by 8 hex digits of its hash (still unique)."""
     name = text.replace("/", "-").replace(" ", "")
     if len(name) > MAX_NAME:
@@ -42,10 +47,19 @@ def short_name(text: str) -> str:
     return name
 
 
+def directory_name(override_dirname: str) -> str:
+    """Hydra's override_dirname (conf/hydra/default.yaml: `model.loss.u@0.1+seed@1`) as a directory name that
+    is a plain Hydra value and a plain shell word on every file system: brackets, quotes and spaces left out,
+    any other character but letters, digits and `._@+-` (`,` of a list, `~`, `:`, `*`, ...) becomes `-`, then
+    `short_name`."""
+    return short_name(NAME_CHARS.sub("-", DROPPED.sub("", override_dirname)))
+
+
 def run_label(task: str | None, overrides: Iterable[str]) -> str:
     """The name of a run's row, in collect_results.py and in the HPARAMS column `run`: the task and the
-    command-line overrides (sorted, comma-separated as in the run directory's name) other than LABEL_IGNORED
-    and hydra.*, e.g. `nebp_plus model.loss.u=0.1,tracker=particle`."""
+    command-line overrides as typed (sorted, comma-separated; the run directory's name writes them
+    `model.loss.u@0.1+tracker@particle`) other than LABEL_IGNORED and hydra.*, e.g.
+    `nebp_plus model.loss.u=0.1,tracker=particle`."""
     def key(override: str) -> str:
         return override.split("=", 1)[0].lstrip("+~")
 

@@ -125,6 +125,10 @@ def hydra_problem(error: Exception, config_name: str, overrides: list[str]) -> s
         hint = f"did you mean {group}={close[0]}? " if close else ""
         return f"{group}={option}: no such option of {group}; {hint}({group}: {', '.join(options)})"
     if isinstance(error, OverrideParseException):
+        key, _, value = str(error.override).partition("=")
+        if "/" in value and ("=" in value or "," in value) and not any(quote in value for quote in "'\""):
+            return (f"{error.override}: Hydra reads = and , in a path only inside quotes, and the shell takes "
+                    f"off the outer ones: type \"{key}='{value}'\"")
         reason = str(error.message).splitlines()[0] if error.message else "cannot be parsed"
         return (f"{error.override}: not an override Hydra can parse ({reason}); a value holding spaces, = or , "
                 f"is quoted: key='value'")
