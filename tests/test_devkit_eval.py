@@ -126,3 +126,41 @@ def test_bad_inputs_get_clear_errors(nusc, data_root, tmp_path, perfect_boxes):
         evaluate_tracking(path, data_root, "v9.9", VAL_SPLIT, tmp_path / "out")
     with pytest.raises(DevkitEvaluationError, match="short.json"):
         evaluate_tracking(path, data_root, VERSION, VAL_SPLIT, tmp_path / "out")
+
+
+def test_the_devkit_shows_its_progress_per_class_and_threshold_and_keeps_its_metrics(nusc, data_root, tmp_path,
+                                                                                      perfect_boxes, capsys):
+    """progress=true: a bar over the devkit's passes (the threshold search and each threshold, 41 per class, a
+    class without ground truth counted whole), each class's time in the run's log; the same metrics and files."""
+    import logging
+
+    from nuscenes.eval.tracking.algo import TrackingEvaluation
+
+    rnd = random.Random(3)
+    boxes = [replace(box, tracking_score=rnd.uniform(0.1, 1.0)) for box in perfect_boxes if rnd.random() < 0.8]
+    submission = TrackingSubmission([sample["token"] for sample in nusc.sample])
+    submission.add(boxes)
+    path = submission.write(tmp_path / "results.json")
+    quiet = evaluate_tracking(path, data_root, VERSION, VAL_SPLIT, tmp_path / "quiet")
+    assert capsys.readouterr().err == ""
+    methods = (TrackingEvaluation.accumulate, TrackingEvaluation.accumulate_threshold)
+    run_log = logging.FileHandler(tmp_path / "eval.log")
+    logging.getLogger().addHandler(run_log)
+    try:
+        shown = evaluate_tracking(path, data_root, VERSION, VAL_SPLIT, tmp_path / "shown", progress=True)
+    finally:
+        logging.getLogger().removeHandler(run_log)
+        run_log.close()
+    err = capsys.readouterr().err
+    assert "devkit TrackingEval:   0%|" in err and "| 287/287 [" in err and "class truck" in err, err
+    lines = (tmp_path / "eval.log").read_text().splitlines()
+    classes = ("bicycle", "bus", "car", "motorcycle", "pedestrian", "trailer", "truck")
+    assert [line.split(" (")[0] for line in lines] == [f"devkit TrackingEval: class {name}" for name in classes]
+    assert lines[-1].startswith("devkit TrackingEval: class truck (7 of 7) in ")
+    assert (TrackingEvaluation.accumulate, TrackingEvaluation.accumulate_threshold) == methods  # restored
+    assert shown == quiet and 0.0 < quiet["amota"] < 1.0
+    for name in ("metrics_summary.json", "metrics_details.json"):
+        written = [json.loads((tmp_path / run / name).read_text()) for run in ("quiet", "shown")]
+        for summary in written:
+            summary.pop("eval_time", None)
+        assert written[0] == written[1], name

@@ -176,6 +176,9 @@ def open_split(paths: DataPaths, input_stage: InputStage | None = None, progress
                           input_stage, progress=progress, label_gate=paths.label_gate)
 
 
+FAST_HINT = "the devkit's TrackingEval: eval.fast=true gives identical counts in a fraction of the time"
+
+
 def track_and_evaluate(cfg: DictConfig, out_dir: Path, tracker: MultiClassTracker, source, enhance_for=None,
                        progress: bool = True, policy: OutputPolicy | None = None
                        ) -> tuple[dict[str, Any] | None, dict[str, float]]:
@@ -199,12 +202,15 @@ def track_and_evaluate(cfg: DictConfig, out_dir: Path, tracker: MultiClassTracke
     write_json(out_dir / "tracking_stats.json", stats.as_dict())
     if not eval_evaluate(cfg):
         return None, stats.as_dict()
-    evaluator = ("the fast devkit-exact evaluator" if eval_fast(cfg) else
-                 "the devkit's TrackingEval (eval.fast=true gives the same counts in a fraction of the time)")
+    evaluator = "the fast devkit-exact evaluator" if eval_fast(cfg) else "the devkit's TrackingEval"
+    if not eval_fast(cfg):
+        if progress:
+            print(FAST_HINT, file=sys.stderr, flush=True)
+        to_run_log(FAST_HINT)
     with progress_stage(f"evaluating split {source.split!r} with {evaluator}", enabled=progress):
         metrics = evaluate_tracking(result_path, source.dataroot, source.version, source.split, out_dir,
                                     verbose=bool(cfg.get("verbose_devkit", False)), fast=eval_fast(cfg),
-                                    nusc=source.nusc)
+                                    nusc=source.nusc, progress=progress)
     return metrics, stats.as_dict()
 
 

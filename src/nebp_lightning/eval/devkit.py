@@ -11,7 +11,8 @@ Sharp edges of devkit 1.2.0 handled here (nuscenes-format.md):
   (AMOTA 0, AMOTP 2, recall 0) and writes a genuine ``metrics_summary.json``; a warning says so;
 - classes absent from the ground truth get NaN in the devkit summary: they are left out of ``per_class``
   of the returned dict (``metrics_summary.json`` itself is left exactly as the devkit wrote it);
-- the devkit prints to stdout and draws tqdm bars on stderr: both are silenced unless ``verbose``;
+- the devkit prints to stdout and draws tqdm bars on stderr: both are silenced unless ``verbose``
+  (``progress`` draws a bar of our own over its passes, ``devkit_progress``);
 - the devkit's asserts (e.g. a split that does not match the version) become ``DevkitEvaluationError``;
 - the devkit ignores ``<dataroot>/<version>/splits.json`` for official split names (``val``, ``train``, ...)
   and then demands the official scenes and a ``*trainval`` version, while the project's loader lets
@@ -53,6 +54,7 @@ def evaluate_tracking(
     nusc=None,
     speedups: bool = True,
     workers: int = 1,
+    progress: bool = False,
 ) -> dict[str, Any]:
     """Evaluate a tracking submission with the devkit's ``TrackingEval`` (config ``tracking_nips_2019``).
 
@@ -64,7 +66,8 @@ def evaluate_tracking(
     fast: compute the metrics with ``eval.fast.evaluate_fast`` instead (same files and values; the docstring
     of ``eval.fast.evaluate`` says where rounding may differ). nusc: an opened ``NuScenes`` of dataroot/version for the fast
     evaluator to reuse (the devkit opens its own). speedups: run the devkit within ``devkit_speedups()``.
-    workers: the fast evaluator spreads the classes over this many forked processes.
+    workers: the fast evaluator spreads the classes over this many forked processes. progress: a bar over the
+    devkit's passes per class and threshold (``devkit_progress``; the fast evaluator takes seconds).
 
     Cost: the devkit sweeps up to 40 score thresholds per class over the track-mean scores. Rounding box
     scores before evaluation does not shrink that sweep (the means of rounded scores stay distinct): on
@@ -96,7 +99,8 @@ def evaluate_tracking(
         devkit_root, devkit_split = _custom_split_root(dataroot, version, split, Path(scratch) / "dataroot")
         where = f"submission {result_path}, split {split!r} of {dataroot / version}"
         devkit_out = Path(scratch) / "devkit_output"  # the devkit writes its files in place: moved atomically
-        summary = _run_devkit(evaluated, devkit_root, version, devkit_split, devkit_out, verbose, where, speedups)
+        summary = _run_devkit(evaluated, devkit_root, version, devkit_split, devkit_out, verbose, where, speedups,
+                              progress)
         written = json.loads((devkit_out / "metrics_summary.json").read_text())
         written["evaluator"] = "devkit"
         write_atomic(output_dir / "metrics_details.json", (devkit_out / "metrics_details.json").read_bytes())
@@ -170,19 +174,21 @@ def _custom_split_root(dataroot: Path, version: str, split: str, scratch: Path) 
 
 def _run_devkit(
     result_path: Path, dataroot: Path, version: str, split: str, output_dir: Path, verbose: bool, where: str,
-    speedups: bool = True,
+    speedups: bool = True, progress: bool = False,
 ) -> dict[str, Any]:
     os.environ.setdefault("MPLBACKEND", "Agg")
     from nuscenes.eval.tracking.evaluate import TrackingEval
 
+    from nebp_lightning.eval.devkit_progress import devkit_progress
     from nebp_lightning.eval.devkit_speedups import devkit_speedups
 
+    config = devkit_config()
     quiet = contextlib.nullcontext() if verbose else _silenced()
     faster = devkit_speedups() if speedups else contextlib.nullcontext()
     try:
-        with quiet, faster:
+        with devkit_progress(len(config.class_names), progress), quiet, faster:
             evaluation = TrackingEval(
-                config=devkit_config(),
+                config=config,
                 result_path=str(result_path),
                 eval_set=split,
                 output_dir=str(output_dir),
