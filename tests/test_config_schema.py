@@ -64,6 +64,16 @@ BAD = [  # (command, arguments, what the one line must say)
     ("eval", ["data.roi_half_width=-5"], r"^data\.roi_half_width=-5: must be positive$"),
     ("eval", ["a=b=c"], r"^a=b=c: not an override Hydra can parse \(.*\); a value holding spaces, = or , is quoted"),
     ("eval", ["-m", "experiment=bp,nope"], r"^experiment=nope: no such option of experiment; \(experiment: "),
+    # Hydra's basic sweeper passes a glob() inside a list on as the value '{include:[...],exclude:[]}' and fails
+    ("train", ["-m", "experiment=nebp,glob(ablation_*)"],
+     (r"^experiment=nebp,glob\(ablation_\*\): Hydra's sweeper does not expand a glob\(\) inside a list of values; "
+      r"one glob takes them all: 'experiment=glob\(\[nebp,ablation_\*\]\)'$")),
+    ("train", ["-m", "experiment=nebp_pluss,glob(ablation_*)"],
+     r"^experiment=nebp_pluss: no such option of experiment; did you mean experiment=nebp_plus\? \(experiment: "),
+    ("train", ["-m", "experiment=glob([nebp,ablaton_*])"],
+     r"^experiment=glob\(\[nebp,ablaton_\*\]\): ablaton_\* matches no option of experiment; \(experiment: abl"),
+    ("train", ["-m", "experiment=glob([nebp,nebp_pluss])"],
+     r"^experiment=glob\(\[nebp,nebp_pluss\]\): nebp_pluss matches no option of experiment; did you mean nebp_plus\?"),
     ("eval", ["experiment=bp", "seed=0,1"], r"^seed=0,1: a sweep over several values runs with -m \(--multirun\)"),
 ]
 
@@ -110,6 +120,26 @@ def test_the_scripts_exit_2_with_the_one_line(script, args, message, tmp_path):
     (line,) = proc.stderr.splitlines()
     assert line.startswith(message), proc.stderr
     assert not list(tmp_path.iterdir())
+
+
+@pytest.mark.parametrize("sweep", ["experiment=glob([nebp,ablation_*])", "experiment=nebp,glob(ablation_*)"])
+def test_every_choice_of_a_glob_sweep_is_checked(sweep, monkeypatch):
+    """The glob() of several values and patterns passes, the list holding a glob() is refused after the same
+    checks (its did-you-mean for a typo first): each choice is composed and checked."""
+    from nebp_lightning import preflight
+
+    checked = []
+    job_problem = preflight.job_problem
+
+    def recorded(config_name, overrides):
+        checked.append([o for o in overrides if o.startswith("experiment=")])
+        return job_problem(config_name, overrides)
+
+    monkeypatch.setattr(preflight, "job_problem", recorded)
+    problem = preflight.command_line_problem("train", ["-m", sweep])
+    ablations = [name for name in _options("experiment") if name.startswith("ablation_")]
+    assert len(ablations) == 4 and sorted(checked) == sorted([[f"experiment={name}"] for name in ["nebp", *ablations]])
+    assert (problem is None) == sweep.startswith("experiment=glob(")
 
 
 def composed(command, overrides):

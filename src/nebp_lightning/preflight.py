@@ -59,13 +59,16 @@ def command_line_problem(config_name: str, argv: list[str]) -> str | None:
     overrides = [arg for arg in argv if not arg.startswith("-")]
     multirun = any(arg in ("-m", "--multirun") for arg in argv)
     with initialize_config_module(config_module=CONFIG_MODULE, version_base="1.3", job_name=config_name):
+        loader = GlobalHydra.instance().config_loader()
         try:
-            parsed = OverridesParser.create(config_loader=GlobalHydra.instance().config_loader()) \
-                .parse_overrides(overrides)
+            parsed = OverridesParser.create(config_loader=loader).parse_overrides(overrides)
         except HydraException as error:
             return hydra_problem(error, config_name, overrides)
+        problem = next(filter(None, (glob_problem(o, group_options(loader, o)) for o in parsed)), None)
+        if problem is not None:
+            return problem
         fixed = [o.input_line for o in parsed if not o.is_sweep_override()]
-        sweeps = [[f"{o.get_key_element()}={value}" for value in o.sweep_string_iterator()]
+        sweeps = [[f"{o.get_key_element()}={value}" for value in sweep_values(o, group_options(loader, o))]
                   for o in parsed if o.is_sweep_override() and o.is_discrete_sweep()]
         sweep = next((o.input_line for o in parsed if o.is_sweep_override()), None)
         for index, job in enumerate(sweep_jobs(fixed, sweeps)):
@@ -76,7 +79,74 @@ def command_line_problem(config_name: str, argv: list[str]) -> str | None:
             if index == 0 and sweep is not None and not multirun and getattr(mode, "name", mode) != "MULTIRUN":
                 return (f"{sweep}: a sweep over several values runs with -m (--multirun); a list is key=[a,b], "
                         f"a string key='a,b'")
+        mixed = next((o for o in parsed if list_globs(o)), None)
+        if mixed is not None:
+            return mixed_glob_problem(mixed)
     return None
+
+
+def group_options(loader: Any, override: Any) -> list[str]:
+    """The options of the config group an override sets (conf/<group>/*.yaml), [] for a config key."""
+    from hydra.core.object_type import ObjectType
+
+    return list(loader.get_group_options(override.key_or_group, results_filter=ObjectType.CONFIG))
+
+
+def list_globs(override: Any) -> list[Any]:
+    """The glob() sweeps inside a list sweep (`experiment=nebp,glob(ablation_*)`)."""
+    from hydra.core.override_parser.types import ChoiceSweep, Glob
+
+    value = override.value() if override.is_sweep_override() else None
+    return [item for item in value.list if isinstance(item, Glob)] if isinstance(value, ChoiceSweep) else []
+
+
+def sweep_values(override: Any, options: list[str]) -> list[str]:
+    """The values of a discrete sweep, a glob() inside a list expanded over the group's options."""
+    from hydra.core.override_parser.types import Glob, Override
+
+    if not list_globs(override):
+        return list(override.sweep_string_iterator())
+    values: list[str] = []
+    for item in override.value().list:
+        values += item.filter(options) if isinstance(item, Glob) else [Override._get_value_element_as_str(item)]
+    return values
+
+
+def glob_problem(override: Any, options: list[str]) -> str | None:
+    """A glob() pattern that matches no option of its group (Hydra sweeps nothing for it, silently); a plain
+    name there gets the closest option."""
+    import fnmatch
+
+    from hydra.core.override_parser.types import Glob
+
+    value = override.value() if override.is_sweep_override() else None
+    for glob in [value] if isinstance(value, Glob) else list_globs(override):
+        for pattern in glob.include:
+            if options and not fnmatch.filter(options, pattern):
+                group = override.get_key_element()
+                close = [] if set(pattern) & set("*?[") else difflib.get_close_matches(pattern, options, n=1,
+                                                                                       cutoff=0.6)
+                hint = f"did you mean {close[0]}? " if close else ""
+                return (f"{override.input_line}: {pattern} matches no option of {group}; {hint}"
+                        f"({group}: {', '.join(options)})")
+    return None
+
+
+def mixed_glob_problem(override: Any) -> str:
+    """A list sweep holding a glob(): Hydra's basic sweeper passes the glob on as a value (`{include:...}`)
+    and fails; one glob() of every value and pattern is the sweep meant."""
+    from hydra.core.override_parser.types import Glob, Override
+
+    include, exclude = [], []
+    for item in override.value().list:
+        if isinstance(item, Glob):
+            include += item.include
+            exclude += item.exclude
+        else:
+            include.append(Override._get_value_element_as_str(item))
+    excluded = f",exclude=[{','.join(exclude)}]" if exclude else ""
+    return (f"{override.input_line}: Hydra's sweeper does not expand a glob() inside a list of values; one glob "
+            f"takes them all: '{override.get_key_element()}=glob([{','.join(include)}]{excluded})'")
 
 
 def sweep_jobs(fixed: list[str], sweeps: list[list[str]]) -> list[list[str]]:
