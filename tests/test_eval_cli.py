@@ -272,13 +272,13 @@ def eval_with_checkpoint(ckpt, overrides, out_dir, caplog):
     """run_eval as `eval.py experiment=nebp_plus ckpt_path=CKPT *overrides` runs it; (tracker, log lines)."""
     import logging
 
-    from nebp_lightning import cli
+    from nebp_lightning.tasks import checkpoint_settings
 
     command_line = ["experiment=nebp_plus", f"ckpt_path={ckpt}", *SMALL_DATA, "eval.fast=true", "progress=false",
                     *overrides]
     cfg = compose_eval(command_line, out_dir)
     trackers = []
-    make = cli.make_tracker
+    make = checkpoint_settings.make_tracker  # the checkpoint's tracker (tasks/checkpoint_settings.py)
 
     def spy(*args, **kwargs):
         trackers.append(make(*args, **kwargs))
@@ -286,7 +286,7 @@ def eval_with_checkpoint(ckpt, overrides, out_dir, caplog):
 
     caplog.clear()
     with caplog.at_level(logging.INFO, logger="nebp_lightning.cli"), pytest.MonkeyPatch.context() as patch:
-        patch.setattr(cli, "make_tracker", spy)
+        patch.setattr(checkpoint_settings, "make_tracker", spy)
         run_eval(cfg, out_dir, command_line)
     assert (out_dir / "metrics_summary.json").is_file()
     return trackers[-1], [r.getMessage() for r in caplog.records if r.name == "nebp_lightning.cli"]
@@ -656,10 +656,10 @@ def test_evaluating_a_split_without_annotations_is_one_line_naming_the_split(tes
     ("eval.device=tpu", "eval.device='tpu': must be cpu, cuda, cuda:N or auto"),
 ])
 def test_bad_submission_settings_are_refused_before_any_data_is_read(override, message, tmp_path, monkeypatch):
-    from nebp_lightning import cli
     from nebp_lightning.errors import ConfigError
+    from nebp_lightning.tasks import evaluate
 
-    monkeypatch.setattr(cli, "resolve_data", lambda *a: pytest.fail("the data was read"))
+    monkeypatch.setattr(evaluate, "resolve_data", lambda *a: pytest.fail("the data was read"))
     out = tmp_path / "run"
     with pytest.raises(ConfigError, match=re.escape(message)):
         run_eval(compose_eval(["experiment=bp", override], out), out)
