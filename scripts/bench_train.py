@@ -5,7 +5,7 @@ dominates.
 
     python scripts/bench_train.py                                        # Gaussian and 10^3 particles
     python scripts/bench_train.py --backends gaussian --windows 40 --profile 25
-    python scripts/bench_train.py --overrides data.bev=none model.networks.use_affinity=false
+    python scripts/bench_train.py --overrides data.bev=none model.networks.affinity=null
 
 Each backend runs `--windows` training windows after `--warmup` windows (Lightning fit, one epoch, no
 validation), timed by a callback around each training batch; the set-up (estimation, frame building) is not

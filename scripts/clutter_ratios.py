@@ -1,6 +1,6 @@
 """What the clutter network D_Clu of a checkpoint learned: how much denser than BP's uniform clutter density f_FA
 the false alarms of each class lie at a distance from an established PO of its own class and, with
-model.networks.clutter_cross, of each other class (`nn/clutter.py density_ratios`; docs/results.md, "What the
+model.networks.clutter.cross, of each other class (`nn/clutter.py density_ratios`; docs/results.md, "What the
 clutter network learns"). Prints one table per class; --plot also draws them.
 
     python scripts/clutter_ratios.py --ckpt RUN/checkpoints/epoch_E.ckpt [--plot ratios.png]
@@ -25,7 +25,7 @@ def clutter_network(ckpt: Path) -> ClutterNetwork:
     network = getattr(load_module(ckpt, None, None).networks, "clutter", None)
     if network is None:
         raise CheckpointError(f"{ckpt}: the model has no clutter network (it was trained without "
-                              f"model.networks.clutter_intensity=true)")
+                              f"model/networks/clutter=intensity)")
     return network
 
 

@@ -32,7 +32,7 @@ clutter_ratios = _load_script()
 def linear_network():
     """D_Clu without hidden layers: logit = w . inputs + b, with distinct weights per input column
     (d_est, d_any, r_any, d_cross, the other PO's class, the point's class)."""
-    net = ClutterNetwork(hidden=(), use_cross=True).double()
+    net = ClutterNetwork(hidden=(), cross=True).double()
     layer = net.net[-1]
     gen = torch.Generator().manual_seed(0)
     with torch.no_grad():
@@ -60,8 +60,8 @@ def test_density_ratios_read_the_network_at_its_columns():
 
 
 def test_the_script_prints_and_plots_a_checkpoints_ratios_and_names_a_model_without_them(tmp_path, capsys):
-    module = training_module(tmp_path, "model.networks.clutter_intensity=true", "model.networks.clutter_cross=true",
-                             "model.networks.clutter_hidden=[]")
+    module = training_module(tmp_path, "model/networks/clutter=intensity", "model.networks.clutter.cross=true",
+                             "model.networks.clutter.hidden=[]")
     net, _, _ = linear_network()
     module.networks.clutter.load_state_dict(net.state_dict())
     ckpt = save_checkpoint(module, tmp_path / "epoch_000.ckpt")

@@ -9,6 +9,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+from collections.abc import Callable
+
 import pytest
 from hydra import compose, initialize_config_dir
 
@@ -26,13 +28,23 @@ BAD = [  # (command, arguments, what the one line must say)
     ("train", ["trainer.max_epochs=abc", "debug=fdr"], r"^trainer\.max_epochs=abc: expected an integer"),
     ("train", ["trainer.max_epoch=3"], r"^trainer\.max_epoch=3: unknown key; did you mean trainer\.max_epochs\?$"),
     ("train", ["model.loss.u=3"], r"^model\.loss\.u=3: must be in \[0, 1\]$"),
-    ("train", ["model.networks.use_afinity=false"],
-     r"^model\.networks\.use_afinity=false: unknown key; did you mean model\.networks\.use_affinity\?$"),
+    ("train", ["model.networks.affinity.featurs=[motion,bp]"],
+     r"^model\.networks\.affinity\.featurs='\[motion,bp\]': unknown key; "
+     r"did you mean model\.networks\.affinity\.features\?$"),
     ("train", ["model.lr=0.1"], r"^model\.lr=0\.1: unknown key of model; did you mean model\.optimizer\.lr\?$"),
     ("train", ["data.synthetic.scene_seconds=-1"], r"^data\.synthetic\.scene_seconds=-1: must be positive$"),
     ("train", ["data=nuscene"],
      r"^data=nuscene: no such option of data; did you mean data=nuscenes\? \(data: nuscenes, "),
-    ("train", ["model.architecture=gnn"], r"^model\.architecture=gnn: expected one of nebp_plus, nebp"),
+    ("train", ["model.networks._target_=gnn"], r"^model\.networks\._target_=gnn: no such class"),
+    ("train", ["model.networks.false_alarm.inputs=[box,shape,heet]"],
+     r"^model\.networks\.false_alarm\.inputs=\[box,shape,heet\]: heet is not one of box, shape, heat, score, class; "
+     r"did you mean heat\?$"),
+    ("train", ["model.networks.clutter.cross=true"],
+     r"^model\.networks\.clutter\.cross=true: model\.networks\.clutter is null in the composed config \(off\), so it "
+     r"has no cross; switch it on with model/networks/clutter=intensity$"),
+    ("train", ["model=nebp", "model.networks.gnn.passes=three"],
+     r"^model\.networks\.gnn\.passes=three: expected an integer$"),
+    ("train", ["+model.networks.u=0.3"], r"^model\.networks\.u=0\.3: unknown key"),
     ("train", ["+callbacks.model_checkpoint.moniter=val/amota"],
      (r"^callbacks\.model_checkpoint\.moniter=val/amota: unknown key; "
       r"did you mean callbacks\.model_checkpoint\.monitor\?$")),
@@ -141,20 +153,28 @@ def test_every_package_config_and_valid_overrides_pass_the_check(command, overri
     check_config(composed(command, overrides), command)
 
 
-def test_the_networks_take_the_constructor_arguments_of_the_architecture_class(monkeypatch):
-    """A network class added later needs no schema: model.networks accepts its constructor's arguments."""
-    from nebp_lightning.nn.architectures import ARCHITECTURES
+class LaterNetworks:
+    """A networks class added later (model.networks._target_ names it)."""
 
-    class Later(ARCHITECTURES["nebp_plus"]):
-        def __init__(self, use_affinity: bool = True, hops: int = 2, bev_available: bool = True) -> None:
-            pass
+    def __init__(self, hops: int = 2, head: Callable[..., object] | None = None, *, bev: object = None,
+                 u: float = 0.5) -> None:
+        pass
 
-    monkeypatch.setitem(ARCHITECTURES, "later", Later)
-    cfg = composed("train", ["model.architecture=later", "~model.networks", "+model.networks.hops=3"])
-    check_config(cfg, "train")
-    with pytest.raises(ConfigError, match=r"^model\.networks\.hops=three: expected an integer$"):
-        check_config(composed("train", ["model.architecture=later", "~model.networks", "+model.networks.hops=three"]),
-                     "train")
-    with pytest.raises(ConfigError, match=r"^model\.networks\.use_false_alarm=true: unknown key; model\.networks "
-                                          r"\(Later \(model\.architecture=later\)\) takes hops, use_affinity$"):
-        check_config(composed("train", ["model.architecture=later"]), "train")
+
+def test_the_networks_and_their_components_take_their_constructors_arguments():
+    """A networks class added later needs no schema: model.networks accepts its constructor's arguments but the
+    keyword-only ones (which the module passes at run time), and a component below it those of its own class."""
+    base = ["~model.networks", f"+model.networks._target_={__name__}.LaterNetworks", "+model.networks._partial_=true"]
+    check_config(composed("train", [*base, "+model.networks.hops=3"]), "train")
+    head = ["+model.networks.head._target_=nebp_lightning.nn.clutter.ClutterNetwork", "+model.networks.head.cross=true"]
+    check_config(composed("train", [*base, *head]), "train")
+    for extra, message in ((["+model.networks.hops=three"], r"^model\.networks\.hops=three: expected an integer$"),
+                           (["+model.networks.u=0.3"], r"^model\.networks\.u=0\.3: unknown key"),
+                           ([*head, "+model.networks.head.crosss=true"],
+                            r"^model\.networks\.head\.crosss=true: unknown key; "
+                            r"did you mean model\.networks\.head\.cross\?$"),
+                           (["+model.networks.head.cross=true"],
+                            r"^model\.networks\.head=\{cross:true\}: expected a component \(a node with _target_\) "
+                            r"or null")):
+        with pytest.raises(ConfigError, match=message):
+            check_config(composed("train", [*base, *extra]), "train")

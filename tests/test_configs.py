@@ -177,23 +177,36 @@ def test_long_override_names_are_cut_uniquely_and_label_the_row():
     assert run_label("bp", ["experiment=bp", "seed=0"]) == "bp"
 
 
-def test_features_label_names_the_false_alarm_inputs_and_form():
+def test_features_label_names_the_false_alarm_inputs_and_form(tmp_path):
     from nebp_lightning.hparams import features_label
 
-    assert features_label({"use_affinity": False}) == "false_alarm"
-    assert features_label({"use_affinity": False, "use_class": True, "false_alarm_form": "likelihood_ratio"}) \
+    def networks(*overrides, experiment="nebp_plus"):
+        return to_plain(composed("train", [f"experiment={experiment}", *overrides], tmp_path).model.networks)
+
+    off = "model.networks.affinity=null"
+    assert features_label(networks()) == "affinity[motion,box,shape,heat,bp]+false_alarm"
+    assert features_label(networks(off)) == "false_alarm"
+    assert features_label(networks(off, "model.networks.false_alarm.inputs=[box,shape,heat,class]",
+                                   "model.networks.false_alarm.form=likelihood_ratio")) \
         == "false_alarm[class,likelihood_ratio]"
-    assert features_label({"use_affinity": False, "use_score": True, "use_class": True, "encoder_statistics": True}) \
+    assert features_label(networks(off, "model.networks.false_alarm.inputs=[box,shape,heat,score,class]",
+                                   "model.networks.encoder.statistics=true")) \
         == "false_alarm[score,class]+encoder_statistics"
-    assert features_label({"use_affinity": False, "use_false_alarm": False, "clutter_intensity": True}) == "clutter"
-    assert features_label({"use_affinity": False, "clutter_intensity": True}) == "false_alarm+clutter"
-    assert features_label({"use_affinity": False, "clutter_intensity": True, "clutter_cross": True}) \
+    assert features_label(networks(off, "model.networks.false_alarm=null", "model/networks/clutter=intensity")) \
+        == "clutter"
+    assert features_label(networks(off, "model/networks/clutter=intensity")) == "false_alarm+clutter"
+    assert features_label(networks(off, "model/networks/clutter=intensity", "model.networks.clutter.cross=true")) \
         == "false_alarm+clutter[cross]"
-    assert features_label({"use_false_alarm": False, "use_box": False, "use_shape": False, "use_heat": False}) \
-        == "affinity[motion,bp]"
-    assert features_label({"use_affinity": False, "encoder_statistics": True}, bev_available=False) == "false_alarm"
-    assert features_label({"use_affinity": False, "heat_class_aligned": True}) == "false_alarm+heat_class_aligned"
-    assert features_label({"use_affinity": False, "heat_class_aligned": True}, bev_available=False) == "false_alarm"
+    assert features_label(networks(experiment="ablation_affinity_motion_bp")) == "affinity[motion,bp]"
+    assert features_label(networks(experiment="ablation_affinity_shape_bp")) \
+        == "affinity[shape,heat,bp]+encoder_statistics+heat_class_aligned"
+    assert features_label(networks(off, "model.networks.encoder.statistics=true"), bev_available=False) \
+        == "false_alarm"
+    assert features_label(networks(off, "model.networks.encoder.heat_class_aligned=true")) \
+        == "false_alarm+heat_class_aligned"
+    assert features_label(networks(off, "model.networks.encoder.heat_class_aligned=true"), bev_available=False) \
+        == "false_alarm"
+    assert features_label(networks(experiment="nebp")) == "affinity[motion,shape,bp]+false_alarm[score,class]"
     assert features_label(None, {"false_alarm": True, "affinity": True}) == "oracle[false_alarm,affinity]"
     assert features_label(None, {"false_alarm": True, "affinity": False, "false_alarm_auc": 0.95}) \
         == "oracle[false_alarm_auc=0.95]"
@@ -283,9 +296,12 @@ def test_the_no_bev_recipe_is_the_papers_recipe_with_its_four_switches_on_any_da
               for name in ("nebp_plus", "nebp_plus_nobev")}
     changed = {k: (leaves["nebp_plus"].get(k), v) for k, v in leaves["nebp_plus_nobev"].items()
                if leaves["nebp_plus"].get(k) != v}
+    clutter = {f"model.networks.clutter.{key}": (None, value) for key, value in (
+        ("_target_", "nebp_lightning.nn.clutter.ClutterNetwork"), ("_partial_", True), ("hidden", [32, 32]),
+        ("cross", True), ("lr", 0.01))}
     expected = {"task_name": ("nebp_plus", "nebp_plus_nobev"), "tags": (["nebp_plus"], ["nebp_plus", "nobev"]),
-                "tracker.estimate_outliers": (False, True),
-                "model.networks.clutter_intensity": (False, True), "model.networks.clutter_cross": (False, True)}
+                "tracker.estimate_outliers": (False, True), **clutter}
+    assert leaves["nebp_plus"]["model.networks.clutter"] is None
     if leaves["nebp_plus"]["data.bev"] != "none":  # data=nuscenes has no BEV maps unless given
         expected["data.bev"] = (leaves["nebp_plus"]["data.bev"], "none")
     assert changed == expected and leaves["nebp_plus_nobev"]["data.bev"] == "none"

@@ -81,8 +81,8 @@ def test_class_tracker_with_an_enhancement_hook_on_the_inputs_device(device):
     assert tracker.pos.particles.device.type == device
 
 
-NO_BEV = ["experiment=nebp_plus_nobev", "model.networks.use_score=true", "model.networks.use_class=true",
-          "model.networks.false_alarm_form=likelihood_ratio"]
+NO_BEV = ["experiment=nebp_plus_nobev", "model.networks.false_alarm.inputs=[box,score,class]",
+          "model.networks.false_alarm.form=likelihood_ratio"]
 
 
 @pytest.mark.parametrize("device", DEVICES)
@@ -122,8 +122,9 @@ def test_module_moves_its_tracker_and_trains_a_window_on_its_device(backend, ove
 def test_module_to_moves_the_tracker_to_the_module_device(monkeypatch):
     """The wiring behind the CUDA case above, checked on any machine: `.to` / `.cpu` reach the tracker."""
     from nebp_lightning.lit.module import NebpPlusModule
+    from nebp_lightning.nn import NebpPlusNetworks
 
-    module = NebpPlusModule(networks={}, tracker={"backend": "gaussian", "params": {}})
+    module = NebpPlusModule(networks=NebpPlusNetworks, tracker={"backend": "gaussian", "params": {}})
     moved = []
     monkeypatch.setattr(module.tracker, "to", lambda device: moved.append(torch.device(device)))
     module.to("cpu")

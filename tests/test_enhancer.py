@@ -1,6 +1,8 @@
 """The NEBP+ hook: features encoded for all classes in one batch equal the per-class computation, and the
 measurements' BEV patches kept across epochs give the losses and gradients of fresh ones."""
 
+from functools import partial
+
 import pytest
 import torch
 
@@ -11,7 +13,7 @@ from nebp_lightning.data.classes import TRACKING_CLASSES
 from nebp_lightning.data.nuscenes import NuScenesSource
 from nebp_lightning.data.synthetic import VAL_SPLIT, SyntheticConfig, detections_path, ensure_dataset
 from nebp_lightning.lit.enhancer import FrameEnhancer, FrameHooks, frame_hooks, make_bev_source
-from nebp_lightning.nn.nebp_plus import NebpPlusNetworks
+from nebp_lightning.nn import BevEncoder, BevInputs, ClutterNetwork, FalseAlarmNetwork, NebpPlusNetworks
 
 
 @pytest.mark.parametrize("heat_class_aligned", [False, True])
@@ -22,7 +24,8 @@ def test_batched_precompute_matches_per_class_features(tmp_path, heat_class_alig
     frames = source.frames(source.scene_tokens[0])
     bev = make_bev_source("synthetic", root)
     torch.manual_seed(0)
-    networks = NebpPlusNetworks(patch_size=bev.patch_size, heat_class_aligned=heat_class_aligned)
+    networks = NebpPlusNetworks(encoder=partial(BevEncoder, patch_size=bev.patch_size,
+                                                heat_class_aligned=heat_class_aligned))
     params = {name: ClassParams(num_particles=50) for name in TRACKING_CLASSES}
     tracker, twin = MultiClassTracker(params), MultiClassTracker(params)  # a deepcopy would share the joint state
     for t in (tracker, twin):
@@ -53,8 +56,11 @@ def test_step_of_all_classes_with_the_networks_equals_the_per_class_steps(tmp_pa
     frames = source.frames(source.scene_tokens[0])[:4]
     bev = make_bev_source(bev_name, root if bev_name else None)
     torch.manual_seed(0)
-    networks = NebpPlusNetworks(patch_size=bev.patch_size, use_score=True, use_class=True, clutter_intensity=True,
-                                heat_class_aligned=heat_class_aligned, bev_available=bev.has_features)
+    networks = NebpPlusNetworks(encoder=partial(BevEncoder, patch_size=bev.patch_size,
+                                                heat_class_aligned=heat_class_aligned),
+                                false_alarm=partial(FalseAlarmNetwork,
+                                                    inputs=["box", "shape", "heat", "score", "class"]),
+                                clutter=ClutterNetwork, bev=BevInputs(available=bev.has_features))
     networks.init_near_bp(1.0, 0.0)  # f_rho > 0 on many pairs: the affinity term moves the association
     torch.nn.init.normal_(networks.clutter.net[-1].weight)  # D_Clu starts at m = 1: make it weigh the messages
     # converged associations: 20 iterations leave crowded car frames sensitive to rounding (~1e-6 m apart)
@@ -101,7 +107,8 @@ def test_hook_gives_the_false_alarm_network_the_class(tmp_path):
     source = NuScenesSource(root, config.version, VAL_SPLIT, detections_path(root, VAL_SPLIT))
     frame = source.frames(source.scene_tokens[0])[0]
     torch.manual_seed(0)
-    networks = NebpPlusNetworks(use_affinity=False, bev_available=False, use_class=True)
+    networks = NebpPlusNetworks(encoder=None, affinity=None, false_alarm=partial(FalseAlarmNetwork,
+                                                                                 inputs=["box", "class"]))
     tracker = MultiClassTracker({name: ClassParams() for name in TRACKING_CLASSES})
     enhancer = frame_hooks(networks, make_bev_source(None, None), frame, None, record=True)
     with torch.no_grad():
@@ -137,7 +144,7 @@ def test_cached_measurement_patches_give_the_losses_and_gradients_of_fresh_ones(
     frames = source.frames(source.scene_tokens[0])[:2]
     bev = make_bev_source("synthetic", root)
     torch.manual_seed(0)
-    networks = NebpPlusNetworks(patch_size=bev.patch_size)
+    networks = NebpPlusNetworks(encoder=partial(BevEncoder, patch_size=bev.patch_size))
     fresh = _frame_losses_and_gradients(networks, bev, frames, None)
 
     cache = PatchCache(bev)

@@ -71,8 +71,10 @@ def test_every_table_ii_row_is_an_experiment(row, tmp_path):
     with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
         cfg = compose("train", overrides=[f"experiment={name}", f"paths.output_dir={tmp_path}",
                                           f"paths.root_dir={ROOT}"])
-    for switch, value in TABLE_II_ROWS[row].items():
-        assert cfg.model.networks[switch] == value, (name, switch)
+    networks = cfg.model.networks
+    features = TABLE_II_ROWS[row]["affinity"]
+    assert (networks.affinity is None) if features is None else (list(networks.affinity.features) == list(features))
+    assert (networks.false_alarm is not None) == TABLE_II_ROWS[row]["false_alarm"], name
 
 
 def training_module(tmp_path, *overrides, class_params=None):
@@ -105,49 +107,6 @@ def test_optimizer_and_scheduler_come_from_the_config(scheduler, tmp_path):
     assert configured["optimizer"].param_groups[0]["lr"] == 0.005
     expected = {"cosine": "CosineAnnealingLR", "step": "StepLR"}[scheduler]
     assert type(configured["lr_scheduler"]["scheduler"]).__name__ == expected
-
-
-def test_a_checkpoint_naming_removed_settings_loads_at_their_kept_values_and_is_refused_otherwise(tmp_path):
-    """A checkpoint written before the settings of docs/results.md ("Tried and not kept") were removed names them
-    among its hyper-parameters: at today's behaviour it loads with its weights and without them; trained with one
-    switched on, a CheckpointError names the checkpoint and the setting."""
-    import lightning
-    import torch
-
-    from nebp_lightning.errors import CheckpointError
-    from nebp_lightning.lit.module import load_module
-
-    module = training_module(tmp_path, class_params={"car": {"clutter_mean": 2.0}})
-
-    def old_checkpoint(name, **changes):
-        hparams = dict(module.hparams)
-        hparams["networks"] = {**hparams["networks"], "use_support": False, "range_scale": 54.0,
-                               "false_alarm_shape": True, "false_alarm_max_ratio": None}
-        hparams["loss"] = {**hparams["loss"], "state_weight": 0.0, "false_alarm_gated": False}
-        hparams["tracker"] = {**hparams["tracker"], "score_likelihood": False}
-        hparams["class_params"] = {"car": {"clutter_mean": 2.0, "score_log_ratio": [0.5, -0.5]}}
-        hparams.update(detach_between_frames=False, affinity_lr_scale=1.0)
-        for key, value in changes.items():
-            section, _, field = key.rpartition(".")
-            (hparams[section] if section else hparams)[field] = value
-        path = tmp_path / name
-        torch.save({"state_dict": module.state_dict(), "hyper_parameters": hparams, "epoch": 0,
-                    "pytorch-lightning_version": lightning.__version__}, path)
-        return path
-
-    loaded = load_module(old_checkpoint("old.ckpt"), None, None)
-    assert all(torch.equal(a, b) for a, b in zip(loaded.state_dict().values(), module.state_dict().values()))
-    assert "use_support" not in loaded.hparams["networks"] and "state_weight" not in loaded.hparams["loss"]
-    assert "score_likelihood" not in loaded.hparams["tracker"] and loaded.class_params["car"].clutter_mean == 2.0
-    for key, value, named in (("networks.use_support", True, "model.networks.use_support=True"),
-                              ("networks.false_alarm_shape", False, "model.networks.false_alarm_shape=False"),
-                              ("loss.state_weight", 1.0, "model.loss.state_weight=1.0"),
-                              ("tracker.score_likelihood", True, "tracker.score_likelihood=True"),
-                              ("detach_between_frames", True, "model.detach_between_frames=True")):
-        path = old_checkpoint(f"{key}.ckpt", **{key: value})
-        with pytest.raises(CheckpointError, match=rf"ckpt_path={path} was trained with {named}, a setting that was "
-                                                  r"tried and removed \(docs/results.md"):
-            load_module(path, None, None)
 
 
 def test_only_validation_keeps_bev_patches_across_calls(tmp_path):
@@ -327,7 +286,8 @@ def test_the_command_line_train_split_re_estimates_the_checkpoint_parameters(tra
 
 
 @pytest.mark.parametrize("override,message", [
-    ("model.networks.use_shape=false", "model.networks.use_shape: with ckpt_path={ckpt} the model is the checkpoint's"),
+    ("model.networks.encoder.statistics=true",
+     "model.networks.encoder.statistics: with ckpt_path={ckpt} the model is the checkpoint's"),
     ("model.loss.u=0.1", "model.loss.u: with ckpt_path={ckpt} the model is the checkpoint's"),
     ("model/scheduler=cosine", "model/scheduler: with ckpt_path={ckpt} the model is the checkpoint's"),
     ("data.bev=none", "data.bev=none: the networks of ckpt_path={ckpt} were trained with the shape and heat"),
@@ -365,7 +325,7 @@ def test_a_checkpoint_refuses_bev_maps_of_another_width(trained_checkpoint, data
 
 
 def test_heat_class_alignment_needs_a_layout_of_equal_class_groups(tmp_path):
-    """model.networks.heat_class_aligned=true on maps of unknown heat layout (per-sample maps without a
+    """model.networks.encoder.heat_class_aligned=true on maps of unknown heat layout (per-sample maps without a
     heat_layout array) or of classes owning unequal channel counts: a ConfigError naming the layout."""
     import hydra
 
@@ -373,7 +333,7 @@ def test_heat_class_alignment_needs_a_layout_of_equal_class_groups(tmp_path):
     from nebp_lightning.errors import ConfigError, user_error_in
 
     with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
-        cfg = compose("train", overrides=["experiment=nebp_plus", "model.networks.heat_class_aligned=true",
+        cfg = compose("train", overrides=["experiment=nebp_plus", "model.networks.encoder.heat_class_aligned=true",
                                           f"paths.output_dir={tmp_path}", f"paths.root_dir={ROOT}"])
     build = lambda **widths: hydra.utils.instantiate(cfg.model, tracker=to_plain(cfg.tracker),  # noqa: E731
                                                      class_params={}, bev_available=True, **widths)

@@ -3,6 +3,7 @@ the a = 0 entry, the score-fed false-alarm network and its sharpening, class con
 classes, configs, and the train -> checkpoint -> eval.py round trip of experiment=nebp."""
 
 import math
+from functools import partial
 
 import pytest
 import torch
@@ -12,21 +13,24 @@ from nebp_lightning.bp.association import association_marginals
 from nebp_lightning.cli import CONFIG_DIR
 from nebp_lightning.data.classes import TRACKING_CLASSES
 from nebp_lightning.errors import ConfigError
-from nebp_lightning.nn import (ARCHITECTURES, MeasurementFeatures, NebpNetworks, NebpPlusNetworks, PoFeatures,
-                               affinity_loss, build_networks, false_alarm_loss, normalise_beta)
+from nebp_lightning.nn import (BevEncoder, Gnn, MeasurementFeatures, NebpFalseAlarm, NebpNetworks, PoFeatures,
+                               affinity_loss, false_alarm_loss, normalise_beta)
 from nebp_lightning.nn.losses import association_loss
 from nebp_lightning.nn.base import last_linear
 from nebp_lightning.nn.nebp import pair_marginals, pair_messages
 from test_nn_networks import D, inputs
 from test_train import ROOT, TINY, compose_train
 
-TINY_GNN = dict(encoder_conv_channels=(4, 4), encoder_hidden=(16,), node_dim=8, edge_dim=4, gnn_hidden=(8,),
-                false_alarm_hidden=(8,), class_dim=3)
+TINY_GNN = dict(node_dim=8, edge_dim=4, hidden=(8,))
 
 
-def nebp(**kwargs):
+def nebp(gnn: dict | None = {}, false_alarm: dict | None = {}, **kwargs):
+    """NEBP of tiny layers; gnn / false_alarm: changes of `Gnn` / `NebpFalseAlarm` (None: off)."""
     torch.manual_seed(0)
-    return NebpNetworks(**{**TINY_GNN, **kwargs})
+    return NebpNetworks(encoder=partial(BevEncoder, maps=("shape",), conv_channels=(4, 4), hidden=(16,)),
+                        gnn=None if gnn is None else Gnn(**{**TINY_GNN, **gnn}),
+                        false_alarm=None if false_alarm is None else NebpFalseAlarm(**{"hidden": (8,), **false_alarm}),
+                        **{"class_dim": 3, **kwargs})
 
 
 def features(nets, data, class_name="car"):
@@ -86,7 +90,7 @@ def test_the_correction_of_beta_0_moves_the_association_marginals_as_computed_by
     data = inputs(1, 1, seed=3)
     data["beta"] = torch.tensor([[0.3, 0.9]], dtype=D)
     data["xi"] = torch.tensor([2.5], dtype=D)
-    nets = nebp(use_false_alarm=False)
+    nets = nebp(false_alarm=None)
     constant_head(nets.affinity_head, -1.0)  # relu(f_rho^{ij}) = 0: only the a = 0 entry moves
     b0, b1, xi = 0.25, 0.75, 2.5  # the row normalised
     previous = None
@@ -140,7 +144,8 @@ def test_the_false_alarm_network_reads_the_score_and_scales_the_new_po_and_legac
     again = run(nets, rescored)
     changed = (again.f_omega != out.f_omega).tolist()
     assert changed[1] and not any(changed[:1] + changed[2:])
-    assert not nebp(use_score=False).false_alarm_net[0].in_features == nets.false_alarm_net[0].in_features
+    assert not nebp(false_alarm=dict(inputs=["shape", "class"])).false_alarm_net[0].in_features \
+        == nets.false_alarm_net[0].in_features
     # at inference: f_omega thresholded at t, or a sigmoid of sharpness s around logit(t)
     nets.eval()
     for threshold, sharpness in ((0.5, None), (0.3, None), (0.6, 4.0)):
@@ -227,7 +232,7 @@ def test_reordering_pos_and_measurements_reorders_the_outputs():
 
 @pytest.mark.parametrize("affinity_pairs", ["gated", "all"])
 def test_pairs_outside_the_gate_keep_a_zero_message_however_large_the_affinity(affinity_pairs):
-    nets = nebp(affinity_pairs=affinity_pairs)
+    nets = nebp(gnn=dict(pairs=affinity_pairs))
     nets.init_near_bp(affinity_bias=5.0, false_alarm_bias=0.0)  # relu(f_rho) > 0 on every pair
     data = inputs(4, 5, seed=1)
     mask = data["beta"][:, 1:] > 0
@@ -238,33 +243,34 @@ def test_pairs_outside_the_gate_keep_a_zero_message_however_large_the_affinity(a
     assert bool((out.f_rho[~mask] > 0).all()) == (affinity_pairs == "all")  # scored (for L_A), not applied
 
 
-def test_bp_messages_enter_the_gnn_only_with_use_bp():
+def test_bp_messages_enter_the_gnn_only_with_the_bp_feature():
     data = inputs(3, 4, seed=3)
     scaled = data["beta"] * torch.tensor([1.0, 1.0, 3.0, 1.0, 1.0], dtype=D)
     for use_bp, changes in ((True, True), (False, False)):
-        nets = nebp(use_bp=use_bp)
+        nets = nebp(gnn=dict(features=["motion", "shape", "class"] + ["bp"] * use_bp))
         a, b = run(nets, data).f_rho_missed, run(nets, data, beta=scaled).f_rho_missed
         assert (not torch.equal(a, b)) == changes, use_bp
 
 
-def test_the_architecture_comes_from_the_config_and_bad_keys_name_themselves(tmp_path):
+def test_the_networks_come_from_the_config_and_bad_values_name_their_key(tmp_path):
+    from nebp_lightning.components import build
+    from nebp_lightning.nn.encoder import BevInputs
+
     with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
         cfg = compose("train", overrides=["experiment=nebp", f"paths.output_dir={tmp_path}",
                                           f"paths.root_dir={ROOT}"])
-    assert cfg.task_name == "nebp" and list(cfg.tags) == ["nebp"] and cfg.model.architecture == "nebp"
-    nets = build_networks(cfg.model.architecture, dict(cfg.model.networks))
-    assert isinstance(nets, NebpNetworks) and nets.gnn_passes == cfg.model.networks.gnn_passes
-    assert set(ARCHITECTURES) == {"nebp", "nebp_plus"} and ARCHITECTURES["nebp_plus"] is NebpPlusNetworks
-    with pytest.raises(ConfigError, match="model.architecture='gnn'"):
-        build_networks("gnn", {})
-    with pytest.raises(ConfigError, match="model.networks.node_dimension is not a setting of model.architecture='nebp'"):
-        build_networks("nebp", {"node_dimension": 8})
-    with pytest.raises(ConfigError, match="similarity_hidden .*a setting of model.architecture=nebp_plus"):
-        build_networks("nebp", {"similarity_hidden": [8]})
-    for key, value in (("gnn_passes", 0), ("false_alarm_threshold", 1.0), ("false_alarm_sharpness", 0.0),
-                       ("affinity_pairs", "near")):
+    assert cfg.task_name == "nebp" and list(cfg.tags) == ["nebp"]
+    nets = build(cfg.model.networks)(bev=BevInputs(), u=0.5)
+    assert isinstance(nets, NebpNetworks) and nets.gnn_passes == cfg.model.networks.gnn.passes
+    assert nets.encoder.heat is None and nets.false_alarm_class and nets.node_class
+    for key, make in (("gnn.passes", lambda: Gnn(passes=0)), ("gnn.pairs", lambda: Gnn(pairs="near")),
+                      ("false_alarm.threshold", lambda: NebpFalseAlarm(threshold=1.0)),
+                      ("false_alarm.sharpness", lambda: NebpFalseAlarm(sharpness=0.0)),
+                      ("gnn.features", lambda: nebp(gnn=dict(features=["bp", "class"]))),
+                      ("false_alarm.inputs", lambda: nebp(false_alarm=dict(inputs=["heat"]))),
+                      ("class_dim", lambda: nebp(class_dim=-1))):
         with pytest.raises(ConfigError, match=f"model.networks.{key}"):
-            NebpNetworks(**{key: value})
+            make()
 
 
 def test_the_training_step_of_model_nebp_trains_l_a_l_f_and_the_row_through_l_r(data_cache, tmp_path):

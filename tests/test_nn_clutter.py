@@ -2,13 +2,14 @@
 clutter density, and NEBP+ scales each measurement's messages by the network's m = f_FA / p_FA."""
 
 import math
+from functools import partial
 
 import pytest
 import torch
 
 from nebp_lightning.data.classes import TRACKING_CLASSES
 from nebp_lightning.data.frames import ClassDetections
-from nebp_lightning.nn import MeasurementFeatures, NebpPlusNetworks, PoFeatures
+from nebp_lightning.nn import FalseAlarmNetwork, MeasurementFeatures, NebpPlusNetworks, PoFeatures
 from nebp_lightning.nn.clutter import ClutterNetwork, reference_points
 from nebp_lightning.nn.losses import clutter_loss
 from nebp_lightning.nn.enhancement import enhance_messages
@@ -79,13 +80,13 @@ def test_point_proximity_is_legacy_proximity_of_the_points():
 
 @pytest.mark.parametrize("use_false_alarm", [False, True])
 def test_nebp_plus_scales_both_sides_of_each_measurement_by_the_clutter_weight(use_false_alarm):
-    """clutter_intensity: beta_enh_i(j) = w_j m_j beta_hat_i(j) (+ relu f_rho) and xi_enh = 1 + w_j m_j (xi - 1),
+    """The clutter network: beta_enh_i(j) = w_j m_j beta_hat_i(j) (+ relu f_rho) and xi_enh = 1 + w_j m_j (xi - 1),
     with w the false-alarm coefficient (1 without it) and m = exp(-D_Clu) on the measurement's proximity; m is
     detached (L_C alone trains D_Clu)."""
     torch.manual_seed(0)
-    nets = NebpPlusNetworks(use_affinity=False, use_false_alarm=use_false_alarm, use_shape=False, use_heat=False,
-                            bev_available=False, clutter_intensity=True, clutter_hidden=(8,),
-                            false_alarm_hidden=(8,)).double()
+    nets = NebpPlusNetworks(encoder=None, affinity=None,
+                            false_alarm=partial(FalseAlarmNetwork, inputs=["box"], hidden=(8,)) if use_false_alarm
+                            else None, clutter=partial(ClutterNetwork, hidden=(8,))).double()
     torch.nn.init.normal_(nets.clutter.net[-1].weight, std=1.0)  # away from the start's m = 1
     gen = torch.Generator().manual_seed(0)
     beta = torch.rand(3, 5, generator=gen, dtype=D)
@@ -119,7 +120,9 @@ def test_the_clutter_network_checks_the_width_of_its_input():
     with pytest.raises(ValueError, match=r"\[N, 3\]"):
         ClutterNetwork(hidden=(4,)).double().logit(torch.ones(2, 4, dtype=D), car)
     with pytest.raises(ValueError, match=rf"\[N, {3 + CROSS_WIDTH}\]"):
-        ClutterNetwork(hidden=(4,), use_cross=True).double().logit(torch.ones(2, 3, dtype=D), car)
+        ClutterNetwork(hidden=(4,), cross=True).double().logit(torch.ones(2, 3, dtype=D), car)
+    with pytest.raises(ConfigError, match="model.networks.clutter.lr must be positive"):
+        ClutterNetwork(lr=0.0)
 
 
 def _cross_by_loops(z, z_class, po_xy, existence, po_class):
@@ -161,11 +164,12 @@ def test_point_cross_proximity_agrees_with_enumeration_and_ignores_the_points_ow
 
 
 def test_nebp_plus_feeds_the_cross_class_proximity_to_the_clutter_network_and_needs_the_classes():
-    """clutter_cross: D_Clu reads (d_est, d_any, r_any, d_cross, class of that PO) of each measurement against the
-    POs of the step of all classes (class_index on both sides); without the classes it says what it needs."""
+    """The clutter network with cross=true: D_Clu reads (d_est, d_any, r_any, d_cross, class of that PO) of each
+    measurement against the POs of the step of all classes (class_index on both sides); without the classes it says
+    what it needs."""
     torch.manual_seed(0)
-    nets = NebpPlusNetworks(use_affinity=False, use_false_alarm=False, use_shape=False, use_heat=False,
-                            bev_available=False, clutter_intensity=True, clutter_hidden=(8,), clutter_cross=True).double()
+    nets = NebpPlusNetworks(encoder=None, affinity=None, false_alarm=None,
+                            clutter=partial(ClutterNetwork, hidden=(8,), cross=True)).double()
     assert nets.clutter.net[0].in_features == 3 + CROSS_WIDTH + len(TRACKING_CLASSES)
     torch.nn.init.normal_(nets.clutter.net[-1].weight, std=1.0)
     gen = torch.Generator().manual_seed(2)
@@ -187,5 +191,3 @@ def test_nebp_plus_feeds_the_cross_class_proximity_to_the_clutter_network_and_ne
     torch.testing.assert_close(out.xi_enh, expected[1])
     with pytest.raises(ValueError, match="class_index of both"):
         nets(beta, xi, PoFeatures(motion=po.motion, box=po.box, existence=po.existence), meas, pair_mask)
-    with pytest.raises(ConfigError, match="clutter_cross=true .* needs model.networks.clutter_intensity=true"):
-        NebpPlusNetworks(use_affinity=False, bev_available=False, use_shape=False, use_heat=False, clutter_cross=True)

@@ -2,13 +2,15 @@
 
 import itertools
 import math
+from functools import partial
 
 import pytest
 import torch
 
 from nebp_lightning.bp import association_marginals
 from nebp_lightning.data.frames import ClassDetections
-from nebp_lightning.nn import NebpPlusNetworks, PoFeatures, enhance_messages, enhancement_factor, normalise_beta
+from nebp_lightning.nn import (FalseAlarmNetwork, NebpPlusNetworks, PoFeatures, enhance_messages, enhancement_factor,
+                               normalise_beta)
 from nebp_lightning.nn.enhancement import false_alarm_likelihood_ratio
 from nebp_lightning.nn.losses import false_alarm_loss
 
@@ -173,8 +175,8 @@ def test_likelihood_ratio_form_is_bayes_rule_for_the_features(p1, p0):
     # densities p1 (objects) and p0 (false alarms) outputs f = p1 / (p1 + u p0); with the likelihood-ratio
     # form the new PO's existence p(b=0)(xi_enh - 1)/xi_enh must be the posterior C p1 / (C p1 + p0).
     u, c = 0.5, 3.0
-    nets = NebpPlusNetworks(use_affinity=False, use_shape=False, use_heat=False, bev_available=False,
-                            false_alarm_form="likelihood_ratio", false_alarm_u=u).double()
+    nets = NebpPlusNetworks(encoder=None, affinity=None, u=u,
+                            false_alarm=partial(FalseAlarmNetwork, inputs=["box"], form="likelihood_ratio")).double()
     last = [m for m in nets.false_alarm.net.modules() if isinstance(m, torch.nn.Linear)][-1]
     torch.nn.init.zeros_(last.weight)
     torch.nn.init.constant_(last.bias, math.log(p1 / (u * p0)))  # logit of f = p1 / (p1 + u p0)
@@ -198,18 +200,19 @@ def test_likelihood_ratio_form_scales_the_legacy_messages_and_checks_u():
     assert float(false_alarm_likelihood_ratio(torch.tensor([1e6], dtype=D), 1.0)) == pytest.approx(math.exp(20.0))
     with pytest.raises(ValueError, match="u in"):
         false_alarm_likelihood_ratio(logit, 0.0)
-    with pytest.raises(ValueError, match="false_alarm_form"):
-        NebpPlusNetworks(false_alarm_form="odds")
+    with pytest.raises(ValueError, match="false_alarm.form"):
+        FalseAlarmNetwork(form="odds")
     with pytest.raises(ValueError, match="model.loss.u"):
-        NebpPlusNetworks(false_alarm_form="likelihood_ratio", false_alarm_u=0.0)
+        NebpPlusNetworks(false_alarm=partial(FalseAlarmNetwork, form="likelihood_ratio"), u=0.0)
 
 
 def test_a_new_likelihood_ratio_model_starts_as_plain_bp():
     from nebp_lightning.lit.module import NebpPlusModule
 
-    module = NebpPlusModule(networks={"use_affinity": False, "use_shape": False, "use_heat": False,
-                                      "false_alarm_form": "likelihood_ratio"},
-                            tracker={"params": {}, "backend": "gaussian"}, loss={"u": 0.25}, bev_available=False)
+    networks = partial(NebpPlusNetworks, encoder=None, affinity=None,
+                       false_alarm=partial(FalseAlarmNetwork, inputs=["box"], form="likelihood_ratio"))
+    module = NebpPlusModule(networks=networks, tracker={"params": {}, "backend": "gaussian"}, loss={"u": 0.25},
+                            bev_available=False)
     torch.nn.init.zeros_([m for m in module.networks.false_alarm.net.modules()
                           if isinstance(m, torch.nn.Linear)][-1].weight)
     det = ClassDetections(z=torch.zeros(3, 4, dtype=D), size=torch.ones(3, 3, dtype=D), height=torch.zeros(3),

@@ -2,6 +2,7 @@
 
 import math
 import warnings
+from functools import partial
 
 import pytest
 import torch
@@ -9,12 +10,27 @@ import torch
 from nebp_lightning.data.classes import TRACKING_CLASSES
 from nebp_lightning.data.frames import ClassDetections
 from nebp_lightning.nn.features import PROXIMITY_EXISTENCE, PROXIMITY_MAX_DISTANCE, legacy_proximity
-from nebp_lightning.nn import (TABLE_II_ROWS, AffinityNetwork, BevEncoder, FalseAlarmNetwork, MeasurementFeatures,
-                               NebpPlusNetworks, PoFeatures, affinity_loss, false_alarm_loss, normalise_beta)
+from nebp_lightning.nn import (TABLE_II_ROWS, AffinityNetwork, BevEncoder, BevInputs, ClutterNetwork,
+                               FalseAlarmNetwork, MeasurementFeatures, NebpPlusNetworks, PoFeatures, affinity_loss,
+                               false_alarm_loss, normalise_beta)
 
 D = torch.float64
-SMALL = dict(encoder_conv_channels=(4, 4), encoder_hidden=(16,), similarity_hidden=(8,), weight_hidden=(16,),
-             affinity_hidden=(4,), false_alarm_hidden=(8,))
+SIZES = {"encoder": dict(conv_channels=(4, 4), hidden=(16,)),
+         "affinity": dict(similarity_hidden=(8,), weight_hidden=(16,), affinity_hidden=(4,)),
+         "false_alarm": dict(hidden=(8,))}
+COMPONENTS = {"encoder": BevEncoder, "affinity": AffinityNetwork, "false_alarm": FalseAlarmNetwork,
+              "clutter": ClutterNetwork}
+SMALL = {name: partial(COMPONENTS[name], **sizes) for name, sizes in SIZES.items()}  # for from_table_row
+
+
+def small(bev=BevInputs(), **changes):
+    """NebpPlusNetworks of small layers; `changes`: a component's keyword arguments (a dict) or None (off); the
+    clutter network is off unless given."""
+    factories = {}
+    for name, cls in COMPONENTS.items():
+        change = changes.get(name, {} if name in SIZES else None)
+        factories[name] = None if change is None else partial(cls, **{**SIZES.get(name, {}), **change})
+    return NebpPlusNetworks(**factories, bev=bev)
 
 
 def inputs(num_po=3, num_meas=4, seed=0, patch_size=8):
@@ -50,7 +66,7 @@ def test_bev_encoder_output_shapes(patch_size, n):
 
 
 def test_encoder_statistics_hand_each_channel_max_and_mean_to_the_mlp():
-    """encoder_statistics=true: the MLP's input is the conv trunk followed by the per-channel max and mean of the
+    """encoder.statistics=true: the MLP's input is the conv trunk followed by the per-channel max and mean of the
     patch, so a peak anywhere in a channel moves the feature even with the convolutions zeroed."""
     torch.manual_seed(0)
     plain, pooled = (BevEncoder(conv_channels=(4, 4), hidden=(16,), statistics=on).heat for on in (False, True))
@@ -70,9 +86,9 @@ def test_encoder_statistics_hand_each_channel_max_and_mean_to_the_mlp():
     peaked[0, 5, 7, 0] = 50.0
     moved = pooled(peaked) != pooled(patch)
     assert bool(moved[0].any()) and not bool(moved[1:].any())
-    nets = NebpPlusNetworks(encoder_statistics=True, **SMALL)
+    nets = small(encoder=dict(statistics=True))
     assert nets.encoder.shape.statistics and nets.encoder.heat.statistics
-    assert not NebpPlusNetworks(**SMALL).encoder.heat.statistics  # the paper
+    assert not small().encoder.heat.statistics  # the paper
 
 
 def test_heat_class_aligned_encodes_the_reordered_heat_patch():
@@ -82,8 +98,8 @@ def test_heat_class_aligned_encodes_the_reordered_heat_patch():
 
     torch.manual_seed(0)
     data = inputs()
-    nets = NebpPlusNetworks(heat_class_aligned=True, **SMALL)
-    plain = NebpPlusNetworks(heat_class_aligned=False, **SMALL)
+    nets = small(encoder=dict(heat_class_aligned=True))
+    plain = small(encoder=dict(heat_class_aligned=False))
     plain.load_state_dict(nets.state_dict())
     truck = torch.full((4,), TRACKING_CLASSES.index("truck"), dtype=torch.long)
     meas = nets.measurement_features(data["det"], *data["meas_patches"], class_name="truck")
@@ -99,7 +115,10 @@ def test_heat_class_aligned_encodes_the_reordered_heat_patch():
     torch.testing.assert_close(po.heat, po_expected.heat)
     with pytest.raises(ValueError, match="needs the class index of every heat patch"):
         nets.measurement_features(data["det"], *data["meas_patches"])
-    assert not NebpPlusNetworks(heat_class_aligned=True, bev_available=False, **SMALL).heat_class_aligned
+    with pytest.warns(UserWarning, match="no BEV feature maps"):
+        assert small(encoder=dict(heat_class_aligned=True), bev=BevInputs(available=False)).encoder is None
+    assert not small(encoder=dict(maps=["shape"], heat_class_aligned=True),
+                     affinity=dict(features=["motion", "shape"]), false_alarm=None).encoder.heat_class_aligned
 
 
 def test_bev_encoder_rejects_wrong_patches():
@@ -124,26 +143,26 @@ def test_every_table_row_builds_and_gives_valid_coefficients(row, num_po, num_me
     assert bool(torch.isfinite(out.beta_enh).all() and (out.beta_enh >= 0).all())
     assert bool((out.xi_enh >= 1).all())
     assert bool((out.f_rho[~mask] == 0).all())
-    if TABLE_II_ROWS[row]["use_false_alarm"]:
+    if TABLE_II_ROWS[row]["false_alarm"]:
         assert bool(((out.f_omega > 0) & (out.f_omega < 1)).all())
         torch.testing.assert_close(out.f_omega, torch.sigmoid(out.f_omega_logit.to(D)))
     else:
         assert torch.equal(out.f_omega, torch.ones(num_meas, dtype=D)) and out.f_omega_logit is None
-    if not TABLE_II_ROWS[row]["use_affinity"]:
+    if TABLE_II_ROWS[row]["affinity"] is None:
         assert torch.equal(out.f_rho, torch.zeros(num_po, num_meas, dtype=D))
     f_rho, f_omega = nets.coefficients(po, meas, data["beta"], mask)
     torch.testing.assert_close(f_rho, out.f_rho)
     torch.testing.assert_close(f_omega, out.f_omega)
 
 
-@pytest.mark.parametrize("switches, omega_in, similarities", [
-    (dict(), 103, ("motion", "box", "shape", "heat", "bp")),
-    (TABLE_II_ROWS["affinity_motion_bp"], 4, ("motion", "bp")),
-    (TABLE_II_ROWS["affinity_shape_bp"], 96, ("shape", "heat", "bp")),
-    (dict(use_bp=False, use_shape=False), 39, ("motion", "box", "heat")),
+@pytest.mark.parametrize("listed, omega_in, similarities", [
+    (TABLE_II_ROWS["nebp_plus"]["affinity"], 103, ("motion", "box", "shape", "heat", "bp")),
+    (TABLE_II_ROWS["affinity_motion_bp"]["affinity"], 4, ("motion", "bp")),
+    (TABLE_II_ROWS["affinity_shape_bp"]["affinity"], 96, ("shape", "heat", "bp")),
+    (["heat", "box", "motion"], 39, ("motion", "box", "heat")),  # the paper's order whatever the list's
 ])
-def test_weight_network_size_follows_the_switches(switches, omega_in, similarities):
-    nets = NebpPlusNetworks(**{**switches, **SMALL})
+def test_weight_network_size_follows_the_features(listed, omega_in, similarities):
+    nets = small(affinity=dict(features=listed))
     d_w = nets.affinity.weight_net
     assert (d_w[0].in_features, d_w[-1].out_features) == (omega_in, len(similarities))
     assert nets.affinity.similarities == similarities
@@ -168,6 +187,7 @@ def test_weight_network_size_follows_the_switches(switches, omega_in, similariti
 def test_affinity_network_matches_its_equations_pair_by_pair():
     torch.manual_seed(1)
     net = AffinityNetwork(similarity_hidden=(8,), weight_hidden=(16,), affinity_hidden=(4,), motion_scale=2.0)
+    assert net.similarities == ("motion", "box", "shape", "heat", "bp")
     gen = torch.Generator().manual_seed(2)
     po = PoFeatures(*(torch.randn(2, d, dtype=D, generator=gen) for d in (4, 3, 64, 32)))
     meas = MeasurementFeatures(*(torch.randn(3, d, dtype=D, generator=gen) for d in (4, 3, 64, 32)))
@@ -186,18 +206,20 @@ def test_affinity_network_matches_its_equations_pair_by_pair():
         torch.testing.assert_close(net(po, meas, beta_hat[k:k + 1], pairs[k:k + 1])[0], f_rho[k])
 
 
-def test_false_alarm_network_inputs_follow_the_switches():
+def test_false_alarm_network_inputs_follow_the_list():
     gen = torch.Generator().manual_seed(3)
     meas = MeasurementFeatures(*(torch.randn(5, d, dtype=D, generator=gen) for d in (4, 3, 64, 32)),
                                score=torch.rand(5, dtype=D, generator=gen))
-    for kwargs, width in ((dict(), 99), (dict(use_shape=False, use_heat=False), 3),
-                          (dict(use_shape=False, use_heat=False, use_score=True), 4)):
-        net = FalseAlarmNetwork(hidden=(8,), **kwargs)
-        assert net.net[0].in_features == width
+    for inputs, width, used in ((["box", "shape", "heat"], 99, ("box", "shape", "heat")), (["box"], 3, ("box",)),
+                                (["score", "box"], 4, ("box", "score"))):  # the paper's order whatever the list's
+        net = FalseAlarmNetwork(inputs, hidden=(8,))
+        assert net.net[0].in_features == width and net.inputs == used
         f_omega = net(meas)
         assert f_omega.shape == (5,) and bool(((f_omega > 0) & (f_omega < 1)).all())
-    with pytest.raises(ValueError, match="at least one of use_box"):
-        FalseAlarmNetwork(use_box=False, use_shape=False, use_heat=False)
+    with pytest.raises(ValueError, match="inputs: at least one of"):
+        FalseAlarmNetwork([])
+    with pytest.raises(ValueError, match=r"'scor' is not one of .*; did you mean score\?"):
+        FalseAlarmNetwork(["box", "scor"])
 
 
 def test_measurement_features_carry_the_class():
@@ -211,7 +233,7 @@ def test_measurement_features_carry_the_class():
 
 def test_false_alarm_network_class_input():
     det = inputs(num_meas=4)["det"]
-    net = FalseAlarmNetwork(use_shape=False, use_heat=False, use_class=True, hidden=(8,)).double()
+    net = FalseAlarmNetwork(["box", "class"], hidden=(8,)).double()
     assert net.net[0].in_features == 3 + 7
     meas = MeasurementFeatures.from_detections(det, class_name="car")
     one_hot = torch.zeros(4, 7, dtype=D)
@@ -265,30 +287,41 @@ def test_legacy_proximity_matches_brute_force(num_po, num_meas):
 
 def test_data_without_bev_runs_with_a_warning():
     with pytest.warns(UserWarning, match="no BEV feature maps"):
-        nets = NebpPlusNetworks(bev_available=False, **SMALL)
+        nets = small(bev=BevInputs(available=False))
     assert nets.encoder is None and nets.affinity.similarities == ("motion", "box", "bp")
+    assert nets.false_alarm.inputs == ("box",)
     data = inputs()
     po, meas = features(nets, data, bev=False)
     out = nets(data["beta"], data["xi"], po, meas)
     assert bool(torch.isfinite(out.beta_enh).all())
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        NebpPlusNetworks(bev_available=False, use_shape=False, use_heat=False, **SMALL)  # nothing to warn about
+        small(bev=BevInputs(available=False), encoder=None)  # nothing to warn about
 
 
-def test_hydra_config_builds_the_networks():
+def test_hydra_config_builds_the_networks_and_config_of_gives_it_back():
+    """model.networks is a `_partial_` config: instantiate makes the factory the module calls with the run-time
+    values; `config_of` turns the factory back into the config (what a checkpoint records)."""
     from hydra.utils import instantiate
     from omegaconf import OmegaConf
 
-    cfg = OmegaConf.create({"_target_": "nebp_lightning.nn.NebpPlusNetworks", **TABLE_II_ROWS["affinity_motion_bp"],
-                            "similarity_hidden": [8, 8], "weight_hidden": [8], "motion_scale": [1.0, 1.0, 2.0, 2.0]})
-    nets = instantiate(cfg)
+    from nebp_lightning.components import build, config_of
+
+    cfg = {"_target_": "nebp_lightning.nn.nebp_plus.NebpPlusNetworks", "_partial_": True, "encoder": None,
+           "affinity": {"_target_": "nebp_lightning.nn.affinity.AffinityNetwork", "_partial_": True,
+                        "features": ["motion", "bp"], "similarity_hidden": [8, 8], "weight_hidden": [8],
+                        "motion_scale": [1.0, 1.0, 2.0, 2.0]},
+           "false_alarm": None}
+    factory = instantiate(OmegaConf.create(cfg), _convert_="all")
+    nets = factory(bev=BevInputs(), u=0.5)
     assert nets.affinity.motion_scale.tolist() == [1.0, 1.0, 2.0, 2.0] and nets.false_alarm is None
     assert [layer.out_features for layer in nets.affinity.similarity_nets["motion"][::2]] == [8, 8, 1]
+    assert config_of(factory) == cfg and config_of(build(cfg)) == cfg
+    assert config_of(NebpPlusNetworks)["_target_"] == "nebp_lightning.nn.nebp_plus.NebpPlusNetworks"
 
 
 def test_missing_features_and_bad_configs_raise_clear_errors():
-    nets = NebpPlusNetworks(**SMALL)
+    nets = small()
     data = inputs()
     po = PoFeatures(motion=data["po_motion"], box=data["po_box"])
     _, meas = features(nets, data)
@@ -301,7 +334,11 @@ def test_missing_features_and_bad_configs_raise_clear_errors():
     with pytest.raises(ValueError, match="MeasurementFeatures.score has 3 rows"):
         MeasurementFeatures(motion=torch.zeros(2, 4), box=torch.zeros(2, 3), score=torch.zeros(3))
     with pytest.raises(ValueError, match="Omega would be empty"):
-        NebpPlusNetworks(use_motion=False, use_box=False, use_shape=False, use_heat=False, **SMALL)
+        small(affinity=dict(features=["bp"]))
+    with pytest.raises(ValueError, match="affinity.features lists shape, which model.networks.encoder does not"):
+        small(encoder=None)
+    with pytest.raises(ValueError, match="false_alarm.inputs lists heat, which model.networks.encoder does not"):
+        small(encoder=dict(maps=["shape"]), affinity=None)
     with pytest.raises(ValueError, match="motion_scale"):
         AffinityNetwork(motion_scale=(1.0, 0.0, 1.0, 1.0))
     with pytest.raises(KeyError, match="unknown Table II row"):
@@ -310,7 +347,7 @@ def test_missing_features_and_bad_configs_raise_clear_errors():
 
 def test_gradients_reach_every_parameter_of_the_full_model():
     torch.manual_seed(0)
-    nets = NebpPlusNetworks(**SMALL)
+    nets = small()
     data = inputs(4, 5, seed=4)
     po, meas = features(nets, data)
     mask = data["beta"][:, 1:] > 0
@@ -359,7 +396,7 @@ def test_bp_only_networks_in_the_tracker_change_nothing_and_full_networks_run():
     torch.testing.assert_close(same.existence, plain.existence, rtol=1e-10, atol=1e-12)
     torch.testing.assert_close(same.state, plain.state, rtol=1e-10, atol=1e-12)
     with pytest.warns(UserWarning, match="no BEV"):
-        nets = NebpPlusNetworks(bev_available=False, use_score=True, **SMALL)
+        nets = small(bev=BevInputs(available=False), false_alarm=dict(inputs=["box", "shape", "heat", "score"]))
     enhanced = run_tracker(tracker_hook(nets))
     assert len(enhanced) == len(plain) and bool(torch.isfinite(enhanced.existence).all())
     assert enhanced.existence.requires_grad
@@ -372,7 +409,7 @@ def test_l_a_and_l_f_both_train_the_shared_bev_encoder():
     mask = data["beta"][:, 1:] > 0
     target_rho = torch.rand(mask.shape, generator=torch.Generator().manual_seed(5)) > 0.7
     torch.manual_seed(0)
-    nets = NebpPlusNetworks(**SMALL)
+    nets = small()
     out = nets(data["beta"], data["xi"], *features(nets, data), mask)
     affinity_loss(out.f_rho[mask], target_rho[mask]).total.backward(retain_graph=True)
     assert sum(float(p.grad.abs().sum()) for p in nets.encoder.parameters() if p.grad is not None) > 0

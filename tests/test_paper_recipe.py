@@ -1,6 +1,7 @@
 """experiment=paper, the paper's recipe: its switches against experiment=nebp_plus, NEBP's labels
-(data.label_gate=reference), L_A over every pair of a class (model.networks.affinity_pairs=all), and a run."""
+(data.label_gate=reference), L_A over every pair of a class (model.networks.affinity.pairs=all), and a run."""
 
+from functools import partial
 from types import SimpleNamespace
 
 import numpy as np
@@ -11,7 +12,7 @@ from nebp_lightning.cli import build_training, run_train, to_plain
 from nebp_lightning.data.frames import ClassDetections, GroundTruthBox
 from nebp_lightning.data.labels import DEVKIT_GATE, REFERENCE_GATE, IdentityLabeler, label_detections, label_gate
 from nebp_lightning.errors import ConfigError
-from nebp_lightning.nn import NebpPlusNetworks
+from nebp_lightning.nn import AffinityNetwork, BevEncoder, NebpPlusNetworks
 from test_configs import _leaves, composed
 from test_nn_networks import D, features, inputs
 from test_train import compose_train
@@ -23,14 +24,14 @@ PAPER_SWITCHES = {
     "tracker.params.rejuvenation_ess": (None, 0.0), "tracker.params.lazy_births": (None, True),
     "tracker.output_policy.submit_threshold": (None, 0.5),
     "data.label_gate": ("devkit", "reference"), "data.window_length": (8, 1),
-    "model.networks.motion_scale": ([1.0, 1.0, 2.0, 2.0], [1.0, 1.0, 1.0, 1.0]),
-    "model.networks.affinity_pairs": ("gated", "all"),
+    "model.networks.affinity.motion_scale": ([1.0, 1.0, 2.0, 2.0], [1.0, 1.0, 1.0, 1.0]),
+    "model.networks.affinity.pairs": ("gated", "all"),
 }
-# the switches "not in the paper", off in both
-NOT_IN_THE_PAPER = {"model.networks.use_score": False, "model.networks.use_class": False,
-                    "model.networks.false_alarm_form": "coefficient", "model.networks.encoder_statistics": False,
-                    "model.networks.heat_class_aligned": False, "model.networks.clutter_intensity": False,
-                    "model.networks.clutter_cross": False, "tracker.estimate_outliers": False}
+# the settings "not in the paper", off in both: D_Far reads the paper's inputs (box, shape, heat; not score, class)
+NOT_IN_THE_PAPER = {"model.networks.false_alarm.inputs": ["box", "shape", "heat"],
+                    "model.networks.false_alarm.form": "coefficient", "model.networks.encoder.statistics": False,
+                    "model.networks.encoder.heat_class_aligned": False, "model.networks.clutter": None,
+                    "tracker.estimate_outliers": False}
 
 
 @pytest.mark.parametrize("command", ["train", "eval"])
@@ -42,7 +43,8 @@ def test_the_paper_recipe_differs_from_nebp_plus_in_the_listed_switches_only(com
     assert changed == PAPER_SWITCHES
     assert {k: leaves["paper"][k] for k in NOT_IN_THE_PAPER} == NOT_IN_THE_PAPER
     assert leaves["paper"]["tracker.params.declare_threshold"] == 0.5
-    assert leaves["paper"]["model.networks.use_affinity"] and leaves["paper"]["model.networks.use_false_alarm"]
+    assert leaves["paper"]["model.networks.affinity.features"] == ["motion", "box", "shape", "heat", "bp"]
+    assert leaves["paper"]["model.networks._target_"] == "nebp_lightning.nn.nebp_plus.NebpPlusNetworks"
 
 
 def _pedestrian(xy, instance=0):
@@ -74,8 +76,8 @@ def test_nebp_plus_scores_every_pair_of_a_class_but_enhances_the_gated_ones_only
     mask = data["beta"][:, 1:] > 0
     assert bool((~mask).any())
     torch.manual_seed(0)
-    nets = {pairs: NebpPlusNetworks(encoder_conv_channels=(4, 4), encoder_hidden=(16,), affinity_pairs=pairs)
-            for pairs in ("gated", "all")}
+    nets = {pairs: NebpPlusNetworks(encoder=partial(BevEncoder, conv_channels=(4, 4), hidden=(16,)),
+                                    affinity=partial(AffinityNetwork, pairs=pairs)) for pairs in ("gated", "all")}
     nets["all"].load_state_dict(nets["gated"].state_dict())
     for net in nets.values():
         net.init_near_bp(affinity_bias=5.0, false_alarm_bias=3.0)

@@ -101,8 +101,8 @@ def test_the_hparams_tab_of_an_eval_run_lists_the_training_columns(tmp_path):
     log_run([logger], hparams, {"hp/amota": 0.5})
     logger.finalize("success")
     names, values, _, _ = hparams_table(tmp_path)
-    assert names[:len(LEADING)] == list(LEADING) and "model.networks.use_affinity" in names
-    assert values["run"] == "bp" and "model.networks.use_affinity" not in values
+    assert names[:len(LEADING)] == list(LEADING) and "model.networks.affinity.features" in names
+    assert values["run"] == "bp" and "model.networks.affinity.features" not in values
 
 
 def test_validation_of_part_of_the_split_says_so(caplog):

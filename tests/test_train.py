@@ -81,7 +81,8 @@ def test_training_at_other_bev_widths_builds_the_encoder_of_the_data(data_cache,
     from nebp_lightning.cli import build_training
 
     cfg = compose_train(["experiment=nebp_plus", "debug=fdr", "data.synthetic.bev_shape_channels=256",
-                         "data.synthetic.bev_heat_channels=10", "model.networks.heat_class_aligned=true"], tmp_path)
+                         "data.synthetic.bev_heat_channels=10", "model.networks.encoder.heat_class_aligned=true"],
+                        tmp_path)
     _, model, *_ = build_training(cfg, tmp_path / "built")
     encoder = model.networks.encoder
     assert encoder.shape.conv[0].in_channels == 256 and encoder.heat.conv[0].in_channels == 10
@@ -127,19 +128,18 @@ def test_gradients_reach_every_network_parameter_through_the_unrolled_associatio
 
 @pytest.mark.parametrize("cross", [False, True])
 def test_the_clutter_network_learns_from_l_c_alone_at_its_own_rate(data_cache, tmp_path, cross):
-    """model.networks.clutter_intensity: the window's loss gains L_C, which alone gives D_Clu gradients (its
-    weight enters the messages detached, so L_F's gradient does not reach it); D_Clu trains at model.clutter_lr;
-    the NEBP architecture has no clutter network and says so. clutter_cross adds the cross-class proximity to
-    D_Clu's inputs (against the other classes' POs of the step)."""
-    import hydra
-
+    """model/networks/clutter=intensity: the window's loss gains L_C, which alone gives D_Clu gradients (its
+    weight enters the messages detached, so L_F's gradient does not reach it); D_Clu trains at its own rate
+    (model.networks.clutter.lr); NEBP's networks have no clutter network and the config check says so.
+    clutter.cross adds the cross-class proximity to D_Clu's inputs (against the other classes' POs of the step)."""
+    from nebp_lightning.errors import ConfigError
     from nebp_lightning.nn.features import CROSS_WIDTH
+    from nebp_lightning.schema import check_config
 
-    cfg, module, window = no_bev_module_and_window(["model.networks.use_affinity=false",
-                                                    "model.networks.clutter_intensity=true",
-                                                    f"model.networks.clutter_cross={str(cross).lower()}",
-                                                    "model.loss.clutter_reference_points=16", "model.clutter_lr=0.05"],
-                                                   tmp_path)
+    cfg, module, window = no_bev_module_and_window(["model.networks.affinity=null", "model/networks/clutter=intensity",
+                                                    f"model.networks.clutter.cross={str(cross).lower()}",
+                                                    "model.loss.clutter_reference_points=16",
+                                                    "model.networks.clutter.lr=0.05"], tmp_path)
     assert module.networks.clutter.net[0].in_features == 3 + CROSS_WIDTH * cross + len(TRACKING_CLASSES)
     terms = module.unroll(window)
     assert {"L_F", "L_C", "loss"} <= set(terms) and float(terms["L_C"].detach()) > 0
@@ -154,9 +154,8 @@ def test_the_clutter_network_learns_from_l_c_alone_at_its_own_rate(data_cache, t
     own = [g for g in groups if {id(p) for p in g["params"]} == {id(p) for p in clutter}]
     assert len(own) == 1 and own[0]["lr"] == 0.05
     assert sum(len(g["params"]) for g in groups) == len(list(module.parameters()))
-    with pytest.raises(Exception, match="clutter_intensity=true is a setting of NEBP"):
-        hydra.utils.instantiate(cfg.model, tracker=to_plain(cfg.tracker), class_params={}, bev_available=False,
-                                architecture="nebp")
+    with pytest.raises(ConfigError, match=r"^model\.networks\.clutter: unknown key"):
+        check_config(compose_train(["experiment=nebp", "+model/networks/clutter=intensity"], tmp_path), "train")
 
 
 def test_multirun_trains_checkpoints_reports_held_out_and_eval_and_resume_reproduce(data_cache, tmp_path):

@@ -22,7 +22,7 @@ from nebp_lightning.errors import ConfigError
 from nebp_lightning.eval.devkit import evaluate_tracking
 from nebp_lightning.eval.output_policy import OUTPUT_POLICY_KEY, OutputPolicy
 from nebp_lightning.eval.submission import TrackingSubmission, submission_meta
-from nebp_lightning.hparams import METRIC_KEYS, axes, features_label, flatten, log_run, run_label
+from nebp_lightning.hparams import METRIC_KEYS, axes, features_label, flatten, log_run, run_label, uses_bev_maps
 from nebp_lightning.logs import report, to_run_log
 from nebp_lightning.progress import stage as progress_stage
 from nebp_lightning.tracking import (BACKEND_ONLY_PARAMS, TrackingStats, build_class_params, check_backend_params,
@@ -337,8 +337,7 @@ def checkpoint_tracker(cfg: DictConfig, hparams: Mapping, keys: list[str], paths
     saying where it came from."""
     ckpt = cfg.ckpt_path
     networks = dict(hparams["networks"])
-    if hparams.get("bev_available", True) and (networks.get("use_shape") or networks.get("use_heat")) \
-            and paths.bev in (None, "none", "None", ""):
+    if hparams.get("bev_available", True) and uses_bev_maps(networks) and paths.bev in (None, "none", "None", ""):
         raise ConfigError(f"data.bev={paths.bev}: the networks of ckpt_path={ckpt} were trained with the shape and "
                           f"heat features of BEV maps; give the data's maps (data.bev=DIR), or evaluate a model "
                           f"trained with data.bev=none")

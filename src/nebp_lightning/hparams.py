@@ -23,6 +23,7 @@ METRIC_TAGS = tuple(f"{prefix}/{key}" for prefix in ("hp", "test") for key in ME
 AXES = ("features", "u", "lr", "backend", "particles", "seed", "tags")
 LEADING = tuple(sorted((*AXES, "run", "task")))  # the first columns of the tab (marked differs, sorted by name)
 _STRING_AXES = ("features", "backend", "tags", "run", "task")
+AFFINITY_NAMES = ("motion", "box", "shape", "heat", "bp")  # the features a label names (not NEBP's class)
 CONFIG_GROUPS = ("model", "tracker", "data", "input_stage")  # the config sections a run's columns flatten
 
 
@@ -53,9 +54,21 @@ def run_label(task: str | None, overrides: Iterable[str]) -> str:
     return " ".join([str(task), short_name(",".join(kept))] if kept else [str(task)])
 
 
+def uses_bev_maps(networks: Mapping | None) -> bool:
+    """Whether networks of this `model.networks` config read BEV maps: an encoder, and a network reading its shape
+    or heat."""
+    encoder = (networks or {}).get("encoder")
+    if not encoder:
+        return False
+    read = {name for key, names in (("affinity", "features"), ("gnn", "features"), ("false_alarm", "inputs"))
+            for name in ((networks.get(key) or {}).get(names) or ())}
+    return bool(read & set(encoder.get("maps", ("shape", "heat"))))
+
+
 def features_label(networks: Mapping | None, oracle: Mapping | None = None, bev_available: bool = True) -> str:
-    """The NEBP+ coefficients and affinity features of a run, e.g. `affinity[motion,box,shape,heat,bp]+false_alarm`
-    (the proposed NEBP+), `false_alarm` (an ablation), `none` (BP), `oracle[false_alarm,affinity]`."""
+    """The coefficients and affinity features of a run from its `model.networks` config, e.g.
+    `affinity[motion,box,shape,heat,bp]+false_alarm` (the proposed NEBP+), `false_alarm` (an ablation), `none`
+    (BP), `oracle[false_alarm,affinity]`; NEBP's GNN counts as the affinity network."""
     if oracle:
         names = [name for name in ("false_alarm", "affinity") if oracle.get(name)]
         if oracle.get("false_alarm_auc") is not None and "false_alarm" in names:
@@ -63,22 +76,26 @@ def features_label(networks: Mapping | None, oracle: Mapping | None = None, bev_
         return f"oracle[{','.join(names)}]"
     if not networks:
         return "none"
+    encoder = networks.get("encoder") if bev_available else None
+    maps = list((encoder or {}).get("maps", ("shape", "heat"))) if encoder is not None else []
     parts = []
-    if networks.get("use_affinity", True):
-        inputs = [name for name in ("motion", "box", "shape", "heat", "bp") if networks.get(f"use_{name}", True)
-                  and (bev_available or name not in ("shape", "heat"))]
+    affinity = networks.get("affinity") or networks.get("gnn")
+    if affinity:
+        inputs = [name for name in AFFINITY_NAMES if name in affinity.get("features", ())
+                  and (name not in ("shape", "heat") or name in maps)]
         parts.append(f"affinity[{','.join(inputs)}]")
-    if networks.get("use_false_alarm", True):
-        extra = [name for name in ("score", "class") if networks.get(f"use_{name}")]
-        if networks.get("false_alarm_form", "coefficient") == "likelihood_ratio":
+    false_alarm = networks.get("false_alarm")
+    if false_alarm:
+        extra = [name for name in ("score", "class") if name in false_alarm.get("inputs", ())]
+        if false_alarm.get("form", "coefficient") == "likelihood_ratio":
             extra.append("likelihood_ratio")
         parts.append(f"false_alarm[{','.join(extra)}]" if extra else "false_alarm")
-    if networks.get("clutter_intensity"):
-        parts.append("clutter[cross]" if networks.get("clutter_cross") else "clutter")
-    if networks.get("encoder_statistics") and bev_available and (networks.get("use_shape", True)
-                                                                 or networks.get("use_heat", True)):
+    clutter = networks.get("clutter")
+    if clutter:
+        parts.append("clutter[cross]" if clutter.get("cross") else "clutter")
+    if maps and encoder.get("statistics"):
         parts.append("encoder_statistics")
-    if networks.get("heat_class_aligned") and bev_available and networks.get("use_heat", True):
+    if "heat" in maps and encoder.get("heat_class_aligned"):
         parts.append("heat_class_aligned")
     return "+".join(parts) or "none"
 

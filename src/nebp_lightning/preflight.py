@@ -137,6 +137,7 @@ def missing_key_problem(key: str, config_name: str, overrides: list[str]) -> str
     """An override of a key the composed config does not have: the schema's closest key, or how to add a key
     that its group accepts but the config file does not list (a leading +)."""
     from hydra import compose
+    from hydra.core.global_hydra import GlobalHydra
 
     from nebp_lightning.schema import UNSET, Context, node_at, plain, unknown_key
 
@@ -152,6 +153,12 @@ def missing_key_problem(key: str, config_name: str, overrides: list[str]) -> str
     parent, _, leaf = key.rpartition(".")
     root = plain(cfg)
     root.pop("hydra", None)
+    null = null_node(Context(root, config_name), typed) if not key.startswith("hydra.") else None
+    if null is not None:
+        group = null.replace(".", "/")
+        options = GlobalHydra.instance().config_loader().get_group_options(group)
+        how = f"switch it on with {group}={'|'.join(options)}" if options else f"give the whole node: {null}={{...}}"
+        return f"{shown}: {null} is null in the composed config (off), so it has no {typed[len(null) + 1:]}; {how}"
     node = node_at(Context(root, config_name), parent) if not key.startswith("hydra.") else None
     if node is not None:
         if (leaf in node.settings or node.open) and not below:
@@ -163,3 +170,18 @@ def missing_key_problem(key: str, config_name: str, overrides: list[str]) -> str
     close = difflib.get_close_matches(leaf, known, n=1, cutoff=0.6)
     return f"{shown}: unknown key" + (f"; did you mean {parent + '.' if parent else ''}{close[0]}{below}?" if close
                                       else "")
+
+
+def null_node(ctx, typed: str) -> str | None:
+    """The first node along the typed key ('model.networks.clutter' of model.networks.clutter.cross) that the
+    composed config leaves null or out while its parent's node declares it; None if there is none."""
+    from nebp_lightning.schema import node_at
+
+    parts, values = typed.split("."), ctx.root
+    for index, part in enumerate(parts[:-1]):
+        value = values.get(part) if isinstance(values, dict) else None
+        if value is None:
+            node = node_at(ctx, ".".join(parts[:index]))
+            return ".".join(parts[:index + 1]) if node is not None and part in node.settings else None
+        values = value
+    return None

@@ -8,9 +8,10 @@ starts the run).
 Each group's keys are declared once, by the class that reads them: `data` by the data module's constructor,
 `data.synthetic` by `SyntheticConfig`, `tracker.params` / `tracker.classes.<class>` / `tracker.scale` by
 `ClassParams`, `tracker.output_policy` by `OutputPolicy`, `input_stage` by `ClassInputStage`, `model` by its
-`_target_` and `model.networks` by the constructor of the class `model.architecture` names
-(`nn.architectures.ARCHITECTURES`), `model.loss` by the module's `LOSS_DEFAULTS`, `model.optimizer`,
-`model.scheduler`, `trainer`, `callbacks.*` and `logger.*` by their `_target_` (`nebp_lightning.signatures`).
+`_target_`, `model.networks` and each of its components by the constructor of its `_target_` (less the
+keyword-only arguments, which the networks pass at run time), `model.loss` by the module's `LOSS_DEFAULTS`,
+`model.optimizer`, `model.scheduler`, `trainer`, `callbacks.*` and `logger.*` by their `_target_`
+(`nebp_lightning.signatures`).
 The dataclasses below declare what no class does: `eval.*`, `paths`, the top-level keys and
 `model.init_bias`. Ranges come from the classes' own checks (a dataclass is built from the node and its
 ConfigError renamed to the key) or from a `Limit` declared here. `???` and interpolations that only resolve
@@ -40,7 +41,7 @@ from typing import (
 from omegaconf import DictConfig, ListConfig, OmegaConf
 
 from nebp_lightning.errors import ConfigError
-from nebp_lightning.signatures import class_parameters, module_constant, parameters_of
+from nebp_lightning.signatures import class_parameters, module_constant
 
 UNSET = object()  # a value not checked: ??? or an interpolation that resolves only in a run
 
@@ -127,6 +128,16 @@ def accepts(annotation: Any, value: Any) -> bool:
     return True
 
 
+def list_choices(annotation: Any) -> tuple | None:
+    """The allowed elements of a list of Literal values (`Sequence[Literal['a', 'b']]`, or null), else None."""
+    origin, args = get_origin(annotation), get_args(annotation)
+    if origin in (Union, types.UnionType):
+        return next((choices for arg in args if (choices := list_choices(arg)) is not None), None)
+    if origin in (list, tuple, Sequence, Iterable) and args and get_origin(args[0]) is Literal:
+        return get_args(args[0])
+    return None
+
+
 def _is_number(value: Any) -> bool:
     return isinstance(value, (int, float)) and not isinstance(value, bool)
 
@@ -153,9 +164,13 @@ def describe(annotation: Any) -> str:
     if container in (list, tuple, set, frozenset, Sequence, Iterable):
         if container is tuple and args and args[-1] is not Ellipsis:
             return f"a list of {len(args)} values"
+        if args and get_origin(args[0]) is Literal:
+            return "a list of " + ", ".join(show(choice) for choice in get_args(args[0]))
         return f"a list of {_PLURAL.get(args[0], 'values')}" if args else "a list"
     if container in (dict, Mapping):
         return "a mapping"
+    if container is Callable:
+        return "a component (a node with _target_)"
     if isinstance(annotation, type):
         return f"a {annotation.__name__} (a node with _target_)"
     return "any value"
@@ -267,6 +282,24 @@ def target_node(reader_settings: Mapping[str, Setting] | None = None, omit: tupl
         return Node(target, {**HYDRA_KEYS, **settings}, open=parameters.open)
 
     return node
+
+
+def component_node(value: dict, ctx: Context) -> Node | None:
+    """A component of the networks (model.networks and every `_target_` node below it): its class's arguments
+    less the keyword-only ones, which the networks pass it at run time (`nebp_lightning.nn.base`); an argument
+    holding a `_target_` node is a component in turn. A `_target_` that names no class is an error."""
+    target = value.get("_target_")
+    if not isinstance(target, str):
+        return None
+    parameters = class_parameters(target)
+    if parameters is None:
+        def no_class(values: dict, path: str, ctx: Context) -> None:
+            raise ConfigError(f"{path}._target_={show(target)}: no such class (a module path and a class name, "
+                              f"e.g. nebp_lightning.nn.nebp_plus.NebpPlusNetworks)")
+        return Node(target, {}, open=True, check=no_class)
+    settings = {name: Setting(annotation, node=component_node) for name, annotation in parameters.annotations.items()
+                if name not in parameters.run_time}
+    return Node(target, {**HYDRA_KEYS, **settings}, open=parameters.open)
 
 
 HYDRA_KEYS = {"_target_": Setting(str), "_partial_": Setting(bool), "_recursive_": Setting(bool),
@@ -474,21 +507,6 @@ def input_stage_node(value: dict, ctx: Context) -> Node:
         {k: v for k, v in values.items() if k in per_class.settings}, path, ctx))
 
 
-def networks_node(value: dict, ctx: Context) -> Node | None:
-    """model.networks.*: the constructor arguments of the class of model.architecture (less those the module
-    passes itself)."""
-    from nebp_lightning.nn.architectures import ARCHITECTURES
-
-    architecture = (ctx.root.get("model") or {}).get("architecture", "nebp_plus")
-    if architecture not in ARCHITECTURES:
-        return None  # model.architecture's own message
-    cls = ARCHITECTURES[architecture]
-    parameters = parameters_of(cls)
-    settings = {name: Setting(annotation) for name, annotation in parameters.annotations.items()
-                if name != "bev_available"}
-    return Node(f"{cls.__name__} (model.architecture={architecture})", settings, open=parameters.open)
-
-
 MODEL_INJECTED = ("tracker", "class_params", "bev_available", "fast_eval", "input_stage", "shape_channels",
                   "heat_channels", "heat_layout")  # passed by cli.build_training, not by the config
 OPTIMIZER_SETTINGS = {"lr": Setting(float, POSITIVE), "weight_decay": Setting(float, NON_NEGATIVE),
@@ -496,18 +514,13 @@ OPTIMIZER_SETTINGS = {"lr": Setting(float, POSITIVE), "weight_decay": Setting(fl
 
 
 def model_node(value: dict, ctx: Context) -> Node | None:
-    from nebp_lightning.nn.architectures import ARCHITECTURES
-
     return target_node({
-        "architecture": Setting(Literal[tuple(ARCHITECTURES)]),
-        "networks": Setting(dict, node=networks_node),
+        "networks": Setting(dict, node=component_node),
         "loss": Setting(dict | None, node=loss_node),
         "init_bias": Setting(dict | None, node=_dataclass_node(InitBiasSettings, "model.init_bias")),
         "optimizer": Setting(dict | None, node=target_node(OPTIMIZER_SETTINGS, omit=("params",))),
         "scheduler": Setting(dict | None, node=target_node(omit=("optimizer",))),
-        "clutter_lr": Setting(float, POSITIVE),
         "seed": Setting(int, NON_NEGATIVE),
-        "plot_every_n_epochs": Setting(int, NON_NEGATIVE),
     }, omit=MODEL_INJECTED)(value, ctx)
 
 
@@ -653,8 +666,14 @@ def check_value(value: Any, setting: Setting, path: str, ctx: Context) -> None:
         child = setting.node(value, ctx)
         if child is not None:
             check_node(value, child, path, ctx)
-        return
+            return
     if not accepts(setting.annotation, value):
+        choices = list_choices(setting.annotation)
+        wrong = [v for v in value if v not in choices] if choices and isinstance(value, list) else []
+        if wrong:
+            close = difflib.get_close_matches(str(wrong[0]), [str(c) for c in choices], n=1, cutoff=0.6)
+            raise ConfigError(f"{path}={show(value)}: {show(wrong[0])} is not one of {', '.join(map(show, choices))}"
+                              + (f"; did you mean {close[0]}?" if close else ""))
         allowed = describe(setting.annotation) + (f" that is {setting.limit}" if setting.limit else "")
         hint = f" (a string is quoted: {path}='{show(value)}')" if accepts(setting.annotation, "x") and \
             isinstance(value, (int, float)) else ""

@@ -1,7 +1,8 @@
 """The keyword arguments a class takes, with their annotations, for the config check (`nebp_lightning.schema`).
 
-A config node with a `_target_` (or one that a known class reads, such as `model.networks`) accepts the
-arguments of that class's constructor, so a class added later needs no schema of its own. A class whose
+A config node with a `_target_` accepts the arguments of that class's constructor (a dataclass: its fields), so a
+class added later needs no schema of its own; keyword-only arguments are the values the code passes at run time
+(a component's factory is called with them, `nebp_lightning.nn.base`), not config keys. A class whose
 module is already imported is inspected; any other is read from its source file with `ast`, without
 importing it: importing Lightning (lightning.Trainer, the data module, the LightningModule) takes seconds,
 and the command line is checked before any of that is paid. Annotations read from source are evaluated
@@ -24,11 +25,12 @@ from typing import Any
 
 @dataclass(frozen=True)
 class Parameters:
-    """A constructor's keyword arguments (name -> annotation; `Any` where it has none) and whether it also
-    takes any other keyword (**kwargs)."""
+    """A constructor's keyword arguments (name -> annotation; `Any` where it has none), whether it also
+    takes any other keyword (**kwargs), and which of them are keyword-only (`run_time`)."""
 
     annotations: dict[str, Any]
     open: bool = False
+    run_time: frozenset[str] = frozenset()
 
 
 def class_parameters(target: str) -> Parameters | None:
@@ -51,7 +53,7 @@ def parameters_of(obj: Any) -> Parameters | None:
             signature = inspect.signature(function)
         except (TypeError, ValueError):
             return None
-    annotations, open_ = {}, False
+    annotations, open_, run_time = {}, False, set()
     for parameter in list(signature.parameters.values())[1 if inspect.isclass(obj) else 0:]:
         if parameter.kind is parameter.VAR_KEYWORD:
             open_ = True
@@ -62,7 +64,9 @@ def parameters_of(obj: Any) -> Parameters | None:
             elif isinstance(annotation, str):
                 annotation = evaluate_annotation(annotation)
             annotations[parameter.name] = annotation
-    return Parameters(annotations, open_)
+            if parameter.kind is parameter.KEYWORD_ONLY:
+                run_time.add(parameter.name)
+    return Parameters(annotations, open_, frozenset(run_time))
 
 
 def module_constant(module_name: str, name: str) -> Any:
@@ -88,7 +92,10 @@ def module_constant(module_name: str, name: str) -> Any:
 def module_file(module_name: str) -> Path | None:
     """The source file of a module, found without importing it or its packages."""
     top, *rest = module_name.split(".")
-    spec = importlib.util.find_spec(top) if top not in sys.modules else sys.modules[top].__spec__
+    try:
+        spec = importlib.util.find_spec(top) if top not in sys.modules else sys.modules[top].__spec__
+    except (ImportError, ValueError):  # not a module name ('' of a target without a dot)
+        return None
     if spec is None or spec.origin is None:
         return None
     path = Path(spec.origin)
@@ -133,6 +140,10 @@ def _class_source_parameters(node: ast.ClassDef | ast.FunctionDef, module_name: 
     if isinstance(node, ast.ClassDef):
         function = next((item for item in node.body if isinstance(item, ast.FunctionDef) and item.name == "__init__"),
                         None)
+        if function is None and any("dataclass" in ast.unparse(decorator) for decorator in node.decorator_list):
+            return Parameters({item.target.id: evaluate_annotation(ast.unparse(item.annotation)) for item in node.body
+                               if isinstance(item, ast.AnnAssign) and isinstance(item.target, ast.Name)
+                               and "ClassVar" not in ast.unparse(item.annotation)})
         if function is None:  # the constructor of its first base class
             base = node.bases[0] if node.bases else None
             if isinstance(base, ast.Name):
@@ -145,7 +156,7 @@ def _class_source_parameters(node: ast.ClassDef | ast.FunctionDef, module_name: 
     positional = [*args.posonlyargs, *args.args][1 if isinstance(node, ast.ClassDef) else 0:]
     annotations = {arg.arg: evaluate_annotation(ast.unparse(arg.annotation)) if arg.annotation else Any
                    for arg in [*positional, *args.kwonlyargs]}
-    return Parameters(annotations, open=args.kwarg is not None)
+    return Parameters(annotations, open=args.kwarg is not None, run_time=frozenset(arg.arg for arg in args.kwonlyargs))
 
 
 class _Names(dict):

@@ -35,13 +35,15 @@ from nebp_lightning.hparams import log_run
 from nebp_lightning.lit.enhancer import FrameEnhancer, frame_hooks, make_bev_source
 from nebp_lightning.logs import to_run_log
 from nebp_lightning.lit.plots import SceneTrace
+from nebp_lightning.lit.flat_networks import component_config, is_flat
 from nebp_lightning.lit.retired import current_sections
 from nebp_lightning.nn.clutter import reference_points
 from nebp_lightning.nn.features import class_indices, point_cross_proximity, point_proximity
 from nebp_lightning.bp.association import association_marginals
 from nebp_lightning.nn.losses import affinity_loss, association_loss, clutter_loss, false_alarm_loss
-from nebp_lightning.nn.architectures import build_networks
+from nebp_lightning.components import build, config_of
 from nebp_lightning.nn.base import EnhancementNetworks
+from nebp_lightning.nn.encoder import BevInputs
 from nebp_lightning.eval.output_policy import OutputPolicy
 from nebp_lightning.tracking import build_class_params, make_tracker
 
@@ -54,11 +56,11 @@ LOSS_DEFAULTS = {"u": 0.5, "affinity_weight": 1.0, "false_alarm_weight": 1.0, "c
 class NebpPlusModule(LightningModule):
     """NEBP+ (paper Sec. III): networks, tracker and losses.
 
-    architecture: 'nebp_plus' (`NebpPlusNetworks`, default) or 'nebp' (`NebpNetworks`, the NEBP row of Table II),
-    kept in the checkpoint so that eval.py rebuilds the same networks.
-    networks: keyword arguments of the architecture's networks (feature switches and sizes). tracker: the tracker
-    config (`params` defaults, `classes` overrides, `scale`, motion_model, `output_policy`). class_params: per-class
-    values estimated from the training split (they sit between defaults and overrides). loss: `u` (the
+    networks: the factory of the networks (`model.networks`, a `_partial_: true` config of `NebpPlusNetworks` or
+    `NebpNetworks` and their components), called with the data's BEV inputs and the loss weight u; or that
+    config itself (a checkpoint's, which records it so that eval.py rebuilds the same networks). tracker: the
+    tracker config (`params` defaults, `classes` overrides, `scale`, motion_model, `output_policy`). class_params:
+    per-class values estimated from the training split (they sit between defaults and overrides). loss: `u` (the
     weight of L_F2), `affinity_weight`, `false_alarm_weight`, and for NEBP's correction of beta_i(0)
     `association_weight`, `missed_weight` (L_R, `nn/losses.py:association_loss`). optimizer / scheduler: factories
     (Hydra `_partial_` configs). bev_available: False for a data set without BEV maps. fast_eval: validate
@@ -66,29 +68,24 @@ class NebpPlusModule(LightningModule):
     input_stage: the per-class input-stage settings the detections were filtered with (kept in the
     checkpoint, so that `eval.py ckpt_path=...` filters the same way).
     shape_channels, heat_channels, heat_layout: the widths and heat layout of the BEV maps the networks read
-    (`BevSource`; the encoder's input widths, its outputs stay 64 and 32); the defaults are the synthetic
-    world's, which every checkpoint written before these were recorded was trained on.
+    (`BevSource`; the encoder's input widths); the defaults are the synthetic world's, which every checkpoint
+    written before these were recorded was trained on.
     """
 
-    def __init__(self, networks: Mapping[str, Any], tracker: Mapping[str, Any],
+    def __init__(self, networks: Callable[..., EnhancementNetworks] | Mapping[str, Any], tracker: Mapping[str, Any],
                  loss: Mapping[str, float] | None = None, class_params: Mapping[str, Mapping] | None = None,
                  optimizer: Callable | None = None, scheduler: Callable | None = None, bev_available: bool = True,
-                 init_bias: Mapping[str, float] | None = None, seed: int = 0, plot_every_n_epochs: int = 1,
-                 fast_eval: bool = False, input_stage: Mapping[str, Mapping] | None = None,
-                 architecture: str = "nebp_plus", clutter_lr: float = 1.0e-2, shape_channels: int = 64,
-                 heat_channels: int = 32, heat_layout: Sequence[str] | None = DEFAULT_HEAT_LAYOUT) -> None:
+                 init_bias: Mapping[str, float] | None = None, seed: int = 0, fast_eval: bool = False,
+                 input_stage: Mapping[str, Mapping] | None = None, shape_channels: int = 64, heat_channels: int = 32,
+                 heat_layout: Sequence[str] | None = DEFAULT_HEAT_LAYOUT) -> None:
         super().__init__()
         heat_layout = None if heat_layout is None else [str(name) for name in heat_layout]  # a list in the hparams
         shape_channels, heat_channels = int(shape_channels), int(heat_channels)
         if heat_layout is not None and len(heat_layout) != heat_channels:
             raise ConfigError(f"model: heat_layout has {len(heat_layout)} entries, heat_channels={heat_channels}")
-        for key, value in (("shape_channels", shape_channels), ("heat_channels", heat_channels)):
-            if key in dict(networks) and int(dict(networks)[key]) != value:
-                raise ConfigError(f"model.networks.{key}={dict(networks)[key]}: the encoder's input width comes from "
-                                  f"the BEV maps, which have {value}; leave model.networks.{key} unset")
-        if not float(clutter_lr) > 0:
-            raise ConfigError(f"model.clutter_lr must be positive, got {clutter_lr!r}")
-        self.save_hyperparameters(ignore=["optimizer", "scheduler"])
+        factory = build(networks) if isinstance(networks, Mapping) else networks
+        self.save_hyperparameters(ignore=["networks", "optimizer", "scheduler"])
+        self.save_hyperparameters({"networks": config_of(factory)})
         self.optimizer_factory, self.scheduler_factory = optimizer, scheduler
         self.loss_cfg = {**LOSS_DEFAULTS, **dict(loss or {})}
         if not int(self.loss_cfg["clutter_reference_points"]) >= 1:
@@ -96,13 +93,9 @@ class NebpPlusModule(LightningModule):
                               f"{self.loss_cfg['clutter_reference_points']!r}")
         if not 0.0 <= float(self.loss_cfg["u"]) <= 1.0:
             raise ConfigError(f"model.loss.u must lie in [0, 1] (paper Sec. III-D), got {self.loss_cfg['u']!r}")
-        if dict(networks).get("clutter_intensity") and architecture != "nebp_plus":
-            raise ConfigError(f"model.networks.clutter_intensity=true is a setting of NEBP+ (model.architecture="
-                              f"nebp_plus); model.architecture={architecture!r} has no clutter network")
-        self.networks = build_networks(architecture, {**dict(networks), "shape_channels": shape_channels,
-                                                      "heat_channels": heat_channels},
-                                       bev_available=bev_available, optional={"false_alarm_u": float(self.loss_cfg["u"])})
-        self.networks.set_heat_layout(heat_layout)
+        bev = BevInputs(bool(bev_available), shape_channels, heat_channels,
+                        None if heat_layout is None else tuple(heat_layout))
+        self.networks = factory(bev=bev, u=float(self.loss_cfg["u"]))
         init_bias = {"affinity": -3.0, "false_alarm": 3.0, **dict(init_bias or {})}
         self.networks.init_near_bp(init_bias["affinity"], init_bias["false_alarm"])
         self.tracker_cfg = dict(tracker)
@@ -194,7 +187,7 @@ class NebpPlusModule(LightningModule):
             reference = reference_points(frame.ego_xy, half_width, int(self.loss_cfg["clutter_reference_points"]),
                                          z.dtype, z.device)
         except ValueError as error:
-            raise ValueError(f"model.networks.clutter_intensity=true: sample {frame.sample_token}: {error}") from None
+            raise ValueError(f"model.networks.clutter: sample {frame.sample_token}: {error}") from None
         points = torch.cat([z[false_alarm], reference])
         proximity = point_proximity(points, ctx.predicted_estimate[:, :2], ctx.legacy.existence)
         point_class = class_indices(record.class_name, len(points), z.device)
@@ -258,14 +251,14 @@ class NebpPlusModule(LightningModule):
         return {"optimizer": optimizer, "lr_scheduler": {"scheduler": self.scheduler_factory(optimizer=optimizer)}}
 
     def parameter_groups(self) -> list[dict]:
-        """The optimizer's parameter groups: the clutter network's parameters (nn/clutter.py) train at
-        model.clutter_lr, everything else at model.optimizer.lr."""
+        """The optimizer's parameter groups: the clutter network's parameters (nn/clutter.py) train at its own
+        rate (model.networks.clutter.lr), everything else at model.optimizer.lr."""
         clutter = getattr(self.networks, "clutter", None)
         if clutter is None:
             return [{"params": list(self.parameters())}]
         own = {id(p) for p in clutter.parameters()}
         groups = [{"params": [p for p in self.parameters() if id(p) not in own]},
-                  {"params": list(clutter.parameters()), "lr": float(self.hparams.clutter_lr)}]
+                  {"params": list(clutter.parameters()), "lr": clutter.lr}]
         return [group for group in groups if group["params"]]
 
     # --- checkpoints --------------------------------------------------------------------------------
@@ -493,8 +486,13 @@ def read_checkpoint(ckpt_path: str | Path) -> dict[str, Any]:
 def load_module(ckpt_path: str | Path, bev: str | None, dataroot,
                 device: torch.device | str = "cpu") -> NebpPlusModule:
     """A trained module from a checkpoint, on `device` (its weights and its tracker), in eval mode, with the
-    BEV source of the data. A checkpoint that names settings removed since (`lit.retired`) loads without them."""
-    sections = current_sections(read_checkpoint(ckpt_path)["hyper_parameters"], ckpt_path)
+    BEV source of the data. A checkpoint that names settings removed since (`lit.retired`) loads without them,
+    one written with flat networks settings (`lit.flat_networks`) with them as components."""
+    hparams = read_checkpoint(ckpt_path)["hyper_parameters"]
+    sections = current_sections(hparams, ckpt_path)
+    if is_flat(sections.get("networks") or {}):  # written before the networks were components
+        sections["networks"] = component_config(hparams.get("architecture", "nebp_plus"),
+                                                sections.get("networks") or {}, hparams.get("clutter_lr", 1.0e-2))
     try:
         module = NebpPlusModule.load_from_checkpoint(Path(ckpt_path), map_location=torch.device(device), **sections)
     except (TypeError, KeyError, RuntimeError) as err:  # hyper-parameters or weights of another model version
@@ -510,18 +508,18 @@ def check_bev_widths(module: NebpPlusModule, bev: str | None, ckpt_path: str | P
     """A ConfigError, before any tracking, if the networks of a checkpoint read BEV maps of other widths (or of
     another known heat layout) than the data's `module.bev`. A data set without maps is left to the caller
     (`cli.checkpoint_tracker` says what to give instead)."""
-    networks, source = module.networks, module.bev
-    if networks.encoder is None or not source.has_features:
+    encoder, source = module.networks.encoder, module.bev
+    if encoder is None or not source.has_features:
         return
     hparams = module.hparams
     trained = (int(hparams.get("shape_channels", 64)), int(hparams.get("heat_channels", 32)))
     given = (source.shape_channels, source.heat_channels)
-    if (networks.use_shape and trained[0] != given[0]) or (networks.use_heat and trained[1] != given[1]):
+    if (encoder.shape is not None and trained[0] != given[0]) or (encoder.heat is not None and trained[1] != given[1]):
         raise ConfigError(f"ckpt_path={ckpt_path} was trained on BEV maps of {trained[0]} shape and {trained[1]} heat "
                           f"channels; data.bev={bev} has {given[0]} shape and {given[1]} heat channels: give maps of "
                           f"the checkpoint's widths, or train on these")
-    layout = networks.heat_layout
-    if networks.use_heat and layout is not None and source.heat_layout is not None \
+    layout = encoder.heat_layout
+    if encoder.heat is not None and layout is not None and source.heat_layout is not None \
             and tuple(layout) != tuple(source.heat_layout):
         raise ConfigError(f"ckpt_path={ckpt_path} was trained on BEV heat maps of layout {list(layout)}; data.bev={bev} "
                           f"has heat layout {list(source.heat_layout)}")

@@ -2,17 +2,20 @@
 
 from __future__ import annotations
 
-from typing import Sequence
+from typing import Literal, Mapping, Sequence
 
 import torch
 from torch import nn
 
 from nebp_lightning.errors import ConfigError
+from nebp_lightning.nn.base import FEATURE_DIMS, check_affinity_pairs, provided
+from nebp_lightning.nn.encoder import BevInputs
 from nebp_lightning.nn.features import MeasurementFeatures, PoFeatures, feature_scale
 from nebp_lightning.nn.mlp import mlp
 
 FEATURES = ("motion", "box", "shape", "heat")
 SIMILARITIES = FEATURES + ("bp",)
+DEFAULT_DIMS = {**FEATURE_DIMS, "shape": 64, "heat": 32}  # the features' widths with the default BevEncoder
 
 
 class AffinityNetwork(nn.Module):
@@ -27,30 +30,37 @@ class AffinityNetwork(nn.Module):
     than the raw beta_i(a^i = j), which spans orders of magnitude; L_m is divided by motion_scale (metres,
     m/s; the default 1 keeps the paper's raw difference) and L_b by box_scale (metres).
 
-    A switched-off feature drops its difference from Omega, its network, its R term and its weight, so D_w
-    has as many inputs as the switched-on differences and as many outputs as switched-on similarities.
+    features: the similarities used (Table II's rows differ in them; the order is always the paper's). A feature
+    left out drops its difference from Omega, its network, its R term and its weight, so D_w has as many inputs
+    as the differences used and as many outputs as similarities. pairs: "gated" (f_rho on the pairs inside the
+    gate, L_A over them) or "all" (f_rho on every PO-measurement pair of a class and L_A over them, as the
+    paper's sums of eqs. L_A1, L_A2 run over every i, j; relu(f_rho) still enhances the gated pairs only:
+    outside the gate beta = 0 and the tracker has no likelihood to update a belief with).
+    dims, bev (keywords, from the networks at run time): the features' widths, and whether the data has BEV maps
+    (without them shape and heat are left out).
     """
 
-    def __init__(self, use_motion: bool = True, use_box: bool = True, use_shape: bool = True, use_heat: bool = True,
-                 use_bp: bool = True, shape_dim: int = 64, heat_dim: int = 32,
+    def __init__(self, features: Sequence[Literal["motion", "box", "shape", "heat", "bp"]] = SIMILARITIES,
                  similarity_hidden: Sequence[int] = (64, 32), weight_hidden: Sequence[int] = (128, 64),
                  affinity_hidden: Sequence[int] = (16, 16), motion_scale: float | Sequence[float] = 1.0,
-                 box_scale: float | Sequence[float] = 1.0, negative_slope: float = 0.01):
+                 box_scale: float | Sequence[float] = 1.0, pairs: Literal["gated", "all"] = "gated",
+                 negative_slope: float = 0.01, *, dims: Mapping[str, int] = DEFAULT_DIMS, bev: BevInputs = BevInputs()):
         super().__init__()
-        switches = dict(motion=use_motion, box=use_box, shape=use_shape, heat=use_heat)
-        self.features = tuple(name for name in FEATURES if switches[name])
+        self.pairs = check_affinity_pairs(pairs)
+        used = provided(features, SIMILARITIES, dims, bev, "model.networks.affinity.features")
+        self.features = tuple(name for name in used if name != "bp")
         if not self.features:
-            raise ConfigError("AffinityNetwork: at least one of use_motion, use_box, use_shape, use_heat must be "
-                              "on (D_w's input Omega would be empty); switch the affinity network off instead")
-        self.similarities = self.features + (("bp",) if use_bp else ())
-        dims = dict(motion=4, box=3, shape=int(shape_dim), heat=int(heat_dim))
+            raise ConfigError("model.networks.affinity.features: at least one of motion, box, shape, heat (D_w's "
+                              "input Omega would be empty); switch the affinity network off instead "
+                              "(model.networks.affinity=null)")
+        self.similarities = used
+        dims = {name: int(dims[name]) for name in self.features}
         # D_m, D_b, D_s, D_h: difference -> scalar similarity R_*.
         self.similarity_nets = nn.ModuleDict(
             {name: mlp(dims[name], similarity_hidden, 1, negative_slope) for name in self.features})
-        self.weight_net = mlp(sum(dims[name] for name in self.features), weight_hidden, len(self.similarities),
-                              negative_slope)  # D_w
+        self.weight_net = mlp(sum(dims.values()), weight_hidden, len(self.similarities), negative_slope)  # D_w
         self.affinity_net = mlp(1, affinity_hidden, 1, negative_slope)  # D_Aff
-        self.dims = {name: dims[name] for name in self.features}
+        self.dims = dims
         self.register_buffer("motion_scale", feature_scale(motion_scale, 4, "motion_scale"), persistent=False)
         self.register_buffer("box_scale", feature_scale(box_scale, 3, "box_scale"), persistent=False)
         # sum of omega over the pairs of the training calls since the last mean_weights(), and their number

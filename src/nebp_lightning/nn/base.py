@@ -3,21 +3,25 @@
 `EnhancementNetworks` is the interface `FrameEnhancer` and `NebpPlusModule` use: `encode`, `po_features`,
 `measurement_features`, `forward(beta, xi, po, meas, pair_mask) -> Enhanced`, the switches `use_affinity` /
 `use_false_alarm`, `init_near_bp` and `fusion_weights`. NEBP+ (`NebpPlusNetworks`) and NEBP
-(`NebpNetworks`) implement it; `nn/architectures.py:build_networks` picks one by `model.architecture`.
+(`NebpNetworks`) implement it. Each is built from components (the BEV encoder, the networks of the coefficients),
+each component a factory that the networks call with what only the data tells at run time; the config
+`model.networks` names the class by its `_target_` and `NebpPlusModule` calls the factory it makes with the
+keyword arguments `bev` (`BevInputs`) and `u` (the weight of L_F2). A constructor's keyword-only parameters are
+these run-time values, the others its config keys (`nebp_lightning.schema` checks the config so).
 """
 
 from __future__ import annotations
 
+import difflib
 import warnings
-from typing import NamedTuple, Sequence
+from typing import Callable, Mapping, NamedTuple, Sequence
 
 import torch
 from torch import nn
 
-from nebp_lightning.data.bev import DEFAULT_HEAT_LAYOUT, aligned_channels, class_aligned_heat
 from nebp_lightning.data.frames import ClassDetections
 from nebp_lightning.errors import ConfigError
-from nebp_lightning.nn.encoder import BevEncoder
+from nebp_lightning.nn.encoder import BEV_MAPS, BevEncoder, BevInputs
 from nebp_lightning.nn.features import MeasurementFeatures, PoFeatures, class_indices
 
 
@@ -30,13 +34,43 @@ class Enhanced(NamedTuple):
     f_rho_missed: torch.Tensor | None = None  # [I] NEBP's correction of beta_i(0) (pre-relu); None for NEBP+
 
 
-def bev_switches(bev_available: bool, use_shape: bool, use_heat: bool, name: str) -> tuple[bool, bool]:
-    """(use_shape, use_heat), both off with a warning on a data set without BEV maps."""
-    if not bev_available and (use_shape or use_heat):
+# the widths of the features that need no encoder: the MMSE estimate (x, y, vx, vy) and the box (w, l, h)
+FEATURE_DIMS = {"motion": 4, "box": 3}
+
+
+def build_encoder(encoder: Callable[..., BevEncoder] | None, bev: BevInputs, used: bool,
+                  name: str) -> BevEncoder | None:
+    """The BEV encoder from its factory, None without one, without a network reading it (`used`) or, with a
+    warning, on a data set without BEV maps."""
+    if encoder is None or not used:
+        return None
+    if not bev.available:
         warnings.warn(f"{name}: the data set has no BEV feature maps; the shape and heat features are switched "
                       "off", stacklevel=3)
-        return False, False
-    return bool(use_shape), bool(use_heat)
+        return None
+    return encoder(bev=bev)
+
+
+def feature_dims(encoder: BevEncoder | None) -> dict[str, int]:
+    """The width of every feature the networks' inputs provide: motion, box and the maps the encoder encodes."""
+    return {**FEATURE_DIMS, **(encoder.dims if encoder is not None else {})}
+
+
+def provided(requested: Sequence[str], known: Sequence[str], dims: Mapping[str, int], bev: BevInputs,
+             key: str) -> tuple[str, ...]:
+    """The features of `requested` (a config list, `key` names it) in the order of `known`: a ConfigError for a
+    name not in `known`; a BEV feature the encoder does not give (`dims`) is left out on a data set without BEV
+    maps (`build_encoder` warned) and a ConfigError on one with them (the encoder is null or lacks the map)."""
+    unknown = [name for name in requested if name not in known]
+    if unknown:
+        close = difflib.get_close_matches(str(unknown[0]), known, n=1)
+        hint = f"; did you mean {close[0]}?" if close else ""
+        raise ConfigError(f"{key}: {unknown[0]!r} is not one of {list(known)}{hint}")
+    missing = [name for name in known if name in requested and name in BEV_MAPS and name not in dims]
+    if missing and bev.available:
+        raise ConfigError(f"{key} lists {missing[0]}, which model.networks.encoder does not encode (it is null or "
+                          f"its maps leave {missing[0]} out)")
+    return tuple(name for name in known if name in requested and name not in missing)
 
 
 def check_messages(beta: torch.Tensor, po: PoFeatures, meas: MeasurementFeatures,
@@ -57,9 +91,9 @@ def check_messages(beta: torch.Tensor, po: PoFeatures, meas: MeasurementFeatures
 AFFINITY_PAIRS = ("gated", "all")
 
 
-def check_affinity_pairs(value: str) -> str:
+def check_affinity_pairs(value: str, key: str = "model.networks.affinity.pairs") -> str:
     if value not in AFFINITY_PAIRS:
-        raise ConfigError(f"model.networks.affinity_pairs must be one of {list(AFFINITY_PAIRS)}, got {value!r}")
+        raise ConfigError(f"{key} must be one of {list(AFFINITY_PAIRS)}, got {value!r}")
     return value
 
 
@@ -83,9 +117,10 @@ def last_linear(module: nn.Module) -> nn.Linear:
 class EnhancementNetworks(nn.Module):
     """The BEV encoder D (eqs. D1, D2) and the feature containers, shared by NEBP+ and NEBP.
 
-    Subclasses set `use_affinity`, `use_false_alarm` and implement `forward` and `output_layers`.
+    Subclasses set `encoder`, `use_affinity`, `use_false_alarm` and implement `forward` and `output_layers`.
     """
 
+    encoder: BevEncoder | None
     use_affinity: bool
     use_false_alarm: bool
     # True: the networks treat every PO-measurement pair and every measurement on its own, so one call on the
@@ -94,38 +129,13 @@ class EnhancementNetworks(nn.Module):
     # where f_rho is computed and L_A is taken (`scored_pairs`); relu(f_rho) enhances the gated pairs only
     affinity_pairs: str = "gated"
 
-    def _build_encoder(self, use_shape: bool, use_heat: bool, shape_channels: int, heat_channels: int,
-                       patch_size: int, shape_dim: int, heat_dim: int, conv_channels: Sequence[int],
-                       hidden: Sequence[int], negative_slope: float, statistics: bool = False,
-                       heat_class_aligned: bool = False) -> None:
-        self.use_shape, self.use_heat = use_shape, use_heat
-        self.heat_class_aligned = bool(heat_class_aligned) and use_heat
-        # the synthetic default's layout until `set_heat_layout` gives the data's (NebpPlusModule does)
-        self.heat_layout = DEFAULT_HEAT_LAYOUT if heat_channels == len(DEFAULT_HEAT_LAYOUT) else None
-        self.encoder = (BevEncoder(use_shape, use_heat, shape_channels, heat_channels, patch_size, shape_dim,
-                                   heat_dim, conv_channels, hidden, negative_slope, statistics)
-                        if use_shape or use_heat else None)
-
-    def set_heat_layout(self, heat_layout) -> None:
-        """The heat layout of the data (`BevSource.heat_layout`); with heat_class_aligned a ConfigError naming
-        it unless every tracking class owns the same number of channels (`data.bev.aligned_channels`)."""
-        self.heat_layout = None if heat_layout is None else tuple(str(name) for name in heat_layout)
-        if self.heat_class_aligned:
-            aligned_channels(self.heat_layout)
-
     def encode(self, shape_patch: torch.Tensor | None, heat_patch: torch.Tensor | None,
                class_index: torch.Tensor | None = None) -> tuple[torch.Tensor | None, torch.Tensor | None]:
-        """Shape and heat features from BEV patches (eqs. D1, D2); None for a feature that is off.
-
-        class_index [N]: each patch's tracking class (index into TRACKING_CLASSES), needed with
-        heat_class_aligned, whose heat patches are reordered by `data.bev.class_aligned_heat` first."""
+        """Shape and heat features from BEV patches (eqs. D1, D2, `BevEncoder`); None for a feature that is off.
+        class_index [N]: each patch's tracking class, needed with the encoder's heat_class_aligned."""
         if self.encoder is None:
             return None, None
-        if self.heat_class_aligned and heat_patch is not None:
-            if class_index is None:
-                raise ValueError("heat_class_aligned: encode needs the class index of every heat patch")
-            heat_patch = class_aligned_heat(heat_patch, class_index, self.heat_layout)
-        return self.encoder(shape_patch if self.use_shape else None, heat_patch if self.use_heat else None)
+        return self.encoder(shape_patch, heat_patch, class_index)
 
     def po_features(self, motion: torch.Tensor, box: torch.Tensor, shape_patch: torch.Tensor | None = None,
                     heat_patch: torch.Tensor | None = None, class_name: str | None = None) -> PoFeatures:

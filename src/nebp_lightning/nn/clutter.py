@@ -1,4 +1,4 @@
-"""The local clutter intensity (model.networks.clutter_intensity, not in the paper).
+"""The local clutter intensity (model.networks.clutter, not in the paper).
 
 BP models the false alarms of a class as a Poisson process of mean mu_FA with density f_FA, uniform on the
 ROI square (bp/messages.py). Measurement j enters the legacy messages through q(x, 1, a = j), proportional to
@@ -23,7 +23,7 @@ and at about f_FA's density far from every PO (`scripts/clutter_ratios.py` print
 docs/results.md, "What the clutter network learns").
 A uniform clutter model makes BP prefer a detection metres from a PO's prediction to a miss.
 
-With model.networks.clutter_cross (not in the paper) y also holds (d_cross, class) of
+With model.networks.clutter.cross (not in the paper) y also holds (d_cross, class) of
 `nn.features.point_cross_proximity`: how far the nearest established PO of another class lies, and its class.
 A detector that reports an object as another class puts a false alarm of that class on the object's PO, so
 the false alarms of a class lie densely on the established POs of the classes it is confused with (a truck's
@@ -39,18 +39,25 @@ import torch.nn.functional as F
 from torch import nn
 
 from nebp_lightning.data.classes import TRACKING_CLASSES
+from nebp_lightning.errors import ConfigError
 from nebp_lightning.nn.enhancement import false_alarm_likelihood_ratio
 from nebp_lightning.nn.features import CROSS_WIDTH, PROXIMITY_MAX_DISTANCE
 from nebp_lightning.nn.mlp import mlp
 
 
 class ClutterNetwork(nn.Module):
-    """D_Clu: log p_FA(y) / p_ref(y) of a point from its proximity y [N, 3] (with use_cross the CROSS_WIDTH
-    columns of `point_cross_proximity` appended) and its class (module doc)."""
+    """D_Clu: log p_FA(y) / p_ref(y) of a point from its proximity y [N, 3] (with cross the CROSS_WIDTH
+    columns of `point_cross_proximity` appended) and its class (module doc).
 
-    def __init__(self, hidden: Sequence[int] = (32, 32), negative_slope: float = 0.01, use_cross: bool = False):
+    lr: the learning rate of its parameters (the rest train at model.optimizer.lr): its log ratios reach 5
+    within a few hundred steps only at a rate of this order."""
+
+    def __init__(self, hidden: Sequence[int] = (32, 32), cross: bool = False, lr: float = 1.0e-2,
+                 negative_slope: float = 0.01):
         super().__init__()
-        self.use_cross = bool(use_cross)
+        if not float(lr) > 0:
+            raise ConfigError(f"model.networks.clutter.lr must be positive, got {lr!r}")
+        self.use_cross, self.lr = bool(cross), float(lr)
         self.width = 3 + CROSS_WIDTH * self.use_cross
         self.net = mlp(self.width + len(TRACKING_CLASSES), hidden, 1, negative_slope)
         last = self.net[-1]
@@ -58,7 +65,7 @@ class ClutterNetwork(nn.Module):
         nn.init.zeros_(last.bias)
 
     def logit(self, proximity: torch.Tensor, class_index: torch.Tensor) -> torch.Tensor:
-        """[N] from proximity [N, width] (d_est, d_any, r_any; with use_cross `nn.features.point_cross_proximity`
+        """[N] from proximity [N, width] (d_est, d_any, r_any; with cross `nn.features.point_cross_proximity`
         appended) and class_index [N] (into TRACKING_CLASSES)."""
         if proximity.dim() != 2 or proximity.shape[1] != self.width:
             raise ValueError(f"ClutterNetwork: proximity must have shape [N, {self.width}], got "

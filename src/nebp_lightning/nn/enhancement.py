@@ -18,7 +18,7 @@ leaves xi^j(i) = 1 / N_j, hence
     xi_enh = 1 + f_omega (xi - 1),
 computed as xi + (f_omega - 1)(xi - 1) so that f_omega = 1 returns xi bit for bit.
 
-The false-alarm coefficient as a likelihood ratio (model.networks.false_alarm_form=likelihood_ratio, not in
+The false-alarm coefficient as a likelihood ratio (model.networks.false_alarm.form=likelihood_ratio, not in
 the paper). D_Far trained with L_F (eqs. L_F1, L_F2) on detector features y_j converges pointwise to
 f = p_1(y) / (p_1(y) + u p_0(y)), with p_1, p_0 the feature densities of object-originated detections and
 of false alarms (each term of L_F is normalised by its class count), so

@@ -94,7 +94,7 @@ class MeasurementFeatures:
     motion: [J, 4] the measurement z_j = (x, y, vx, vy) itself; box: [J, 3] (width, length, height) from
     the detector; shape: [J, D_s], heat: [J, D_h] from `BevEncoder` on patches of frame k at z_j (eq. D2)
     or None; score: [J] detection score; class_index: [J] long, the detection's class (index into
-    TRACKING_CLASSES). The last two are inputs of `FalseAlarmNetwork` only with use_score / use_class.
+    TRACKING_CLASSES). The last two are inputs of `FalseAlarmNetwork` only when its inputs list score / class.
     """
 
     motion: torch.Tensor

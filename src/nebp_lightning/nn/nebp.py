@@ -60,21 +60,25 @@ a PO that exists for sure, and would saturate every function it enters: mu / (1 
 of PO i's options; nu_ij, the normalised beta and (xi - 1) / xi, the new-object share of xi, are in [0, 1]
 already); positions centred on the mean position of the class's nodes (the translation of the scene carries no
 information) and divided by motion_scale; the class embedding concatenated to h^(0) and to D_F's
-input. NEBP+'s additions (the box and heat features) are off by default and switchable (use_box, use_heat).
+input. NEBP+'s additions (the box and heat features) are off by default and switchable (`Gnn.features`,
+`NebpFalseAlarm.inputs`).
 """
 
 from __future__ import annotations
 
 import math
-from typing import Sequence
+from dataclasses import dataclass
+from functools import partial
+from typing import Callable, Literal, Sequence
 
 import torch
 from torch import nn
 
 from nebp_lightning.data.classes import TRACKING_CLASSES
 from nebp_lightning.errors import ConfigError
-from nebp_lightning.nn.base import (EnhancementNetworks, Enhanced, bev_switches, check_affinity_pairs, check_messages,
-                                    last_linear, scored_pairs)
+from nebp_lightning.nn.base import (EnhancementNetworks, Enhanced, build_encoder, check_affinity_pairs, check_messages,
+                                    feature_dims, last_linear, provided, scored_pairs)
+from nebp_lightning.nn.encoder import BevEncoder, BevInputs
 from nebp_lightning.nn.enhancement import enhance_messages, normalise_beta
 from nebp_lightning.nn.features import MeasurementFeatures, PoFeatures, feature_scale
 from nebp_lightning.nn.mlp import mlp
@@ -123,90 +127,127 @@ def centred_motion(motion: torch.Tensor, groups: torch.Tensor, num_groups: int) 
     return motion - torch.cat([torch.index_select(centre, 0, groups), motion.new_zeros(len(motion), 2)], 1)
 
 
+NODE_FEATURES = ("motion", "box", "shape", "heat", "bp", "class")  # Gnn.features in order
+FALSE_ALARM_INPUTS = ("box", "shape", "heat", "score", "class")  # NebpFalseAlarm.inputs in order
+APPEARANCE = ("box", "shape", "heat")
+
+
+@dataclass(frozen=True)
+class Gnn:
+    """NEBP's GNN and its corrections f_rho of every PO's association row, a = 0 included (module doc, steps 1-4).
+
+    features: the node features, motion and shape (NEBP's), box and heat (NEBP+'s, not NEBP's) and class (the
+    class embedding E in every node state), and bp (BP's messages into the GNN). node_dim: the width of each
+    node-feature branch, edge_dim of the edge embeddings e, hidden: the hidden layers of every G_*; passes S,
+    exchanges the BP -> GNN -> enhanced BP rounds per frame, bp_iterations L_bp per BP run. pairs: the GNN's
+    edges and the pairs of L_A, "gated" or "all" (every pair of a class). motion_scale: node positions (centred
+    on the class's mean) and velocities are divided by it."""
+
+    features: Sequence[Literal["motion", "box", "shape", "heat", "bp", "class"]] = ("motion", "shape", "bp", "class")
+    node_dim: int = 32
+    edge_dim: int = 32
+    hidden: Sequence[int] = (64,)
+    passes: int = 3
+    exchanges: int = 1
+    bp_iterations: int = 10
+    pairs: Literal["gated", "all"] = "gated"
+    motion_scale: float | Sequence[float] = (10.0, 10.0, 2.0, 2.0)
+
+    def __post_init__(self) -> None:
+        check_affinity_pairs(self.pairs, "model.networks.gnn.pairs")
+        for key in ("passes", "exchanges", "bp_iterations", "node_dim", "edge_dim"):
+            value = getattr(self, key)
+            if int(value) != value or value < 1:
+                raise ConfigError(f"model.networks.gnn.{key} must be a positive integer, got {value!r}")
+
+
+@dataclass(frozen=True)
+class NebpFalseAlarm:
+    """NEBP's false-alarm network D_F (module doc, step 5): inputs of the measurement's box, shape, heat, detection
+    score and class (its embedding E), hidden layers; at inference f_omega is thresholded at threshold t, or with
+    a sharpness s, sigmoid(s (logit - logit(t))) (sharpness null: thresholding)."""
+
+    inputs: Sequence[Literal["box", "shape", "heat", "score", "class"]] = ("shape", "score", "class")
+    hidden: Sequence[int] = (64, 32)
+    threshold: float = 0.5
+    sharpness: float | None = None
+
+    def __post_init__(self) -> None:
+        if not 0.0 < float(self.threshold) < 1.0:
+            raise ConfigError(f"model.networks.false_alarm.threshold must lie in (0, 1), got {self.threshold!r}")
+        if self.sharpness is not None and not float(self.sharpness) > 0:
+            raise ConfigError(f"model.networks.false_alarm.sharpness must be positive or null (thresholding), got "
+                              f"{self.sharpness!r}")
+
+
 class NebpNetworks(EnhancementNetworks):
     """NEBP (module doc) behind the interface of `NebpPlusNetworks`: forward(beta, xi, po, meas, pair_mask) ->
     Enhanced(beta_enh, xi_enh, f_rho, f_omega, f_omega_logit, f_rho_missed).
 
-    use_affinity: the GNN and its corrections f_rho (a = 0 included); use_false_alarm: D_F and f_omega.
-    use_motion, use_shape: the node features (NEBP's); use_box, use_heat: NEBP+'s box and heat features
-    (not NEBP's, default off); use_bp: BP's messages into the GNN; use_score, use_class: D_F's detection
-    score and class embedding; class_dim: the width of the class embedding E (also part of every node state,
-    0: no class conditioning). node_dim: the width of each node-feature branch, edge_dim of e, gnn_hidden
-    the hidden layers of every G_*, false_alarm_hidden of D_F; gnn_passes S, gnn_exchanges the GNN -> BP
-    rounds, bp_iterations L_bp per BP run. affinity_pairs: the edges of the GNN and the pairs of L_A, "gated"
-    or "all" (every pair of a class). false_alarm_threshold t and false_alarm_sharpness s (null:
-    thresholding): f_omega at inference. Positions divided by motion_scale after centring, boxes by box_scale.
+    encoder: the factory of the BEV encoder (`BevEncoder`; NEBP's reads the shape map only), None: no BEV
+    features. gnn (`Gnn`): the GNN and its corrections f_rho, None: off. false_alarm (`NebpFalseAlarm`): D_F and
+    f_omega, None: off. class_dim: the width of the class embedding E (0: no class conditioning). Boxes are
+    divided by box_scale. bev, u (keywords, at run time): the data's BEV inputs (without BEV maps shape and heat
+    are switched off with a warning) and the weight of L_F2 (which NEBP's f_omega does not read).
     """
 
     all_classes_at_once = True  # the GNN's edges pair one class; centring and BP run per class; E gives the class
 
-    def __init__(self, use_affinity: bool = True, use_false_alarm: bool = True, use_motion: bool = True,
-                 use_shape: bool = True, use_box: bool = False, use_heat: bool = False, use_bp: bool = True,
-                 use_score: bool = True, use_class: bool = True, bev_available: bool = True,
-                 shape_channels: int = 64, heat_channels: int = 32, patch_size: int = 8, shape_dim: int = 64,
-                 heat_dim: int = 32, encoder_conv_channels: Sequence[int] = (32, 32),
-                 encoder_hidden: Sequence[int] = (128,), node_dim: int = 32, edge_dim: int = 32,
-                 class_dim: int = 8, gnn_hidden: Sequence[int] = (64,), false_alarm_hidden: Sequence[int] = (64, 32),
-                 gnn_passes: int = 3, gnn_exchanges: int = 1, bp_iterations: int = 10, affinity_pairs: str = "gated",
-                 false_alarm_threshold: float = 0.5, false_alarm_sharpness: float | None = None,
-                 motion_scale: float | Sequence[float] = (10.0, 10.0, 2.0, 2.0),
-                 box_scale: float | Sequence[float] = 1.0, negative_slope: float = 0.01):
+    def __init__(self, encoder: Callable[..., BevEncoder] | None = partial(BevEncoder, maps=("shape",)),
+                 gnn: Gnn | None = Gnn(), false_alarm: NebpFalseAlarm | None = NebpFalseAlarm(), class_dim: int = 8,
+                 box_scale: float | Sequence[float] = 1.0, negative_slope: float = 0.01, *,
+                 bev: BevInputs = BevInputs(), u: float = 0.5):
         super().__init__()
-        use_shape, use_heat = bev_switches(bev_available, use_shape, use_heat, "NEBP")
-        self.use_affinity, self.use_false_alarm = bool(use_affinity), bool(use_false_alarm)
-        self.affinity_pairs = check_affinity_pairs(affinity_pairs)
-        for key, value in (("gnn_passes", gnn_passes), ("gnn_exchanges", gnn_exchanges),
-                           ("bp_iterations", bp_iterations)):
-            if int(value) != value or value < 1:
-                raise ConfigError(f"model.networks.{key} must be a positive integer, got {value!r}")
+        self.use_affinity, self.use_false_alarm = gnn is not None, false_alarm is not None
         if int(class_dim) != class_dim or class_dim < 0:
             raise ConfigError(f"model.networks.class_dim must be a non-negative integer, got {class_dim!r}")
-        if not 0.0 < float(false_alarm_threshold) < 1.0:
-            raise ConfigError(f"model.networks.false_alarm_threshold must lie in (0, 1), got {false_alarm_threshold!r}")
-        if false_alarm_sharpness is not None and not float(false_alarm_sharpness) > 0:
-            raise ConfigError(f"model.networks.false_alarm_sharpness must be positive or null (thresholding), got "
-                              f"{false_alarm_sharpness!r}")
-        appearance = dict(box=bool(use_box), shape=use_shape, heat=use_heat)
-        node_inputs = dict(motion=bool(use_motion), **appearance)
-        if self.use_affinity and not any(node_inputs.values()):
-            raise ConfigError("NEBP: at least one of model.networks.use_motion, use_shape, use_box, use_heat must be "
-                              "on (the node embeddings would be empty)")
-        self.use_score = bool(use_score) and self.use_false_alarm
-        self.use_class = bool(use_class) and int(class_dim) > 0
-        if self.use_false_alarm and not (any(appearance.values()) or self.use_score or self.use_class):
-            raise ConfigError("NEBP: the false-alarm network needs one of model.networks.use_shape, use_box, use_heat, "
-                              "use_score, use_class")
-        on = self.use_affinity or self.use_false_alarm
-        self._build_encoder(use_shape and on, use_heat and on, shape_channels, heat_channels, patch_size, shape_dim,
-                            heat_dim, encoder_conv_channels, encoder_hidden, negative_slope)
-        self.use_motion, self.use_box, self.use_bp = bool(use_motion), bool(use_box), bool(use_bp)
-        self.gnn_passes, self.gnn_exchanges, self.bp_iterations = int(gnn_passes), int(gnn_exchanges), int(bp_iterations)
-        self.false_alarm_threshold = float(false_alarm_threshold)
-        self.false_alarm_sharpness = None if false_alarm_sharpness is None else float(false_alarm_sharpness)
-        self.edge_dim = int(edge_dim)
-        widths = dict(box=3, shape=int(shape_dim), heat=int(heat_dim))
-        self.appearance = tuple(name for name in ("box", "shape", "heat") if appearance[name])
-        appearance_dim = sum(widths[name] for name in self.appearance)
-        hidden = tuple(gnn_hidden)
-        self.class_embedding = nn.Embedding(len(TRACKING_CLASSES), int(class_dim)) if self.use_class else None
-        class_width = int(class_dim) if self.use_class else 0
+        self.encoder = build_encoder(encoder, bev, self.use_affinity or self.use_false_alarm, "NEBP")
+        dims = feature_dims(self.encoder)
+        node = provided(gnn.features, NODE_FEATURES, dims, bev, "model.networks.gnn.features") if gnn else ()
+        inputs = (provided(false_alarm.inputs, FALSE_ALARM_INPUTS, dims, bev, "model.networks.false_alarm.inputs")
+                  if false_alarm else ())
+        self.appearance = tuple(name for name in node if name in APPEARANCE)  # of the nodes (G_s)
+        self.false_alarm_appearance = tuple(name for name in inputs if name in APPEARANCE)  # of D_F
+        self.node_class = "class" in node and class_dim > 0
+        self.false_alarm_class = "class" in inputs and class_dim > 0
+        self.use_motion, self.use_bp, self.use_score = "motion" in node, "bp" in node, "score" in inputs
+        if self.use_affinity and not (self.use_motion or self.appearance):
+            raise ConfigError("model.networks.gnn.features: at least one of motion, box, shape, heat (the node "
+                              "embeddings would be empty)")
+        if self.use_false_alarm and not (self.false_alarm_appearance or self.use_score or self.false_alarm_class):
+            raise ConfigError(f"model.networks.false_alarm.inputs: at least one of {list(FALSE_ALARM_INPUTS)}")
+        self.affinity_pairs = gnn.pairs if gnn else "gated"
+        self.gnn_passes, self.gnn_exchanges, self.bp_iterations = ((int(gnn.passes), int(gnn.exchanges),
+                                                                     int(gnn.bp_iterations)) if gnn else (0, 0, 0))
+        self.false_alarm_threshold = float(false_alarm.threshold) if false_alarm else 0.5
+        self.false_alarm_sharpness = None if not false_alarm or false_alarm.sharpness is None \
+            else float(false_alarm.sharpness)
+        self.edge_dim = int(gnn.edge_dim) if gnn else 0
+        hidden = tuple(gnn.hidden) if gnn else ()
+        self.class_embedding = (nn.Embedding(len(TRACKING_CLASSES), int(class_dim))
+                                if self.node_class or self.false_alarm_class else None)
         self.motion_net = self.appearance_net = None
-        self.node_dim = class_width
-        if self.use_affinity:
+        self.node_dim = int(class_dim) if self.node_class else 0
+        if gnn:
+            node_dim = int(gnn.node_dim)
             if self.use_motion:
-                self.motion_net = mlp(4, hidden, int(node_dim), negative_slope)  # G_m
-            if appearance_dim:
-                self.appearance_net = mlp(appearance_dim, hidden, int(node_dim), negative_slope)  # G_s
-            self.node_dim += int(node_dim) * ((self.motion_net is not None) + (self.appearance_net is not None))
+                self.motion_net = mlp(4, hidden, node_dim, negative_slope)  # G_m
+            if self.appearance:
+                self.appearance_net = mlp(sum(dims[name] for name in self.appearance), hidden, node_dim,
+                                          negative_slope)  # G_s
+            self.node_dim += node_dim * ((self.motion_net is not None) + (self.appearance_net is not None))
             h, e, bp = self.node_dim, self.edge_dim, self.use_bp
             self.edge_net = mlp(e + 2 * h + BP_EDGE_INPUTS * bp, hidden, e, negative_slope)  # G_e
             self.po_net = mlp(h + e + bp, hidden, h, negative_slope)  # G_po
             self.meas_net = mlp(h + e + bp, hidden, h, negative_slope)  # G_meas
             self.affinity_head = mlp(e + 2 * h, hidden, 1, negative_slope)  # G_rho
             self.missed_head = mlp(h + bp, hidden, 1, negative_slope)  # G_0
-        self.false_alarm_net = (mlp(appearance_dim + self.use_score + class_width, tuple(false_alarm_hidden), 1,
-                                    negative_slope) if self.use_false_alarm else None)  # D_F
-        self.register_buffer("motion_scale", feature_scale(motion_scale, 4, "motion_scale"), persistent=False)
+        width = (sum(dims[name] for name in self.false_alarm_appearance) + self.use_score
+                 + int(class_dim) * self.false_alarm_class)
+        self.false_alarm_net = (mlp(width, tuple(false_alarm.hidden), 1, negative_slope)
+                                if false_alarm else None)  # D_F
+        self.register_buffer("motion_scale", feature_scale(gnn.motion_scale if gnn else 1.0, 4, "motion_scale"),
+                             persistent=False)
         self.register_buffer("box_scale", feature_scale(box_scale, 3, "box_scale"), persistent=False)
 
     # --- features -----------------------------------------------------------------------------------
@@ -215,9 +256,9 @@ class NebpNetworks(EnhancementNetworks):
         parameter = next(iter(self.parameters()), None)
         return parameter.dtype if parameter is not None else torch.float32
 
-    def _appearance(self, features: PoFeatures | MeasurementFeatures) -> torch.Tensor:
+    def _appearance(self, features: PoFeatures | MeasurementFeatures, names: tuple[str, ...]) -> torch.Tensor:
         parts = []
-        for name in self.appearance:
+        for name in names:
             value = getattr(features, name)
             if value is None:
                 raise ValueError(f"NEBP uses the {name} feature, but {type(features).__name__}.{name} is None")
@@ -233,7 +274,8 @@ class NebpNetworks(EnhancementNetworks):
         if other is not None and other.class_index is not None and len(other.class_index.unique()) <= 1:
             fill = int(other.class_index[0]) if len(other.class_index) else 0
             return torch.full((len(features),), fill, dtype=torch.long, device=other.class_index.device)
-        raise ValueError(f"NEBP conditions on the class (use_class), but {type(features).__name__}.class_index is None")
+        raise ValueError(f"NEBP conditions on the class (features: class), but {type(features).__name__}.class_index "
+                         "is None")
 
     def node_embeddings(self, po: PoFeatures, meas: MeasurementFeatures) -> tuple[torch.Tensor, torch.Tensor]:
         """h^(0) of the POs [I, node_dim] and of the measurements [J, node_dim] (module doc, step 1)."""
@@ -247,9 +289,9 @@ class NebpNetworks(EnhancementNetworks):
             parts_po.append(embedded[:len(po)])
             parts_meas.append(embedded[len(po):])
         if self.appearance_net is not None:
-            parts_po.append(self.appearance_net(self._appearance(po)))
-            parts_meas.append(self.appearance_net(self._appearance(meas)))
-        if self.class_embedding is not None:
+            parts_po.append(self.appearance_net(self._appearance(po, self.appearance)))
+            parts_meas.append(self.appearance_net(self._appearance(meas, self.appearance)))
+        if self.node_class:
             parts_po.append(self.class_embedding(self._classes(po, meas)))
             parts_meas.append(self.class_embedding(self._classes(meas)))
         return torch.cat(parts_po, dim=1), torch.cat(parts_meas, dim=1)
@@ -264,12 +306,12 @@ class NebpNetworks(EnhancementNetworks):
     # --- the false-alarm network ----------------------------------------------------------------------
     def false_alarm_logit(self, meas: MeasurementFeatures) -> torch.Tensor:
         """D_F's pre-sigmoid output [J] (module doc, step 5)."""
-        parts = [self._appearance(meas)] if self.appearance else []
+        parts = [self._appearance(meas, self.false_alarm_appearance)] if self.false_alarm_appearance else []
         if self.use_score:
             if meas.score is None:
-                raise ValueError("NEBP uses the detection score (use_score), but MeasurementFeatures.score is None")
+                raise ValueError("NEBP uses the detection score (inputs: score), but MeasurementFeatures.score is None")
             parts.append(meas.score.to(self._dtype).unsqueeze(1))
-        if self.class_embedding is not None:
+        if self.false_alarm_class:
             parts.append(self.class_embedding(self._classes(meas)))
         return self.false_alarm_net(torch.cat(parts, dim=1)).squeeze(1)
 

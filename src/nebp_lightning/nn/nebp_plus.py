@@ -1,64 +1,48 @@
-"""All NEBP+ networks behind one feature-subset configuration (paper Fig. 2, Table II)."""
+"""All NEBP+ networks, built from their components (paper Fig. 2, Table II)."""
 
 from __future__ import annotations
 
-import math
-from typing import Sequence
+from functools import partial
+from typing import Callable
 
 import torch
 from torch import nn
 
-from nebp_lightning.nn.affinity import AffinityNetwork
-from nebp_lightning.errors import ConfigError
-from nebp_lightning.nn.base import (EnhancementNetworks, Enhanced, bev_switches, check_affinity_pairs, check_messages,
-                                   last_linear, scored_pairs)
+from nebp_lightning.nn.affinity import SIMILARITIES, AffinityNetwork
+from nebp_lightning.nn.base import (EnhancementNetworks, Enhanced, build_encoder, check_messages, feature_dims,
+                                    last_linear, scored_pairs)
 from nebp_lightning.nn.clutter import ClutterNetwork
-from nebp_lightning.nn.enhancement import (FALSE_ALARM_FORMS, enhance_messages, false_alarm_likelihood_ratio,
-                                          normalise_beta)
-from nebp_lightning.nn.false_alarm import FalseAlarmNetwork
+from nebp_lightning.nn.encoder import BevEncoder, BevInputs
+from nebp_lightning.nn.enhancement import enhance_messages, normalise_beta
+from nebp_lightning.nn.false_alarm import PAPER_INPUTS, FalseAlarmNetwork
 from nebp_lightning.nn.features import MeasurementFeatures, PoFeatures, legacy_cross_proximity, legacy_proximity
 
 __all__ = ["TABLE_II_ROWS", "Enhanced", "NebpPlusNetworks"]
 
-_OFF = dict(use_motion=False, use_box=False, use_shape=False, use_heat=False, use_bp=False)
-_ALL = dict(use_motion=True, use_box=True, use_shape=True, use_heat=True, use_bp=True)
-
-# The switches of each ablation row of the paper's Table II (the NEBP row is the predecessor method).
-TABLE_II_ROWS: dict[str, dict[str, bool]] = {
-    "bp": dict(use_affinity=False, use_false_alarm=False, **_OFF),
-    "affinity_motion_bp": dict(use_affinity=True, use_false_alarm=False,
-                               **{**_OFF, "use_motion": True, "use_bp": True}),
-    "affinity_shape_bp": dict(use_affinity=True, use_false_alarm=False,
-                              **{**_OFF, "use_shape": True, "use_heat": True, "use_bp": True}),
-    "affinity_only": dict(use_affinity=True, use_false_alarm=False, **_ALL),
-    "false_alarm_only": dict(use_affinity=False, use_false_alarm=True, **_ALL),
-    "nebp_plus": dict(use_affinity=True, use_false_alarm=True, **_ALL),
+# Each ablation row of the paper's Table II: the affinity network's features (None: no affinity coefficient) and
+# whether it has the false-alarm network (the NEBP row is the predecessor method, nn/nebp.py).
+TABLE_II_ROWS: dict[str, dict] = {
+    "bp": dict(affinity=None, false_alarm=False),
+    "affinity_motion_bp": dict(affinity=("motion", "bp"), false_alarm=False),
+    "affinity_shape_bp": dict(affinity=("shape", "heat", "bp"), false_alarm=False),
+    "affinity_only": dict(affinity=SIMILARITIES, false_alarm=False),
+    "false_alarm_only": dict(affinity=None, false_alarm=True),
+    "nebp_plus": dict(affinity=SIMILARITIES, false_alarm=True),
 }
 
 
 class NebpPlusNetworks(EnhancementNetworks):
     """The BEV encoder, the affinity network and the false-alarm rejection network of one NEBP+ model.
 
-    use_affinity / use_false_alarm switch the two coefficients; use_motion, use_box, use_shape, use_heat,
-    use_bp select the features (motion and BP enter the affinity network only; box, shape and heat both);
-    use_score and use_class add inputs of D_Far that are not in the paper (see FalseAlarmNetwork).
-    false_alarm_form: "coefficient" (the paper: f_omega scales the messages) or "likelihood_ratio" (not in
-    the paper: LR = false_alarm_u f_omega / (1 - f_omega) does, see nn/enhancement.py); false_alarm_u is
-    the loss weight u that D_Far is trained with.
-    encoder_statistics=True (not in the paper) gives the encoder's MLP each patch channel's max and mean
-    (see PatchEncoder).
-    heat_class_aligned=True (not in the paper) reorders every heat patch's channel groups so that the group of
-    the patch's class comes first (`data.bev.class_aligned_heat`): the encoder reads the evidence for the
-    class a box claims at the same channels for every class (the BEV format's layout of 4 channels per class).
-    clutter_intensity=True (not in the paper) adds D_Clu (nn/clutter.py), whose estimate of how much denser the
-    false alarms lie where a measurement is than BP's uniform clutter density scales the measurement's messages
-    on both sides (trained by L_C; works with either coefficient or none); clutter_cross=True (not in the
-    paper) also gives it the POs of the other classes (`nn.features.legacy_cross_proximity`).
-    affinity_pairs: "gated" (f_rho on the pairs inside the gate, L_A over them) or "all" (f_rho on every
-    PO-measurement pair of a class and L_A over them, as the paper's sums of eqs. L_A1, L_A2 run over every
-    i, j; relu(f_rho) still enhances the gated pairs only: outside the gate beta = 0 and the tracker has no
-    likelihood to update a belief with).
-    bev_available=False (a data set without BEV maps) switches shape and heat off with a warning.
+    Each argument is a component's factory (a class, or a `functools.partial` of one as a `_partial_: true`
+    config gives), None switching it off: encoder (`BevEncoder`, D of eqs. D1, D2), affinity
+    (`AffinityNetwork`, f_rho), false_alarm (`FalseAlarmNetwork`, f_omega) and clutter (`ClutterNetwork`, not
+    in the paper: D_Clu's estimate of how much denser the false alarms lie where a measurement is than BP's
+    uniform clutter density scales the measurement's messages on both sides; trained by L_C, works with either
+    coefficient or none). They are built in this order, the encoder only when a network reads it; the
+    affinity and false-alarm networks read the encoder's features (their `features` / `inputs`).
+    bev, u (keywords, at run time): the data's BEV inputs (without BEV maps, shape and heat are switched off
+    with a warning) and the weight u of L_F2 (the false-alarm network's likelihood-ratio form reads it).
     Coefficients are computed in the networks' dtype (float32 by default) and returned in beta's dtype.
 
     As the enhancement hook of `ClassTracker.step` (a `StepContext` in, (beta, xi) out):
@@ -71,50 +55,34 @@ class NebpPlusNetworks(EnhancementNetworks):
 
     all_classes_at_once = True  # per pair (affinity) and per measurement (D_Far, with its class as an input)
 
-    def __init__(self, use_affinity: bool = True, use_false_alarm: bool = True, use_motion: bool = True,
-                 use_box: bool = True, use_shape: bool = True, use_heat: bool = True, use_bp: bool = True,
-                 use_score: bool = False, bev_available: bool = True, shape_channels: int = 64,
-                 heat_channels: int = 32, patch_size: int = 8, shape_dim: int = 64, heat_dim: int = 32,
-                 encoder_conv_channels: Sequence[int] = (32, 32), encoder_hidden: Sequence[int] = (128,),
-                 similarity_hidden: Sequence[int] = (64, 32), weight_hidden: Sequence[int] = (128, 64),
-                 affinity_hidden: Sequence[int] = (16, 16), false_alarm_hidden: Sequence[int] = (128, 64),
-                 motion_scale: float | Sequence[float] = 1.0, box_scale: float | Sequence[float] = 1.0,
-                 negative_slope: float = 0.01, use_class: bool = False, false_alarm_form: str = "coefficient",
-                 false_alarm_u: float = 0.5, encoder_statistics: bool = False, heat_class_aligned: bool = False,
-                 clutter_intensity: bool = False, clutter_hidden: Sequence[int] = (32, 32),
-                 clutter_cross: bool = False, affinity_pairs: str = "gated"):
+    def __init__(self, encoder: Callable[..., BevEncoder] | None = BevEncoder,
+                 affinity: Callable[..., AffinityNetwork] | None = AffinityNetwork,
+                 false_alarm: Callable[..., FalseAlarmNetwork] | None = FalseAlarmNetwork,
+                 clutter: Callable[..., ClutterNetwork] | None = None, *, bev: BevInputs = BevInputs(),
+                 u: float = 0.5):
         super().__init__()
-        self.affinity_pairs = check_affinity_pairs(affinity_pairs)
-        if false_alarm_form not in FALSE_ALARM_FORMS:
-            raise ConfigError(f"model.networks.false_alarm_form must be one of {list(FALSE_ALARM_FORMS)}, got "
-                              f"{false_alarm_form!r}")
-        if false_alarm_form == "likelihood_ratio" and not 0.0 < float(false_alarm_u) <= 1.0:
-            raise ConfigError(f"model.networks.false_alarm_form=likelihood_ratio needs model.loss.u in (0, 1], got "
-                              f"{false_alarm_u!r}")
-        self.false_alarm_form, self.false_alarm_u = false_alarm_form, float(false_alarm_u)
-        use_shape, use_heat = bev_switches(bev_available, use_shape, use_heat, "NEBP+")
-        self.use_affinity, self.use_false_alarm = bool(use_affinity), bool(use_false_alarm)
-        on = self.use_affinity or self.use_false_alarm
-        self._build_encoder(use_shape and on, use_heat and on, shape_channels, heat_channels, patch_size, shape_dim,
-                            heat_dim, encoder_conv_channels, encoder_hidden, negative_slope, encoder_statistics,
-                            heat_class_aligned)
-        self.affinity = (AffinityNetwork(use_motion, use_box, self.use_shape, self.use_heat, use_bp, shape_dim,
-                                         heat_dim, similarity_hidden, weight_hidden, affinity_hidden, motion_scale,
-                                         box_scale, negative_slope) if use_affinity else None)
-        self.false_alarm = (FalseAlarmNetwork(use_box, self.use_shape, self.use_heat, use_score, shape_dim, heat_dim,
-                                              false_alarm_hidden, box_scale, negative_slope, use_class)
-                            if use_false_alarm else None)
-        if clutter_cross and not clutter_intensity:
-            raise ConfigError("model.networks.clutter_cross=true is an input of the clutter network and needs "
-                              "model.networks.clutter_intensity=true")
-        self.clutter = ClutterNetwork(clutter_hidden, negative_slope, clutter_cross) if clutter_intensity else None
+        self.encoder = build_encoder(encoder, bev, affinity is not None or false_alarm is not None, "NEBP+")
+        dims = feature_dims(self.encoder)
+        self.affinity = affinity(dims=dims, bev=bev) if affinity is not None else None
+        self.false_alarm = false_alarm(dims=dims, bev=bev, u=u) if false_alarm is not None else None
+        self.clutter = clutter() if clutter is not None else None
+        self.use_affinity, self.use_false_alarm = self.affinity is not None, self.false_alarm is not None
+        self.affinity_pairs = self.affinity.pairs if self.affinity is not None else "gated"
 
     @classmethod
-    def from_table_row(cls, row: str, **kwargs) -> "NebpPlusNetworks":
-        """The networks of one Table II row (a key of TABLE_II_ROWS); kwargs set sizes and the rest."""
+    def from_table_row(cls, row: str, encoder: Callable[..., BevEncoder] | None = BevEncoder,
+                       affinity: Callable[..., AffinityNetwork] = AffinityNetwork,
+                       false_alarm: Callable[..., FalseAlarmNetwork] = FalseAlarmNetwork,
+                       **kwargs) -> "NebpPlusNetworks":
+        """The networks of one Table II row (a key of TABLE_II_ROWS) from the factories of its components (their
+        sizes; the row sets the affinity features, and the false-alarm network reads the paper's inputs)."""
         if row not in TABLE_II_ROWS:
             raise KeyError(f"unknown Table II row {row!r}; known: {sorted(TABLE_II_ROWS)}")
-        return cls(**{**TABLE_II_ROWS[row], **kwargs})
+        features, with_false_alarm = TABLE_II_ROWS[row]["affinity"], TABLE_II_ROWS[row]["false_alarm"]
+        reads = set(features or ()) | set(PAPER_INPUTS if with_false_alarm else ())
+        return cls(encoder=encoder if reads & {"shape", "heat"} else None,
+                   affinity=partial(affinity, features=features) if features is not None else None,
+                   false_alarm=partial(false_alarm, inputs=PAPER_INPUTS) if with_false_alarm else None, **kwargs)
 
     def forward(self, beta: torch.Tensor, xi: torch.Tensor, po: PoFeatures, meas: MeasurementFeatures,
                 pair_mask: torch.Tensor | None = None) -> Enhanced:
@@ -136,9 +104,8 @@ class NebpPlusNetworks(EnhancementNetworks):
         weight = f_omega
         if self.false_alarm is not None:
             logit = self.false_alarm.logit(meas)
-            f_omega = weight = torch.sigmoid(logit.to(beta.dtype))
-            if self.false_alarm_form == "likelihood_ratio":
-                weight = false_alarm_likelihood_ratio(logit.to(beta.dtype), self.false_alarm_u)
+            f_omega = torch.sigmoid(logit.to(beta.dtype))
+            weight = self.false_alarm.message_weight(logit.to(beta.dtype), f_omega)
         if self.clutter is not None:
             proximity = legacy_proximity(po, meas)
             if self.clutter.use_cross:
@@ -148,10 +115,10 @@ class NebpPlusNetworks(EnhancementNetworks):
         return Enhanced(beta_enh, xi_enh, f_rho, f_omega, logit)
 
     def init_near_bp(self, affinity_bias: float, false_alarm_bias: float) -> None:
-        """As EnhancementNetworks.init_near_bp; the likelihood-ratio form starts at LR = u e^bias = 1 (plain
-        BP) whatever false_alarm_bias says, since that bias is meant for the coefficient form."""
-        if self.false_alarm_form == "likelihood_ratio":
-            false_alarm_bias = -math.log(self.false_alarm_u)
+        """As EnhancementNetworks.init_near_bp; the likelihood-ratio form starts at LR = 1 (plain BP) whatever
+        false_alarm_bias says (`FalseAlarmNetwork.near_bp_bias`), since that bias is meant for the coefficient."""
+        if self.false_alarm is not None:
+            false_alarm_bias = self.false_alarm.near_bp_bias(false_alarm_bias)
         super().init_near_bp(affinity_bias, false_alarm_bias)
 
     def output_layers(self) -> tuple[nn.Linear | None, nn.Linear | None]:

@@ -8,7 +8,7 @@ task_name: ablation_affinity_motion_bp
 tags: [ablation, affinity_motion_bp]
 model:
   networks:
-    use_false_alarm: false
-    use_box: false
-    use_shape: false
-    use_heat: false
+    encoder: null             # no shape and heat features: no BEV encoder
+    affinity:
+      features: [motion, bp]
+    false_alarm: null

@@ -8,4 +8,4 @@ task_name: ablation_affinity_only
 tags: [ablation, affinity_only]
 model:
   networks:
-    use_false_alarm: false
+    false_alarm: null

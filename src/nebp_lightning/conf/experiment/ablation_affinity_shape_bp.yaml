@@ -8,6 +8,6 @@ task_name: ablation_affinity_shape_bp
 tags: [ablation, affinity_shape_bp]
 model:
   networks:
-    use_false_alarm: false
-    use_motion: false
-    use_box: false
+    affinity:
+      features: [shape, heat, bp]
+    false_alarm: null

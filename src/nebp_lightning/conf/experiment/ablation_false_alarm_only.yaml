@@ -8,4 +8,4 @@ task_name: ablation_false_alarm_only
 tags: [ablation, false_alarm_only]
 model:
   networks:
-    use_affinity: false
+    affinity: null

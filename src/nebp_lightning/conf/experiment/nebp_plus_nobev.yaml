@@ -7,6 +7,7 @@
 #   python train.py experiment=nebp_plus_nobev data=synthetic_heldout eval.fast=true
 defaults:
   - nebp_plus
+  - override /model/networks/clutter: intensity
 
 task_name: nebp_plus_nobev
 tags: [nebp_plus, nobev]
@@ -16,5 +17,5 @@ tracker:
   estimate_outliers: true
 model:
   networks:
-    clutter_intensity: true
-    clutter_cross: true
+    clutter:
+      cross: true

@@ -20,5 +20,6 @@ data:
   window_length: 1                # the authors step the optimizer frame by frame
 model:
   networks:
-    motion_scale: [1.0, 1.0, 1.0, 1.0]  # L_m = M^i - M^j as eq. (L_m) writes it
-    affinity_pairs: all           # L_A over every PO-measurement pair of a class (eqs. L_A1, L_A2; NEBP's pairs)
+    affinity:
+      motion_scale: [1.0, 1.0, 1.0, 1.0]  # L_m = M^i - M^j as eq. (L_m) writes it
+      pairs: all                  # L_A over every PO-measurement pair of a class (eqs. L_A1, L_A2; NEBP's pairs)

@@ -51,8 +51,8 @@ def aligned_channels(heat_layout: tuple[str, ...] | None) -> torch.Tensor:
     owned = {name: [k for k, entry in enumerate(heat_layout or ()) if entry == name] for name in TRACKING_CLASSES}
     counts = {len(channels) for channels in owned.values()}
     if heat_layout is None or len(counts) != 1 or 0 in counts:
-        raise ConfigError(f"model.networks.heat_class_aligned=true needs a heat layout in which every tracking class "
-                          f"owns the same number of channels; the BEV heat layout is {heat_layout}")
+        raise ConfigError(f"model.networks.encoder.heat_class_aligned=true needs a heat layout in which every tracking "
+                          f"class owns the same number of channels; the BEV heat layout is {heat_layout}")
     rest = [k for k, entry in enumerate(heat_layout) if entry not in owned]
     return torch.tensor([owned[c] + [k for other in TRACKING_CLASSES if other != c for k in owned[other]] + rest
                          for c in TRACKING_CLASSES], dtype=torch.long)
@@ -67,7 +67,8 @@ def class_aligned_heat(heat: torch.Tensor, class_index: torch.Tensor,
     `aligned_channels(heat_layout)`: the channels of class c first, then the other tracking classes' channels
     in TRACKING_CLASSES order, then the rest (at the synthetic default: group c, channels 4c..4c+3, first and
     the objectness channels 28..31 last). A network then reads "the evidence for the class this box claims" at
-    fixed channels, whatever the class (not in the paper; the NEBP+ switch `model.networks.heat_class_aligned`)."""
+    fixed channels, whatever the class (not in the paper; the NEBP+ switch
+    `model.networks.encoder.heat_class_aligned`)."""
     num_classes = len(TRACKING_CLASSES)
     heat_layout = None if heat_layout is None else tuple(heat_layout)
     width = len(heat_layout) if heat_layout is not None else None
