@@ -13,7 +13,7 @@ import sys
 from pathlib import Path
 
 from nebp_lightning.errors import CheckpointError, UserError
-from nebp_lightning.lit.module import load_module
+from nebp_lightning.lit.checkpoint import load_module
 from nebp_lightning.nn.clutter import ClutterNetwork, density_ratios
 
 DISTANCES = (0.2, 0.5, 1.0, 1.5, 2.0, 3.0, 4.0, 6.0, 8.0)

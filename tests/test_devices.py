@@ -243,12 +243,12 @@ def test_eval_device_reaches_the_checkpoint_and_the_tracker(run, data_cache, tmp
     CPU, where this machine computes)."""
     from test_eval_cli import SMALL_DATA, compose_eval, save_checkpoint, training_module
     from nebp_lightning import cli
-    from nebp_lightning.lit import module as lit_module
+    from nebp_lightning.lit import checkpoint as lit_checkpoint
 
     monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
     monkeypatch.setattr(torch.cuda, "device_count", lambda: 1)
     loaded, moved = [], []
-    load_module, make_tracker = lit_module.load_module, cli.make_tracker
+    load_module, make_tracker = lit_checkpoint.load_module, cli.make_tracker
 
     def load_spy(*args, device="cpu"):
         loaded.append(torch.device(device))
@@ -260,7 +260,7 @@ def test_eval_device_reaches_the_checkpoint_and_the_tracker(run, data_cache, tmp
         tracker.to = lambda device: (moved.append(torch.device(device)), to("cpu"))[1]
         return tracker
 
-    monkeypatch.setattr(lit_module, "load_module", lambda *args: load_spy(*args[:3], device=args[3]))
+    monkeypatch.setattr(lit_checkpoint, "load_module", lambda *args: load_spy(*args[:3], device=args[3]))
     monkeypatch.setattr(cli, "make_tracker", make_spy)
     overrides = ["experiment=bp"]
     if run == "nebp_plus":

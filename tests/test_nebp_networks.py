@@ -305,7 +305,7 @@ def test_the_training_step_of_model_nebp_trains_l_a_l_f_and_the_row_through_l_r(
 @pytest.mark.slow
 def test_a_trained_nebp_checkpoint_is_rebuilt_by_eval_and_reproduces_validation(data_cache, tmp_path):
     from nebp_lightning.cli import run_eval, run_train
-    from nebp_lightning.lit.module import load_module
+    from nebp_lightning.lit.checkpoint import load_module
 
     out = tmp_path / "train"
     validation = run_train(compose_train(["experiment=nebp", "data.test_split=null"], out), out)

@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from nebp_lightning.errors import CheckpointError
-from nebp_lightning.lit.module import load_module
+from nebp_lightning.lit.checkpoint import load_module
 from test_configs import _leaves
 from test_eval_cli import training_module
 from test_nn_networks import inputs

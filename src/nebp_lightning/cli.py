@@ -376,7 +376,7 @@ def checkpoint_tracker(cfg: DictConfig, hparams: Mapping, keys: list[str], paths
 
 def trained_lr(ckpt_path: str) -> float | None:
     """The learning rate a checkpoint was trained with (its optimizer's initial one), None if it holds none."""
-    from nebp_lightning.lit.module import read_checkpoint
+    from nebp_lightning.lit.checkpoint import read_checkpoint
 
     groups = [g for state in read_checkpoint(ckpt_path).get("optimizer_states") or [] for g in state["param_groups"]]
     return float(groups[0].get("initial_lr", groups[0]["lr"])) if groups else None
@@ -423,7 +423,7 @@ def run_eval(cfg: DictConfig, out_dir: Path, overrides: list[str] | None = None)
         raise ConfigError("eval.affinity=false removes the affinity term of a trained NEBP+ checkpoint: it needs "
                           "ckpt_path=CKPT")
     if cfg.get("ckpt_path"):
-        from nebp_lightning.lit.module import load_module
+        from nebp_lightning.lit.checkpoint import load_module
 
         keys = override_keys(overrides or [])
         refuse_model_overrides(keys, cfg.ckpt_path)
@@ -598,7 +598,7 @@ def build_training(cfg: DictConfig, out_dir: Path):
         raise ConfigError("experiment=oracle (oracle=...) has nothing to train: run eval.py experiment=oracle")
     check_trainer_device(to_plain(cfg.trainer))  # trainer=gpu without a GPU: one line, before any data is read
     if cfg.get("ckpt_path"):
-        from nebp_lightning.lit.module import read_checkpoint
+        from nebp_lightning.lit.checkpoint import read_checkpoint
 
         read_checkpoint(cfg.ckpt_path)  # fails here, naming the file, rather than in Lightning after the set-up
     apply_threads(cfg)
@@ -657,7 +657,7 @@ def run_train(cfg: DictConfig, out_dir: Path, overrides: list[str] | None = None
         raise RuntimeError("training ran no validation: no metrics to report")
     test_metrics = None
     if test_source is not None and not trainer.fast_dev_run and trainer.is_global_zero:
-        from nebp_lightning.lit.module import load_module
+        from nebp_lightning.lit.checkpoint import load_module
 
         device = trainer.strategy.root_device  # the trainer's (Lightning moves the model back to the CPU after fit)
         selected = load_module(best, datamodule.bev, datamodule.dataroot, device) if best else model.to(device)

@@ -397,7 +397,7 @@ LOSS_LIMITS = {"u": UNIT, "clutter_reference_points": AT_LEAST_ONE}  # u: paper 
 def loss_node(value: dict, ctx: Context) -> Node:
     """model.loss.*: the keys NebpPlusModule reads (its LOSS_DEFAULTS): u, the weight of L_F2 in [0, 1], the
     loss weights (non-negative), L_C's reference points per class and frame."""
-    defaults = module_constant("nebp_lightning.lit.module", "LOSS_DEFAULTS") or {}
+    defaults = module_constant("nebp_lightning.lit.objective", "LOSS_DEFAULTS") or {}
     return Node("model.loss (NebpPlusModule's LOSS_DEFAULTS)", {
         name: Setting(int if isinstance(default, int) else float, LOSS_LIMITS.get(name, NON_NEGATIVE))
         for name, default in defaults.items()})

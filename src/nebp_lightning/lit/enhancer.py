@@ -3,13 +3,14 @@
 `FrameEnhancer` builds the per-class hooks of one frame: the PO features (MMSE estimate after prediction,
 box stored at birth, BEV patch of the previous frame at the previous estimate, eq. D1), the measurement
 features (the measurement, its box, its BEV patch of the current frame, eq. D2), the networks' coefficients
-and the enhanced messages. With `record=True` it keeps what the losses need.
+and the enhanced messages. With `record=True` it keeps what the losses need. `EnhancerFactory` gives the hooks
+of each frame of a tracked split (remembering the previous sample of the scene).
 
 The shape and heat features of every class of a frame are encoded in one batch before the hooks run
 (`prepare`, called by `MultiClassTracker.step` once every class has its messages): one call on all patches
 is much cheaper than one per class. Only the POs inside the gate of some measurement get a patch: the
 networks read a PO's shape and heat in its gated pairs only, so the others' rows are left at zero (every PO
-gets one when the affinity coefficient is scored on every pair, `affinity_pairs=all`). The
+gets one when the affinity coefficient is scored on every pair, `model.networks.affinity.pairs=all`). The
 measurements' patches of a sample (fixed detections) are kept across epochs in a `PatchCache`.
 
 Networks that treat every pair and measurement on its own (`all_classes_at_once`, NEBP+) get the `joint`
@@ -25,7 +26,7 @@ from pathlib import Path
 
 import torch
 
-from nebp_lightning.bp.tracker import StepContext
+from nebp_lightning.bp.tracker import MultiClassTracker, StepContext
 from nebp_lightning.data.bev import BevSource, MapBev, NoBev, PatchCache, SyntheticBev
 from nebp_lightning.data.bev.store import BevStore, is_bev_store
 from nebp_lightning.data.classes import TRACKING_CLASSES
@@ -224,3 +225,23 @@ def frame_hooks(networks: EnhancementNetworks, bev: BevSource, frame, prev_sampl
     """A FrameEnhancer for `frame` (its `hooks` encode the BEV features of all classes in one batch)."""
     return FrameEnhancer(networks, bev, frame.sample_token, prev_sample_token, record=record,
                          patch_cache=patch_cache)
+
+
+class EnhancerFactory:
+    """`enhance_for(frame)` for `track_scenes`: the per-class hooks of each frame, remembering the previous
+    sample of the same scene (a PO's BEV patch is taken in the previous frame)."""
+
+    def __init__(self, networks: EnhancementNetworks, bev: BevSource, tracker: MultiClassTracker,
+                 patch_cache: PatchCache | None = None, record: bool = False) -> None:
+        self.networks, self.bev, self.tracker, self.patch_cache = networks, bev, tracker, patch_cache
+        self.record = record
+        self._scene, self._prev = None, None
+        self.last: FrameEnhancer | None = None  # the last frame's enhancer (its records with record=True)
+
+    def __call__(self, frame) -> dict:
+        if frame.scene_token != self._scene:
+            self._scene, self._prev = frame.scene_token, None
+        self.last = frame_hooks(self.networks, self.bev, frame, self._prev, record=self.record,
+                                patch_cache=self.patch_cache)
+        self._prev = frame.sample_token
+        return self.last.hooks(self.tracker.trackers)

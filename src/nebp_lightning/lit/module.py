@@ -1,10 +1,11 @@
-"""`NebpPlusModule`: the NEBP+ networks in the loop of the BP tracker, trained with L_A and L_F.
+"""`NebpPlusModule`: the NEBP+ networks in the loop of the BP tracker, trained with L_A and L_F (`lit.objective`).
 
 A training step unrolls the tracker over a window of consecutive frames (all classes) with the networks'
 enhancement hook in the loop; the beliefs are carried from one window to the next of the same scene and
 detached in between (truncated backpropagation); gradients flow through the enhanced messages and every
 data-association iteration into the existence probabilities, never through resampling or the labels.
-Validation tracks whole scenes, writes the official submission, and logs the devkit's metrics.
+Validation tracks whole scenes, writes the official submission, and logs the devkit's metrics and the networks'
+diagnostics (`lit.diagnostics`); `lit.checkpoint.load_module` rebuilds a trained module from its checkpoint.
 """
 
 from __future__ import annotations
@@ -12,7 +13,6 @@ from __future__ import annotations
 import logging
 import math
 import random
-import zipfile
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
@@ -23,34 +23,26 @@ from lightning.pytorch.trainer.states import TrainerFn
 
 from nebp_lightning.bp.params import ClassParams
 from nebp_lightning.bp.tracker import MultiClassTracker
+from nebp_lightning.components import build, config_of
 from nebp_lightning.data.bev import DEFAULT_HEAT_LAYOUT, BevSource, NoBev, PatchCache
 from nebp_lightning.data.datamodule import SceneWindow
-from nebp_lightning.data.labels import DEVKIT_GATE, SceneLabels, association_targets, false_alarm_targets
-from nebp_lightning.errors import CheckpointError, ConfigError, MissingFileError
-from nebp_lightning.eval.classification import roc_auc
+from nebp_lightning.data.labels import DEVKIT_GATE, SceneLabels
+from nebp_lightning.errors import ConfigError
 from nebp_lightning.eval.devkit import evaluate_tracking
+from nebp_lightning.eval.output_policy import OutputPolicy
 from nebp_lightning.eval.submission import TrackingSubmission
 from nebp_lightning.hparams import METRIC_KEYS as METRICS
 from nebp_lightning.hparams import log_run
-from nebp_lightning.lit.enhancer import FrameEnhancer, frame_hooks, make_bev_source
-from nebp_lightning.logs import to_run_log
+from nebp_lightning.lit.diagnostics import CoefficientDiagnostics
+from nebp_lightning.lit.enhancer import EnhancerFactory, frame_hooks, make_bev_source
+from nebp_lightning.lit.objective import LOSS_DEFAULTS, clutter_frame_loss, frame_losses, total_loss
 from nebp_lightning.lit.plots import SceneTrace
-from nebp_lightning.lit.flat_networks import component_config, is_flat
-from nebp_lightning.lit.retired import current_sections
-from nebp_lightning.nn.clutter import reference_points
-from nebp_lightning.nn.features import class_indices, point_cross_proximity, point_proximity
-from nebp_lightning.bp.association import association_marginals
-from nebp_lightning.nn.losses import affinity_loss, association_loss, clutter_loss, false_alarm_loss
-from nebp_lightning.components import build, config_of
+from nebp_lightning.logs import to_run_log
 from nebp_lightning.nn.base import EnhancementNetworks
 from nebp_lightning.nn.encoder import BevInputs
-from nebp_lightning.eval.output_policy import OutputPolicy
 from nebp_lightning.tracking import build_class_params, make_tracker
 
 log = logging.getLogger(__name__)
-# model.loss: the keys the module reads and their defaults (the config check takes its keys from here)
-LOSS_DEFAULTS = {"u": 0.5, "affinity_weight": 1.0, "false_alarm_weight": 1.0, "clutter_reference_points": 64,
-                 "association_weight": 1.0, "missed_weight": 0.01}
 
 
 class NebpPlusModule(LightningModule):
@@ -150,54 +142,15 @@ class NebpPlusModule(LightningModule):
 
     # --- training -----------------------------------------------------------------------------------
     def _losses(self, record, po_instance: torch.Tensor) -> dict[str, torch.Tensor]:
-        ctx, out = record.context, record.out
-        meas_instance = ctx.detections.gt_instance
-        if meas_instance is None:
-            raise ValueError("training needs labelled detections (a split with annotations): "
-                             f"class {record.class_name} has gt_instance None")
-        terms = {}
-        scored = ctx.pair_mask if self.networks.affinity_pairs == "gated" else torch.ones_like(ctx.pair_mask)
-        if self.networks.use_affinity and bool(scored.any()):
-            target = association_targets(po_instance, meas_instance, dtype=out.f_rho.dtype)
-            terms["L_A"], terms["L_A1"], terms["L_A2"] = affinity_loss(out.f_rho[scored], target[scored])
-        weight = float(self.loss_cfg["association_weight"])
-        if out.f_rho_missed is not None and weight > 0 and len(ctx.legacy) and len(ctx.detections):
-            # NEBP corrects beta_i(0) too: trained, with the whole row, through the association marginals
-            p_legacy, _ = association_marginals(out.beta_enh, out.xi_enh,
-                                                self.class_params[record.class_name].num_iterations)
-            target = association_targets(po_instance, meas_instance, dtype=p_legacy.dtype)
-            terms["L_R"] = association_loss(p_legacy, target, ctx.pair_mask, float(self.loss_cfg["missed_weight"]))
-        if self.networks.use_false_alarm and len(ctx.detections):
-            target = false_alarm_targets(meas_instance, dtype=out.f_omega.dtype)
-            terms["L_F"], terms["L_F1"], terms["L_F2"] = false_alarm_loss(
-                out.f_omega, target, float(self.loss_cfg["u"]), logit=out.f_omega_logit)
-        return terms
+        """The loss terms of one class and frame (`objective.frame_losses`)."""
+        return frame_losses(self.networks, record, po_instance, self.loss_cfg,
+                            self.class_params[record.class_name].num_iterations)
 
     def _clutter_loss(self, record, frame) -> torch.Tensor | None:
-        """L_C of one class and frame (nn/clutter.py): the class's false alarms against reference points drawn
-        from BP's clutter density f_FA, both placed against the class's predicted legacy POs; None without false
-        alarms."""
-        ctx = record.context
-        false_alarm = ctx.detections.gt_instance < 0
-        if not bool(false_alarm.any()):
-            return None
-        z = ctx.detections.z[:, :2]
-        half_width = float(self.tracker.trackers[record.class_name].table.roi[0])
-        try:
-            reference = reference_points(frame.ego_xy, half_width, int(self.loss_cfg["clutter_reference_points"]),
-                                         z.dtype, z.device)
-        except ValueError as error:
-            raise ValueError(f"model.networks.clutter: sample {frame.sample_token}: {error}") from None
-        points = torch.cat([z[false_alarm], reference])
-        proximity = point_proximity(points, ctx.predicted_estimate[:, :2], ctx.legacy.existence)
-        point_class = class_indices(record.class_name, len(points), z.device)
-        if self.networks.clutter.use_cross:  # a per-class step has no frame_pos: its hook already raised
-            xy, existence, po_class = record.frame_pos
-            proximity = torch.cat([proximity, point_cross_proximity(points, point_class, xy, existence, po_class)],
-                                  dim=1)
-        logit = self.networks.clutter.logit(proximity, point_class)
-        count = int(false_alarm.sum())
-        return clutter_loss(logit[:count], logit[count:])
+        """L_C of one class and frame (`objective.clutter_frame_loss`), None without false alarms."""
+        return clutter_frame_loss(self.networks.clutter, record, frame,
+                                  int(self.loss_cfg["clutter_reference_points"]),
+                                  float(self.tracker.trackers[record.class_name].table.roi[0]))
 
     def unroll(self, window: SceneWindow) -> dict[str, torch.Tensor]:
         """Track the window's frames with the networks in the loop; the mean loss terms over (class, frame)."""
@@ -223,12 +176,7 @@ class NebpPlusModule(LightningModule):
             self._labels.update(frame, tracks)
             self._prev_token = frame.sample_token
         means = {key: torch.stack(values).mean() for key, values in sums.items()}
-        # A zero-valued term on every parameter keeps the graph (and DDP's reducer) whole on empty windows.
-        total = sum(0.0 * p.sum() for p in self.parameters())
-        total = total + float(self.loss_cfg["affinity_weight"]) * means.get("L_A", 0.0) \
-            + float(self.loss_cfg["false_alarm_weight"]) * means.get("L_F", 0.0) + means.get("L_C", 0.0) \
-            + float(self.loss_cfg["association_weight"]) * means.get("L_R", 0.0)
-        means["loss"] = total
+        means["loss"] = total_loss(means, self.loss_cfg, self.parameters())
         return means
 
     def training_step(self, window: SceneWindow, batch_idx: int) -> torch.Tensor:
@@ -283,7 +231,7 @@ class NebpPlusModule(LightningModule):
 
     # --- validation ---------------------------------------------------------------------------------
     def enhancer_factory(self, tracker: MultiClassTracker, record: bool = False,
-                         cache_patches: bool = False) -> "EnhancerFactory":
+                         cache_patches: bool = False) -> EnhancerFactory:
         """The per-frame hooks of `tracker`; cache_patches: through the module's patch cache (validation, which
         sees the same samples every epoch; a single pass such as eval.py would only fill it)."""
         return EnhancerFactory(self.networks, self.bev, tracker, self.patch_cache if cache_patches else None,
@@ -389,137 +337,3 @@ class NebpPlusModule(LightningModule):
             return
         figure = self._val_trace.figure(f"scene {self._val_trace_scene[:8]}, epoch {self.current_epoch}")
         experiment.add_figure("val/bev_tracks", figure, global_step=self.global_step)
-
-
-class EnhancerFactory:
-    """`enhance_for(frame)` for `track_scenes`: the per-class hooks of each frame, remembering the previous
-    sample of the same scene (a PO's BEV patch is taken in the previous frame)."""
-
-    def __init__(self, networks: EnhancementNetworks, bev: BevSource, tracker: MultiClassTracker,
-                 patch_cache: PatchCache | None = None, record: bool = False) -> None:
-        self.networks, self.bev, self.tracker, self.patch_cache = networks, bev, tracker, patch_cache
-        self.record = record
-        self._scene, self._prev = None, None
-        self.last: FrameEnhancer | None = None  # the last frame's enhancer (its records with record=True)
-
-    def __call__(self, frame) -> dict:
-        if frame.scene_token != self._scene:
-            self._scene, self._prev = frame.scene_token, None
-        self.last = frame_hooks(self.networks, self.bev, frame, self._prev, record=self.record,
-                                patch_cache=self.patch_cache)
-        self._prev = frame.sample_token
-        return self.last.hooks(self.tracker.trackers)
-
-
-class CoefficientDiagnostics:
-    """What validation says about the networks beside the devkit: the loss terms (L_A, L_F, ...: means over
-    the (class, frame) pairs, as in training) and how well each coefficient separates its classes, as ROC AUC:
-    f_omega_auc (true detections vs false alarms), score_auc (the detection score on the same detections, the
-    separation D_Far has to beat), f_rho_auc (true vs other gated PO-measurement pairs)."""
-
-    def __init__(self) -> None:
-        self.terms: dict[str, list[float]] = {}
-        self.values: dict[str, list[torch.Tensor]] = {}
-        self.targets: dict[str, list[torch.Tensor]] = {}
-
-    def _add(self, key: str, value: torch.Tensor, target: torch.Tensor) -> None:
-        self.values.setdefault(key, []).append(value.detach().float().cpu())
-        self.targets.setdefault(key, []).append(target.detach().float().cpu())
-
-    def add(self, record, po_instance: torch.Tensor, terms: Mapping[str, torch.Tensor], affinity: bool) -> None:
-        for key, value in terms.items():
-            self.terms.setdefault(key, []).append(float(value))
-        ctx, out = record.context, record.out
-        if not len(ctx.detections):
-            return
-        meas_instance = ctx.detections.gt_instance
-        fa_target = false_alarm_targets(meas_instance)
-        self._add("score_auc", ctx.detections.score, fa_target)
-        if out.f_omega_logit is not None:
-            self._add("f_omega_auc", out.f_omega_logit, fa_target)
-        if affinity and bool(ctx.pair_mask.any()):
-            self._add("f_rho_auc", out.f_rho[ctx.pair_mask], association_targets(po_instance, meas_instance)[ctx.pair_mask])
-
-    def gathered(self, world_size: int) -> "CoefficientDiagnostics":
-        """All processes' diagnostics in one (a DDP validation splits the scenes)."""
-        if world_size <= 1 or not torch.distributed.is_initialized():
-            return self
-        parts = [None] * world_size
-        torch.distributed.all_gather_object(parts, (self.terms, self.values, self.targets))
-        merged = CoefficientDiagnostics()
-        for terms, values, targets in parts:
-            for mine, theirs in ((merged.terms, terms), (merged.values, values), (merged.targets, targets)):
-                for key, items in theirs.items():
-                    mine.setdefault(key, []).extend(items)
-        return merged
-
-    def summary(self) -> dict[str, float]:
-        out = {key: sum(items) / len(items) for key, items in self.terms.items() if items}
-        for key, values in self.values.items():
-            out[key] = roc_auc(torch.cat(values), torch.cat(self.targets[key]))
-        return out
-
-
-def read_checkpoint(ckpt_path: str | Path) -> dict[str, Any]:
-    """The content of a checkpoint written by train.py; a CheckpointError naming the path and why otherwise."""
-    path = Path(ckpt_path)
-    if not path.is_file():
-        raise MissingFileError(f"ckpt_path={path} does not exist")
-    if not zipfile.is_zipfile(path):
-        raise CheckpointError(f"ckpt_path={path} is not a checkpoint: not an archive written by torch.save "
-                              f"({path.stat().st_size} bytes)")
-    try:
-        # on the host: its settings and optimizer state are read here, not computed with (a checkpoint
-        # written on a GPU reads on a CPU-only machine); load_module puts the weights on their device
-        checkpoint = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as err:
-        reason = (str(err).strip().splitlines() or [""])[0]
-        raise CheckpointError(f"ckpt_path={path} cannot be read as a checkpoint ({type(err).__name__}: {reason})") \
-            from err
-    missing = [key for key in ("state_dict", "hyper_parameters", "epoch")
-               if not isinstance(checkpoint, dict) or key not in checkpoint]
-    if missing:
-        raise CheckpointError(f"ckpt_path={path} is not a checkpoint written by train.py (no {', '.join(missing)})")
-    return checkpoint
-
-
-def load_module(ckpt_path: str | Path, bev: str | None, dataroot,
-                device: torch.device | str = "cpu") -> NebpPlusModule:
-    """A trained module from a checkpoint, on `device` (its weights and its tracker), in eval mode, with the
-    BEV source of the data. A checkpoint that names settings removed since (`lit.retired`) loads without them,
-    one written with flat networks settings (`lit.flat_networks`) with them as components."""
-    hparams = read_checkpoint(ckpt_path)["hyper_parameters"]
-    sections = current_sections(hparams, ckpt_path)
-    if is_flat(sections.get("networks") or {}):  # written before the networks were components
-        sections["networks"] = component_config(hparams.get("architecture", "nebp_plus"),
-                                                sections.get("networks") or {}, hparams.get("clutter_lr", 1.0e-2))
-    try:
-        module = NebpPlusModule.load_from_checkpoint(Path(ckpt_path), map_location=torch.device(device), **sections)
-    except (TypeError, KeyError, RuntimeError) as err:  # hyper-parameters or weights of another model version
-        raise CheckpointError(f"ckpt_path={ckpt_path} does not fit this NebpPlusModule "
-                              f"({type(err).__name__}: {(str(err).strip().splitlines() or [''])[0]})") from err
-    module.to(torch.device(device)).eval()  # a module without weights too: its tracker follows (`_apply`)
-    module.bev = make_bev_source(bev, dataroot) if module.hparams.bev_available else NoBev()
-    check_bev_widths(module, bev, ckpt_path)
-    return module
-
-
-def check_bev_widths(module: NebpPlusModule, bev: str | None, ckpt_path: str | Path) -> None:
-    """A ConfigError, before any tracking, if the networks of a checkpoint read BEV maps of other widths (or of
-    another known heat layout) than the data's `module.bev`. A data set without maps is left to the caller
-    (`cli.checkpoint_tracker` says what to give instead)."""
-    encoder, source = module.networks.encoder, module.bev
-    if encoder is None or not source.has_features:
-        return
-    hparams = module.hparams
-    trained = (int(hparams.get("shape_channels", 64)), int(hparams.get("heat_channels", 32)))
-    given = (source.shape_channels, source.heat_channels)
-    if (encoder.shape is not None and trained[0] != given[0]) or (encoder.heat is not None and trained[1] != given[1]):
-        raise ConfigError(f"ckpt_path={ckpt_path} was trained on BEV maps of {trained[0]} shape and {trained[1]} heat "
-                          f"channels; data.bev={bev} has {given[0]} shape and {given[1]} heat channels: give maps of "
-                          f"the checkpoint's widths, or train on these")
-    layout = encoder.heat_layout
-    if encoder.heat is not None and layout is not None and source.heat_layout is not None \
-            and tuple(layout) != tuple(source.heat_layout):
-        raise ConfigError(f"ckpt_path={ckpt_path} was trained on BEV heat maps of layout {list(layout)}; data.bev={bev} "
-                          f"has heat layout {list(source.heat_layout)}")

@@ -38,7 +38,7 @@ L_A on sigmoid(f_rho^{ij}) of the scored pairs, L_F on f_omega against true dete
 correction of beta_i(0) has no term in them; it is trained, with the whole row, as the reference trains its
 corrections: L_R (`nn/losses.py:association_loss`), the cross-entropy of the association marginals BP gives
 after the enhancement, -log p(a_i = j) for the true pair and 0.01 (-log p(a_i = 0)) for a PO without a true
-measurement (`lit/module.py:NebpPlusModule._losses`). A supervised target for sigmoid(f_rho^{i0}) alone would
+measurement (`lit/objective.py:frame_losses`). A supervised target for sigmoid(f_rho^{i0}) alone would
 not do: relu(f_rho^{i0}) of a PO that is probably missed outweighs every beta_hat(j) <= 1 of its row, and such a
 correction unlearns the association of most POs.
 
