@@ -56,6 +56,7 @@ def test_nebp_eval_of_a_non_editable_install_runs_on_the_embedded_data(installed
 @pytest.mark.slow
 @pytest.mark.parametrize("script,command,overrides", [
     ("train.py", "nebp-train", ["experiment=nebp_plus", "tracker=particle"]),
+    ("train.py", "nebp-train", ["experiment=nebp_plus_nobev"]),  # conf/model/networks/clutter/intensity.yaml
     ("eval.py", "nebp-eval", ["experiment=bp", "hparams_search=bp_optuna"]),
 ])
 def test_console_scripts_compose_what_the_repository_scripts_compose(script, command, overrides, installed,

@@ -139,7 +139,7 @@ def missing_key_problem(key: str, config_name: str, overrides: list[str]) -> str
     from hydra import compose
     from hydra.core.global_hydra import GlobalHydra
 
-    from nebp_lightning.schema import UNSET, Context, node_at, plain, unknown_key
+    from nebp_lightning.schema import UNSET, context, node_at, plain, unknown_key
 
     given = [o for o in overrides if (o.lstrip("+~").split("=")[0] + ".").startswith(key + ".")]
     rest = [o for o in overrides if o not in given]
@@ -153,18 +153,19 @@ def missing_key_problem(key: str, config_name: str, overrides: list[str]) -> str
     parent, _, leaf = key.rpartition(".")
     root = plain(cfg)
     root.pop("hydra", None)
-    null = null_node(Context(root, config_name), typed) if not key.startswith("hydra.") else None
+    ctx = context(root, config_name)
+    null = null_node(ctx, typed) if not key.startswith("hydra.") else None
     if null is not None:
         group = null.replace(".", "/")
         options = GlobalHydra.instance().config_loader().get_group_options(group)
         how = f"switch it on with {group}={'|'.join(options)}" if options else f"give the whole node: {null}={{...}}"
         return f"{shown}: {null} is null in the composed config (off), so it has no {typed[len(null) + 1:]}; {how}"
-    node = node_at(Context(root, config_name), parent) if not key.startswith("hydra.") else None
+    node = node_at(ctx, parent) if not key.startswith("hydra.") else None
     if node is not None:
         if (leaf in node.settings or node.open) and not below:
             return (f"{shown}: {leaf} is a setting of {node.reader} that the composed config does not list: "
                     f"add it with a leading +: +{shown}")
-        return unknown_key(key, UNSET if value is None else value, node, Context(root, config_name), below)
+        return unknown_key(key, UNSET if value is None else value, node, ctx, below)
     parent_node = OmegaConf.select(cfg, parent) if parent else cfg
     known = [str(k) for k in parent_node] if hasattr(parent_node, "keys") else []
     close = difflib.get_close_matches(leaf, known, n=1, cutoff=0.6)
