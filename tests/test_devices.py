@@ -81,8 +81,8 @@ def test_class_tracker_with_an_enhancement_hook_on_the_inputs_device(device):
     assert tracker.pos.particles.device.type == device
 
 
-NO_BEV = ["experiment=nebp_plus_nobev", "model.networks.use_score=true", "model.networks.use_class=true",
-          "model.networks.false_alarm_form=likelihood_ratio"]
+NO_BEV = ["experiment=nebp_plus_nobev", "model.networks.false_alarm.inputs=[box,score,class]",
+          "model.networks.false_alarm.form=likelihood_ratio"]
 
 
 @pytest.mark.parametrize("device", DEVICES)
@@ -122,8 +122,9 @@ def test_module_moves_its_tracker_and_trains_a_window_on_its_device(backend, ove
 def test_module_to_moves_the_tracker_to_the_module_device(monkeypatch):
     """The wiring behind the CUDA case above, checked on any machine: `.to` / `.cpu` reach the tracker."""
     from nebp_lightning.lit.module import NebpPlusModule
+    from nebp_lightning.nn import NebpPlusNetworks
 
-    module = NebpPlusModule(networks={}, tracker={"backend": "gaussian", "params": {}})
+    module = NebpPlusModule(networks=NebpPlusNetworks, tracker={"backend": "gaussian", "params": {}})
     moved = []
     monkeypatch.setattr(module.tracker, "to", lambda device: moved.append(torch.device(device)))
     module.to("cpu")
@@ -242,13 +243,13 @@ def test_eval_device_reaches_the_checkpoint_and_the_tracker(run, data_cache, tmp
     CPU, where this machine computes)."""
     from test_eval_cli import SMALL_DATA, compose_eval, save_checkpoint, training_module
     from nebp_lightning import cli
-    from nebp_lightning.lit import module as lit_module
+    from nebp_lightning.lit import checkpoint as lit_checkpoint
     from nebp_lightning.tasks import checkpoint_settings, evaluate
 
     monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
     monkeypatch.setattr(torch.cuda, "device_count", lambda: 1)
     loaded, moved = [], []
-    load_module, make_tracker = lit_module.load_module, evaluate.make_tracker
+    load_module, make_tracker = lit_checkpoint.load_module, evaluate.make_tracker
 
     def load_spy(*args, device="cpu"):
         loaded.append(torch.device(device))
@@ -260,7 +261,7 @@ def test_eval_device_reaches_the_checkpoint_and_the_tracker(run, data_cache, tmp
         tracker.to = lambda device: (moved.append(torch.device(device)), to("cpu"))[1]
         return tracker
 
-    monkeypatch.setattr(lit_module, "load_module", lambda *args: load_spy(*args[:3], device=args[3]))
+    monkeypatch.setattr(lit_checkpoint, "load_module", lambda *args: load_spy(*args[:3], device=args[3]))
     for module in (evaluate, checkpoint_settings):  # BP's tracker, a checkpoint's
         monkeypatch.setattr(module, "make_tracker", make_spy)
     overrides = ["experiment=bp"]

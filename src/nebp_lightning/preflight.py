@@ -211,8 +211,9 @@ def missing_key_problem(key: str, config_name: str, overrides: list[str]) -> str
     """An override of a key the composed config does not have: the schema's closest key, or how to add a key
     that its group accepts but the config file does not list (a leading +)."""
     from hydra import compose
+    from hydra.core.global_hydra import GlobalHydra
 
-    from nebp_lightning.schema import UNSET, Context, node_at, plain, unknown_key
+    from nebp_lightning.schema import UNSET, context, node_at, plain, unknown_key
 
     given = [o for o in overrides if (o.lstrip("+~").split("=")[0] + ".").startswith(key + ".")]
     rest = [o for o in overrides if o not in given]
@@ -226,14 +227,36 @@ def missing_key_problem(key: str, config_name: str, overrides: list[str]) -> str
     parent, _, leaf = key.rpartition(".")
     root = plain(cfg)
     root.pop("hydra", None)
-    node = node_at(Context(root, config_name), parent) if not key.startswith("hydra.") else None
+    ctx = context(root, config_name)
+    null = null_node(ctx, typed) if not key.startswith("hydra.") else None
+    if null is not None:
+        group = null.replace(".", "/")
+        options = GlobalHydra.instance().config_loader().get_group_options(group)
+        how = f"switch it on with {group}={'|'.join(options)}" if options else f"give the whole node: {null}={{...}}"
+        return f"{shown}: {null} is null in the composed config (off), so it has no {typed[len(null) + 1:]}; {how}"
+    node = node_at(ctx, parent) if not key.startswith("hydra.") else None
     if node is not None:
         if (leaf in node.settings or node.open) and not below:
             return (f"{shown}: {leaf} is a setting of {node.reader} that the composed config does not list: "
                     f"add it with a leading +: +{shown}")
-        return unknown_key(key, UNSET if value is None else value, node, Context(root, config_name), below)
+        return unknown_key(key, UNSET if value is None else value, node, ctx, below)
     parent_node = OmegaConf.select(cfg, parent) if parent else cfg
     known = [str(k) for k in parent_node] if hasattr(parent_node, "keys") else []
     close = difflib.get_close_matches(leaf, known, n=1, cutoff=0.6)
     return f"{shown}: unknown key" + (f"; did you mean {parent + '.' if parent else ''}{close[0]}{below}?" if close
                                       else "")
+
+
+def null_node(ctx, typed: str) -> str | None:
+    """The first node along the typed key ('model.networks.clutter' of model.networks.clutter.cross) that the
+    composed config leaves null or out while its parent's node declares it; None if there is none."""
+    from nebp_lightning.schema import node_at
+
+    parts, values = typed.split("."), ctx.root
+    for index, part in enumerate(parts[:-1]):
+        value = values.get(part) if isinstance(values, dict) else None
+        if value is None:
+            node = node_at(ctx, ".".join(parts[:index]))
+            return ".".join(parts[:index + 1]) if node is not None and part in node.settings else None
+        values = value
+    return None

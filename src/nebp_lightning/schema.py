@@ -8,273 +8,33 @@ starts the run).
 Each group's keys are declared once, by the class that reads them: `data` by the data module's constructor,
 `data.synthetic` by `SyntheticConfig`, `tracker.params` / `tracker.classes.<class>` / `tracker.scale` by
 `ClassParams`, `tracker.output_policy` by `OutputPolicy`, `input_stage` by `ClassInputStage`, `model` by its
-`_target_` and `model.networks` by the constructor of the class `model.architecture` names
-(`nn.architectures.ARCHITECTURES`), `model.loss` by the module's `LOSS_DEFAULTS`, `model.optimizer`,
-`model.scheduler`, `trainer`, `callbacks.*` and `logger.*` by their `_target_` (`nebp_lightning.signatures`).
+`_target_`, `model.networks` and each of its components by the constructor of its `_target_` (less the
+keyword-only arguments, which the networks pass at run time), `model.loss` by the module's `LOSS_DEFAULTS`,
+`model.optimizer`, `model.scheduler`, `trainer`, `callbacks.*` and `logger.*` by their `_target_`
+(`nebp_lightning.signatures`).
 The dataclasses below declare what no class does: `eval.*`, `paths`, the top-level keys and
 `model.init_bias`. Ranges come from the classes' own checks (a dataclass is built from the node and its
 ConfigError renamed to the key) or from a `Limit` declared here. `???` and interpolations that only resolve
-in a run (`${hydra:runtime.output_dir}`) are not checked.
+in a run (`${hydra:runtime.output_dir}`) are not checked. The nodes and the walk that checks a config against
+them are `nebp_lightning.schema_nodes`, the types and ranges of values `nebp_lightning.schema_values`.
 """
 
 from __future__ import annotations
 
-import difflib
-import math
 import re
-import types
-from collections.abc import Callable, Iterable, Mapping, Sequence
-from dataclasses import dataclass, field, fields
-from pathlib import PurePath
-from typing import (
-    Any,
-    ForwardRef,
-    Literal,
-    TypeVar,
-    Union,
-    get_args,
-    get_origin,
-    get_type_hints,
-)
+from dataclasses import dataclass
+from typing import Any, Literal
 
-from omegaconf import DictConfig, ListConfig, OmegaConf
+from omegaconf import DictConfig
 
 from nebp_lightning.errors import ConfigError
-from nebp_lightning.signatures import class_parameters, module_constant, parameters_of
+from nebp_lightning.schema_nodes import (UNSET, Context, Node, NodeOf, Setting, built_by, check_node, component_node,
+                                         dataclass_settings, known_keys, node_at, plain, renamed, target_node,
+                                         unknown_key)
+from nebp_lightning.schema_values import AT_LEAST_ONE, NON_NEGATIVE, POSITIVE, UNIT, Limit, limited, show
+from nebp_lightning.signatures import class_parameters, module_constant
 
-UNSET = object()  # a value not checked: ??? or an interpolation that resolves only in a run
-
-# ------------------------------------------------------------------------------------------------------------
-# Types and ranges
-
-
-@dataclass(frozen=True)
-class Limit:
-    """The range of a number: low / high bounds, each closed unless *_open; note explains a special value."""
-
-    low: float | None = None
-    high: float | None = None
-    low_open: bool = False
-    high_open: bool = False
-    note: str = ""
-
-    def holds(self, value: float) -> bool:
-        if isinstance(value, float) and math.isnan(value):
-            return False
-        if self.low is not None and (value <= self.low if self.low_open else value < self.low):
-            return False
-        return self.high is None or (value < self.high if self.high_open else value <= self.high)
-
-    def __str__(self) -> str:
-        if self.low is not None and self.high is not None:
-            left, right = "(" if self.low_open else "[", ")" if self.high_open else "]"
-            text = f"in {left}{_number(self.low)}, {_number(self.high)}{right}"
-        elif self.low is not None:
-            text = ("positive" if self.low == 0 else f"above {_number(self.low)}") if self.low_open else \
-                ("non-negative" if self.low == 0 else f"at least {_number(self.low)}")
-        else:
-            text = f"below {_number(self.high)}" if self.high_open else f"at most {_number(self.high)}"
-        return f"{text} ({self.note})" if self.note else text
-
-
-POSITIVE = Limit(0, low_open=True)
-NON_NEGATIVE = Limit(0)
-AT_LEAST_ONE = Limit(1)
-UNIT = Limit(0, 1)
-
-
-def limited(default: Any, limit: Limit) -> Any:
-    """A dataclass field with a range."""
-    return field(default=default, metadata={"limit": limit})
-
-
-def accepts(annotation: Any, value: Any) -> bool:
-    """Whether a config value (plain: None, bool, int, float, str, list, dict) fits a type annotation. Numbers
-    pass for float, integral numbers for int; a class other than the builtins takes what a config can give
-    for it (a node with `_target_`); an annotation this does not know (a forward reference) takes anything."""
-    if annotation is Any or isinstance(annotation, (TypeVar, ForwardRef, str)):
-        return True
-    if annotation is None or annotation is type(None):
-        return value is None
-    origin, args = get_origin(annotation), get_args(annotation)
-    if origin in (Union, types.UnionType):
-        return any(accepts(arg, value) for arg in args)
-    if origin is Literal:
-        return any(value == choice and type(value) is type(choice) for choice in args)
-    if annotation is bool:
-        return isinstance(value, bool)
-    if annotation is int:
-        return _is_number(value) and math.isfinite(value) and float(value).is_integer()
-    if annotation is float:
-        return _is_number(value)
-    if annotation is str:
-        return isinstance(value, str)
-    container = origin or annotation
-    if isinstance(container, type) and issubclass(container, PurePath):
-        return isinstance(value, str)
-    if container in (list, tuple, set, frozenset, Sequence, Iterable):
-        if not isinstance(value, (list, tuple)):
-            return False
-        if container is tuple and args and args[-1] is not Ellipsis:
-            return len(value) == len(args) and all(accepts(a, v) for a, v in zip(args, value))
-        return not args or all(accepts(args[0], v) for v in value)
-    if container in (dict, Mapping):
-        return isinstance(value, dict) and (len(args) < 2 or all(accepts(args[1], v) for v in value.values()))
-    if container is Callable:
-        return isinstance(value, dict) and "_target_" in value
-    if isinstance(annotation, type):
-        return isinstance(value, annotation) or (isinstance(value, dict) and "_target_" in value)
-    return True
-
-
-def _is_number(value: Any) -> bool:
-    return isinstance(value, (int, float)) and not isinstance(value, bool)
-
-
-_PLURAL = {bool: "booleans", int: "integers", float: "numbers", str: "strings"}
-
-
-def describe(annotation: Any) -> str:
-    """What an annotation allows, in words: 'an integer or null', "one of 'a', 'b'"."""
-    if annotation is None or annotation is type(None):
-        return "null"
-    origin, args = get_origin(annotation), get_args(annotation)
-    if origin in (Union, types.UnionType):
-        parts = [describe(arg) for arg in args if arg is not type(None)]
-        return " or ".join(dict.fromkeys(parts + (["null"] if type(None) in args else [])))
-    if origin is Literal:
-        return "one of " + ", ".join(show(choice) for choice in args)
-    words = {bool: "true or false", int: "an integer", float: "a number", str: "a string"}
-    if annotation in words:
-        return words[annotation]
-    container = origin or annotation
-    if isinstance(container, type) and issubclass(container, PurePath):
-        return "a path"
-    if container in (list, tuple, set, frozenset, Sequence, Iterable):
-        if container is tuple and args and args[-1] is not Ellipsis:
-            return f"a list of {len(args)} values"
-        return f"a list of {_PLURAL.get(args[0], 'values')}" if args else "a list"
-    if container in (dict, Mapping):
-        return "a mapping"
-    if isinstance(annotation, type):
-        return f"a {annotation.__name__} (a node with _target_)"
-    return "any value"
-
-
-def show(value: Any) -> str:
-    """A config value as it is typed on the command line."""
-    if value is None:
-        return "null"
-    if isinstance(value, bool):
-        return str(value).lower()
-    if isinstance(value, str):
-        return repr(value) if value == "" or any(c in value for c in " ,=[]{}") else value
-    if isinstance(value, (list, tuple)):
-        return "[" + ",".join(show(v) for v in value) + "]"
-    if isinstance(value, dict):
-        return "{" + ",".join(f"{k}:{show(v)}" for k, v in value.items()) + "}"
-    return repr(value) if isinstance(value, float) else str(value)
-
-
-def _number(value: float) -> str:
-    return str(int(value)) if float(value).is_integer() else str(value)
-
-
-# ------------------------------------------------------------------------------------------------------------
-# Nodes
-
-@dataclass(frozen=True)
-class Context:
-    """The config being checked: its plain values and the command (train or eval)."""
-
-    root: dict
-    command: str
-
-
-NodeOf = Callable[[dict, Context], "Node | None"]  # (the node's value, the config) -> what the node accepts
-
-
-@dataclass(frozen=True)
-class Setting:
-    """One key: its type, its range, and for a mapping value what that mapping accepts."""
-
-    annotation: Any = Any
-    limit: Limit | None = None
-    node: NodeOf | None = None
-
-
-@dataclass(frozen=True)
-class Node:
-    """What a config mapping accepts. `reader` names the class that reads it (for messages); `extra`: the
-    setting of any key not in `settings` (a mapping of names, e.g. callbacks), None: such a key is refused;
-    `open`: any other key passes unchecked (a constructor's **kwargs); `check(values, path, ctx)`: the
-    reader's own checks across keys, run after every key passed."""
-
-    reader: str
-    settings: dict[str, Setting]
-    extra: Setting | None = None
-    open: bool = False
-    check: Callable[[dict, str, Context], None] | None = None
-    keys: tuple[str, ...] | None = None  # the names `extra` takes (None: any)
-
-
-def dataclass_settings(cls: type, optional: bool = False) -> dict[str, Setting]:
-    """The fields of a dataclass as settings (`optional`: each may also be null), with their `limited` ranges."""
-    hints = get_type_hints(cls)
-    return {f.name: Setting(hints[f.name] | None if optional else hints[f.name], f.metadata.get("limit"))
-            for f in fields(cls)}
-
-
-def renamed(error: ConfigError, prefix: str, path: str, values: Mapping) -> ConfigError:
-    """A class's own ConfigError named by the config key: ('ClassParams.detection_prob must lie in (0, 1],
-    got 2', 'ClassParams', 'tracker.params') -> 'tracker.params.detection_prob=2: must lie in (0, 1]'."""
-    text = str(error)
-    match = re.match(rf"{re.escape(prefix)}\.(\w+):? (.*)", text, re.DOTALL)
-    if match and match.group(1) in values:
-        problem = re.sub(r"^\([^)]*\) ", "", re.sub(r",? got [^,;()]+$", "", match.group(2)))
-        return ConfigError(f"{path}.{match.group(1)}={show(values[match.group(1)])}: {problem}")
-    return ConfigError(f"{path}: {text.removeprefix(prefix + ': ')}")
-
-
-def built_by(cls: type, prefix: str) -> Callable[[dict, str, Context], None]:
-    """A node check that builds `cls` from the node's values (null ones left to the defaults); its
-    ConfigError `renamed` to the key."""
-
-    def check(values: dict, path: str, ctx: Context) -> None:
-        given = {k: v for k, v in values.items() if v is not UNSET and v is not None}
-        try:
-            cls(**given)
-        except ConfigError as error:
-            raise renamed(error, prefix, path, given) from None
-
-    return check
-
-
-def target_node(reader_settings: Mapping[str, Setting] | None = None, omit: tuple[str, ...] = ()) -> NodeOf:
-    """The node of a `_target_` config: the target's keyword arguments (less `omit`, which the code passes
-    itself), refined by `reader_settings` (ranges, nested nodes)."""
-
-    def node(value: dict, ctx: Context) -> Node | None:
-        target = value.get("_target_")
-        if not isinstance(target, str):
-            return None
-        parameters = class_parameters(target)
-        if parameters is None:
-            return None
-        settings = {name: Setting(annotation) for name, annotation in parameters.annotations.items()
-                    if name not in omit}
-        settings.update({k: v for k, v in (reader_settings or {}).items() if k in settings or parameters.open})
-        return Node(target, {**HYDRA_KEYS, **settings}, open=parameters.open)
-
-    return node
-
-
-HYDRA_KEYS = {"_target_": Setting(str), "_partial_": Setting(bool), "_recursive_": Setting(bool),
-              "_convert_": Setting(Literal["none", "partial", "object", "all"]), "_args_": Setting(list)}
-
-
-# ------------------------------------------------------------------------------------------------------------
-# The groups
+__all__ = ["UNSET", "Context", "check_config", "context", "known_keys", "node_at", "plain", "root_node", "unknown_key"]
 
 
 @dataclass
@@ -364,7 +124,7 @@ LOSS_LIMITS = {"u": UNIT, "clutter_reference_points": AT_LEAST_ONE}  # u: paper 
 def loss_node(value: dict, ctx: Context) -> Node:
     """model.loss.*: the keys NebpPlusModule reads (its LOSS_DEFAULTS): u, the weight of L_F2 in [0, 1], the
     loss weights (non-negative), L_C's reference points per class and frame."""
-    defaults = module_constant("nebp_lightning.lit.module", "LOSS_DEFAULTS") or {}
+    defaults = module_constant("nebp_lightning.lit.objective", "LOSS_DEFAULTS") or {}
     return Node("model.loss (NebpPlusModule's LOSS_DEFAULTS)", {
         name: Setting(int if isinstance(default, int) else float, LOSS_LIMITS.get(name, NON_NEGATIVE))
         for name, default in defaults.items()})
@@ -474,21 +234,6 @@ def input_stage_node(value: dict, ctx: Context) -> Node:
         {k: v for k, v in values.items() if k in per_class.settings}, path, ctx))
 
 
-def networks_node(value: dict, ctx: Context) -> Node | None:
-    """model.networks.*: the constructor arguments of the class of model.architecture (less those the module
-    passes itself)."""
-    from nebp_lightning.nn.architectures import ARCHITECTURES
-
-    architecture = (ctx.root.get("model") or {}).get("architecture", "nebp_plus")
-    if architecture not in ARCHITECTURES:
-        return None  # model.architecture's own message
-    cls = ARCHITECTURES[architecture]
-    parameters = parameters_of(cls)
-    settings = {name: Setting(annotation) for name, annotation in parameters.annotations.items()
-                if name != "bev_available"}
-    return Node(f"{cls.__name__} (model.architecture={architecture})", settings, open=parameters.open)
-
-
 MODEL_INJECTED = ("tracker", "class_params", "bev_available", "fast_eval", "input_stage", "shape_channels",
                   "heat_channels", "heat_layout")  # passed by cli.build_training, not by the config
 OPTIMIZER_SETTINGS = {"lr": Setting(float, POSITIVE), "weight_decay": Setting(float, NON_NEGATIVE),
@@ -496,18 +241,13 @@ OPTIMIZER_SETTINGS = {"lr": Setting(float, POSITIVE), "weight_decay": Setting(fl
 
 
 def model_node(value: dict, ctx: Context) -> Node | None:
-    from nebp_lightning.nn.architectures import ARCHITECTURES
-
     return target_node({
-        "architecture": Setting(Literal[tuple(ARCHITECTURES)]),
-        "networks": Setting(dict, node=networks_node),
+        "networks": Setting(dict, node=component_node),
         "loss": Setting(dict | None, node=loss_node),
         "init_bias": Setting(dict | None, node=_dataclass_node(InitBiasSettings, "model.init_bias")),
         "optimizer": Setting(dict | None, node=target_node(OPTIMIZER_SETTINGS, omit=("params",))),
         "scheduler": Setting(dict | None, node=target_node(omit=("optimizer",))),
-        "clutter_lr": Setting(float, POSITIVE),
         "seed": Setting(int, NON_NEGATIVE),
-        "plot_every_n_epochs": Setting(int, NON_NEGATIVE),
     }, omit=MODEL_INJECTED)(value, ctx)
 
 
@@ -599,28 +339,9 @@ def root_node(command: str) -> Node:
     return Node(f"{command}.py's config", settings)
 
 
-# ------------------------------------------------------------------------------------------------------------
-# The check
-
-
-def plain(node: Any) -> Any:
-    """A composed config as plain values, each interpolation resolved where it can be before the run; UNSET
-    for ???, for one that does not resolve, and for one of Hydra's run (`${hydra:runtime.output_dir}`: known
-    only in the run, and in a process that ran a job before, left from that job)."""
-    if not isinstance(node, (DictConfig, ListConfig)):
-        return node
-    raw = OmegaConf.to_container(node, resolve=False)
-    keys = list(node) if isinstance(node, DictConfig) else range(len(node))
-    out = [None] * len(node) if isinstance(node, ListConfig) else {}
-    for key in keys:
-        if OmegaConf.is_missing(node, key) or (isinstance(raw[key], str) and "${hydra:" in raw[key]):
-            out[key] = UNSET
-            continue
-        try:
-            out[key] = plain(node[key])
-        except Exception:  # an interpolation that does not resolve
-            out[key] = UNSET
-    return out
+def context(root: dict, command: str) -> Context:
+    """The Context of a `train` / `eval` config's plain values."""
+    return Context(root, command, root_node(command))
 
 
 def check_config(cfg: Any, command: str) -> None:
@@ -628,86 +349,4 @@ def check_config(cfg: Any, command: str) -> None:
     the first problem is a ConfigError naming the key, the value and what is allowed."""
     root = plain(cfg) if isinstance(cfg, DictConfig) else dict(cfg)
     root.pop("hydra", None)
-    check_node(root, root_node(command), "", Context(root, command))
-
-
-def check_node(values: dict, node: Node, path: str, ctx: Context) -> None:
-    for key, value in values.items():
-        key_path = f"{path}.{key}" if path else str(key)
-        setting = node.settings.get(key)
-        if setting is None and node.extra is not None and (node.keys is None or key in node.keys):
-            setting = node.extra
-        if setting is None:
-            if node.open:
-                continue
-            raise ConfigError(unknown_key(key_path, value, node, ctx))
-        check_value(value, setting, key_path, ctx)
-    if node.check is not None:
-        node.check(values, path, ctx)
-
-
-def check_value(value: Any, setting: Setting, path: str, ctx: Context) -> None:
-    if value is UNSET:
-        return
-    if setting.node is not None and isinstance(value, dict):
-        child = setting.node(value, ctx)
-        if child is not None:
-            check_node(value, child, path, ctx)
-        return
-    if not accepts(setting.annotation, value):
-        allowed = describe(setting.annotation) + (f" that is {setting.limit}" if setting.limit else "")
-        hint = f" (a string is quoted: {path}='{show(value)}')" if accepts(setting.annotation, "x") and \
-            isinstance(value, (int, float)) else ""
-        raise ConfigError(f"{path}={show(value)}: expected {allowed}{hint}")
-    if setting.limit is not None and _is_number(value) and not setting.limit.holds(value):
-        raise ConfigError(f"{path}={show(value)}: must be {setting.limit}")
-
-
-def known_keys(ctx: Context) -> list[str]:
-    """Every key path the config's nodes accept (for the closest key of a typo in another group)."""
-    out: list[str] = []
-
-    def walk(values: dict, node: Node, path: str) -> None:
-        for key, setting in node.settings.items():
-            key_path = f"{path}.{key}" if path else key
-            out.append(key_path)
-            value = values.get(key)
-            if setting.node is not None and isinstance(value, dict):
-                child = setting.node(value, ctx)
-                if child is not None:
-                    walk(value, child, key_path)
-
-    walk(ctx.root, root_node(ctx.command), "")
-    return out
-
-
-def unknown_key(path: str, value: Any, node: Node, ctx: Context, rest: str = "") -> str:
-    """'trainer.max_epoch=3: unknown key; did you mean trainer.max_epochs?' (else a key of that name in another
-    group, else the keys the node takes). `rest`: what the typed key holds below the unknown one
-    ('.gate_sigma' of tracker.paramz.gate_sigma)."""
-    parent, _, key = path.rpartition(".")
-    known = sorted(node.settings) if node.keys is None else list(node.keys)
-    close = difflib.get_close_matches(str(key), known, n=1, cutoff=0.6)
-    head = path + rest if value is UNSET or isinstance(value, dict) else f"{path}{rest}={show(value)}"
-    if close:
-        return f"{head}: unknown key; did you mean {parent + '.' if parent else ''}{close[0]}{rest}?"
-    elsewhere = [k for k in known_keys(ctx) if k.rpartition(".")[2] == key]
-    if elsewhere:
-        return f"{head}: unknown key of {parent or 'the top level'}; did you mean {elsewhere[0]}{rest}?"
-    listed = ", ".join(k for k in known if not k.startswith("_"))
-    return f"{head}: unknown key; {parent or 'the top level'} ({node.reader}) takes {listed}"
-
-
-def node_at(ctx: Context, path: str) -> Node | None:
-    """The node of the mapping at `path` ('data.synthetic'), None where no node declares it."""
-    node, values = root_node(ctx.command), ctx.root
-    for key in [k for k in path.split(".") if k]:
-        setting = node.settings.get(key) or (node.extra if node.keys is None or key in node.keys else None)
-        if setting is None or setting.node is None:
-            return None
-        value = values.get(key) if isinstance(values, dict) else None
-        values = value if isinstance(value, dict) else {}
-        node = setting.node(values, ctx)
-        if node is None:
-            return None
-    return node
+    check_node(root, root_node(command), "", context(root, command))

@@ -15,6 +15,7 @@ from nebp_lightning.data.input_stage import InputStage
 from nebp_lightning.data.resolve import DataPaths
 from nebp_lightning.errors import ConfigError
 from nebp_lightning.eval.output_policy import OutputPolicy
+from nebp_lightning.hparams import uses_bev_maps
 from nebp_lightning.tasks.common import to_plain
 from nebp_lightning.tasks.tracker_params import configured_params, configured_tracker, estimated_params, output_policy
 from nebp_lightning.tracking import BACKEND_ONLY_PARAMS, ignored_params, make_tracker
@@ -101,8 +102,7 @@ def checkpoint_tracker(cfg: DictConfig, hparams: Mapping, keys: list[str], paths
     saying where it came from."""
     ckpt = cfg.ckpt_path
     networks = dict(hparams["networks"])
-    if hparams.get("bev_available", True) and (networks.get("use_shape") or networks.get("use_heat")) \
-            and paths.bev in (None, "none", "None", ""):
+    if hparams.get("bev_available", True) and uses_bev_maps(networks) and paths.bev in (None, "none", "None", ""):
         raise ConfigError(f"data.bev={paths.bev}: the networks of ckpt_path={ckpt} were trained with the shape and "
                           f"heat features of BEV maps; give the data's maps (data.bev=DIR), or evaluate a model "
                           f"trained with data.bev=none")
@@ -141,7 +141,7 @@ def checkpoint_tracker(cfg: DictConfig, hparams: Mapping, keys: list[str], paths
 
 def trained_lr(ckpt_path: str) -> float | None:
     """The learning rate a checkpoint was trained with (its optimizer's initial one), None if it holds none."""
-    from nebp_lightning.lit.module import read_checkpoint
+    from nebp_lightning.lit.checkpoint import read_checkpoint
 
     groups = [g for state in read_checkpoint(ckpt_path).get("optimizer_states") or [] for g in state["param_groups"]]
     return float(groups[0].get("initial_lr", groups[0]["lr"])) if groups else None

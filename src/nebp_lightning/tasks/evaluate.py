@@ -162,7 +162,7 @@ def run_eval(cfg: DictConfig, out_dir: Path, overrides: list[str] | None = None)
         raise ConfigError("eval.affinity=false removes the affinity term of a trained NEBP+ checkpoint: it needs "
                           "ckpt_path=CKPT")
     if cfg.get("ckpt_path"):
-        from nebp_lightning.lit.module import load_module
+        from nebp_lightning.lit.checkpoint import load_module
 
         keys = override_keys(overrides or [])
         refuse_model_overrides(keys, cfg.ckpt_path)
