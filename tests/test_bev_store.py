@@ -442,3 +442,31 @@ def test_a_missing_index_or_cells_file_names_it(small_store):
     with pytest.raises(BevStoreError) as error:
         BevStore(path)
     expect(error, str(path), INDEX, "missing")
+
+
+@pytest.mark.parametrize("encoder_side", [8, 5])
+def test_an_encoder_reading_other_patches_than_the_store_cuts_is_refused_naming_both(tmp_path, encoder_side):
+    from functools import partial
+
+    from nebp_lightning.errors import ConfigError
+    from nebp_lightning.lit.enhancer import check_patch_size
+    from nebp_lightning.nn.encoder import BevEncoder, BevInputs
+    from nebp_lightning.nn.nebp_plus import NebpPlusNetworks
+
+    rng = np.random.default_rng(0)
+    shape, heat, origin, yaw, positions = random_sample(rng, 0.3)
+    path = tmp_path / "store"
+    with BevStoreWriter(path, {"s": positions}, patch_size=5) as writer:
+        writer.add("s", shape, heat, RESOLUTION, origin, yaw)
+    store = BevStore(path)
+    networks = NebpPlusNetworks(encoder=partial(BevEncoder, patch_size=encoder_side),
+                                bev=BevInputs(True, SHAPE_C, HEAT_C, None))
+    if encoder_side == store.patch_size:
+        check_patch_size(networks, store, str(path))  # the store's patches feed this encoder
+        feature, heat = store.patches("s", torch.as_tensor(positions[:2], dtype=torch.float32))
+        assert networks.encoder.shape(feature).shape == (2, 64) and networks.encoder.heat(heat).shape == (2, 32)
+        return
+    with pytest.raises(ConfigError, match=rf"^data\.bev={path}: its patches are 5 x 5 cells, the BEV encoder reads "
+                                          rf"8 x 8 \(model\.networks\.encoder\.patch_size\): set "
+                                          rf"model\.networks\.encoder\.patch_size=5"):
+        check_patch_size(networks, store, str(path))

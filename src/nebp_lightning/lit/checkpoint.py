@@ -11,7 +11,7 @@ import torch
 
 from nebp_lightning.data.bev import NoBev
 from nebp_lightning.errors import CheckpointError, ConfigError, MissingFileError
-from nebp_lightning.lit.enhancer import make_bev_source
+from nebp_lightning.lit.enhancer import check_patch_size, make_bev_source
 from nebp_lightning.lit.flat_networks import component_config, is_flat
 from nebp_lightning.lit.module import NebpPlusModule
 from nebp_lightning.lit.retired import current_sections
@@ -58,6 +58,7 @@ def load_module(ckpt_path: str | Path, bev: str | None, dataroot,
     module.to(torch.device(device)).eval()  # a module without weights too: its tracker follows (`_apply`)
     module.bev = make_bev_source(bev, dataroot) if module.hparams.bev_available else NoBev()
     check_bev_widths(module, bev, ckpt_path)
+    check_patch_size(module.networks, module.bev, bev)
     return module
 
 

@@ -48,6 +48,18 @@ def make_bev_source(bev: str | None, dataroot: str | Path | None) -> BevSource:
     return BevStore(bev) if is_bev_store(bev) else MapBev(bev)
 
 
+def check_patch_size(networks, bev: BevSource, bev_name: str | None) -> None:
+    """A ConfigError, before any patch is read, when the BEV encoder reads patches of another side than the BEV
+    source cuts (a store's patch_size is fixed when it is written, scripts/export_bev.py --patch-size)."""
+    encoder = getattr(networks, "encoder", None)
+    sides = {enc.patch_size for enc in (getattr(encoder, "shape", None), getattr(encoder, "heat", None)) if enc}
+    if bev.has_features and sides and bev.patch_size not in sides:
+        raise ConfigError(f"data.bev={bev_name}: its patches are {bev.patch_size} x {bev.patch_size} cells, the BEV "
+                          f"encoder reads {min(sides)} x {min(sides)} (model.networks.encoder.patch_size): set "
+                          f"model.networks.encoder.patch_size={bev.patch_size} to train on it, or give maps cut at "
+                          f"the checkpoint's patch size")
+
+
 @dataclass
 class Record:
     """One class in one frame: what the hook saw and what the networks said."""

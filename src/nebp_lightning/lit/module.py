@@ -34,7 +34,7 @@ from nebp_lightning.eval.submission import TrackingSubmission
 from nebp_lightning.hparams import METRIC_KEYS as METRICS
 from nebp_lightning.hparams import log_run
 from nebp_lightning.lit.diagnostics import CoefficientDiagnostics
-from nebp_lightning.lit.enhancer import EnhancerFactory, frame_hooks, make_bev_source
+from nebp_lightning.lit.enhancer import EnhancerFactory, check_patch_size, frame_hooks, make_bev_source
 from nebp_lightning.lit.objective import LOSS_DEFAULTS, clutter_frame_loss, frame_losses, total_loss
 from nebp_lightning.lit.plots import SceneTrace
 from nebp_lightning.logs import to_run_log
@@ -130,6 +130,7 @@ class NebpPlusModule(LightningModule):
         if datamodule is not None:
             datamodule.setup(stage)
             self.bev = make_bev_source(datamodule.bev, datamodule.dataroot)
+            check_patch_size(self.networks, self.bev, datamodule.bev)
             self.label_gate = getattr(datamodule, "label_gate", DEVKIT_GATE)
             self._labels = SceneLabels(self.class_params, self.label_gate)
 
