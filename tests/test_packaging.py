@@ -145,8 +145,10 @@ def test_an_editable_install_reads_the_checkouts_conf_and_finds_the_sweeper_plug
     run([sys.executable, "-m", "pip", "install", *OFFLINE, "--target", str(site), "-e", str(source)], tmp_path,
         os.environ)
     # the interpreter without its own site (whose .pth files may link another checkout), the editable site added
+    # before the interpreter's site-packages: an editable install of the running checkout there holds a finder
+    # module of the same name, which must not shadow this install's
     purelib = sysconfig.get_paths()["purelib"]
-    probe = (f"import site, sys; sys.path.append({purelib!r}); site.addsitedir({str(site)!r})\n"
+    probe = (f"import site, sys; site.addsitedir({str(site)!r}); sys.path.append({purelib!r})\n"
              "import nebp_lightning.configs\n"
              "from hydra.core.plugins import Plugins\n"
              "from hydra.plugins.sweeper import Sweeper\n"
