@@ -1,26 +1,14 @@
 """scripts/collect_results.py --markdown: Table II from a fixture of run directories (rows in the paper's order,
 intervals checked by hand), written into the marked region of each Markdown file and nowhere else."""
 
-import importlib.util
 import json
 import os
-import sys
-from pathlib import Path
 
 import pytest
 import yaml
+from test_collect_results import TRACKER, load_script
 
-SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "collect_results.py"
-TRACKER = {"backend": "gaussian", "params": {"detection_prob": 0.9}}
 START = 1_700_000_000  # the file time a fixture run starts at
-
-
-def load_script():
-    spec = importlib.util.spec_from_file_location("collect_results", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # dataclasses look their module up
-    spec.loader.exec_module(module)
-    return module
 
 
 def make_run(path, task, seed, overrides, amota, minutes, script=None, amotp=0.5, ids=10, recall=0.8):
