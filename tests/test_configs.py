@@ -182,6 +182,20 @@ def test_long_override_names_are_cut_uniquely_and_label_the_row():
     assert run_label("bp", ["experiment=bp", "seed=0"]) == "bp"
 
 
+def test_a_sweep_job_and_a_single_run_of_the_same_overrides_share_a_label():
+    from hydra._internal.core_plugins.basic_sweeper import BasicSweeper
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    from nebp_lightning.hparams import run_label
+
+    typed = ["experiment=bp", "eval.fast=true", "tracker.estimate_outliers=false"]
+    parsed = OverridesParser.create().parse_overrides([*typed, "seed=0,1"])
+    jobs = BasicSweeper.split_arguments(parsed, None)[0]
+    assert "eval.fast=True" in jobs[0]  # what the sweeper hands a job of `-m`
+    assert {run_label("bp", job) for job in jobs} == {run_label("bp", typed)} \
+        == {"bp eval.fast=true,tracker.estimate_outliers=false"}
+
+
 def test_features_label_names_the_false_alarm_inputs_and_form(tmp_path):
     from nebp_lightning.hparams import features_label
 

@@ -37,6 +37,7 @@ MAX_NAME = 120  # characters of a directory name made of overrides (a file syste
 
 NAME_CHARS = re.compile(r"[^A-Za-z0-9._@+-]")  # what a run directory's name holds besides (Hydra, shells, Windows)
 DROPPED = re.compile(r"[\[\](){}'\"\s]")  # brackets and quotes of list and string values: left out
+BOOLEAN = re.compile(r"(?<==)(True|False)$")  # an override's boolean value as Hydra's sweeper writes it
 
 
 def short_name(text: str) -> str:
@@ -60,11 +61,13 @@ def run_label(task: str | None, overrides: Iterable[str]) -> str:
     """The name of a run's row, in collect_results.py and in the HPARAMS column `run`: the task and the
     command-line overrides as typed (sorted, comma-separated; the run directory's name writes them
     `model.loss.u@0.1+tracker@particle`) other than LABEL_IGNORED and hydra.*, e.g.
-    `nebp_plus model.loss.u=0.1,tracker=particle`."""
+    `nebp_plus model.loss.u=0.1,tracker=particle`. A boolean reads `true`/`false` however it was typed:
+    Hydra's sweeper hands the jobs of `-m ... eval.fast=true` the value as `eval.fast=True`."""
     def key(override: str) -> str:
         return override.split("=", 1)[0].lstrip("+~")
 
-    kept = sorted(o for o in overrides if key(o) not in LABEL_IGNORED and not key(o).startswith("hydra."))
+    kept = sorted(BOOLEAN.sub(lambda m: m.group(0).lower(), o) for o in overrides
+                  if key(o) not in LABEL_IGNORED and not key(o).startswith("hydra."))
     return " ".join([str(task), short_name(",".join(kept))] if kept else [str(task)])
 
 
