@@ -218,12 +218,14 @@ def test_multirun_trains_checkpoints_reports_held_out_and_eval_and_resume_reprod
     assert json.loads((out / "selected_checkpoint.json").read_text())["checkpoint"] == str(best)  # for a sweep
 
     # eval.py reports any split; on synth_test with the selected checkpoint it is train.py's held-out report.
+    # ckpt_path=OUT, the run directory, is the checkpoint it selected; a sweep's job directory names its
+    # overrides without `=` or `,`: the path works as typed, unquoted
     evaluated = tmp_path / "eval"
-    # a sweep's job directory names its overrides without `=` or `,`: a path into it works as typed, unquoted
-    proc = run_cli("eval.py", ["experiment=nebp_plus", f"ckpt_path={best}", *TINY[:5], "data.split=synth_test",
+    proc = run_cli("eval.py", ["experiment=nebp_plus", f"ckpt_path={out}", *TINY[:5], "data.split=synth_test",
                                "progress=false", "eval.fast=true", f"hydra.run.dir={evaluated}"], data_cache)
     # the settings a trained model keeps, and where each came from, one line each
-    for line in ("tracker.backend=gaussian from the checkpoint", "seed=0 from the checkpoint",
+    for line in (f"ckpt_path={out}: the checkpoint the run selected on validation, {best}",
+                 "tracker.backend=gaussian from the checkpoint", "seed=0 from the checkpoint",
                  "data: split 'synth_test' of", "BP parameters and input stage from the checkpoint"):
         assert line in proc.stdout, (line, proc.stdout[-3000:])
     for name in ("tracking_results.json", "metrics_summary.json", "tracking_stats.json"):

@@ -4,6 +4,7 @@ file and the field, exit code 2, no traceback and no result file; internal error
 import json
 import os
 import re
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -184,6 +185,56 @@ def test_a_file_that_is_not_a_checkpoint_names_the_path_and_why(script, write, m
     run = run_eval if script == "eval" else run_train
     line = user_error(lambda: run(cfg, out), capsys)
     assert f"ckpt_path={ckpt}" in line and re.search(message, line), line
+    assert_no_result_file(out)
+
+
+@pytest.mark.parametrize("selection,message", [
+    (None, r"is a directory without selected_checkpoint\.json: a train\.py run directory writes it"),
+    ('{"checkpoint": ', r"selected_checkpoint\.json: not the file train\.py writes .*JSONDecodeError"),
+    ('{"monitor": "val/amota"}', r"selected_checkpoint\.json: not the file train\.py writes .*KeyError"),
+    ('{"checkpoint": null}', r"field 'checkpoint' is None: the run selected no checkpoint"),
+    ('{"checkpoint": "/gone/checkpoints/epoch_003.ckpt"}',
+     r"the checkpoint it selected, /gone/checkpoints/epoch_003\.ckpt .* is neither there nor in .*run/checkpoints"),
+])
+def test_a_run_directory_as_ckpt_path_without_its_selected_checkpoint_names_the_file(selection, message, paths,
+                                                                                    tmp_path, capsys):
+    run = tmp_path / "run"
+    (run / "checkpoints").mkdir(parents=True)
+    if selection is not None:
+        (run / "selected_checkpoint.json").write_text(selection)
+    out = tmp_path / "eval"
+    cfg = compose_config("eval", ["experiment=nebp_plus", *SMALL, f"ckpt_path={run}"], out)
+    line = user_error(lambda: run_eval(cfg, out), capsys)
+    assert re.search(message, line), line
+    assert_no_result_file(out)
+
+
+def test_a_run_directory_finds_its_selected_checkpoint_also_after_a_move(tmp_path):
+    from nebp_lightning.tasks.checkpoint_settings import checkpoint_file
+
+    original = tmp_path / "outputs" / "run"
+    (original / "checkpoints").mkdir(parents=True)
+    for name in ("epoch_002.ckpt", "epoch_004.ckpt", "last.ckpt"):
+        (original / "checkpoints" / name).write_bytes(b"")
+    (original / "selected_checkpoint.json").write_text(
+        json.dumps({"checkpoint": str(original / "checkpoints" / "epoch_004.ckpt")}))
+    assert checkpoint_file(str(original)) == str(original / "checkpoints" / "epoch_004.ckpt")
+    copied = tmp_path / "archive" / "run"
+    shutil.copytree(original, copied)  # the copy reads its own, not the original's
+    assert checkpoint_file(str(copied)) == str(copied / "checkpoints" / "epoch_004.ckpt")
+    moved = tmp_path / "moved"
+    original.rename(moved)
+    assert checkpoint_file(str(moved)) == str(moved / "checkpoints" / "epoch_004.ckpt")
+    assert checkpoint_file(str(moved / "checkpoints" / "last.ckpt")) == str(moved / "checkpoints" / "last.ckpt")
+
+
+def test_train_py_resuming_from_a_directory_names_the_file_it_wants(paths, tmp_path, capsys):
+    run = tmp_path / "run"
+    run.mkdir()
+    out = tmp_path / "train"
+    cfg = compose_config("train", ["experiment=nebp_plus", *SMALL, f"ckpt_path={run}"], out)
+    line = user_error(lambda: run_train(cfg, out), capsys)
+    assert f"ckpt_path={run} is a directory, not a checkpoint file" in line and "checkpoints/last.ckpt" in line, line
     assert_no_result_file(out)
 
 

@@ -20,6 +20,9 @@ from nebp_lightning.lit.retired import current_sections
 def read_checkpoint(ckpt_path: str | Path) -> dict[str, Any]:
     """The content of a checkpoint written by train.py; a CheckpointError naming the path and why otherwise."""
     path = Path(ckpt_path)
+    if path.is_dir():
+        raise MissingFileError(f"ckpt_path={path} is a directory, not a checkpoint file (train.py resumes from "
+                               f"one, e.g. {path / 'checkpoints' / 'last.ckpt'})")
     if not path.is_file():
         raise MissingFileError(f"ckpt_path={path} does not exist")
     if not zipfile.is_zipfile(path):

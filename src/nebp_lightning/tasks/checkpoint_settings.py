@@ -1,9 +1,11 @@
-"""eval.py with ckpt_path: which settings come from the checkpoint and which from the command line (the
-model is the checkpoint's; the tracker, the seed and the data may be set), and the checkpoint's tracker."""
+"""eval.py with ckpt_path: the checkpoint it names (a file, or a train.py run directory's selected one), which
+settings come from the checkpoint and which from the command line (the model is the checkpoint's; the tracker,
+the seed and the data may be set), and the checkpoint's tracker."""
 
 from __future__ import annotations
 
 import copy
+import json
 import logging
 from pathlib import Path
 from typing import Any, Iterable, Mapping
@@ -13,7 +15,7 @@ from omegaconf import DictConfig, OmegaConf
 from nebp_lightning.bp.tracker import MultiClassTracker
 from nebp_lightning.data.input_stage import InputStage
 from nebp_lightning.data.resolve import DataPaths
-from nebp_lightning.errors import ConfigError
+from nebp_lightning.errors import CheckpointError, ConfigError, MissingFileError
 from nebp_lightning.eval.output_policy import OutputPolicy
 from nebp_lightning.hparams import uses_bev_maps
 from nebp_lightning.tasks.common import to_plain
@@ -22,6 +24,34 @@ from nebp_lightning.tracking import BACKEND_ONLY_PARAMS, ignored_params, make_tr
 
 
 log = logging.getLogger("nebp_lightning.cli")  # the name of these lines in the run logs
+SELECTED_CHECKPOINT_FILE = "selected_checkpoint.json"  # train.py's OUT/: the checkpoint selected on validation
+
+
+def checkpoint_file(ckpt_path: str) -> str:
+    """The checkpoint file that `ckpt_path` names: a file as it is; a train.py run directory OUT the checkpoint
+    it selected on validation (OUT/selected_checkpoint.json), looked up in OUT/checkpoints/ first, so that a run
+    directory moved or copied since still finds its own."""
+    run = Path(ckpt_path)
+    if not run.is_dir():
+        return ckpt_path
+    selection = run / SELECTED_CHECKPOINT_FILE
+    if not selection.is_file():
+        raise MissingFileError(f"ckpt_path={run} is a directory without {SELECTED_CHECKPOINT_FILE}: a train.py run "
+                               f"directory writes it when training ends; or name a checkpoint file "
+                               f"({run / 'checkpoints'}/epoch_NNN.ckpt)")
+    try:
+        chosen = json.loads(selection.read_text(encoding="utf-8"))["checkpoint"]
+    except (ValueError, KeyError, TypeError) as err:
+        raise CheckpointError(f"{selection}: not the file train.py writes (a JSON object with a 'checkpoint' "
+                              f"field): {type(err).__name__}: {err}") from err
+    if not isinstance(chosen, str) or not chosen:
+        raise CheckpointError(f"{selection}: field 'checkpoint' is {chosen!r}: the run selected no checkpoint "
+                              f"(no validation, or no model_checkpoint callback); name a checkpoint file")
+    for candidate in (run / "checkpoints" / Path(chosen).name, Path(chosen)):
+        if candidate.is_file():
+            return str(candidate)
+    raise MissingFileError(f"ckpt_path={run}: the checkpoint it selected, {chosen} ({selection}), is neither "
+                           f"there nor in {run / 'checkpoints'}")
 
 
 def override_keys(overrides: Iterable[str]) -> list[str]:

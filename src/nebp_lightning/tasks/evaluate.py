@@ -22,8 +22,8 @@ from nebp_lightning.eval.submission import TrackingSubmission, submission_meta
 from nebp_lightning.hparams import METRIC_KEYS, axes, features_label, flatten, log_run, run_label
 from nebp_lightning.logs import report, to_run_log
 from nebp_lightning.progress import stage as progress_stage
-from nebp_lightning.tasks.checkpoint_settings import (checkpoint_tracker, drop_affinity_term, override_keys,
-                                                      refuse_model_overrides, trained_lr)
+from nebp_lightning.tasks.checkpoint_settings import (checkpoint_file, checkpoint_tracker, drop_affinity_term,
+                                                      override_keys, refuse_model_overrides, trained_lr)
 from nebp_lightning.tasks.common import (_instantiate_group, apply_threads, format_metrics, reused_inputs, to_plain,
                                          write_json)
 from nebp_lightning.tasks.tracker_params import (configured_params, configured_tracker, estimated_params, output_policy,
@@ -122,12 +122,18 @@ def check_annotated(source, paths: DataPaths) -> None:
 
 
 def run_eval(cfg: DictConfig, out_dir: Path, overrides: list[str] | None = None) -> dict[str, Any]:
-    """eval.py: track the split with BP (NEBP+ from ckpt_path, or the ground-truth oracle of `oracle`) on
+    """eval.py: track the split with BP (NEBP+ from ckpt_path: a checkpoint file or a train.py run directory, or
+    the ground-truth oracle of `oracle`) on
     eval.device, write the three files, print the metrics and return them; with eval.evaluate=false only the
     submission and the stats, and {} (nothing evaluated). `overrides`: the command line's (Hydra's task
     overrides); with ckpt_path they decide which settings come from the command line and which from the
     checkpoint."""
     apply_threads(cfg)
+    if cfg.get("ckpt_path"):
+        chosen = checkpoint_file(cfg.ckpt_path)
+        if chosen != cfg.ckpt_path:
+            log.info("ckpt_path=%s: the checkpoint the run selected on validation, %s", cfg.ckpt_path, chosen)
+            cfg.ckpt_path = chosen
     processes = OmegaConf.select(cfg, "eval.processes", default=1)
     check_processes(processes)
     check_scene_batch(OmegaConf.select(cfg, "eval.scene_batch", default=1),

@@ -14,12 +14,12 @@ from nebp_lightning.errors import ConfigError
 from nebp_lightning.hparams import METRIC_KEYS, axes, features_label, flatten, run_label
 from nebp_lightning.logs import report
 from nebp_lightning.tasks.common import _instantiate_group, apply_threads, format_metrics, to_plain, write_json
+from nebp_lightning.tasks.checkpoint_settings import SELECTED_CHECKPOINT_FILE
 from nebp_lightning.tasks.evaluate import eval_fast, track_and_evaluate
 from nebp_lightning.tasks.tracker_params import configured_tracker, estimate_or_load_params, output_policy
 
 
 log = logging.getLogger("nebp_lightning.cli")  # the name of these lines in the run logs
-SELECTED_CHECKPOINT_FILE = "selected_checkpoint.json"  # train.py's OUT/: the checkpoint selected on validation
 
 
 def make_datamodule(cfg: DictConfig):
