@@ -44,6 +44,8 @@ from nebp_lightning.atomic import write_atomic
 from nebp_lightning.errors import MissingFileError, UserError
 from nebp_lightning.hparams import flatten, run_label
 
+# eval.py with ckpt_path writes it (tasks/checkpoint_settings.SETTINGS_FILE, not imported: that module loads torch)
+SETTINGS_FILE = "checkpoint_settings.json"
 
 
 @dataclass(frozen=True)
@@ -86,8 +88,10 @@ def load_run(run: Path, split: str) -> Run | None:
     summary = json.loads(summary_path.read_text())
     files = [p.stat().st_mtime for p in run.rglob("*") if p.is_file()]
     task = config.get("task_name", run.name)
+    settings = run / SETTINGS_FILE  # eval.py with ckpt_path: the seed it ran with may be the checkpoint's
+    seed = json.loads(settings.read_text())["seed"] if settings.is_file() else config.get("seed", 0)
     return Run(path=str(run), task=task, label=run_label(task, overrides),
-               seed=int(config.get("seed", 0)), split=str(split_name),
+               seed=int(seed), split=str(split_name),
                tracker=json.dumps(config.get("tracker"), sort_keys=True), amota=float(summary["amota"]),
                amotp=float(summary["amotp"]), ids=float(summary["ids"]), recall=float(summary["recall"]),
                minutes=(max(files) - min(files)) / 60.0 if files else 0.0,

@@ -8,6 +8,7 @@ import pytest
 from hydra import compose, initialize_config_dir
 
 from nebp_lightning.cli import CONFIG_DIR, run_eval
+from test_collect_results import load_script
 from nebp_lightning.nn.nebp_plus import TABLE_II_ROWS
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -261,6 +262,16 @@ def test_checkpoint_settings_are_kept_unless_the_command_line_sets_them(trained_
     assert "tracker.backend=gaussian from the checkpoint" in lines
     assert "seed=7 from the checkpoint" in lines
     assert "BP parameters and input stage from the checkpoint (estimated on its training split)" in lines
+    # what .hydra/config.yaml cannot show (its seed is the config's 0), and the seed of its row
+    settings = json.loads((tmp_path / "kept" / "checkpoint_settings.json").read_text())
+    assert settings["seed"] == 7 and settings["checkpoint"] == str(trained_checkpoint)
+    assert settings["tracker"]["params"]["gate_sigma"] == 4.0 and settings["from_command_line"] == []
+    hydra_dir = tmp_path / "kept" / ".hydra"  # as Hydra writes it for this command line: the config's seed 0
+    hydra_dir.mkdir()
+    (hydra_dir / "config.yaml").write_text(json.dumps({"task_name": "nebp_plus", "seed": 0,
+                                                       "data": {"split": "synth_val", "test_split": "synth_test"}}))
+    (hydra_dir / "overrides.yaml").write_text(json.dumps(["experiment=nebp_plus", f"ckpt_path={trained_checkpoint}"]))
+    assert load_script().load_run(tmp_path / "kept", "val").seed == 7
 
     tracker, lines = eval_with_checkpoint(trained_checkpoint, ["tracker=particle", "tracker.params.num_particles=300",
                                                                "tracker.params.prune_threshold=0.001", "seed=3"],
@@ -273,6 +284,10 @@ def test_checkpoint_settings_are_kept_unless_the_command_line_sets_them(trained_
                  "command line", "tracker.params.prune_threshold=0.001 from the command line",
                  "seed=3 from the command line"):
         assert line in lines, (line, lines)
+    settings = json.loads((tmp_path / "overridden" / "checkpoint_settings.json").read_text())
+    assert settings["seed"] == 3 and settings["tracker"]["params"]["num_particles"] == 300
+    assert {"seed", "tracker.backend", "tracker.params.num_particles", "tracker.params.prune_threshold"} \
+        <= set(settings["from_command_line"]) and "tracker.params.gate_sigma" not in settings["from_command_line"]
 
 
 def test_the_command_line_train_split_re_estimates_the_checkpoint_parameters(trained_checkpoint, data_cache,

@@ -18,13 +18,14 @@ from nebp_lightning.data.resolve import DataPaths
 from nebp_lightning.errors import CheckpointError, ConfigError, MissingFileError
 from nebp_lightning.eval.output_policy import OutputPolicy
 from nebp_lightning.hparams import uses_bev_maps
-from nebp_lightning.tasks.common import to_plain
+from nebp_lightning.tasks.common import to_plain, write_json
 from nebp_lightning.tasks.tracker_params import configured_params, configured_tracker, estimated_params, output_policy
 from nebp_lightning.tracking import BACKEND_ONLY_PARAMS, ignored_params, make_tracker
 
 
 log = logging.getLogger("nebp_lightning.cli")  # the name of these lines in the run logs
 SELECTED_CHECKPOINT_FILE = "selected_checkpoint.json"  # train.py's OUT/: the checkpoint selected on validation
+SETTINGS_FILE = "checkpoint_settings.json"  # eval.py's OUT/ with ckpt_path: the checkpoint, seed and tracker it ran
 
 
 def checkpoint_file(ckpt_path: str) -> str:
@@ -166,6 +167,10 @@ def checkpoint_tracker(cfg: DictConfig, hparams: Mapping, keys: list[str], paths
     for line in lines:
         log.info(line)
     params = configured_params(tracker_cfg, estimated)
+    # the seed and tracker config.yaml cannot show (a setting the command line leaves is the checkpoint's)
+    write_json(out_dir / SETTINGS_FILE, {"checkpoint": str(ckpt), "seed": seed, "tracker": tracker_cfg,
+                                         "from_command_line": sorted({*from_command_line, *(["seed"] if "seed" in keys
+                                                                                           else [])})})
     return make_tracker(tracker_cfg, params, seed), stage, output_policy(tracker_cfg), tracker_cfg
 
 
