@@ -171,8 +171,8 @@ def track_scenes(scenes: Iterable[tuple[str, list[Frame]]], tracker: MultiClassT
         tracker.reset()
         for frame in frames:
             start = time.perf_counter()
-            # inference_mode rather than no_grad: a third less overhead per tensor operation, which at the
-            # Gaussian backend's sizes is most of the cost (measured 400 -> 620 frames/s).
+            # inference_mode rather than no_grad: less overhead per tensor operation, which at the Gaussian
+            # backend's sizes is most of the cost.
             with torch.inference_mode():
                 enhance = enhance_for(frame) if enhance_for is not None else None
                 out = tracker.step(frame.detections, frame.timestamp, frame.ego_xy, enhance)

@@ -9,8 +9,9 @@ reference point that the BP tracker and NEBP+ must beat, and to exercise the eva
 Output policy (nuscenes-format.md): a matched or new track is submitted at its detection with the
 detection score; a coasting track (unmatched, still alive) is submitted at its predicted position with
 score ``last detection score * coast_decay ** misses``, which gains AMOTA because the devkit scores a track
-by the mean score of its boxes: on two default synthetic scenes, AMOTA 0.76 with ``coast_decay=0`` (matched
-boxes only) and 0.90 with the default 0.5 (IDS 38 -> 23, recall 0.91 -> 0.95).
+by the mean score of its boxes: a coasting box bridges a missed detection (fewer identity switches, higher
+recall) and its decayed score keeps it at the low-recall end of the curve (``coast_decay=0``: matched boxes
+only).
 """
 
 from __future__ import annotations

@@ -20,7 +20,7 @@ def birth_gaussian(z: torch.Tensor, gain: torch.Tensor, var: torch.Tensor) -> tu
 
 def predict_covariance(cov: torch.Tensor, f: torch.Tensor) -> torch.Tensor:
     """F P F^T for symmetric P [N, d, d] as two plain matrix products: Y = P F^T, F P F^T = Y^T F^T (P = P^T).
-    A broadcast F @ P is a batched product of N small matrices, 2x slower (measured at N ~ 100)."""
+    A broadcast F @ P would be a batched product of N small matrices, slower at the tracker's sizes."""
     num, dim = cov.shape[0], cov.shape[1]
     y = (cov.reshape(-1, dim) @ f.T).reshape(num, dim, dim)
     return (y.mT.reshape(-1, dim) @ f.T).reshape(num, dim, dim)

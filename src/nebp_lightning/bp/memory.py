@@ -2,9 +2,8 @@
 megabytes at 10^4 particles per PO) are not handed back to the OS and page-faulted in again every frame.
 
 glibc serves allocations above its mmap threshold with fresh mappings and trims the heap top on free: every
-new 22 MB tensor then costs thousands of page faults (measured: 7.4 ms for a fresh clone against 2.1 ms for
-copying into a reused tensor; the tracker at 10^4 particles on the embedded validation split ran at 14
-instead of 21 frames/s). `reuse_freed_memory` raises the mmap threshold to glibc's maximum (32 MiB) and
+new tensor of tens of megabytes then costs thousands of page faults, several times the cost of copying into
+a reused buffer (tests/test_memory.py counts them; docs/benchmark.md times the tracker). `reuse_freed_memory` raises the mmap threshold to glibc's maximum (32 MiB) and
 stops trimming, once per process. The cost: the resident memory stays at its peak. Set the environment
 variable NEBP_MALLOC_TUNING=0 to leave the allocator alone.
 """

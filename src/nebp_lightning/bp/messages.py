@@ -22,7 +22,7 @@ from nebp_lightning.bp.table import log_clutter_density  # noqa: F401  (re-expor
 LOG_MAX = 700.0  # exp(700) is still finite in float64
 GATE_SAMPLES = 256  # particles per PO from which the gate's spread is estimated
 # exp(x - max) is floored at exp(EXP_FLOOR) (relative to a PO's best particle, negligible): below float32's
-# normal range exp and the products after it take a slow path, 30x slower (measured).
+# normal range exp and the products after it take the much slower denormal path (scripts/bench_step.py).
 EXP_FLOOR = -80.0
 GATE_DENSE_MAX_ENTRIES = 20000  # I * J above which the gate visits the pairs of the same class only
 

@@ -67,8 +67,8 @@ class MotionModel:
 
         The per-axis transition is unit upper-triangular (position += dt velocity + ..., velocity += dt
         acceleration), so F x is a few in-place scaled adds of contiguous [N, 2, P] blocks, top block first;
-        the noise W u enters each block as one more scaled add of the same [N, 2, P] draws (measured 2x
-        faster than a matrix product into a new tensor)."""
+        the noise W u enters each block as one more scaled add of the same [N, 2, P] draws (no matrix
+        product into a new tensor)."""
         axis = self._axis_transition(dt)
         gains = self._axis_noise_gain(dt)
         per_row = lambda value: value.to(particles.dtype)[:, None, None]  # noqa: E731

@@ -69,8 +69,8 @@ def systematic_resample(particles: torch.Tensor, weights: torch.Tensor,
     fills the slots from t_{k-1} to t_k - 1, t_k = floor(P c_k - u) + 1 the number of slots at or below
     its cumulative weight c_k (accumulated in float64). The ancestor of slot m is then the number of
     particles starting at or before m, minus one: a scatter of ones at the starts t_{k-1} and a cumulative
-    sum, O(N P), no search (equal to searchsorted((m + u) / P), and measured 2x faster than expanding
-    the copy counts with repeat_interleave). Outside the gradient path (the indices are discrete): the
+    sum, O(N P), no search (equal to searchsorted((m + u) / P), and cheaper than expanding the copy
+    counts with repeat_interleave). Outside the gradient path (the indices are discrete): the
     result is detached.
     """
     num, num_particles = weights.shape
@@ -106,8 +106,8 @@ def moment_matched_redraw(particles: torch.Tensor, weights: torch.Tensor,
     Why: position and velocity are both measured, so a bootstrap update keeps ~15 % of the particles for a
     typical innovation and far fewer in the tails; systematic resampling then leaves a few distinct
     ancestors, the driving noise (dt^3/6 sigma in position) barely spreads them again, and the cloud
-    under-represents the posterior spread (measured on the embedded data: resampled variance 0.8-0.9 of the
-    Kalman update's at ESS < 0.05 P, and AMOTA 0.864 -> 0.896 at 10^4 particles with this redraw).
+    under-represents the posterior spread: its variance falls below the Kalman update's where the ESS is a
+    few percent of P (`tracker.params.rejuvenation_ess`; the AMOTA it gains: docs/results.md).
     Detached, outside the gradient path like the resampling.
     """
     # In the particles' dtype (float32: centred moments lose nothing), the 6 x 6 factorisation in float64.

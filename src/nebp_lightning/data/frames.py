@@ -35,7 +35,7 @@ class ClassDetections:
         """The detections picked by a boolean mask or an index tensor, labels included."""
         if index.dtype == torch.bool:
             pick = lambda t: None if t is None else t[index]  # noqa: E731
-        else:  # index_select: a third of the overhead of advanced indexing on small tensors (measured)
+        else:  # index_select: less overhead than advanced indexing on small tensors
             pick = lambda t: None if t is None else torch.index_select(t, 0, index)  # noqa: E731
         return ClassDetections(**{k: pick(v) for k, v in vars(self).items()})
 

@@ -8,10 +8,8 @@
   (`REFERENCE_GATE`, 0.6 to 2.0 m) labels a detection the devkit counts as a hit a false alarm whenever it lies
   more than the object's extent away: 17 % of the true pedestrian detections of the embedded train split, which
   D_Far then learns to reject, the BP parameter estimate (data/estimate.py) counts as clutter and the input
-  stage's estimate as removable. Measured with the 2 m gate against the reference's (BP, input stage and
-  parameters estimated from synth_train): synth_val AMOTA 0.914 -> 0.919, synth_test 0.886 -> 0.890, and the
-  false-alarm oracle on synth_test 0.910 -> 0.915. `data.label_gate=reference` labels as NEBP does
-  (`experiment=paper`).
+  stage's estimate as removable (docs/results.md compares the two gates). `data.label_gate=reference` labels
+  as NEBP does (`experiment=paper`).
 - A legacy PO keeps the identity of the annotation it carries while that annotation exists and the PO's
   estimate stays inside its gate; freed annotations go to unlabelled POs by Hungarian assignment.
 - Association targets are 1 where PO and measurement carry the same identity; false-alarm targets
