@@ -300,6 +300,20 @@ def test_the_command_line_train_split_re_estimates_the_checkpoint_parameters(tra
     assert tracker.params["car"].detection_prob != 0.8  # the estimate replaced the checkpoint's value
 
 
+def test_an_estimate_setting_equal_to_the_checkpoints_keeps_its_parameters(trained_checkpoint, data_cache,
+                                                                           tmp_path, caplog):
+    same = tmp_path / "same"
+    tracker, lines = eval_with_checkpoint(trained_checkpoint, ["tracker.estimate_outliers=false"], same, caplog)
+    assert "tracker.estimate_outliers=False as the checkpoint's: no new estimate" in lines
+    assert "BP parameters and input stage from the checkpoint (estimated on its training split)" in lines
+    assert tracker.params["car"].detection_prob == 0.8 and not (same / "class_params.yaml").exists()
+    other = tmp_path / "other"
+    tracker, lines = eval_with_checkpoint(trained_checkpoint, ["tracker.estimate_outliers=true"], other, caplog)
+    assert "BP parameters and input stage from the command line (tracker.estimate_outliers): estimated on split " \
+           "'synth_train'" in lines
+    assert tracker.params["car"].detection_prob != 0.8 and (other / "class_params.yaml").is_file()
+
+
 @pytest.mark.parametrize("override,message", [
     ("model.networks.encoder.statistics=true",
      "model.networks.encoder.statistics: with ckpt_path={ckpt} the model is the checkpoint's"),

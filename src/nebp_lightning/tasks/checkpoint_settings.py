@@ -68,9 +68,20 @@ def _within(key: str, root: str) -> bool:
 
 
 # Command-line keys that make eval.py with ckpt_path estimate the BP parameters and the input stage (or read
-# them from the file) instead of taking the checkpoint's.
+# them from the file) instead of taking the checkpoint's; a tracker key set to the checkpoint's own value
+# does not (the estimate would repeat the one the checkpoint holds).
 REESTIMATE_KEYS = ("data.train_split", "data.train_detections", "tracker.params_file", "tracker.estimate",
                    "tracker.estimate_outliers")
+
+
+def reestimate_keys(cfg: DictConfig, checkpoint_tracker_cfg: Mapping, keys: Iterable[str]) -> list[str]:
+    """The command-line keys of REESTIMATE_KEYS that ask for other BP parameters than the checkpoint's."""
+    def same_as_checkpoint(key: str) -> bool:
+        name = key[len("tracker."):] if key.startswith("tracker.") else None
+        return name is not None and name in checkpoint_tracker_cfg \
+            and OmegaConf.select(cfg, key) == checkpoint_tracker_cfg[name]
+
+    return [key for key in keys if key in REESTIMATE_KEYS and not same_as_checkpoint(key)]
 
 
 def refuse_model_overrides(keys: Iterable[str], ckpt_path: str) -> None:
@@ -151,7 +162,7 @@ def checkpoint_tracker(cfg: DictConfig, hparams: Mapping, keys: list[str], paths
     data_keys = [key for key in keys if _within(key, "data")]
     lines.append(f"data: split {paths.split!r} of {paths.dataroot} from the "
                  + (f"command line ({', '.join(data_keys)})" if data_keys else "config (a checkpoint holds no data)"))
-    reestimate = [key for key in keys if key in REESTIMATE_KEYS]
+    reestimate = reestimate_keys(cfg, hparams["tracker"], keys)
     if reestimate:
         estimated, stage = estimated_params(paths, tracker_cfg, out_dir, stage_cfg, progress)
         lines.append(f"BP parameters and input stage from the command line ({', '.join(reestimate)}): "
@@ -160,6 +171,8 @@ def checkpoint_tracker(cfg: DictConfig, hparams: Mapping, keys: list[str], paths
     else:
         estimated = hparams.get("class_params") or {}
         stage = InputStage.from_config(stage_cfg, hparams.get("input_stage"))
+        lines += [f"{key}={OmegaConf.select(cfg, key)} as the checkpoint's: no new estimate" for key in keys
+                  if key in REESTIMATE_KEYS]
         lines.append("BP parameters and input stage from the checkpoint (estimated on its training split)")
     stage_keys = [key for key in keys if _within(key, "input_stage")]
     if stage_keys:
