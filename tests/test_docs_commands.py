@@ -4,7 +4,8 @@ written: a renamed key, group option or experiment in the code fails here before
 A command is a `python train.py` / `python eval.py` line of a ```bash block (continuation lines joined, the
 comment cut; `$H` is the block's `H="..."`). Placeholders stay placeholders: an upper-case word (DIR, CKPT, SPLIT.json) stands for the user's
 path or name and is given one here; an optional `[...]` part is left out; `...` (more of the same) is dropped.
-Only what this machine cannot run is skipped: a GPU trainer without a CUDA device.
+A command both documents hold is checked once. Only what this machine cannot run is skipped: a GPU trainer
+without a CUDA device.
 """
 
 import re
@@ -46,13 +47,14 @@ def filled(argument: str) -> str:
     return f"{key}={PLACEHOLDER.sub('x', value)}"
 
 
-CASES = [(doc, script, args) for doc in DOCS for script, args in commands(ROOT / doc)]
+ALL = [(doc, script, args) for doc in DOCS for script, args in commands(ROOT / doc)]
+CASES = list({(script, tuple(args)): (doc, script, args) for doc, script, args in reversed(ALL)}.values())[::-1]
 
 
 def test_the_documents_hold_the_contracts_commands():
-    scripts = {(doc, script) for doc, script, _ in CASES}
+    scripts = {(doc, script) for doc, script, _ in ALL}
     assert {(doc, s) for doc in DOCS for s in ("train", "eval")} <= scripts
-    assert len(CASES) >= 30  # the README's command list and quick start, the interfaces' blocks
+    assert len(ALL) >= 40 and len(CASES) >= 25  # the README's commands and quick start, the interfaces' blocks
 
 
 @pytest.mark.parametrize("doc,script,args", CASES, ids=[f"{d}:{s} {' '.join(a)}" for d, s, a in CASES])
