@@ -2,8 +2,8 @@
 written: a renamed key, group option or experiment in the code fails here before a user types the command.
 
 A command is a `python train.py` / `python eval.py` line of a ```bash block (continuation lines joined, the
-comment cut; `$H` is the block's `H="..."`). Placeholders stay placeholders: an upper-case word (DIR, CKPT, SPLIT.json) stands for the user's
-path or name and is given one here; an optional `[...]` part is left out; `...` (more of the same) is dropped.
+comment cut; `$H` is the block's `H="..."`). Placeholders stay placeholders: an upper-case word (DIR, CKPT,
+SPLIT.json) stands for the user's path or name and is given one here; an optional `[...]` part is left out; `...` (more of the same) is dropped.
 A command both documents hold is checked once. Only what this machine cannot run is skipped: a GPU trainer
 without a CUDA device.
 """

@@ -181,9 +181,9 @@ def checkpoint_tracker(cfg: DictConfig, hparams: Mapping, keys: list[str], paths
         log.info(line)
     params = configured_params(tracker_cfg, estimated)
     # the seed and tracker config.yaml cannot show (a setting the command line leaves is the checkpoint's)
+    set_by_command_line = sorted({*from_command_line, *({"seed"} & set(keys))})
     write_json(out_dir / SETTINGS_FILE, {"checkpoint": str(ckpt), "seed": seed, "tracker": tracker_cfg,
-                                         "from_command_line": sorted({*from_command_line, *(["seed"] if "seed" in keys
-                                                                                           else [])})})
+                                         "from_command_line": set_by_command_line})
     return make_tracker(tracker_cfg, params, seed), stage, output_policy(tracker_cfg), tracker_cfg
 
 

@@ -123,11 +123,10 @@ def check_annotated(source, paths: DataPaths) -> None:
 
 def run_eval(cfg: DictConfig, out_dir: Path, overrides: list[str] | None = None) -> dict[str, Any]:
     """eval.py: track the split with BP (NEBP+ from ckpt_path: a checkpoint file or a train.py run directory, or
-    the ground-truth oracle of `oracle`) on
-    eval.device, write the three files, print the metrics and return them; with eval.evaluate=false only the
-    submission and the stats, and {} (nothing evaluated). `overrides`: the command line's (Hydra's task
-    overrides); with ckpt_path they decide which settings come from the command line and which from the
-    checkpoint."""
+    the ground-truth oracle of `oracle`) on eval.device, write the three files, print the metrics and return
+    them; with eval.evaluate=false only the submission and the stats, and {} (nothing evaluated). `overrides`:
+    the command line's (Hydra's task overrides); with ckpt_path they decide which settings come from the
+    command line and which from the checkpoint."""
     apply_threads(cfg)
     if cfg.get("ckpt_path"):
         chosen = checkpoint_file(cfg.ckpt_path)
