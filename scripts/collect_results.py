@@ -25,7 +25,8 @@ AMOTA mean +- standard deviation (n - 1 in the denominator), mean AMOTP, IDS and
 per-seed differences to the BP run (task `--baseline`, default bp) of the same split, seed and tracker
 configuration, their mean +- standard deviation and the 95 % t interval of the mean. When the baseline has
 one run only for that split and tracker (the Gaussian BP tracker does not depend on the seed), it pairs with
-every seed.
+every seed. An eval.py run of a checkpoint (ckpt_path) counts with the seed and the tracker it ran with
+(`checkpoint_settings.json`: the checkpoint's, where its command line did not set them).
 """
 
 from __future__ import annotations
@@ -88,16 +89,30 @@ def load_run(run: Path, split: str) -> Run | None:
     summary = json.loads(summary_path.read_text())
     files = [p.stat().st_mtime for p in run.rglob("*") if p.is_file()]
     task = config.get("task_name", run.name)
-    settings = run / SETTINGS_FILE  # eval.py with ckpt_path: the seed it ran with may be the checkpoint's
-    seed = json.loads(settings.read_text())["seed"] if settings.is_file() else config.get("seed", 0)
+    # eval.py with ckpt_path: the seed and tracker it ran with, the checkpoint's where the command line left them
+    settings_file = run / SETTINGS_FILE
+    settings = json.loads(settings_file.read_text()) if settings_file.is_file() else {}
+    seed, tracker = settings.get("seed", config.get("seed", 0)), settings.get("tracker", resolved_tracker(config))
     return Run(path=str(run), task=task, label=run_label(task, overrides),
                seed=int(seed), split=str(split_name),
-               tracker=json.dumps(config.get("tracker"), sort_keys=True), amota=float(summary["amota"]),
+               tracker=json.dumps(tracker, sort_keys=True), amota=float(summary["amota"]),
                amotp=float(summary["amotp"]), ids=float(summary["ids"]), recall=float(summary["recall"]),
                minutes=(max(files) - min(files)) / 60.0 if files else 0.0,
                class_amota={name: float(value) for name, value in
                             ((summary.get("label_metrics") or {}).get("amota") or {}).items() if value is not None},
                script=run_script(run), overrides=tuple(map(str, overrides)))
+
+
+def resolved_tracker(config: dict):
+    """The tracker config of .hydra/config.yaml with its interpolations resolved (Hydra saves them as written,
+    `${data.roi_half_width}`; checkpoint_settings.json holds values); as written where one does not resolve."""
+    from omegaconf import OmegaConf
+    from omegaconf.errors import OmegaConfBaseException
+
+    try:
+        return OmegaConf.to_container(OmegaConf.create(config).get("tracker"), resolve=True)
+    except (OmegaConfBaseException, ValueError):
+        return config.get("tracker")
 
 
 def run_script(run: Path) -> str:

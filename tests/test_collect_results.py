@@ -193,3 +193,36 @@ def test_plot_draws_each_rows_class_amota_side_by_side(tmp_path, monkeypatch):
         bars[container.get_label()] = [round(p.get_height(), 6) for p in container.patches]
     assert bars["bp"][0] == 0.84 and math.isnan(bars["bp"][1]) and bars["bp"][2] == 0.91
     assert bars["nebp_plus"] == [0.855, 0.85, 0.92]  # the means over the two seeds
+
+
+def test_a_checkpoint_evaluation_pairs_by_the_seed_and_tracker_it_ran_with(tmp_path):
+    """eval.py with ckpt_path: .hydra/config.yaml holds the config's seed and tracker, checkpoint_settings.json
+    those the run used (the checkpoint's where the command line left them), and the pairing reads the latter."""
+    collect = load_script()
+    outliers = {**TRACKER, "estimate_outliers": True}
+    run = make_run(tmp_path / "ckpt", "nebp_plus", 0, ["experiment=nebp_plus", "ckpt_path=RUN"], val=(0.93,),
+                   split="synth_test", tracker={**TRACKER, "estimate_outliers": False})
+    (run / "checkpoint_settings.json").write_text(json.dumps({"checkpoint": "RUN/checkpoints/epoch_005.ckpt",
+                                                              "seed": 2, "tracker": outliers,
+                                                              "from_command_line": []}))
+    baselines = [make_run(tmp_path / "bp", "bp", 0, ["experiment=bp", "data.split=synth_test"], val=(0.90,),
+                          split="synth_test", tracker={**TRACKER, "estimate_outliers": False}),
+                 make_run(tmp_path / "bp_outliers", "bp", 0, ["experiment=bp", "data.split=synth_test",
+                                                              "tracker.estimate_outliers=true"], val=(0.92,),
+                          split="synth_test", tracker=outliers)]
+    # Hydra saves the BP run's config with its interpolations as written, the checkpoint run holds values
+    config_file = tmp_path / "bp_outliers" / ".hydra" / "config.yaml"
+    config = yaml.safe_load(config_file.read_text())
+    config["data"]["roi_half_width"] = 54.0
+    config["tracker"]["params"]["roi_half_width"] = "${data.roi_half_width}"
+    config_file.write_text(yaml.safe_dump(config))
+    outliers["params"] = {**outliers["params"], "roi_half_width": 54.0}
+    (run / "checkpoint_settings.json").write_text(json.dumps({"checkpoint": "RUN/checkpoints/epoch_005.ckpt",
+                                                              "seed": 2, "tracker": outliers,
+                                                              "from_command_line": []}))
+    loaded = collect.load_run(run, "test")
+    assert loaded.seed == 2 and json.loads(loaded.tracker) == outliers
+    assert json.loads(collect.load_run(tmp_path / "bp_outliers", "test").tracker) == outliers
+    rows = {row.label: row for row in collect.table_rows([collect.load_run(r, "test") for r in [run, *baselines]])}
+    assert rows["nebp_plus"].seeds == [2]
+    assert rows["nebp_plus"].delta == pytest.approx([0.01])  # against BP with the outlier noise, not 0.03
