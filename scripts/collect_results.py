@@ -92,7 +92,8 @@ def load_run(run: Path, split: str) -> Run | None:
     # eval.py with ckpt_path: the seed and tracker it ran with, the checkpoint's where the command line left them
     settings_file = run / SETTINGS_FILE
     settings = json.loads(settings_file.read_text()) if settings_file.is_file() else {}
-    seed, tracker = settings.get("seed", config.get("seed", 0)), settings.get("tracker", resolved_tracker(config))
+    seed = settings.get("seed", config.get("seed", 0))
+    tracker = settings["tracker"] if "tracker" in settings else resolved_tracker(config)
     return Run(path=str(run), task=task, label=run_label(task, overrides),
                seed=int(seed), split=str(split_name),
                tracker=json.dumps(tracker, sort_keys=True), amota=float(summary["amota"]),

@@ -3,8 +3,8 @@ written: a renamed key, group option or experiment in the code fails here before
 
 A command is a `python train.py` / `python eval.py` line of a ```bash block (continuation lines joined, the
 comment cut; `$H` is the block's `H="..."`). Placeholders stay placeholders: an upper-case word (DIR, CKPT,
-SPLIT.json) stands for the user's path or name and is given one here; an optional `[...]` part is left out; `...` (more of the same) is dropped.
-A command both documents hold is checked once. Only what this machine cannot run is skipped: a GPU trainer
+SPLIT.json) stands for the user's path or name and is given one here; an optional `[...]` part is left out;
+`...` (more of the same) is dropped. A command both documents hold is checked once, as the first names it. Only what this machine cannot run is skipped: a GPU trainer
 without a CUDA device.
 """
 
@@ -48,7 +48,10 @@ def filled(argument: str) -> str:
 
 
 ALL = [(doc, script, args) for doc in DOCS for script, args in commands(ROOT / doc)]
-CASES = list({(script, tuple(args)): (doc, script, args) for doc, script, args in reversed(ALL)}.values())[::-1]
+FIRST: dict[tuple, tuple] = {}  # a command -> where it first stands
+for case in ALL:
+    FIRST.setdefault((case[1], tuple(case[2])), case)
+CASES = list(FIRST.values())
 
 
 def test_the_documents_hold_the_contracts_commands():

@@ -4,8 +4,9 @@ megabytes at 10^4 particles per PO) are not handed back to the OS and page-fault
 glibc serves allocations above its mmap threshold with fresh mappings and trims the heap top on free: every
 new tensor of tens of megabytes then costs thousands of page faults, several times the cost of copying into
 a reused buffer (tests/test_memory.py counts them; docs/benchmark.md times the tracker). `reuse_freed_memory`
-raises the mmap threshold to glibc's maximum (32 MiB) and stops trimming, once per process. The cost: the resident memory stays at its peak. Set the environment
-variable NEBP_MALLOC_TUNING=0 to leave the allocator alone.
+raises the mmap threshold to glibc's maximum (32 MiB) and stops trimming, once per process. The cost: the
+resident memory stays at its peak. Set the environment variable NEBP_MALLOC_TUNING=0 to leave the allocator
+alone.
 """
 
 from __future__ import annotations
